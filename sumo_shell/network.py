@@ -1,0 +1,278 @@
+"""SUMO ``.net.xml`` -> segment graph (``mtjax.RoadGraph``) plus host-side metadata.
+
+Road segments are the non-internal SUMO edges with at least one lane open to
+passenger cars. An arc ``a -> b`` exists when some connection from a
+passenger lane of ``a`` reaches a passenger lane of ``b`` through an internal
+lane a passenger car may use; turnarounds (``dir="t"`` or ``b`` leading straight
+back to where ``a`` started) are dropped, since the paper prohibits U-turns.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import math
+import xml.etree.ElementTree as ET
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mtjax import RoadGraph
+
+__all__ = ["NetworkError", "Junction", "RoadNetwork", "load_network", "lane_allows_passenger"]
+
+
+class NetworkError(ValueError):
+    """A network file is missing, malformed, or unusable; the message says which."""
+
+
+@dataclass(frozen=True)
+class Junction:
+    """A SUMO junction with the number of road legs (distinct neighbour junctions)."""
+
+    id: str
+    type: str  # SUMO junction type: priority, traffic_light, dead_end, ...
+    x: float  # metres
+    y: float  # metres
+    legs: int
+
+
+def lane_allows_passenger(allow: str | None, disallow: str | None) -> bool:
+    """SUMO permission rule for the ``passenger`` vehicle class on one lane."""
+    if allow is not None:
+        classes = set(allow.split())
+        return bool(classes & {"passenger", "all"})
+    if disallow is not None:
+        classes = set(disallow.split())
+        return not (classes & {"passenger", "all"})
+    return True
+
+
+@dataclass(frozen=True, eq=False)
+class RoadNetwork:
+    """A loaded network: the ``RoadGraph`` plus what only the host needs.
+
+    Attributes:
+      path: the network file.
+      sha256: hash of the file bytes (to tie data and models to a network).
+      segment_ids: SUMO edge id of each segment, index order of the graph.
+      graph: the ``mtjax.RoadGraph`` pytree.
+      from_junction, to_junction: junction id at either end of each segment.
+      shapes: per segment, ``(k, 2) float64`` polyline in metres (for plots).
+      is_spawn: ``(n_segments,) bool`` no predecessor in the graph.
+      is_sink: ``(n_segments,) bool`` no successor in the graph.
+      junctions: junction id -> ``Junction`` for every non-internal junction.
+      passenger_lanes: per segment, the ids of its passenger lanes.
+      dropped_connections: connections skipped because a car may not use them.
+    """
+
+    path: Path
+    sha256: str
+    segment_ids: tuple[str, ...]
+    graph: RoadGraph
+    from_junction: tuple[str, ...]
+    to_junction: tuple[str, ...]
+    shapes: tuple[np.ndarray, ...]
+    is_spawn: np.ndarray
+    is_sink: np.ndarray
+    junctions: dict[str, Junction]
+    passenger_lanes: tuple[tuple[str, ...], ...]
+    dropped_connections: int = 0
+    index: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def n_segments(self) -> int:
+        return len(self.segment_ids)
+
+    def segment_index(self, edge_id: str) -> int:
+        """Index of a SUMO edge id; raises ``KeyError`` naming the unknown id."""
+        try:
+            return self.index[edge_id]
+        except KeyError:
+            raise KeyError(f"unknown edge id {edge_id!r} (not a passenger road segment of {self.path.name})") from None
+
+    def indices(self, edge_ids: list[str] | tuple[str, ...]) -> np.ndarray:
+        """``(len(edge_ids),) int32`` indices of SUMO edge ids."""
+        return np.array([self.segment_index(e) for e in edge_ids], dtype=np.int32)
+
+    def summary(self) -> dict:
+        """Counts for ``mtjax net info``."""
+        types = Counter(j.type for j in self.junctions.values())
+        legs = Counter()
+        for j in self.junctions.values():
+            if j.type == "dead_end" or j.legs <= 1:
+                continue
+            legs[{2: "2-way", 3: "3-way", 4: "4-way"}.get(j.legs, "other")] += 1
+        length = np.asarray(self.graph.length, dtype=np.float64)
+        return {
+            "network": str(self.path),
+            "segments": self.n_segments,
+            "arcs": self.graph.n_arcs,
+            "junctions": len(self.junctions),
+            "junction_types": dict(sorted(types.items())),
+            "road_km": round(float(length.sum()) / 1000.0, 3),
+            "border_segments": int(np.asarray(self.graph.is_border).sum()),
+            "spawn_segments": int(self.is_spawn.sum()),
+            "sink_segments": int(self.is_sink.sum()),
+            "junction_legs": {k: legs.get(k, 0) for k in ("2-way", "3-way", "4-way", "other")},
+            "dropped_connections": self.dropped_connections,
+        }
+
+
+def _open_xml(path: Path):
+    if not path.exists():
+        raise NetworkError(f"network file not found: {path}")
+    with open(path, "rb") as fh:
+        head = fh.read(2)
+    return gzip.open(path, "rb") if head == b"\x1f\x8b" else open(path, "rb")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _parse_shape(text: str | None) -> np.ndarray:
+    if not text:
+        return np.zeros((0, 2))
+    pts = [tuple(float(v) for v in p.split(",")[:2]) for p in text.split()]
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+
+
+def load_network(path: str | Path) -> RoadNetwork:
+    """Reads a SUMO network (``.net.xml`` or ``.net.xml.gz``) into a ``RoadNetwork``.
+
+    Raises:
+      NetworkError: file missing, not SUMO XML, or holding no passenger road.
+    """
+    path = Path(path)
+    edges: dict[str, dict] = {}
+    internal_ok: dict[str, bool] = {}  # internal lane id -> passenger allowed
+    lane_ok: dict[str, bool] = {}
+    conns: list[tuple[str, str, str, str, str | None, str]] = []
+    junction_xml: dict[str, tuple[str, float, float]] = {}
+    root_tag = None
+    try:
+        with _open_xml(path) as fh:
+            for event, el in ET.iterparse(fh, events=("start", "end")):
+                if event == "start":
+                    if root_tag is None:
+                        root_tag = el.tag
+                        if root_tag != "net":
+                            raise NetworkError(f"{path}: not a SUMO network (root element <{root_tag}>, expected <net>)")
+                    continue
+                tag = el.tag
+                if tag == "edge":
+                    eid = el.get("id")
+                    lanes = el.findall("lane")
+                    if el.get("function") == "internal":
+                        for ln in lanes:
+                            internal_ok[ln.get("id")] = lane_allows_passenger(ln.get("allow"), ln.get("disallow"))
+                    elif el.get("function") in (None, "normal"):
+                        oks = []
+                        for ln in lanes:
+                            ok = lane_allows_passenger(ln.get("allow"), ln.get("disallow"))
+                            lane_ok[ln.get("id")] = ok
+                            oks.append((ln, ok))
+                        good = [ln for ln, ok in oks if ok]
+                        if good:
+                            shape = el.get("shape") or good[0].get("shape")
+                            edges[eid] = {
+                                "from": el.get("from"),
+                                "to": el.get("to"),
+                                "length": max(float(ln.get("length", 0.0)) for ln in good),
+                                "speed": max(float(ln.get("speed", 13.89)) for ln in good),
+                                "lanes": tuple(ln.get("id") for ln in good),
+                                "shape": _parse_shape(shape),
+                            }
+                    el.clear()
+                elif tag == "junction":
+                    if el.get("type") != "internal":
+                        junction_xml[el.get("id")] = (el.get("type", "unknown"), float(el.get("x", 0)), float(el.get("y", 0)))
+                    el.clear()
+                elif tag == "connection":
+                    conns.append(
+                        (el.get("from"), el.get("to"), el.get("fromLane"), el.get("toLane"), el.get("via"), el.get("dir", ""))
+                    )
+                    el.clear()
+    except ET.ParseError as exc:
+        raise NetworkError(f"{path}: malformed XML ({exc})") from None
+    except (OSError, EOFError, gzip.BadGzipFile) as exc:
+        if isinstance(exc, NetworkError):
+            raise
+        raise NetworkError(f"{path}: cannot read ({exc})") from None
+    if root_tag is None:
+        raise NetworkError(f"{path}: empty file")
+    if not edges:
+        raise NetworkError(f"{path}: no road segment open to passenger cars")
+
+    ids = tuple(sorted(edges))
+    index = {e: i for i, e in enumerate(ids)}
+    arcs: set[tuple[int, int]] = set()
+    dropped = 0
+    for frm, to, fl, tl, via, direction in conns:
+        if frm not in index or to not in index or frm == to:
+            continue
+        if direction in ("t", "T"):
+            continue
+        a, b = edges[frm], edges[to]
+        if b["to"] == a["from"] and b["from"] == a["to"]:
+            continue  # reverse edge: a U-turn
+        ok = lane_ok.get(f"{frm}_{fl}", False) and lane_ok.get(f"{to}_{tl}", False)
+        if via is not None:
+            ok = ok and internal_ok.get(via, True)
+        if not ok:
+            dropped += 1
+            continue
+        arcs.add((index[frm], index[to]))
+    arc_arr = np.array(sorted(arcs), dtype=np.int64).reshape(-1, 2)
+    n = len(ids)
+    has_in = np.zeros(n, bool)
+    has_out = np.zeros(n, bool)
+    has_in[arc_arr[:, 1]] = True
+    has_out[arc_arr[:, 0]] = True
+    is_spawn, is_sink = ~has_in, ~has_out
+
+    neighbours: dict[str, set[str]] = {j: set() for j in junction_xml}
+    for e in edges.values():
+        if e["from"] in neighbours and e["to"] in neighbours and e["from"] != e["to"]:
+            neighbours[e["from"]].add(e["to"])
+            neighbours[e["to"]].add(e["from"])
+    junctions = {
+        jid: Junction(jid, t, x, y, len(neighbours[jid])) for jid, (t, x, y) in junction_xml.items() if neighbours[jid]
+    }
+    graph = RoadGraph.from_arrays(
+        arc_arr[:, 0],
+        arc_arr[:, 1],
+        [edges[e]["length"] for e in ids],
+        speed=[edges[e]["speed"] for e in ids],
+        lanes=[len(edges[e]["lanes"]) for e in ids],
+        is_border=is_spawn | is_sink,
+    )
+    return RoadNetwork(
+        path=path,
+        sha256=_sha256(path),
+        segment_ids=ids,
+        graph=graph,
+        from_junction=tuple(edges[e]["from"] for e in ids),
+        to_junction=tuple(edges[e]["to"] for e in ids),
+        shapes=tuple(edges[e]["shape"] for e in ids),
+        is_spawn=is_spawn,
+        is_sink=is_sink,
+        junctions=junctions,
+        passenger_lanes=tuple(edges[e]["lanes"] for e in ids),
+        dropped_connections=dropped,
+        index=index,
+    )
+
+
+def euclidean_extent(net: RoadNetwork) -> float:
+    """Diagonal of the network's bounding box, metres (for plot scaling)."""
+    pts = np.concatenate([s for s in net.shapes if len(s)], axis=0)
+    span = pts.max(axis=0) - pts.min(axis=0)
+    return float(math.hypot(*span))
