@@ -5,7 +5,19 @@ The core never imports SUMO. Public API::
     from mtjax import RoadGraph, sensing, propagation, shortage, routing, metrics
 """
 
-from mtjax.graph import RoadGraph, predecessor_table
+from mtjax import metrics, routing, sensing, shortage
+from mtjax.forecast import propagation
+from mtjax.graph import RoadGraph, max_degree, padded_neighbours, predecessor_table
 
-__all__ = ["RoadGraph", "predecessor_table"]
+__all__ = [
+    "RoadGraph",
+    "predecessor_table",
+    "padded_neighbours",
+    "max_degree",
+    "sensing",
+    "propagation",
+    "shortage",
+    "routing",
+    "metrics",
+]
 __version__ = "0.1.0"

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 from typing import Hashable, NamedTuple, Sequence
 
+import jax
 import jax.numpy as jnp
 import networkx as nx
 import numpy as np
 
-__all__ = ["RoadGraph", "predecessor_table"]
+__all__ = ["RoadGraph", "predecessor_table", "padded_neighbours", "max_degree"]
 
 
 class RoadGraph(NamedTuple):
@@ -186,3 +187,52 @@ def predecessor_table(graph: RoadGraph, *, pad_to: int | None = None) -> tuple[n
     pred[r, slot] = s
     mask[r, slot] = True
     return pred, mask
+
+
+def max_degree(graph: RoadGraph, *, reverse: bool = False) -> int:
+    """Largest in-degree (out-degree if ``reverse``), at least 1, on the host.
+
+    Not jittable (the answer is a static size). Raises ``ValueError`` when the
+    graph is traced, so that callers inside ``jit`` pass the width explicitly.
+    """
+    idx = graph.senders if reverse else graph.receivers
+    if isinstance(idx, jax.core.Tracer):
+        raise ValueError("graph is traced: pass the neighbour table width explicitly (e.g. width=4)")
+    counts = np.bincount(np.asarray(idx), minlength=graph.n_segments)
+    return max(1, int(counts.max()) if counts.size else 1)
+
+
+def padded_neighbours(graph: RoadGraph, *, width: int, reverse: bool = False) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Jittable padded predecessor (or successor, if ``reverse``) table.
+
+    The device counterpart of :func:`predecessor_table`: arcs are sorted by
+    their head segment in-kernel, so only ``width`` has to be static. A segment
+    with more than ``width`` neighbours keeps the first ``width`` (by index);
+    the rest are dropped (use :func:`max_degree` to size the table).
+
+    Args:
+      graph: the road graph (may be traced).
+      width: static number of columns.
+      reverse: list successors instead of predecessors.
+
+    Returns:
+      ``(table, mask, arc_slot)``: ``(n_segments, width) int32`` neighbour
+      indices (the segment itself where padded), ``(n_segments, width) bool``
+      validity, and ``(n_arcs,) int32`` the column of each arc in the table of
+      its head segment (``>= width`` where dropped).
+    """
+    n = graph.n_segments
+    head = graph.senders if reverse else graph.receivers
+    tail = graph.receivers if reverse else graph.senders
+    n_arcs = head.shape[0]
+    order = jnp.lexsort((tail, head))
+    head_s, tail_s = head[order], tail[order]
+    pos = jnp.arange(n_arcs, dtype=jnp.int32)
+    first = jax.ops.segment_min(pos, head_s, num_segments=n, indices_are_sorted=True)
+    slot = pos - first[head_s] if n_arcs else pos
+    col = jnp.where(slot < width, slot, width)
+    table = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], (n, width))
+    table = table.at[head_s, col].set(tail_s.astype(jnp.int32), mode="drop")
+    mask = jnp.zeros((n, width), bool).at[head_s, col].set(True, mode="drop")
+    arc_slot = jnp.zeros((n_arcs,), jnp.int32).at[order].set(slot.astype(jnp.int32))
+    return table, mask, arc_slot

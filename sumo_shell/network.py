@@ -151,6 +151,10 @@ def load_network(path: str | Path) -> RoadNetwork:
       NetworkError: file missing, not SUMO XML, or holding no passenger road.
     """
     path = Path(path)
+    if path.exists() and path.is_file() and path.stat().st_size == 0:
+        raise NetworkError(f"{path}: empty file")
+    if path.exists() and not path.is_file():
+        raise NetworkError(f"{path}: not a file")
     edges: dict[str, dict] = {}
     internal_ok: dict[str, bool] = {}  # internal lane id -> passenger allowed
     lane_ok: dict[str, bool] = {}

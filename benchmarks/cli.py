@@ -1,0 +1,41 @@
+"""``mtjax-bench``: the benchmark command line (one subcommand per benchmark).
+
+Subcommands register themselves in :func:`build_parser`; each module exposes
+``add_arguments(parser)`` and ``main_from_args(args) -> int``. Exit codes: 0
+success, 1 every model/benchmark failed, 2 bad input (one line on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``mtjax-bench`` parser with all subcommands."""
+    from benchmarks import forecast
+
+    parser = argparse.ArgumentParser(prog="mtjax-bench", description="mtjax benchmarks")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    fp = sub.add_parser(
+        "forecast",
+        help="forecasting benchmark (CONST, VAR, DCRNN, graph propagation)",
+        description="Fit forecasting models on a dataset's training runs and score rolling windows "
+        "over its test runs (MAE, RMSE, MAPE per horizon). See docs/forecasting.md.",
+    )
+    forecast.add_arguments(fp)
+    fp.set_defaults(func=forecast.main_from_args)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``mtjax-bench`` console script; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

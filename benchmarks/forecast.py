@@ -1,0 +1,426 @@
+"""Forecasting benchmark: the paper's table (CONST, VAR, DCRNN, propagation).
+
+Protocol: the dataset is split by run (70 % train, 10 % validation, 20 % test;
+:func:`mtjax.forecast.dataset.split_by_run`). Every model is fitted on the
+training runs (validation for early stopping), then scored on rolling windows
+over the test runs: a window starts at step ``t`` (``t = K-1, K-1+stride, ...``
+while ``t + max(horizons) <= T-1``), the model gets the ``K`` filled
+observations ending at ``t`` and rolls out ``max(horizons)`` steps, and the
+horizon-``H`` scores compare the forecasts with the truth at ``t+1 .. t+H``
+(all ``H`` steps pooled). The same windows serve every model and horizon.
+
+Metrics are masked: only points where the target exists count; MAPE also
+skips points whose truth is 0, and is a fraction (not percent).
+(``mtjax/metrics.py`` did not exist when this was written, so the masked
+metrics live here.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple, Sequence
+
+import numpy as np
+
+from mtjax.forecast import dataset as fds
+from mtjax.forecast import models as fmodels
+from mtjax.forecast.base import FittedForecaster
+
+__all__ = [
+    "BenchmarkInputError",
+    "ForecastBenchConfig",
+    "MetricSums",
+    "masked_metrics",
+    "window_starts",
+    "evaluate",
+    "run_benchmark",
+    "format_table",
+    "write_outputs",
+    "add_arguments",
+    "main_from_args",
+]
+
+Progress = Callable[[str], None]
+
+
+class BenchmarkInputError(ValueError):
+    """Bad benchmark input (one-line message, exit code 2 at the CLI)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ForecastBenchConfig:
+    """One benchmark run.
+
+    Attributes:
+      data: dataset directory.
+      models: registry names, in table order.
+      horizons: forecast horizons in steps.
+      history: input window ``K`` (the paper: 1).
+      stride: steps between window starts in a test run.
+      target: ``"rv_rate"`` or ``"count"``.
+      truth: ``"est"`` (crowdsensed) or ``"true"`` (simulator) series.
+      seed: model seed.
+      max_windows: cap on test windows (evenly spaced subset), ``None``: all.
+      quick: tiny DCRNN and at most 8 windows, for smoke tests.
+      expect_sha256: network hash the dataset must carry.
+      save_models: directory for the fitted models, ``None``: not saved.
+    """
+
+    data: str
+    models: tuple[str, ...] = ("const", "var", "dcrnn", "propagation")
+    horizons: tuple[int, ...] = (10, 50, 100)
+    history: int = 1
+    stride: int = 10
+    target: str = "rv_rate"
+    truth: str = "est"
+    seed: int = 0
+    max_windows: int | None = None
+    quick: bool = False
+    expect_sha256: str | None = None
+    save_models: str | None = None
+    dcrnn_epochs: int | None = None
+    dcrnn_units: int | None = None
+    dcrnn_batches: int | None = None
+
+
+class MetricSums(NamedTuple):
+    """Per-forecast-step sums, so any horizon's pooled metrics follow by a prefix sum.
+
+    All ``(H,) float64``: ``abs_err`` sum of ``|y - yhat|``, ``sq_err`` of
+    ``(y - yhat)^2``, ``count`` masked points; ``ape`` sum of ``|y - yhat| / |y|``
+    and ``ape_count`` points over masked points with ``y != 0``.
+    """
+
+    abs_err: np.ndarray
+    sq_err: np.ndarray
+    count: np.ndarray
+    ape: np.ndarray
+    ape_count: np.ndarray
+
+    @staticmethod
+    def of(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> "MetricSums":
+        """Sums over windows and segments of ``(B, H, E)`` arrays, per step."""
+        m = np.asarray(mask, bool)
+        err = np.where(m, np.asarray(pred, np.float64) - np.asarray(truth, np.float64), 0.0)
+        nz = m & (truth != 0)
+        ape = np.where(nz, np.abs(err) / np.where(nz, np.abs(truth), 1.0), 0.0)
+        return MetricSums(np.abs(err).sum(axis=(0, 2)), (err**2).sum(axis=(0, 2)), m.sum(axis=(0, 2)).astype(float),
+                          ape.sum(axis=(0, 2)), nz.sum(axis=(0, 2)).astype(float))
+
+    def __add__(self, other: "MetricSums") -> "MetricSums":  # type: ignore[override]
+        return MetricSums(*(a + b for a, b in zip(self, other)))
+
+    def horizon(self, h: int) -> dict[str, float]:
+        """Pooled ``{mae, rmse, mape, n}`` over steps ``1..h`` (NaN when no point counts)."""
+        s = [float(np.sum(a[:h])) for a in self]
+        n, n_ape = s[2], s[4]
+        nan = float("nan")
+        return {"mae": s[0] / n if n else nan, "rmse": math.sqrt(s[1] / n) if n else nan,
+                "mape": s[3] / n_ape if n_ape else nan, "n": int(n)}
+
+
+def masked_metrics(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """MAE, RMSE, MAPE over the points where ``mask`` (MAPE: and ``truth != 0``).
+
+    Args:
+      pred, truth: ``(B, H, E)`` values in target units.
+      mask: ``(B, H, E) bool``.
+    """
+    return MetricSums.of(pred, truth, mask).horizon(np.asarray(pred).shape[1])
+
+
+def window_starts(n_steps: int, *, history: int, horizon: int, stride: int) -> np.ndarray:
+    """Window end steps ``t`` with ``t >= history-1`` and ``t + horizon <= n_steps-1``."""
+    return np.arange(history - 1, n_steps - horizon, stride)
+
+
+def evaluate(model: FittedForecaster, test: fds.ForecastSeries, starts: np.ndarray, *, history: int,
+             horizon: int, chunk: int = 64) -> tuple[MetricSums, float]:
+    """Rolls ``model`` out on every (run, start) window; returns sums and predict seconds.
+
+    Args:
+      starts: ``(W, 2) int`` ``(run, t)`` pairs.
+      chunk: windows per ``predict`` call; the last chunk is padded so every
+        call has the same shape (jitted models compile once).
+    """
+    total: MetricSums | None = None
+    seconds = 0.0
+    past = np.arange(-history + 1, 1)
+    fut = np.arange(1, horizon + 1)
+    for lo in range(0, len(starts), chunk):
+        part = starts[lo:lo + chunk]
+        m = len(part)
+        padded = np.concatenate([part, np.repeat(part[-1:], chunk - m, axis=0)]) if m < chunk else part
+        run, t = padded[:, 0:1], padded[:, 1:2]
+        hist = test.inputs[run, t + past]
+        t0 = time.perf_counter()
+        pred = np.asarray(model.predict(hist, horizon))[:m]
+        seconds += time.perf_counter() - t0
+        if pred.shape != (m, horizon, test.inputs.shape[-1]):
+            raise ValueError(f"predict returned shape {pred.shape}, expected {(m, horizon, test.inputs.shape[-1])}")
+        if not np.all(np.isfinite(pred)):
+            raise ValueError("predict returned NaN/inf")
+        sums = MetricSums.of(pred, test.targets[part[:, 0:1], part[:, 1:2] + fut], test.mask[part[:, 0:1],
+                                                                                            part[:, 1:2] + fut])
+        total = sums if total is None else total + sums
+    assert total is not None
+    return total, seconds
+
+
+def _select_windows(n_runs: int, n_steps: int, cfg: ForecastBenchConfig) -> np.ndarray:
+    h = max(cfg.horizons)
+    ts = window_starts(n_steps, history=cfg.history, horizon=h, stride=cfg.stride)
+    pairs = np.array([(r, t) for r in range(n_runs) for t in ts], dtype=np.int64).reshape(-1, 2)
+    cap = 8 if cfg.quick and cfg.max_windows is None else cfg.max_windows
+    if cap is not None and len(pairs) > cap:
+        pairs = pairs[np.linspace(0, len(pairs) - 1, cap).round().astype(int)]
+    return pairs
+
+
+def _model_options(cfg: ForecastBenchConfig, progress: Progress | None) -> fmodels.ModelOptions:
+    dc = fmodels.quick_dcrnn_config() if cfg.quick else fmodels.dcrnn.DcrnnConfig()
+    over = {k: v for k, v in (("epochs", cfg.dcrnn_epochs), ("units", cfg.dcrnn_units),
+                              ("batches_per_epoch", cfg.dcrnn_batches)) if v is not None}
+    return fmodels.ModelOptions(history=cfg.history, seed=cfg.seed, dcrnn=dataclasses.replace(dc, **over),
+                                progress=progress)
+
+
+def _check_config(cfg: ForecastBenchConfig) -> None:
+    unknown = [m for m in cfg.models if m not in fmodels.MODELS]
+    if unknown:
+        raise BenchmarkInputError(f"unknown model {unknown[0]!r}; available: {', '.join(fmodels.MODELS)}")
+    if not cfg.models:
+        raise BenchmarkInputError("no models given")
+    if not cfg.horizons or min(cfg.horizons) < 1:
+        raise BenchmarkInputError(f"horizons must be positive integers, got {list(cfg.horizons)}")
+    if cfg.history < 1 or cfg.stride < 1:
+        raise BenchmarkInputError(f"--history and --stride must be >= 1 (got {cfg.history}, {cfg.stride})")
+    if cfg.max_windows is not None and cfg.max_windows < 1:
+        raise BenchmarkInputError(f"--max-windows must be >= 1, got {cfg.max_windows}")
+    if cfg.target not in ("rv_rate", "count") or cfg.truth not in ("est", "true"):
+        raise BenchmarkInputError(f"bad --target/--truth {cfg.target!r}/{cfg.truth!r}")
+
+
+def run_benchmark(cfg: ForecastBenchConfig, progress: Progress | None = None) -> dict[str, Any]:
+    """Fits and scores every model; a failing model is reported, the others still run.
+
+    Returns:
+      The report (JSON-able except for NaN, see :func:`write_outputs`).
+
+    Raises:
+      BenchmarkInputError, DatasetError: bad configuration or data.
+    """
+    say = progress or (lambda _msg: None)
+    _check_config(cfg)
+    ds = fds.load_dataset(cfg.data, expect_sha256=cfg.expect_sha256)
+    split = fds.split_by_run(ds)
+    test_ds = split.test
+    need = cfg.history + max(cfg.horizons)
+    if test_ds.n_steps < need:
+        raise BenchmarkInputError(
+            f"horizon {max(cfg.horizons)} with history {cfg.history} needs {need} steps per test run, "
+            f"but the test part has {test_ds.n_steps} (split {split.mode})")
+    train, val, test = (fds.target_series(p, target=cfg.target, truth=cfg.truth) for p in split[:3])
+    starts = _select_windows(test_ds.n_runs, test_ds.n_steps, cfg)
+    say(f"split {split.description}; {len(starts)} test windows")
+    options = _model_options(cfg, progress)
+    h_max = max(cfg.horizons)
+    report: dict[str, Any] = {
+        "command": "forecast", "data": str(cfg.data), "network": ds.network, "network_sha256": ds.network_sha256,
+        "scenario": ds.scenario, "target": cfg.target, "truth": cfg.truth, "history": cfg.history,
+        "stride": cfg.stride, "seed": cfg.seed, "quick": cfg.quick, "split": split.description,
+        "windows": int(len(starts)), "horizons": list(cfg.horizons), "models": list(cfg.models),
+        "results": {}, "fit_s": {}, "predict_s": {}, "errors": {}, "info": {},
+    }
+    for name in cfg.models:
+        try:
+            forecaster = fmodels.make_forecaster(name, options)
+            say(f"{name}: fitting")
+            t0 = time.perf_counter()
+            fitted = forecaster.fit(train, val)
+            fit_s = time.perf_counter() - t0
+            say(f"{name}: fitted in {fit_s:.2f} s; predicting {len(starts)} windows x {h_max} steps")
+            sums, predict_s = evaluate(fitted, test, starts, history=cfg.history, horizon=h_max)
+            if cfg.save_models is not None:
+                fitted.save(Path(cfg.save_models) / f"{name}.npz")
+        except Exception as e:  # a failing model must not stop the others
+            msg = f"{type(e).__name__}: {e}".splitlines()[0]
+            report["errors"][name] = msg
+            say(f"{name}: failed: {msg}")
+            continue
+        report["results"][name] = {str(h): sums.horizon(h) for h in cfg.horizons}
+        report["fit_s"][name] = fit_s
+        report["predict_s"][name] = predict_s
+        report["info"][name] = dict(fitted.info)
+    return report
+
+
+def _best(report: dict[str, Any], horizon: int, metric: str) -> set[str]:
+    vals = {m: r[str(horizon)][metric] for m, r in report["results"].items()}
+    vals = {m: v for m, v in vals.items() if v == v}
+    if not vals:
+        return set()
+    lo = min(vals.values())
+    return {m for m, v in vals.items() if v == lo}
+
+
+def format_table(report: dict[str, Any]) -> str:
+    """The paper's layout: rows horizon x metric, one column per model, best marked ``*``."""
+    models = report["models"]
+    width = max(12, *(len(m) + 2 for m in models))
+    head = f"{'Horizon':<10}{'Metric':<8}" + "".join(f"{m.upper():>{width}}" for m in models)
+    lines = [
+        f"Forecast target: {report['target']} (truth {report['truth']}), data {report['data']}",
+        f"Split: {report['split']}",
+        f"Windows: {report['windows']} (stride {report['stride']}, history {report['history']}, "
+        f"errors pooled over steps t+1..t+H)",
+        head, "-" * len(head),
+    ]
+    for h in report["horizons"]:
+        for j, metric in enumerate(("mae", "rmse", "mape")):
+            best = _best(report, h, metric)
+            row = f"{(str(h) + ' steps') if j == 0 else '':<10}{metric.upper():<8}"
+            for m in models:
+                if m in report["results"]:
+                    v = report["results"][m][str(h)][metric]
+                    cell = "n/a" if v != v else f"{v:.4f}" + ("*" if m in best else " ")
+                else:
+                    cell = "failed "
+                row += f"{cell:>{width}}"
+            lines.append(row)
+        lines.append("-" * len(head))
+    for label, key in (("fit s", "fit_s"), ("predict s", "predict_s")):
+        row = f"{label:<18}"
+        for m in models:
+            v = report[key].get(m)
+            row += f"{'-' if v is None else f'{v:.2f} ':>{width}}"
+        lines.append(row)
+    lines.append("* best per row (lowest); MAPE skips points whose truth is 0")
+    for m, msg in report["errors"].items():
+        lines.append(f"{m} failed: {msg}")
+    return "\n".join(lines)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    return x
+
+
+def report_json(report: dict[str, Any]) -> str:
+    """One-line JSON of the report (NaN/inf written as ``null``)."""
+    return json.dumps(_jsonable(report), allow_nan=False, separators=(",", ":"))
+
+
+def write_outputs(report: dict[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
+    """Writes ``forecast.json`` and ``forecast.csv`` (one row per model and horizon)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jpath, cpath = out / "forecast.json", out / "forecast.csv"
+    jpath.write_text(json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n")
+    with cpath.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["model", "horizon", "mae", "rmse", "mape", "n_points", "fit_s", "predict_s", "status"])
+        for m in report["models"]:
+            if m in report["results"]:
+                for h in report["horizons"]:
+                    r = report["results"][m][str(h)]
+                    w.writerow([m, h, r["mae"], r["rmse"], r["mape"], r["n"], report["fit_s"][m],
+                                report["predict_s"][m], "ok"])
+            else:
+                w.writerow([m, "", "", "", "", "", "", "", "failed: " + report["errors"].get(m, "")])
+    return jpath, cpath
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        vals = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not vals or min(vals) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return vals
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Registers the ``forecast`` subcommand's options."""
+    p.add_argument("--data", help="dataset directory (dataset.npz + meta.json)")
+    p.add_argument("--models", default="const,var,dcrnn,propagation",
+                   help="comma-separated models, in table order (default: %(default)s; see --list)")
+    p.add_argument("--horizons", type=_int_list, default=(10, 50, 100),
+                   help="comma-separated horizons in steps (default: 10,50,100)")
+    p.add_argument("--history", type=int, default=1, help="input steps K per forecast (default 1, as in the paper)")
+    p.add_argument("--stride", type=int, default=10, help="steps between test window starts (default 10)")
+    p.add_argument("--target", choices=("rv_rate", "count"), default="rv_rate",
+                   help="what is forecast: RV penetration rate (default) or vehicle count")
+    p.add_argument("--truth", choices=("est", "true"), default="est",
+                   help="series trained on and scored against: crowdsensed estimate (default) or simulator truth")
+    p.add_argument("--seed", type=int, default=0, help="model seed (default 0)")
+    p.add_argument("--max-windows", type=int, default=None, help="cap on test windows (evenly spaced)")
+    p.add_argument("--quick", action="store_true", help="smoke test: tiny DCRNN, at most 8 windows")
+    p.add_argument("--expect-sha256", default=None, help="refuse data built on another network")
+    p.add_argument("--out", default=None, help="write DIR/forecast.json and DIR/forecast.csv")
+    p.add_argument("--save-models", action="store_true", help="also save fitted models to OUT/models/")
+    p.add_argument("--dcrnn-epochs", type=int, default=None, help="DCRNN maximum epochs")
+    p.add_argument("--dcrnn-units", type=int, default=None, help="DCRNN hidden units per layer")
+    p.add_argument("--dcrnn-batches", type=int, default=None, help="DCRNN batches per epoch")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object on the last line")
+    p.add_argument("--list", action="store_true", help="list the models and exit")
+
+
+def _fail(msg: str) -> int:
+    print(f"mtjax-bench forecast: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def main_from_args(args: argparse.Namespace) -> int:
+    """Runs the ``forecast`` subcommand; returns the exit code (2 on bad input)."""
+    if args.list:
+        for spec in fmodels.MODELS.values():
+            print(f"{spec.name:<12} {spec.description}")
+        return 0
+    if not args.data:
+        return _fail("--data DIR is required (or --list)")
+    if args.save_models and not args.out:
+        return _fail("--save-models needs --out DIR")
+    cfg = ForecastBenchConfig(
+        data=args.data, models=tuple(m.strip() for m in args.models.split(",") if m.strip()),
+        horizons=tuple(args.horizons), history=args.history, stride=args.stride, target=args.target,
+        truth=args.truth, seed=args.seed, max_windows=args.max_windows, quick=args.quick,
+        expect_sha256=args.expect_sha256,
+        save_models=str(Path(args.out) / "models") if args.save_models else None,
+        dcrnn_epochs=args.dcrnn_epochs, dcrnn_units=args.dcrnn_units, dcrnn_batches=args.dcrnn_batches,
+    )
+
+    def progress(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    try:
+        report = run_benchmark(cfg, progress)
+    except (BenchmarkInputError, fds.DatasetError) as e:
+        return _fail(str(e))
+    print(format_table(report))
+    if args.out:
+        jpath, cpath = write_outputs(report, args.out)
+        print(f"wrote {jpath} and {cpath}")
+    if args.json:
+        print(report_json(report))
+    return 0 if not report["errors"] or report["results"] else 1
+

@@ -1,0 +1,53 @@
+"""``mtjax net info`` and ``mtjax net import-osm``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from experiments.common import resolve_network
+from sumo_shell.network import load_network
+from sumo_shell.osm import KEPT_HIGHWAY_TYPES, import_osm
+
+
+def add_info_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("net", help="SUMO network (.net.xml or .net.xml.gz), or 'default'")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def info(args: argparse.Namespace) -> int:
+    s = resolve_network(args.net).summary()
+    if args.json:
+        print(json.dumps(s))
+        return 0
+    print(f"network           {s['network']}")
+    print(f"road segments     {s['segments']} (passenger-car edges)")
+    print(f"arcs              {s['arcs']} (segment-to-segment connections, no U-turns)")
+    print(f"road length       {s['road_km']:.1f} km")
+    print(f"junctions         {s['junctions']}: " + ", ".join(f"{k} {v}" for k, v in s["junction_types"].items()))
+    legs = s["junction_legs"]
+    print(f"junction legs     2-way {legs['2-way']}, 3-way {legs['3-way']}, 4-way {legs['4-way']}, other {legs['other']}")
+    print(f"border segments   {s['border_segments']} ({s['spawn_segments']} spawn, {s['sink_segments']} sink)")
+    print(f"dropped links     {s['dropped_connections']} connections not open to passenger cars")
+    return 0
+
+
+def add_import_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("osm", help="OpenStreetMap extract (.osm or .osm.gz)")
+    p.add_argument("--out", help="output network (default: next to the input, .net.xml)")
+    p.add_argument(
+        "--keep",
+        default=",".join(KEPT_HIGHWAY_TYPES),
+        help="comma-separated OSM highway types to keep (default: motorway..tertiary and their links)",
+    )
+
+
+def import_cmd(args: argparse.Namespace) -> int:
+    osm = Path(args.osm)
+    out = Path(args.out) if args.out else osm.with_name(osm.name.split(".")[0] + ".net.xml")
+    keep = tuple(t.strip() for t in args.keep.split(",") if t.strip())
+    import_osm(osm, out, keep=keep)
+    s = load_network(out).summary()
+    print(f"wrote {out}: {s['segments']} segments, {s['arcs']} arcs, {s['road_km']:.1f} km, {s['border_segments']} border segments")
+    return 0

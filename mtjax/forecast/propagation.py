@@ -1,0 +1,299 @@
+"""Graph-propagation forecaster: ``X_{t+1}[e] = a_e X_t[e] + sum_p alpha_p X_t[p] + c_e``.
+
+The paper's model is a per-segment linear combination of the predecessors'
+state plus an intercept, fitted by least squares (minimum residual sum of
+squares). We add a **self term** ``a_e X_t[e]`` by default (``self_loop=True``):
+RV rates are strongly persistent, and without it a segment's forecast would
+ignore its own present state (the paper's "linear combination of X_t[p] and
+the traffic flow of e's predecessor" reads either way). ``self_loop=False``
+gives the paper's formula literally.
+
+With ``F`` features every feature has its own coefficients (no mixing
+across features): ``alpha`` is per arc *and* feature.
+
+Fit: for each segment, a least-squares problem over all training
+transitions whose input and target are observed. The per-segment Gram
+matrices of the *centred* regressors are accumulated in time chunks (so the
+``(T, n, width)`` design never sits in memory) and solved in one batched
+``solve``; a ridge term ``ridge * mean(diag)`` keeps rank-deficient segments
+(constant or duplicated predecessors) solvable and tends to the minimum-norm
+least-squares solution as ``ridge -> 0``. Centring makes the float32 normal
+equations accurate and leaves the intercept unpenalised.
+
+Predict is a segment sum over arcs (jraph style, no dense adjacency). The
+rollout is a ``lax.scan``; :func:`rollout_many` keeps the batch on the
+trailing axis, which measured faster than ``vmap`` over :func:`rollout` on CPU.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mtjax.graph import RoadGraph, max_degree, padded_neighbours
+
+__all__ = ["PropagationParams", "fit", "predict", "rollout", "rollout_many", "save", "load"]
+
+
+class PropagationParams(NamedTuple):
+    """Fitted coefficients (a pytree; save with :func:`save`).
+
+    Attributes:
+      alpha: ``(n_arcs, F) float32`` weight of the arc's sender in the
+        receiver's update, aligned with ``graph.senders``.
+      self_weight: ``(n_segments, F) float32`` self term (0 if
+        ``self_loop=False``).
+      intercept: ``(n_segments, F) float32`` ``c_e``.
+      n_obs: ``(n_segments,) int32`` transitions used in the fit (0: the
+        segment has no data and predicts 0).
+    """
+
+    alpha: jnp.ndarray
+    self_weight: jnp.ndarray
+    intercept: jnp.ndarray
+    n_obs: jnp.ndarray
+
+
+def _as_runs(series: jnp.ndarray) -> jnp.ndarray:
+    x = jnp.asarray(series, jnp.float32)
+    if x.ndim == 2:  # (T, n)
+        return x[None, :, :, None]
+    if x.ndim == 3:  # (R, T, n): the layout of `mtjax data collect`
+        return x[..., None]
+    if x.ndim == 4:  # (R, T, n, F)
+        return x
+    raise ValueError(f"series must be (T, n), (R, T, n) or (R, T, n, F); got shape {x.shape}")
+
+
+def fit(
+    graph: RoadGraph,
+    series: jnp.ndarray,
+    mask: jnp.ndarray | None = None,
+    *,
+    self_loop: bool = True,
+    ridge: float = 1e-5,
+    width: int | None = None,
+    chunk: int = 512,
+) -> PropagationParams:
+    """Least-squares fit of the propagation model, one problem per segment.
+
+    Args:
+      graph: the road graph (``n`` segments).
+      series: ``(T, n)``, ``(R, T, n)`` or ``(R, T, n, F)`` float32 (e.g. RV
+        rates, fractions). Runs ``R`` are separate simulations: no transition
+        crosses from one run into the next.
+      mask: same leading shape ``(T, n)`` / ``(R, T, n)`` bool, True where
+        observed. A transition ``t -> t+1`` of segment ``e`` is used only if
+        ``X_{t+1}[e]`` and every regressor ``X_t[.]`` are observed (all
+        features share the mask). ``None``: all observed.
+      self_loop: static; include the self term ``a_e X_t[e]``.
+      ridge: relative ridge ``ridge * mean(diag(Gram))`` (static float).
+      width: static predecessor-table width (default: largest in-degree;
+        required under ``jit`` with a traced graph).
+      chunk: static number of time steps per accumulation chunk.
+
+    Returns:
+      :class:`PropagationParams`.
+    """
+    x = _as_runs(series)
+    r, t, n, f = x.shape
+    if n != graph.n_segments:
+        raise ValueError(f"series has {n} segments, graph has {graph.n_segments}")
+    m = jnp.ones((r, t, n), bool) if mask is None else jnp.broadcast_to(jnp.asarray(mask, bool), (r, t, n))
+    w = max_degree(graph) if width is None else int(width)
+    pred, pmask, arc_slot = padded_neighbours(graph, width=w)
+    if self_loop:
+        nb = jnp.concatenate([jnp.arange(n, dtype=jnp.int32)[:, None], pred], axis=1)
+        nbm = jnp.concatenate([jnp.ones((n, 1), bool), pmask], axis=1)
+    else:
+        nb, nbm = pred, pmask
+    k = nb.shape[1]
+
+    # Transitions as rows, padded to whole chunks (padding rows have weight 0).
+    xin = x[:, :-1].reshape(-1, n, f)
+    yout = x[:, 1:].reshape(-1, n, f)
+    min_ = m[:, :-1].reshape(-1, n)
+    mout = m[:, 1:].reshape(-1, n)
+    rows = xin.shape[0]
+    c = max(1, min(chunk, rows))
+    n_chunks = -(-rows // c)
+    pad = n_chunks * c - rows
+
+    def chunked(a):
+        a = jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))
+        return a.reshape((n_chunks, c) + a.shape[1:])
+
+    xin, yout, min_, mout = chunked(xin), chunked(yout), chunked(min_), chunked(mout)
+
+    def design(xc, mc, oc):
+        z = jnp.where(nbm[None, :, :, None], xc[:, nb], 0.0)  # (c, n, k, F)
+        ok = oc & jnp.all(mc[:, nb] | ~nbm[None], axis=2)  # (c, n)
+        return z, ok.astype(jnp.float32)
+
+    def sums(carry, data):
+        xc, yc, mc, oc = data
+        z, wgt = design(xc, mc, oc)
+        sz, sy, cnt = carry
+        return (sz + jnp.einsum("cn,cnkf->nkf", wgt, z), sy + jnp.einsum("cn,cnf->nf", wgt, yc), cnt + wgt.sum(0)), None
+
+    init = (jnp.zeros((n, k, f)), jnp.zeros((n, f)), jnp.zeros((n,)))
+    (sz, sy, cnt), _ = jax.lax.scan(sums, init, (xin, yout, min_, mout))
+    safe = jnp.maximum(cnt, 1.0)
+    zbar, ybar = sz / safe[:, None, None], sy / safe[:, None]
+
+    def grams(carry, data):
+        xc, yc, mc, oc = data
+        z, wgt = design(xc, mc, oc)
+        zc = jnp.where(nbm[None, :, :, None], z - zbar[None], 0.0)
+        yc_ = yc - ybar[None]
+        a, b = carry
+        wz = wgt[:, :, None, None] * zc
+        return (a + jnp.einsum("cnkf,cnjf->nfkj", wz, zc), b + jnp.einsum("cnkf,cnf->nfk", wz, yc_)), None
+
+    init = (jnp.zeros((n, f, k, k)), jnp.zeros((n, f, k)))
+    (a, b), _ = jax.lax.scan(grams, init, (xin, yout, min_, mout))
+    diag = jnp.diagonal(a, axis1=2, axis2=3)  # (n, F, k)
+    scale = jnp.sum(diag, axis=-1, keepdims=True) / jnp.maximum(nbm.sum(1), 1)[:, None, None]
+    eye = jnp.eye(k)[None, None]
+    # Padded columns get a unit diagonal so the system stays regular; their
+    # coefficient is then exactly 0 (zero right-hand side).
+    pad_diag = jnp.where(nbm, 0.0, 1.0)[:, None, :]
+    reg = ridge * scale + 1e-12
+    a = a + eye * (reg + pad_diag)[..., None]
+    coef = jnp.linalg.solve(a, b[..., None])[..., 0]  # (n, F, k)
+    coef = jnp.where(cnt[:, None, None] > 0, coef, 0.0)
+    intercept = jnp.where(cnt[:, None] > 0, ybar - jnp.einsum("nfk,nkf->nf", coef, zbar), 0.0)
+    coef = jnp.transpose(coef, (0, 2, 1))  # (n, k, F)
+    off = 1 if self_loop else 0
+    self_weight = coef[:, 0, :] if self_loop else jnp.zeros((n, f))
+    slot = arc_slot + off
+    kept = arc_slot < w
+    alpha = jnp.where(kept[:, None], coef[graph.receivers, jnp.minimum(slot, k - 1), :], 0.0)
+    return PropagationParams(
+        alpha=alpha.astype(jnp.float32),
+        self_weight=self_weight.astype(jnp.float32),
+        intercept=intercept.astype(jnp.float32),
+        n_obs=cnt.astype(jnp.int32),
+    )
+
+
+def _step(params: PropagationParams, graph: RoadGraph, x: jnp.ndarray) -> jnp.ndarray:
+    """One step on ``(n, F, *batch)``."""
+    extra = (None,) * (x.ndim - 2)
+    alpha = params.alpha[(slice(None), slice(None)) + extra]
+    flow = jax.ops.segment_sum(alpha * x[graph.senders], graph.receivers, num_segments=graph.n_segments)
+    sw = params.self_weight[(slice(None), slice(None)) + extra]
+    c = params.intercept[(slice(None), slice(None)) + extra]
+    return sw * x + flow + c
+
+
+def _with_features(params: PropagationParams, x: jnp.ndarray) -> tuple[jnp.ndarray, bool]:
+    f = params.intercept.shape[1]
+    if x.ndim == 1:
+        if f != 1:
+            raise ValueError(f"state of shape {x.shape} needs a feature axis: params have F={f}")
+        return x[:, None], True
+    return x, False
+
+
+def predict(params: PropagationParams, graph: RoadGraph, x: jnp.ndarray) -> jnp.ndarray:
+    """One-step forecast ``X_{t+1}`` from ``X_t``.
+
+    Args:
+      params: fitted :class:`PropagationParams`.
+      graph: the graph they were fitted on.
+      x: ``(n,)`` (if ``F == 1``) or ``(n, F)`` float32.
+
+    Returns:
+      Same shape as ``x``.
+    """
+    x2, squeeze = _with_features(params, jnp.asarray(x, jnp.float32))
+    y = _step(params, graph, x2)
+    return y[:, 0] if squeeze else y
+
+
+def rollout(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, horizon: int) -> jnp.ndarray:
+    """``horizon``-step forecast by feeding predictions back (``lax.scan``).
+
+    ``horizon`` is static: under ``jit`` use ``static_argnames="horizon"``.
+    ``vmap`` over ``x0`` for many start states (or use :func:`rollout_many`).
+
+    Args:
+      params: fitted parameters.
+      graph: the road graph.
+      x0: ``(n,)`` or ``(n, F)`` float32 state at time ``t``.
+      horizon: number of steps ``H`` (the paper uses 100).
+
+    Returns:
+      ``(H, n)`` or ``(H, n, F)`` float32: predictions for ``t+1 .. t+H``.
+    """
+    x2, squeeze = _with_features(params, jnp.asarray(x0, jnp.float32))
+
+    def body(x, _):
+        y = _step(params, graph, x)
+        return y, y
+
+    _, ys = jax.lax.scan(body, x2, None, length=int(horizon))
+    return ys[..., 0] if squeeze else ys
+
+
+def rollout_many(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, horizon: int) -> jnp.ndarray:
+    """Batched :func:`rollout` with the batch on the trailing axis inside the scan.
+
+    Same result as ``jax.vmap(rollout, (None, None, 0, None))`` but the
+    per-step gather and segment sum move contiguous batch rows.
+
+    Args:
+      params, graph, horizon: as in :func:`rollout` (``horizon`` static).
+      x0: ``(B, n)`` or ``(B, n, F)`` float32 start states.
+
+    Returns:
+      ``(B, H, n)`` or ``(B, H, n, F)`` float32.
+    """
+    x0 = jnp.asarray(x0, jnp.float32)
+    squeeze = x0.ndim == 2
+    if squeeze and params.intercept.shape[1] != 1:
+        raise ValueError(f"states of shape {x0.shape} need a feature axis: params have F={params.intercept.shape[1]}")
+    xb = x0[..., None] if squeeze else x0  # (B, n, F)
+    xt = jnp.transpose(xb, (1, 2, 0))  # (n, F, B)
+
+    def body(x, _):
+        y = _step(params, graph, x)
+        return y, y
+
+    _, ys = jax.lax.scan(body, xt, None, length=int(horizon))  # (H, n, F, B)
+    out = jnp.transpose(ys, (3, 0, 1, 2))
+    return out[..., 0] if squeeze else out
+
+
+def save(path: str | Path, params: PropagationParams) -> None:
+    """Writes parameters to an ``.npz`` file (host; not jittable)."""
+    np.savez(Path(path), **{k: np.asarray(v) for k, v in params._asdict().items()})
+
+
+def load(path: str | Path, graph: RoadGraph | None = None) -> PropagationParams:
+    """Reads parameters written by :func:`save`.
+
+    Args:
+      path: the ``.npz`` file.
+      graph: if given, shapes are checked against it.
+
+    Raises:
+      ValueError: missing arrays or shapes that do not match ``graph``.
+    """
+    with np.load(Path(path)) as data:
+        missing = [k for k in PropagationParams._fields if k not in data]
+        if missing:
+            raise ValueError(f"{path}: not a propagation parameter file (missing {missing})")
+        params = PropagationParams(**{k: jnp.asarray(data[k]) for k in PropagationParams._fields})
+    if graph is not None:
+        if params.alpha.shape[0] != graph.n_arcs or params.intercept.shape[0] != graph.n_segments:
+            raise ValueError(
+                f"{path}: parameters for {params.intercept.shape[0]} segments / {params.alpha.shape[0]} arcs,"
+                f" graph has {graph.n_segments} / {graph.n_arcs}"
+            )
+    return params

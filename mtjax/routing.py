@@ -1,0 +1,413 @@
+"""Shortest paths on the segment graph, route scores, and Algorithms 1 and 2.
+
+Distance convention (used by every function here): the distance from segment
+``s`` to segment ``t`` is the length of the segments *after* ``s`` up to and
+including ``t``, i.e. from the end of ``s`` (the RV's next junction) to the
+end of ``t``. The source's own length is not counted, the target's is, and
+the distance from a segment to itself is 0. An arc ``u -> v`` therefore
+weighs ``length[v]``.
+
+Distances are computed exactly in integer millimetres (``int32``; SUMO writes
+lengths to 0.01 m, so rounding to the millimetre loses nothing) by a
+Bellman-Ford that *pulls* over a padded neighbour table inside
+``lax.while_loop`` (a gather, not a scatter: measured about 4x faster on CPU
+than ``segment_min``; no dense adjacency anywhere). Many sources run at once,
+the batch on the trailing axis. Integer arithmetic keeps scores exact to the
+millimetre where float32 would drift by centimetres over 10 km routes, and
+makes ties exact. Paths must stay below about 500 km (``int32`` headroom).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mtjax.graph import RoadGraph, max_degree, padded_neighbours
+
+__all__ = [
+    "UNREACHABLE_MM",
+    "PathTree",
+    "Assignment",
+    "lengths_mm",
+    "distances_mm",
+    "distances",
+    "distance_table",
+    "shortest_path_tree",
+    "path_from_tree",
+    "route_via",
+    "score_tasks",
+    "keep_best_task",
+    "select_routes",
+]
+
+UNREACHABLE_MM = 2**30  # int32 sentinel for "no path", about 1,074 km
+
+
+class PathTree(NamedTuple):
+    """Shortest-path trees from (or, reversed, towards) a batch of roots.
+
+    Attributes:
+      dist: ``(n_roots, n_segments) float32`` metres, ``inf`` where unreachable.
+      parent: ``(n_roots, n_segments) int32``. Forward tree: the segment before
+        ``v`` on a shortest path from the root. Reverse tree: the segment after
+        ``v`` on a shortest path towards the root (the next hop). ``-1`` at the
+        root, where unreachable, and for padded roots.
+    """
+
+    dist: jnp.ndarray
+    parent: jnp.ndarray
+
+
+class Assignment(NamedTuple):
+    """Result of Algorithm 2 on a ``(n_rvs, n_slots)`` response matrix.
+
+    Attributes:
+      selected: ``(n_rvs, n_slots) bool`` the responses sent 'change_route'.
+      slot: ``(n_rvs,) int32`` selected column per RV, ``-1`` if none.
+      shortage: ``(n_rvs,) int32`` shortage segment the RV is sent through,
+        ``-1`` if none.
+    """
+
+    selected: jnp.ndarray
+    slot: jnp.ndarray
+    shortage: jnp.ndarray
+
+
+def lengths_mm(graph: RoadGraph) -> jnp.ndarray:
+    """``(n_segments,) int32`` segment lengths rounded to millimetres."""
+    return jnp.round(graph.length.astype(jnp.float32) * 1000.0).astype(jnp.int32)
+
+
+def _width(graph: RoadGraph, width: int | None, reverse: bool) -> int:
+    return max_degree(graph, reverse=reverse) if width is None else int(width)
+
+
+def _relax_table(graph: RoadGraph, width: int, reverse: bool) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    # Pull form. Forward: d[v] <- d[p] + len[v] over predecessors p.
+    # Reverse (distance *to* a root): d[u] <- d[v] + len[v] over successors v.
+    table, mask, _ = padded_neighbours(graph, width=width, reverse=reverse)
+    ln = lengths_mm(graph)
+    w = ln[table] if reverse else jnp.broadcast_to(ln[:, None], table.shape)
+    # Padded slots point at the segment itself with weight 0: a harmless no-op.
+    return table, jnp.where(mask, w, 0), mask
+
+
+def _bellman_ford(table: jnp.ndarray, w: jnp.ndarray, d0: jnp.ndarray) -> jnp.ndarray:
+    """Relaxes ``d0`` of shape ``(n, S)`` int32 to convergence."""
+    n = table.shape[0]
+
+    def relax(d):
+        cand = d.at[table].get(mode="promise_in_bounds") + w[:, :, None]
+        return jnp.minimum(jnp.minimum(d, cand.min(axis=1)), UNREACHABLE_MM)
+
+    def cond(carry):
+        _, changed, it = carry
+        return changed & (it < n)
+
+    def body(carry):
+        d, _, it = carry
+        # Two relaxations per convergence test: the test costs as much as one.
+        d_new = relax(relax(d))
+        return d_new, jnp.any(d_new != d), it + 2
+
+    d, _, _ = jax.lax.while_loop(cond, body, (d0, jnp.array(True), jnp.array(0, jnp.int32)))
+    return d
+
+
+def _init(n: int, sources: jnp.ndarray) -> jnp.ndarray:
+    sources = jnp.asarray(sources, jnp.int32)
+    s = sources.shape[0]
+    col = jnp.where((sources >= 0) & (sources < n), sources, n)  # padded roots: dropped
+    return jnp.full((n, s), UNREACHABLE_MM, jnp.int32).at[col, jnp.arange(s)].set(0, mode="drop")
+
+
+def distances_mm(graph: RoadGraph, sources: jnp.ndarray, *, width: int | None = None, reverse: bool = False) -> jnp.ndarray:
+    """Exact shortest-path distances in integer millimetres.
+
+    Args:
+      graph: the road graph.
+      sources: ``(S,) int32`` root segments; ``-1`` marks a padded root (its
+        row is all ``UNREACHABLE_MM``).
+      width: static neighbour-table width; defaults to the graph's largest
+        in-degree (out-degree if ``reverse``), which needs a concrete graph.
+        Pass it when calling under ``jit`` with a traced graph.
+      reverse: distances *to* the roots instead of from them.
+
+    Returns:
+      ``(S, n_segments) int32`` millimetres; ``[i, v]`` is the distance from
+      ``sources[i]`` to ``v`` (from ``v`` to ``sources[i]`` if ``reverse``),
+      ``UNREACHABLE_MM`` where there is no path.
+    """
+    w_ = _width(graph, width, reverse)
+    table, w, _ = _relax_table(graph, w_, reverse)
+    return _bellman_ford(table, w, _init(graph.n_segments, sources)).T
+
+
+def distances(graph: RoadGraph, sources: jnp.ndarray, *, width: int | None = None, reverse: bool = False) -> jnp.ndarray:
+    """Shortest-path distances in metres from many source segments at once.
+
+    The source's own length is not counted, the target's is; a segment's
+    distance to itself is 0 (see the module docstring).
+
+    Args:
+      graph: the road graph.
+      sources: ``(S,) int32`` source segments (``-1``: padded, row all inf).
+      width: static neighbour-table width (see :func:`distances_mm`).
+      reverse: distances *to* the sources instead (``[i, v]``: from ``v`` to
+        ``sources[i]``).
+
+    Returns:
+      ``(S, n_segments) float32`` metres, ``inf`` where unreachable.
+    """
+    d = distances_mm(graph, sources, width=width, reverse=reverse)
+    return jnp.where(d >= UNREACHABLE_MM, jnp.inf, d.astype(jnp.float32) / 1000.0)
+
+
+def distance_table(graph: RoadGraph, *, width: int | None = None) -> jnp.ndarray:
+    """All-pairs table ``(n, n) int32`` millimetres, ``[s, t]`` = from s to t.
+
+    Worth caching per network when ``n`` is small (Colorado Springs: 611
+    segments, 1.5 MB); at 14,000 segments it would take 0.8 GB, so use
+    :func:`score_tasks` without a table there.
+    """
+    return distances_mm(graph, jnp.arange(graph.n_segments, dtype=jnp.int32), width=width)
+
+
+def shortest_path_tree(
+    graph: RoadGraph, sources: jnp.ndarray, *, width: int | None = None, reverse: bool = False
+) -> PathTree:
+    """Distances plus parent (or next-hop, if ``reverse``) pointers.
+
+    Among equally short choices the neighbour with the lowest table column
+    (lowest segment index) wins. Zero-length segments can make ties cyclic;
+    :func:`path_from_tree` detects that.
+
+    Args:
+      graph: the road graph.
+      sources: ``(S,) int32`` roots (``-1``: padded).
+      width: static neighbour-table width (see :func:`distances_mm`).
+      reverse: build trees towards the roots (next-hop pointers).
+
+    Returns:
+      A :class:`PathTree` with ``(S, n_segments)`` arrays.
+    """
+    w_ = _width(graph, width, reverse)
+    sources = jnp.asarray(sources, jnp.int32)
+    table, w, mask = _relax_table(graph, w_, reverse)
+    d0 = _init(graph.n_segments, sources)
+    d = _bellman_ford(table, w, d0)  # (n, S)
+    cand = d[table] + w[:, :, None]  # (n, W, S)
+    not_root = jnp.ones_like(d0, bool).at[jnp.where(sources >= 0, sources, graph.n_segments), jnp.arange(d0.shape[1])].set(
+        False, mode="drop"
+    )
+    hit = mask[:, :, None] & (cand == d[:, None, :]) & (d < UNREACHABLE_MM)[:, None, :] & not_root[:, None, :]
+    first = jnp.argmax(hit, axis=1)  # (n, S)
+    parent = jnp.where(hit.any(axis=1), jnp.take_along_axis(table, first, axis=1), -1)
+    dist = jnp.where(d >= UNREACHABLE_MM, jnp.inf, d.astype(jnp.float32) / 1000.0)
+    return PathTree(dist=dist.T, parent=parent.T.astype(jnp.int32))
+
+
+def path_from_tree(parent: np.ndarray, root: int, other: int, *, reverse: bool = False) -> list[int] | None:
+    """Host helper: the segment list of one path, ready for SUMO's ``setRoute``.
+
+    Args:
+      parent: ``(n_segments,)`` one row of ``PathTree.parent`` (the tree of
+        ``root``).
+      root: the tree's root segment.
+      other: the other end (target of a forward tree, start of a reverse one).
+      reverse: ``parent`` is a next-hop row of a reverse tree.
+
+    Returns:
+      Segment indices from start to end, both included (``[root]`` if
+      ``other == root``), or ``None`` if ``other`` is unreachable.
+
+    Raises:
+      ValueError: if the pointers loop (zero-length cycles).
+    """
+    parent = np.asarray(parent)
+    if other == root:
+        return [int(root)]
+    seq = [int(other)]
+    for _ in range(parent.shape[0]):
+        nxt = int(parent[seq[-1]])
+        if nxt < 0:
+            return None
+        seq.append(nxt)
+        if nxt == root:
+            return seq if reverse else seq[::-1]
+    raise ValueError("parent pointers form a cycle (zero-length segments?)")
+
+
+def route_via(graph: RoadGraph, current: int, via: int, destination: int, *, width: int | None = None) -> list[int] | None:
+    """Host helper: the new route ``current -> via -> destination`` as segment indices.
+
+    Not jittable (the output length depends on the data). Both legs are
+    shortest paths under the module's distance convention, so the route's
+    length after ``current`` equals ``Len(new_route)`` in :func:`score_tasks`.
+
+    Returns:
+      The segment list starting with ``current`` and ending with
+      ``destination``, or ``None`` if a leg is unreachable.
+    """
+    tree = shortest_path_tree(graph, jnp.array([current, via], jnp.int32), width=width)
+    parent = np.asarray(tree.parent)
+    first = path_from_tree(parent[0], current, via)
+    second = path_from_tree(parent[1], via, destination)
+    if first is None or second is None:
+        return None
+    return first + second[1:]
+
+
+def _unique_rows(x: jnp.ndarray, valid: jnp.ndarray, n: int, size: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Unique valid values of ``x`` padded to ``size`` with -1, and each entry's row."""
+    keyed = jnp.where(valid, x, n)
+    uniq = jnp.unique(keyed, size=size, fill_value=n)
+    row = jnp.clip(jnp.searchsorted(uniq, keyed), 0, size - 1)
+    return jnp.where(uniq >= n, -1, uniq).astype(jnp.int32), row
+
+
+def score_tasks(
+    graph: RoadGraph,
+    current: jnp.ndarray,
+    shortage: jnp.ndarray,
+    destination: jnp.ndarray,
+    curr_len: jnp.ndarray | None = None,
+    valid: jnp.ndarray | None = None,
+    *,
+    table: jnp.ndarray | None = None,
+    width: int | None = None,
+    max_sources: int | None = None,
+) -> jnp.ndarray:
+    """Route score of RV-task pairs, the paper's ``S = Dis + Len(new) - Len(curr)``.
+
+    All three terms are measured from the end of the RV's current segment
+    (its next junction), with the module's distance convention:
+
+    * ``Dis = dist(current, shortage) - length[shortage]``: metres to the
+      *start* of the shortage segment (0 if the RV is already on it);
+    * ``Len(new_route) = dist(current, shortage) + dist(shortage, destination)``:
+      the shortest route via the shortage segment, up to the end of the
+      destination;
+    * ``Len(curr_route) = curr_len``: the remaining length of the RV's current
+      route measured the same way (from the end of its current segment to the
+      end of its destination). The RV knows it; if ``None`` it is taken as
+      ``dist(current, destination)``, i.e. the RV is assumed to be on a
+      shortest route (costs one more batch of shortest paths without a table).
+
+    Args:
+      graph: the road graph.
+      current: ``(P,) int32`` RV segment of each pair.
+      shortage: ``(P,) int32`` requested shortage segment.
+      destination: ``(P,) int32`` RV's destination segment.
+      curr_len: ``(P,) float32`` metres, or ``None`` (see above).
+      valid: ``(P,) bool`` pair mask; defaults to all valid.
+      table: optional cached :func:`distance_table` ``(n, n) int32`` mm;
+        then scoring is pure gathers.
+      width: static neighbour-table width when ``table`` is ``None``.
+      max_sources: static budget of distinct shortage (and, if needed,
+        current) segments when ``table`` is ``None``; defaults to ``P``.
+        Pairs whose segment does not fit get ``+inf``.
+
+    Returns:
+      ``(P,) float32`` score in metres; ``+inf`` where the pair is invalid,
+      ``curr_len`` is not finite, or a leg is unreachable.
+    """
+    n = graph.n_segments
+    current = jnp.asarray(current, jnp.int32)
+    shortage = jnp.asarray(shortage, jnp.int32)
+    destination = jnp.asarray(destination, jnp.int32)
+    p = current.shape[0]
+    ok = jnp.ones((p,), bool) if valid is None else jnp.asarray(valid, bool)
+    ok = ok & (current >= 0) & (current < n) & (shortage >= 0) & (shortage < n)
+    ok = ok & (destination >= 0) & (destination < n)
+    cur, sh, dst = (jnp.clip(a, 0, n - 1) for a in (current, shortage, destination))
+    if table is not None:
+        d_cs, d_sd, d_cd = table[cur, sh], table[sh, dst], table[cur, dst]
+    else:
+        size = p if max_sources is None else int(max_sources)
+        uniq, row = _unique_rows(sh, ok, n, size)
+        fwd = distances_mm(graph, uniq, width=width)  # from each shortage segment
+        rev = distances_mm(graph, uniq, width=width, reverse=True)  # to each shortage segment
+        fits = uniq[row] == sh
+        ok = ok & fits
+        d_sd, d_cs = fwd[row, dst], rev[row, cur]
+        if curr_len is None:
+            uniq_c, row_c = _unique_rows(cur, ok, n, size)
+            d_cd = distances_mm(graph, uniq_c, width=width)[row_c, dst]
+            ok = ok & (uniq_c[row_c] == cur)
+        else:
+            d_cd = jnp.zeros((p,), jnp.int32)
+    if curr_len is None:
+        ok = ok & (d_cd < UNREACHABLE_MM)
+        curr_mm = d_cd
+    else:
+        curr_len = jnp.asarray(curr_len, jnp.float32)
+        ok = ok & jnp.isfinite(curr_len) & (jnp.abs(curr_len) < 1e6)
+        curr_mm = jnp.round(jnp.where(ok, curr_len, 0.0) * 1000.0).astype(jnp.int32)
+    ok = ok & (d_cs < UNREACHABLE_MM) & (d_sd < UNREACHABLE_MM)
+    d_cs, d_sd, curr_mm = (jnp.where(ok, a, 0) for a in (d_cs, d_sd, curr_mm))
+    dis = jnp.where(cur == sh, 0, d_cs - lengths_mm(graph)[sh])
+    score_mm = dis + (d_cs + d_sd - curr_mm)
+    return jnp.where(ok, score_mm.astype(jnp.float32) / 1000.0, jnp.inf)
+
+
+def keep_best_task(scores: jnp.ndarray, valid: jnp.ndarray | None = None) -> jnp.ndarray:
+    """Algorithm 1: per RV keep only the minimum-score task, set the others to +inf.
+
+    Follows the paper's ``smallest_score >= response.score`` test, so among
+    equal minima the *last* task wins. Rows with no finite score stay +inf.
+
+    Args:
+      scores: ``(..., n_slots) float32`` metres, one row of task scores per RV.
+      valid: optional mask of the same shape; invalid slots count as +inf.
+
+    Returns:
+      Same shape: at most one finite entry per row.
+    """
+    s = jnp.where(jnp.isnan(scores), jnp.inf, scores)
+    if valid is not None:
+        s = jnp.where(valid, s, jnp.inf)
+    k = s.shape[-1]
+    last = k - 1 - jnp.argmin(jnp.flip(s, axis=-1), axis=-1)
+    keep = jnp.arange(k).reshape((1,) * last.ndim + (k,)) == last[..., None]
+    return jnp.where(keep, s, jnp.inf)
+
+
+def select_routes(scores: jnp.ndarray, shortage: jnp.ndarray, demand: jnp.ndarray) -> Assignment:
+    """Algorithm 2: per shortage segment send the ``D_e`` lowest scores; each RV at most once.
+
+    Algorithm 1 is applied first (it is idempotent), so every RV answers with
+    at most one finite score and can be selected at most once. Equal scores
+    for the same segment go to the lower ``(rv, slot)`` index first.
+    Non-finite scores are never selected.
+
+    Args:
+      scores: ``(n_rvs, n_slots) float32`` metres (``+inf``: no response).
+      shortage: ``(n_rvs, n_slots) int32`` shortage segment of each response.
+      demand: ``(n_segments,) int32`` ``D_e`` per segment (from
+        ``shortage.detect``); values ``<= 0`` select nobody.
+
+    Returns:
+      An :class:`Assignment`.
+    """
+    best = keep_best_task(scores)
+    v, k = best.shape
+    n = demand.shape[0]
+    flat = best.reshape(-1)
+    seg = jnp.clip(shortage.reshape(-1).astype(jnp.int32), 0, n - 1)
+    finite = jnp.isfinite(flat)
+    key_seg = jnp.where(finite, seg, n)  # non-finite responses sort last
+    order = jnp.lexsort((jnp.arange(v * k), flat, key_seg))
+    seg_sorted = key_seg[order]
+    pos = jnp.arange(v * k)
+    start = jnp.where(jnp.concatenate([jnp.array([True]), seg_sorted[1:] != seg_sorted[:-1]]), pos, 0)
+    rank = pos - jax.lax.cummax(start)
+    take = (seg_sorted < n) & (rank < demand[jnp.clip(seg_sorted, 0, n - 1)])
+    selected = jnp.zeros((v * k,), bool).at[order].set(take).reshape(v, k)
+    any_sel = selected.any(axis=1)
+    slot = jnp.where(any_sel, jnp.argmax(selected, axis=1), -1).astype(jnp.int32)
+    chosen = jnp.take_along_axis(shortage.astype(jnp.int32), jnp.maximum(slot, 0)[:, None], axis=1)[:, 0]
+    return Assignment(selected=selected, slot=slot, shortage=jnp.where(any_sel, chosen, -1))

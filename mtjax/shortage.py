@@ -1,0 +1,255 @@
+"""RV shortage detection, demand ``D_e`` and re-routing tasks.
+
+``P_target`` and ``lam`` (the paper's lambda, 5 %) are traced arguments, so a
+sweep can ``vmap`` over them; the hop count ``hops`` and the task budget
+``max_tasks`` are static keyword options.
+
+Unobserved segments (no RV reported, ``observed=False``) are handled
+explicitly: their ``P_e`` is unknown and ``N_e = |RV_e| / P_e`` undefined, so
+they get shortage index 0, are never shortage segments (``D_e = 0``) and
+never task sources. To act on them, fill ``P_e``/``N_e`` from a forecast and
+pass ``observed=True`` there (see :func:`detect_horizon`).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax.numpy as jnp
+
+from mtjax.graph import RoadGraph, max_degree, padded_neighbours
+
+__all__ = ["Detection", "Tasks", "shortage_index", "detect", "detect_horizon", "make_tasks", "tasks_per_rv"]
+
+DEMAND_TOLERANCE = 1e-4  # vehicles: float32 rounding must not turn an exact 2 into ceil(2.0000002) = 3
+
+
+class Detection(NamedTuple):
+    """Per-segment shortage state.
+
+    Attributes:
+      index: ``(n,) float32`` shortage index ``max(0, P_target - P_e)``;
+        0 where ``P_e > P_target`` or unobserved.
+      is_shortage: ``(n,) bool`` ``observed & (P_e < P_target - lam)``.
+      demand: ``(n,) int32`` ``D_e = ceil((P_target - P_e) * N_e)`` on shortage
+        segments, 0 elsewhere.
+      surplus: ``(n,) bool`` ``observed & (P_e > P_target)``: may send RVs.
+    """
+
+    index: jnp.ndarray
+    is_shortage: jnp.ndarray
+    demand: jnp.ndarray
+    surplus: jnp.ndarray
+
+
+class Tasks(NamedTuple):
+    """Fixed-size re-routing task list.
+
+    A task asks RVs on ``source`` to re-route through ``shortage``.
+    Padded rows have ``valid=False`` and zeros elsewhere.
+
+    Attributes:
+      shortage: ``(M,) int32`` shortage segment ``e``.
+      source: ``(M,) int32`` upstream segment ``p`` whose RVs get the task.
+      demand: ``(M,) int32`` ``D_e`` of the shortage segment.
+      hops: ``(M,) int32`` arcs from ``p`` to ``e`` (1 = direct predecessor).
+      valid: ``(M,) bool``.
+      overflow: ``() bool`` more candidate tasks than ``M``; the kept ones are
+        those of the largest shortage index (then fewer hops, lower indices).
+    """
+
+    shortage: jnp.ndarray
+    source: jnp.ndarray
+    demand: jnp.ndarray
+    hops: jnp.ndarray
+    valid: jnp.ndarray
+    overflow: jnp.ndarray
+
+
+def shortage_index(p_e: jnp.ndarray, observed: jnp.ndarray, p_target: float | jnp.ndarray) -> jnp.ndarray:
+    """``(n,) float32`` ``max(0, P_target - P_e)``, 0 where unobserved.
+
+    Args:
+      p_e: ``(n,) float32`` RV rate per segment (fraction in [0, 1]).
+      observed: ``(n,) bool``.
+      p_target: target RV rate (traced scalar).
+    """
+    return jnp.where(observed, jnp.maximum(0.0, p_target - p_e), 0.0).astype(jnp.float32)
+
+
+def detect(
+    p_e: jnp.ndarray,
+    n_e: jnp.ndarray,
+    observed: jnp.ndarray,
+    p_target: float | jnp.ndarray,
+    lam: float | jnp.ndarray = 0.05,
+) -> Detection:
+    """Marks shortage segments ``P_e < P_target - lam`` and their demand ``D_e``.
+
+    Args:
+      p_e: ``(n,) float32`` RV rate per segment.
+      n_e: ``(n,) float32`` estimated vehicles per segment.
+      observed: ``(n,) bool`` segments with a valid estimate.
+      p_target: target RV rate (traced).
+      lam: shortage threshold (traced), 0.05 in the paper.
+
+    Returns:
+      :class:`Detection`. ``D_e`` subtracts ``DEMAND_TOLERANCE`` vehicles
+      before the ceiling to absorb float32 rounding.
+    """
+    p_e = jnp.asarray(p_e, jnp.float32)
+    n_e = jnp.where(observed, jnp.asarray(n_e, jnp.float32), 0.0)
+    is_shortage = observed & (p_e < p_target - lam)
+    gap = (p_target - p_e) * n_e
+    demand = jnp.where(is_shortage, jnp.maximum(jnp.ceil(gap - DEMAND_TOLERANCE), 0.0), 0.0).astype(jnp.int32)
+    return Detection(
+        index=shortage_index(p_e, observed, p_target),
+        is_shortage=is_shortage,
+        demand=demand,
+        surplus=observed & (p_e > p_target),
+    )
+
+
+def _mean(x: jnp.ndarray, axis: int) -> jnp.ndarray:
+    return jnp.mean(x, axis=axis)
+
+
+def detect_horizon(
+    p_e: jnp.ndarray,
+    n_e: jnp.ndarray,
+    observed: jnp.ndarray,
+    p_target: float | jnp.ndarray,
+    lam: float | jnp.ndarray = 0.05,
+    *,
+    reduce: Callable[[jnp.ndarray, int], jnp.ndarray] = _mean,
+) -> Detection:
+    """Detection on a forecast: the horizon is reduced to one state, then :func:`detect`.
+
+    The paper detects shortages on its 100-step forecast. We reduce the
+    predicted ``P_e`` and ``N_e`` over the horizon with ``reduce`` (default:
+    the mean, i.e. the expected rate while an RV sent now could arrive) and
+    run one detection on it; pass e.g. ``lambda x, axis: jnp.min(x, axis)``
+    for a worst-case rate (note it reduces ``N_e`` too).
+
+    Args:
+      p_e: ``(H, n) float32`` predicted RV rates (a rollout).
+      n_e: ``(H, n)`` or ``(n,)`` float32 vehicles (a constant is fine).
+      observed: ``(n,)`` or ``(H, n)`` bool; a 2-D mask must hold at every
+        step. A forecast defines ``P_e`` everywhere, so ``ones`` is legitimate
+        where ``n_e`` is known.
+      p_target, lam: as in :func:`detect` (traced).
+      reduce: static ``f(x, axis) -> x`` over the horizon axis.
+
+    Returns:
+      :class:`Detection` of shape ``(n,)``.
+    """
+    p = reduce(jnp.asarray(p_e, jnp.float32), 0)
+    n = reduce(jnp.asarray(n_e, jnp.float32), 0) if jnp.ndim(n_e) == 2 else jnp.asarray(n_e, jnp.float32)
+    obs = jnp.all(observed, axis=0) if jnp.ndim(observed) == 2 else jnp.asarray(observed, bool)
+    return detect(p, n, obs, p_target, lam)
+
+
+def _upstream(graph: RoadGraph, hops: int, width: int) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """``(n, C)`` segments within ``hops`` arcs upstream, their hop count and mask (deduplicated)."""
+    n = graph.n_segments
+    pred, mask, _ = padded_neighbours(graph, width=width)
+    cols, hop_cols, mask_cols = [pred], [jnp.ones_like(pred)], [mask]
+    frontier, fmask = pred, mask
+    for h in range(2, hops + 1):
+        frontier_next = pred[frontier].reshape(n, -1)
+        fmask = (fmask[:, :, None] & mask[frontier]).reshape(n, -1)
+        frontier = frontier_next
+        cols.append(frontier)
+        hop_cols.append(jnp.full_like(frontier, h))
+        mask_cols.append(fmask)
+    up = jnp.concatenate(cols, axis=1)
+    hop = jnp.concatenate(hop_cols, axis=1)
+    ok = jnp.concatenate(mask_cols, axis=1) & (up != jnp.arange(n)[:, None])
+    if hops > 1:
+        # Keep each upstream segment once, at its smallest hop count.
+        key = jnp.where(ok, up, n)
+        order = jnp.lexsort((hop, key), axis=1)
+        up, hop, key = (jnp.take_along_axis(a, order, axis=1) for a in (up, hop, key))
+        dup = jnp.concatenate([jnp.zeros((n, 1), bool), key[:, 1:] == key[:, :-1]], axis=1)
+        ok = (key < n) & ~dup
+    return up, hop, ok
+
+
+def make_tasks(graph: RoadGraph, detection: Detection, *, max_tasks: int, hops: int = 1, width: int | None = None) -> Tasks:
+    """Re-routing tasks: every shortage segment ``e`` paired with its surplus upstream segments.
+
+    With ``hops=1`` (the paper) the sources are the direct predecessors ``p``
+    of ``e`` with ``P_p > P_target``; with ``hops=k`` any segment at most ``k``
+    arcs upstream (each listed once, at its smallest hop count).
+
+    Args:
+      graph: the road graph.
+      detection: output of :func:`detect`.
+      max_tasks: static task budget ``M`` (pad to a multiple of 64).
+      hops: static upstream depth ``k >= 1``.
+      width: static predecessor-table width (default: largest in-degree;
+        required under ``jit`` with a traced graph).
+
+    Returns:
+      :class:`Tasks` with ``M`` rows, largest shortage index first.
+    """
+    if hops < 1:
+        raise ValueError(f"hops must be >= 1, got {hops}")
+    n = graph.n_segments
+    w = max_degree(graph) if width is None else int(width)
+    up, hop, ok = _upstream(graph, hops, w)
+    e = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], up.shape)
+    ok = ok & detection.is_shortage[:, None] & (detection.demand[:, None] > 0) & detection.surplus[up]
+    flat = lambda a: a.reshape(-1)  # noqa: E731
+    e, up, hop, ok = flat(e), flat(up), flat(hop), flat(ok)
+    prio = jnp.where(ok, -detection.index[e], jnp.inf)
+    order = jnp.lexsort((up, e, hop, prio))
+    c = order.shape[0]
+    take = order[: min(max_tasks, c)]
+    pad = max_tasks - take.shape[0]
+    valid = jnp.pad(ok[take], (0, pad))
+
+    def gather(a):
+        return jnp.where(valid, jnp.pad(a[take], (0, pad)), 0).astype(jnp.int32)
+
+    return Tasks(
+        shortage=gather(e),
+        source=gather(up),
+        demand=gather(detection.demand[e]),
+        hops=gather(hop),
+        valid=valid,
+        overflow=ok.sum() > max_tasks,
+    )
+
+
+def tasks_per_rv(
+    tasks: Tasks, rv_segment: jnp.ndarray, rv_valid: jnp.ndarray, *, max_per_rv: int
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Which tasks each RV receives: those whose source is the RV's segment.
+
+    Args:
+      tasks: the task list, ``M`` rows.
+      rv_segment: ``(V,) int32`` segment of each RV (``-1``: internal lane,
+        gets no task).
+      rv_valid: ``(V,) bool`` real RVs.
+      max_per_rv: static number of task slots per RV.
+
+    Returns:
+      ``(task, valid, overflow)``: ``(V, max_per_rv) int32`` row into
+      ``tasks`` (0 where padded), ``(V, max_per_rv) bool``, and ``() bool``
+      set when an RV had more tasks than slots (it keeps the first ones in
+      task order, i.e. largest shortage index first).
+    """
+    m = tasks.source.shape[0]
+    big = jnp.iinfo(jnp.int32).max
+    key = jnp.where(tasks.valid, tasks.source, big)
+    order = jnp.argsort(key, stable=True)
+    sorted_key = key[order]
+    seg = jnp.where(rv_valid & (rv_segment >= 0), rv_segment, big - 1).astype(jnp.int32)
+    lo = jnp.searchsorted(sorted_key, seg, side="left")
+    hi = jnp.searchsorted(sorted_key, seg, side="right")
+    idx = lo[:, None] + jnp.arange(max_per_rv)[None, :]
+    valid = (idx < hi[:, None]) & (rv_valid & (rv_segment >= 0))[:, None]
+    task = jnp.where(valid, order[jnp.minimum(idx, m - 1)], 0).astype(jnp.int32)
+    overflow = jnp.any((hi - lo > max_per_rv) & rv_valid & (rv_segment >= 0))
+    return task, valid, overflow

@@ -1,0 +1,74 @@
+"""Run metrics accumulated from per-step snapshots (numpy, no SUMO calls)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sumo_shell.session import Snapshot, StepCounts
+
+__all__ = ["RunMetrics"]
+
+
+@dataclass
+class RunMetrics:
+    """Network-wide counters of one run.
+
+    ``avg_waiting_s`` is the mean, over every vehicle that entered the network,
+    of the seconds it spent below 0.1 m/s (SUMO's waiting definition, the same
+    as tripinfo's ``waitingTime``), vehicles still driving at the end included.
+    """
+
+    step_length_s: float = 1.0
+    steps: int = 0
+    departed: int = 0
+    arrived: int = 0
+    teleported: int = 0
+    collided: int = 0
+    _waiting: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
+    _seen: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    _rv: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+
+    def update(self, counts: StepCounts, snap: Snapshot) -> None:
+        self.steps += 1
+        self.departed += counts.departed
+        self.arrived += counts.arrived
+        self.teleported += counts.teleported
+        self.collided += counts.collided
+        if snap.vid.size:
+            need = int(snap.vid.max()) + 1
+            if need > self._waiting.size:
+                grow = max(need, 2 * self._waiting.size)
+                self._waiting = np.pad(self._waiting, (0, grow - self._waiting.size))
+                self._seen = np.pad(self._seen, (0, grow - self._seen.size))
+                self._rv = np.pad(self._rv, (0, grow - self._rv.size))
+            self._seen[snap.vid] = True
+            self._rv[snap.vid] = snap.is_rv
+            self._waiting[snap.vid] = snap.waiting  # the session accumulates it per vehicle
+
+    @property
+    def vehicles(self) -> int:
+        return int(self._seen.sum())
+
+    @property
+    def avg_waiting_s(self) -> float:
+        n = self.vehicles
+        return float(self._waiting[self._seen].sum() / n) if n else 0.0
+
+    @property
+    def rv_share(self) -> float:
+        n = self.vehicles
+        return float(self._rv[self._seen].sum() / n) if n else 0.0
+
+    def summary(self) -> dict:
+        return {
+            "steps": self.steps,
+            "vehicles": self.vehicles,
+            "departed": self.departed,
+            "arrived": self.arrived,
+            "avg_waiting_s": round(self.avg_waiting_s, 4),
+            "teleports": self.teleported,
+            "collisions": self.collided,
+            "rv_share": round(self.rv_share, 4),
+        }

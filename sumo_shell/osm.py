@@ -1,0 +1,46 @@
+"""OpenStreetMap extract -> SUMO network, with the paper's simplification."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sumo_shell.tools import run_tool
+
+__all__ = ["KEPT_HIGHWAY_TYPES", "import_osm"]
+
+# The paper removes secondary (minor) roads; these OSM highway types are kept.
+KEPT_HIGHWAY_TYPES: tuple[str, ...] = (
+    "motorway", "motorway_link", "trunk", "trunk_link", "primary", "primary_link",
+    "secondary", "secondary_link", "tertiary", "tertiary_link",
+)  # fmt: skip
+
+
+def netconvert_args(osm: Path, out: Path, *, keep: tuple[str, ...] = KEPT_HIGHWAY_TYPES) -> list[str]:
+    """netconvert options: kept road types only, no turnarounds, guessed traffic
+    lights, joined close junctions, largest connected part, ramps and roundabouts guessed."""
+    return [
+        "--osm-files", str(osm),
+        "--output-file", str(out),
+        "--keep-edges.by-type", ",".join(f"highway.{t}" for t in keep),
+        "--no-turnarounds", "true",
+        "--tls.guess", "true",
+        "--tls.guess-signals", "true",
+        "--tls.join", "true",
+        "--junctions.join", "true",
+        "--geometry.remove", "true",
+        "--roundabouts.guess", "true",
+        "--ramps.guess", "true",
+        "--remove-edges.isolated", "true",
+        "--keep-edges.components", "1",
+        "--no-warnings", "true",
+    ]  # fmt: skip
+
+
+def import_osm(osm: str | Path, out: str | Path, *, keep: tuple[str, ...] = KEPT_HIGHWAY_TYPES) -> Path:
+    """Runs netconvert on an ``.osm`` file; raises SumoToolError with netconvert's error."""
+    osm, out = Path(osm), Path(out)
+    if not osm.exists():
+        raise FileNotFoundError(f"OSM file not found: {osm}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    run_tool("netconvert", netconvert_args(osm, out, keep=keep))
+    return out

@@ -1,0 +1,115 @@
+"""The mtjax console script: error paths and short real runs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from experiments.cli import main
+from tests.helpers_sumo import ring_network, tiny_osm
+
+
+def _run(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def _one_line_error(code, err, needle):
+    assert code == 2
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert needle in lines[0]
+    assert "Traceback" not in err
+
+
+def test_cli__missing_network(capsys, tmp_path):
+    code, _, err = _run(capsys, "net", "info", str(tmp_path / "nope.net.xml"))
+    _one_line_error(code, err, "not found")
+
+
+def test_cli__malformed_network(capsys, tmp_path):
+    bad = tmp_path / "bad.net.xml"
+    bad.write_text("<net><edge id='x'")
+    code, _, err = _run(capsys, "scenario", "build", "--net", str(bad), "--scenario", "morning", "--out", str(tmp_path / "o"))
+    _one_line_error(code, err, "malformed")
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli__unknown_scenario(capsys, tmp_path):
+    code, _, err = _run(capsys, "scenario", "build", "--scenario", "noon", "--out", str(tmp_path / "o"))
+    _one_line_error(code, err, "unknown scenario 'noon'")
+    assert not list((tmp_path).glob("o/*.rou.xml"))
+
+
+@pytest.mark.parametrize("rate", ["1.5", "-0.2", "abc"])
+def test_cli__rv_rate_outside_unit_interval(capsys, tmp_path, rate):
+    with pytest.raises(SystemExit) as exc:
+        main(["scenario", "build", "--scenario", "morning", "--spawn-rv-rate", rate, "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--spawn-rv-rate" in err
+
+
+def test_cli__network_without_border(capsys, tmp_path):
+    net = ring_network(tmp_path)
+    code, _, err = _run(capsys, "scenario", "build", "--net", str(net), "--scenario", "night", "--out", str(tmp_path / "o"))
+    _one_line_error(code, err, "no border")
+
+
+def test_cli__net_info_json(capsys, colorado_net_path):
+    code, out, _ = _run(capsys, "net", "info", str(colorado_net_path), "--json")
+    assert code == 0
+    info = json.loads(out.strip().splitlines()[-1])
+    assert info["segments"] == 611 and info["junction_types"]["traffic_light"] == 18
+
+
+def test_cli__scenario_build_is_reproducible(capsys, tmp_path, colorado_net_path):
+    for d in ("a", "b"):
+        code, out, _ = _run(capsys, "scenario", "build", "--net", str(colorado_net_path), "--scenario", "evening",
+                            "--spawn-rv-rate", "0.55", "--seed", "3", "--out", str(tmp_path / d))  # fmt: skip
+        assert code == 0 and "dropped" in out
+    assert (tmp_path / "a" / "evening.rou.xml").read_bytes() == (tmp_path / "b" / "evening.rou.xml").read_bytes()
+    assert (tmp_path / "a" / "evening.sumocfg").exists()
+
+
+def test_cli__import_osm(capsys, tmp_path):
+    osm = tiny_osm(tmp_path)
+    code, out, err = _run(capsys, "net", "import-osm", str(osm), "--out", str(tmp_path / "tiny.net.xml"))
+    assert code == 0, err
+    from sumo_shell.network import load_network
+
+    net = load_network(tmp_path / "tiny.net.xml")
+    # the residential spur is removed, the primary and secondary roads are kept
+    assert net.n_segments >= 4 and net.graph.n_arcs > 0
+    assert "wrote" in out
+
+
+def test_cli__import_osm_missing_file(capsys, tmp_path):
+    code, _, err = _run(capsys, "net", "import-osm", str(tmp_path / "none.osm"))
+    _one_line_error(code, err, "not found")
+
+
+@pytest.mark.slow
+def test_cli__run_main_job_short(tmp_path):
+    """The console script end to end: a short run on the embedded city."""
+    exe = Path(sys.executable).with_name("mtjax")
+    proc = subprocess.run([str(exe), "run", "--steps", "120", "--out", str(tmp_path), "--quiet"],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "average per vehicle" in proc.stdout and "results" in proc.stdout
+    res = json.loads((tmp_path / "result.json").read_text())
+    assert res["config"]["steps"] == 120 and res["metrics"]["vehicles"] > 0
+    assert res["config"]["scenario"]["config"]["spawn_rv_rate"] == 0.55
+
+
+def test_cli__help_for_every_command():
+    for argv in (["--help"], ["run", "--help"], ["net", "info", "--help"], ["net", "import-osm", "--help"],
+                 ["scenario", "build", "--help"]):  # fmt: skip
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 0

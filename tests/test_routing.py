@@ -1,0 +1,298 @@
+"""Routing kernels against networkx Dijkstra and brute-force Algorithms 1-2."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import networkx as nx
+import numpy as np
+import pytest
+
+from mtjax import RoadGraph, routing
+
+SEEDS = [0, 1, 2]
+
+
+def random_graph(seed: int, n: int = 24, p: float = 0.12) -> RoadGraph:
+    rng = np.random.default_rng(seed)
+    g = nx.gnp_random_graph(n, p, seed=seed, directed=True)
+    for u in g.nodes:
+        g.nodes[u]["length"] = float(np.round(rng.uniform(5.0, 500.0), 2))
+    return RoadGraph.from_networkx(g)
+
+
+def reference_graph(graph: RoadGraph) -> nx.DiGraph:
+    """networkx graph with arc weight = length of the head segment, in mm-rounded metres."""
+    length = np.round(np.asarray(graph.length, np.float64) * 1000.0) / 1000.0
+    g = nx.DiGraph()
+    g.add_nodes_from(range(graph.n_segments))
+    for a, b in zip(np.asarray(graph.senders).tolist(), np.asarray(graph.receivers).tolist()):
+        g.add_edge(a, b, weight=length[b])
+    return g
+
+
+def ref_dist(g: nx.DiGraph, s: int, t: int) -> float:
+    try:
+        return nx.dijkstra_path_length(g, s, t)
+    except nx.NetworkXNoPath:
+        return np.inf
+
+
+def ref_rows(g: nx.DiGraph, sources) -> np.ndarray:
+    n = g.number_of_nodes()
+    out = np.full((len(sources), n), np.inf)
+    for i, s in enumerate(sources):
+        for t, d in nx.single_source_dijkstra_path_length(g, int(s)).items():
+            out[i, t] = d
+    return out
+
+
+def ref_score(g, length, cur, sh, dst, curr_len):
+    d_cs, d_sd = ref_dist(g, cur, sh), ref_dist(g, sh, dst)
+    if not (np.isfinite(d_cs) and np.isfinite(d_sd) and np.isfinite(curr_len)):
+        return np.inf
+    dis = 0.0 if cur == sh else d_cs - length[sh]
+    return dis + (d_cs + d_sd) - curr_len
+
+
+def assert_dist_close(mine, ref, atol=2e-3):
+    mine = np.asarray(mine, np.float64)
+    np.testing.assert_array_equal(np.isinf(mine), np.isinf(ref))
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(mine[fin], ref[fin], atol=atol, rtol=2e-7)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_distances__match_networkx_dijkstra_on_random_graphs(seed):
+    graph = random_graph(seed)
+    sources = np.arange(graph.n_segments)
+    ref = ref_rows(reference_graph(graph), sources)
+    assert_dist_close(routing.distances(graph, jnp.asarray(sources)), ref)
+    rev = routing.distances(graph, jnp.asarray(sources), reverse=True)
+    assert_dist_close(rev, ref.T)
+    assert np.all(np.diag(np.asarray(routing.distances(graph, jnp.asarray(sources)))) == 0)
+
+
+def test_distances__match_networkx_on_colorado(colorado_network):
+    graph = colorado_network.graph
+    rng = np.random.default_rng(0)
+    sources = rng.choice(graph.n_segments, 16, replace=False)
+    ref = ref_rows(reference_graph(graph), sources)
+    assert_dist_close(routing.distances(graph, jnp.asarray(sources)), ref)
+    table = np.asarray(routing.distance_table(graph))
+    mm = np.where(table >= routing.UNREACHABLE_MM, np.inf, table / 1000.0)
+    assert_dist_close(mm[sources], ref)
+
+
+def test_distances__padded_source_row_is_inf_and_no_nan():
+    graph = random_graph(0)
+    d = np.asarray(routing.distances(graph, jnp.array([-1, 3], jnp.int32)))
+    assert np.all(np.isinf(d[0])) and d[1, 3] == 0 and not np.isnan(d).any()
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_shortest_path_tree__paths_are_valid_and_shortest(seed):
+    graph = random_graph(seed)
+    g = reference_graph(graph)
+    sources = np.arange(0, graph.n_segments, 3)
+    tree = routing.shortest_path_tree(graph, jnp.asarray(sources))
+    rtree = routing.shortest_path_tree(graph, jnp.asarray(sources), reverse=True)
+    parent, rparent = np.asarray(tree.parent), np.asarray(rtree.parent)
+    length = np.round(np.asarray(graph.length, np.float64) * 1000) / 1000
+    for i, s in enumerate(sources):
+        for t in range(graph.n_segments):
+            # forward tree of s: path s -> t; reverse tree of s: path t -> s
+            for path, a, b in (
+                (routing.path_from_tree(parent[i], int(s), t), int(s), t),
+                (routing.path_from_tree(rparent[i], int(s), t, reverse=True), t, int(s)),
+            ):
+                want = ref_dist(g, a, b)
+                if not np.isfinite(want):
+                    assert path is None
+                    continue
+                assert path is not None and path[0] == a and path[-1] == b
+                assert all(g.has_edge(u, v) for u, v in zip(path[:-1], path[1:]))
+                assert sum(length[v] for v in path[1:]) == pytest.approx(want, abs=2e-3)
+
+
+def test_route_via__goes_through_the_shortage_segment(colorado_network):
+    graph = colorado_network.graph
+    g = reference_graph(graph)
+    table = np.asarray(routing.distance_table(graph))
+    rng = np.random.default_rng(1)
+    length = np.round(np.asarray(graph.length, np.float64) * 1000) / 1000
+    found = 0
+    for _ in range(40):
+        cur, via, dst = (int(v) for v in rng.integers(0, graph.n_segments, 3))
+        route = routing.route_via(graph, cur, via, dst)
+        ok = table[cur, via] < routing.UNREACHABLE_MM and table[via, dst] < routing.UNREACHABLE_MM
+        if not ok:
+            assert route is None
+            continue
+        found += 1
+        assert route[0] == cur and route[-1] == dst and via in route
+        assert all(g.has_edge(a, b) for a, b in zip(route[:-1], route[1:]))
+        want = ref_dist(g, cur, via) + ref_dist(g, via, dst)
+        assert sum(length[v] for v in route[1:]) == pytest.approx(want, abs=2e-3)
+    assert found > 5
+
+
+def _pairs(graph, seed, p=48):
+    rng = np.random.default_rng(seed)
+    n = graph.n_segments
+    cur, sh, dst = (rng.integers(0, n, p).astype(np.int32) for _ in range(3))
+    return cur, sh, dst
+
+
+@pytest.mark.parametrize("use_table", [True, False])
+def test_score_tasks__matches_networkx_scores_on_colorado(colorado_network, use_table):
+    graph = colorado_network.graph
+    g = reference_graph(graph)
+    length = np.round(np.asarray(graph.length, np.float64) * 1000) / 1000
+    cur, sh, dst = _pairs(graph, 3)
+    sh[:4] = cur[:4]  # RV already on the shortage segment
+    curr = np.array([ref_dist(g, c, d) for c, d in zip(cur, dst)], np.float32)
+    table = routing.distance_table(graph) if use_table else None
+    got = np.asarray(routing.score_tasks(graph, cur, sh, dst, curr, table=table))
+    want = np.array([ref_score(g, length, c, s, d, cl) for c, s, d, cl in zip(cur, sh, dst, curr.astype(np.float64))])
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
+    fin = np.isfinite(want)
+    assert fin.sum() > 5
+    np.testing.assert_allclose(got[fin], want[fin], atol=1e-3)
+    # curr_len=None means "on a shortest route": same scores here.
+    got_none = np.asarray(routing.score_tasks(graph, cur, sh, dst, None, table=table))
+    np.testing.assert_allclose(np.where(fin, got_none, 0), np.where(fin, got, 0), atol=1e-3)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_score_tasks__table_and_sparse_paths_agree_on_random_graphs(seed):
+    graph = random_graph(seed)
+    cur, sh, dst = _pairs(graph, seed, p=32)
+    valid = np.arange(32) % 5 != 0
+    a = routing.score_tasks(graph, cur, sh, dst, None, valid, table=routing.distance_table(graph))
+    b = routing.score_tasks(graph, cur, sh, dst, None, valid)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.all(np.isinf(np.asarray(a)[~valid]))
+
+
+def test_score_tasks__unreachable_and_invalid_are_inf_not_nan():
+    graph = RoadGraph.from_arrays([0, 1], [1, 2], [10.0, 20.0, 30.0, 40.0])  # segment 3 isolated
+    s = routing.score_tasks(
+        graph,
+        jnp.array([0, 0, 3, 0, -1]),
+        jnp.array([1, 3, 1, 1, 1]),
+        jnp.array([2, 2, 2, 2, 2]),
+        jnp.array([50.0, 50.0, 50.0, jnp.inf, 50.0]),
+    )
+    np.testing.assert_allclose(np.asarray(s), [0.0 + 50.0 - 50.0, np.inf, np.inf, np.inf, np.inf])
+
+
+def test_score_tasks__source_budget_overflow_gives_inf():
+    graph = random_graph(0)
+    cur, sh, dst = _pairs(graph, 0, p=16)
+    s = np.asarray(routing.score_tasks(graph, cur, sh, dst, jnp.zeros(16), max_sources=2))
+    kept = np.unique(sh)[:2]
+    assert np.all(np.isinf(s[~np.isin(sh, kept)]))
+
+
+def ref_algorithm1(scores: np.ndarray) -> np.ndarray:
+    out = np.full_like(scores, np.inf)
+    for v, row in enumerate(scores):
+        smallest_id, smallest = -1, np.inf
+        for i, sc in enumerate(row):
+            if smallest >= sc:
+                smallest, smallest_id = sc, i
+        for i, sc in enumerate(row):
+            out[v, i] = sc if i == smallest_id else np.inf
+    return out
+
+
+def ref_algorithm2(best: np.ndarray, shortage: np.ndarray, demand: np.ndarray) -> np.ndarray:
+    sel = np.zeros(best.shape, bool)
+    v, k = best.shape
+    for e in np.unique(shortage):
+        resp = [(best[i, j], i * k + j) for i in range(v) for j in range(k) if shortage[i, j] == e and np.isfinite(best[i, j])]
+        resp.sort()
+        for _, flat in resp[: max(int(demand[e]), 0)]:
+            sel[flat // k, flat % k] = True
+    return sel
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_keep_best_task__matches_algorithm_1(seed):
+    rng = np.random.default_rng(seed)
+    scores = np.round(rng.normal(0, 50, (40, 6)), 0).astype(np.float32)  # rounding creates ties
+    scores[rng.random(scores.shape) < 0.3] = np.inf
+    scores[0] = np.inf
+    got = np.asarray(routing.keep_best_task(jnp.asarray(scores)))
+    np.testing.assert_array_equal(got, ref_algorithm1(scores))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_select_routes__matches_algorithm_2(seed):
+    rng = np.random.default_rng(seed)
+    v, k, n = 40, 4, 10
+    scores = np.round(rng.normal(0, 50, (v, k)), 0).astype(np.float32)
+    scores[rng.random(scores.shape) < 0.3] = np.inf
+    shortage = rng.integers(0, n, (v, k)).astype(np.int32)
+    demand = rng.integers(0, 4, n).astype(np.int32)
+    out = routing.select_routes(jnp.asarray(scores), jnp.asarray(shortage), jnp.asarray(demand))
+    want = ref_algorithm2(ref_algorithm1(scores), shortage, demand)
+    np.testing.assert_array_equal(np.asarray(out.selected), want)
+    sel = np.asarray(out.selected)
+    assert sel.sum(axis=1).max() <= 1
+    for i in range(v):
+        j = int(out.slot[i])
+        assert (j == -1) == (not sel[i].any())
+        assert int(out.shortage[i]) == (shortage[i, j] if j >= 0 else -1)
+
+
+def test_select_routes__empty_inputs_assign_nobody():
+    out = routing.select_routes(jnp.full((8, 3), jnp.inf), jnp.zeros((8, 3), jnp.int32), jnp.full((5,), 3, jnp.int32))
+    assert not bool(out.selected.any()) and np.all(np.asarray(out.slot) == -1) and np.all(np.asarray(out.shortage) == -1)
+    out = routing.select_routes(jnp.zeros((8, 3)), jnp.zeros((8, 3), jnp.int32), jnp.zeros((5,), jnp.int32))
+    assert not bool(out.selected.any())
+
+
+def test_routing__vmap_matches_loop():
+    graph = random_graph(1)
+    batch = jnp.array([[0, 1, 2], [3, 4, 5]], jnp.int32)
+    f = functools.partial(routing.distances, width=routing.max_degree(graph))
+    got = jax.vmap(f, in_axes=(None, 0))(graph, batch)
+    want = jnp.stack([f(graph, b) for b in batch])
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    scores = jnp.asarray(np.random.default_rng(0).normal(size=(3, 8, 4)), jnp.float32)
+    sh = jnp.zeros((3, 8, 4), jnp.int32)
+    dem = jnp.array([[2], [0], [5]], jnp.int32)
+    got = jax.vmap(routing.select_routes)(scores, sh, dem)
+    for i in range(3):
+        one = routing.select_routes(scores[i], sh[i], dem[i])
+        np.testing.assert_array_equal(np.asarray(got.selected[i]), np.asarray(one.selected))
+
+
+def test_routing__jitted_entry_points_trace_once_per_shape():
+    graph = random_graph(2)
+    traces = {"dist": 0, "score": 0, "select": 0}
+    width = routing.max_degree(graph)
+
+    def dist(graph, sources):
+        traces["dist"] += 1
+        return routing.distances(graph, sources, width=width)
+
+    def score(graph, cur, sh, dst, curr):
+        traces["score"] += 1
+        return routing.score_tasks(graph, cur, sh, dst, curr, width=width)
+
+    def select(scores, shortage, demand):
+        traces["select"] += 1
+        return routing.select_routes(scores, shortage, demand)
+
+    dist_j, score_j, select_j = jax.jit(dist), jax.jit(score), jax.jit(select)
+    for seed in range(3):
+        cur, sh, dst = (jnp.asarray(a) for a in _pairs(graph, seed, p=16))
+        dist_j(graph, cur[:4]).block_until_ready()
+        score_j(graph, cur, sh, dst, jnp.zeros(16)).block_until_ready()
+        select_j(jnp.zeros((16, 2)) + seed, jnp.zeros((16, 2), jnp.int32), jnp.ones((graph.n_segments,), jnp.int32))
+    assert traces == {"dist": 1, "score": 1, "select": 1}

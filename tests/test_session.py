@@ -1,0 +1,99 @@
+"""The libsumo session against per-vehicle libsumo getters (real SUMO, short runs)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sumo_shell.default_net import default_network
+from sumo_shell.loop import run_loop
+from sumo_shell.network import load_network
+from sumo_shell.scenarios import build_scenario, scenario_config
+from sumo_shell.session import SessionConfig, SumoSession
+
+
+@pytest.fixture(scope="module")
+def city_scenario(tmp_path_factory):
+    net = load_network(default_network())
+    built = build_scenario(net, scenario_config("evening", seed=0), tmp_path_factory.mktemp("scen"))
+    return net, built
+
+
+@pytest.mark.parametrize("reader", ["getters", "subscriptions"])
+def test_session__snapshot_equals_getters(city_scenario, reader):
+    net, built = city_scenario
+    cfg = SessionConfig(sumocfg=built.sumocfg, reader=reader, lane_positions=True)
+    with SumoSession(cfg, net) as s:
+        veh = s.traci.vehicle
+        checked = 0
+        for step in range(1, 121):
+            s.step()
+            snap = s.snapshot()
+            if step % 40:
+                continue
+            ids = veh.getIDList()
+            assert len(ids) == len(snap.vid) > 0
+            for k, v in enumerate(ids):
+                assert s.sumo_id(int(snap.vid[k])) == v
+                road = veh.getRoadID(v)
+                assert snap.segment[k] == (net.index[road] if road in net.index else -1)
+                x, y = veh.getPosition(v)
+                assert snap.x[k] == pytest.approx(x, abs=1e-2) and snap.y[k] == pytest.approx(y, abs=1e-2)
+                assert snap.speed[k] == pytest.approx(veh.getSpeed(v), abs=1e-4)
+                assert snap.lane_pos[k] == pytest.approx(veh.getLanePosition(v), abs=1e-3)
+                assert snap.is_rv[k] == (veh.getTypeID(v) == "rv")
+                # our waiting counter never memory-expires, SUMO's does after 100 s
+                assert snap.waiting[k] >= veh.getAccumulatedWaitingTime(v) - 1e-6
+                checked += 1
+    assert checked > 100
+
+
+def test_session__vid_is_stable_and_waiting_accumulates(city_scenario):
+    net, built = city_scenario
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg), net) as s:
+        last = {}
+        for _ in range(150):
+            s.step()
+            snap = s.snapshot()
+            for vid, w, sp in zip(snap.vid.tolist(), snap.waiting.tolist(), snap.speed.tolist()):
+                if vid in last:
+                    assert w >= last[vid]
+                last[vid] = w
+        assert len(snap.x) == len(snap.vid) and np.isnan(snap.lane_pos).all()
+
+
+def test_session__one_simulation_per_process(city_scenario):
+    net, built = city_scenario
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg), net):
+        with pytest.raises(RuntimeError, match="one per process"):
+            SumoSession(SessionConfig(sumocfg=built.sumocfg), net).start()
+
+
+def test_session__set_routes_counts_failures(city_scenario):
+    net, built = city_scenario
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg), net) as s:
+        for _ in range(30):
+            s.step()
+        snap = s.snapshot()
+        on_road = np.flatnonzero(snap.segment >= 0)
+        k = int(on_road[0])
+        vid = int(snap.vid[k])
+        _, route = s.current_route(vid)
+        idx, _ = s.current_route(vid)
+        keep = route[idx:]
+        applied, failed = s.set_routes([vid], [keep])
+        assert (applied, failed) == (1, 0)
+        # a route that does not start at the vehicle's segment is rejected by SUMO
+        far = [i for i in range(net.n_segments) if i not in route][:1]
+        applied, failed = s.set_routes([vid], [far])
+        assert (applied, failed) == (0, 1)
+
+
+def test_session__loop_metrics_are_consistent(city_scenario):
+    net, built = city_scenario
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg), net) as s:
+        res = run_loop(s, 200)
+    m = res.metrics
+    assert m["steps"] == 200 and m["vehicles"] == m["departed"] > 0
+    assert 0 <= m["arrived"] <= m["departed"] and m["avg_waiting_s"] >= 0
+    assert 0.3 < m["rv_share"] < 0.8
