@@ -10,9 +10,10 @@ horizon-``H`` scores compare the forecasts with the truth at ``t+1 .. t+H``
 (all ``H`` steps pooled). The same windows serve every model and horizon.
 
 Metrics are masked: only points where the target exists count; MAPE also
-skips points whose truth is 0, and is a fraction (not percent).
-(``mtjax/metrics.py`` did not exist when this was written, so the masked
-metrics live here.)
+skips points whose truth is 0, and is a fraction (not percent). The per-step
+values come from :mod:`mtjax.metrics`; here they are turned back into sums so
+that chunks of windows and steps ``1..H`` pool exactly. A metric over no
+point is reported as NaN (``null`` in JSON), not 0.
 """
 
 from __future__ import annotations
@@ -25,10 +26,12 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple
 
+import jax.numpy as jnp
 import numpy as np
 
+from mtjax import metrics
 from mtjax.forecast import dataset as fds
 from mtjax.forecast import models as fmodels
 from mtjax.forecast.base import FittedForecaster
@@ -106,13 +109,17 @@ class MetricSums(NamedTuple):
 
     @staticmethod
     def of(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> "MetricSums":
-        """Sums over windows and segments of ``(B, H, E)`` arrays, per step."""
-        m = np.asarray(mask, bool)
-        err = np.where(m, np.asarray(pred, np.float64) - np.asarray(truth, np.float64), 0.0)
-        nz = m & (truth != 0)
-        ape = np.where(nz, np.abs(err) / np.where(nz, np.abs(truth), 1.0), 0.0)
-        return MetricSums(np.abs(err).sum(axis=(0, 2)), (err**2).sum(axis=(0, 2)), m.sum(axis=(0, 2)).astype(float),
-                          ape.sum(axis=(0, 2)), nz.sum(axis=(0, 2)).astype(float))
+        """Sums over windows and segments of ``(B, H, E)`` arrays, per step (via :mod:`mtjax.metrics`)."""
+        p = jnp.asarray(pred, jnp.float32)
+        y = jnp.asarray(truth, jnp.float32)
+        m = jnp.asarray(mask, bool) & jnp.isfinite(y)
+        ax = (0, 2)
+        n = np.asarray(metrics.valid_count(p, m, axis=ax), np.float64)
+        n_ape = np.asarray(metrics.valid_count(p, m & (y != 0), axis=ax), np.float64)
+        mae = np.asarray(metrics.mae(p, y, m, axis=ax), np.float64)
+        rmse = np.asarray(metrics.rmse(p, y, m, axis=ax), np.float64)
+        mape = np.asarray(metrics.mape(p, y, m, axis=ax), np.float64)
+        return MetricSums(mae * n, rmse**2 * n, n, mape * n_ape, n_ape)
 
     def __add__(self, other: "MetricSums") -> "MetricSums":  # type: ignore[override]
         return MetricSums(*(a + b for a, b in zip(self, other)))
@@ -275,7 +282,7 @@ def format_table(report: dict[str, Any]) -> str:
     """The paper's layout: rows horizon x metric, one column per model, best marked ``*``."""
     models = report["models"]
     width = max(12, *(len(m) + 2 for m in models))
-    head = f"{'Horizon':<10}{'Metric':<8}" + "".join(f"{m.upper():>{width}}" for m in models)
+    head = f"{'Horizon':<11}{'Metric':<8}" + "".join(f"{m.upper():>{width}}" for m in models)
     lines = [
         f"Forecast target: {report['target']} (truth {report['truth']}), data {report['data']}",
         f"Split: {report['split']}",
@@ -286,7 +293,7 @@ def format_table(report: dict[str, Any]) -> str:
     for h in report["horizons"]:
         for j, metric in enumerate(("mae", "rmse", "mape")):
             best = _best(report, h, metric)
-            row = f"{(str(h) + ' steps') if j == 0 else '':<10}{metric.upper():<8}"
+            row = f"{(str(h) + ' steps') if j == 0 else '':<11}{metric.upper():<8}"
             for m in models:
                 if m in report["results"]:
                     v = report["results"][m][str(h)][metric]
@@ -297,7 +304,7 @@ def format_table(report: dict[str, Any]) -> str:
             lines.append(row)
         lines.append("-" * len(head))
     for label, key in (("fit s", "fit_s"), ("predict s", "predict_s")):
-        row = f"{label:<18}"
+        row = f"{label:<19}"
         for m in models:
             v = report[key].get(m)
             row += f"{'-' if v is None else f'{v:.2f} ':>{width}}"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import sys
 
-from experiments import main_job, net_cmds, scenario_cmds
+from experiments import data_cmds, forecast_cmds, main_job, net_cmds, route_selection, scenario_cmds
 from experiments.common import OneLineParser, run_cli
 
 
@@ -44,6 +44,31 @@ def build_parser() -> OneLineParser:
                         "distinct vehicle types; same seed, byte-identical route files.")  # fmt: skip
     scenario_cmds.add_build_arguments(p)
     p.set_defaults(fn=scenario_cmds.build)
+    data = sub.add_parser("data", help="collect forecasting data from SUMO").add_subparsers(
+        dest="data_command", required=True, parser_class=OneLineParser
+    )
+    p = data.add_parser("collect", help="record per-step, per-segment crowdsensed and true series",
+                        description="Run SUMO (parallel processes, resumable) and write a forecasting dataset: "
+                        "crowdsensed P_e, N_e with masks, true RV rate, count and mean speed per segment and step.")  # fmt: skip
+    data_cmds.add_collect_arguments(p)
+    p.set_defaults(fn=data_cmds.collect)
+    fc = sub.add_parser("forecast", help="fit the coordinator's forecaster").add_subparsers(
+        dest="forecast_command", required=True, parser_class=OneLineParser
+    )
+    p = fc.add_parser("fit", help="fit graph propagation on a dataset's training runs",
+                      description="Least-squares fit of the graph-propagation model on the training runs "
+                      "(70 %% by run) of a dataset; writes the parameters the coordinator loads.")  # fmt: skip
+    forecast_cmds.add_fit_arguments(p)
+    p.set_defaults(fn=forecast_cmds.fit)
+
+    exp = sub.add_parser("experiment", help="the paper's experiments").add_subparsers(
+        dest="experiment_command", required=True, parser_class=OneLineParser
+    )
+    p = exp.add_parser("route-selection", help="shortage index: baseline vs the paper's method vs ours",
+                       description="Runs the shortest-route baseline, the paper's route selection, ours and the "
+                       "noise floor with identical demand and seeds; writes OUT/summary.json and figures.")  # fmt: skip
+    route_selection.add_arguments(p)
+    p.set_defaults(fn=route_selection.main)
     return parser
 
 

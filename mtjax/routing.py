@@ -39,6 +39,7 @@ __all__ = [
     "path_from_tree",
     "route_via",
     "score_tasks",
+    "score_tasks_mm",
     "keep_best_task",
     "select_routes",
 ]
@@ -95,8 +96,13 @@ def _relax_table(graph: RoadGraph, width: int, reverse: bool) -> tuple[jnp.ndarr
     return table, jnp.where(mask, w, 0), mask
 
 
+@jax.jit
 def _bellman_ford(table: jnp.ndarray, w: jnp.ndarray, d0: jnp.ndarray) -> jnp.ndarray:
-    """Relaxes ``d0`` of shape ``(n, S)`` int32 to convergence."""
+    """Relaxes ``d0`` of shape ``(n, S)`` int32 to convergence.
+
+    Jitted at module level so eager callers reuse one compiled loop per shape
+    (inside an outer ``jit`` it is simply inlined).
+    """
     n = table.shape[0]
 
     def relax(d):
@@ -252,7 +258,7 @@ def route_via(graph: RoadGraph, current: int, via: int, destination: int, *, wid
       The segment list starting with ``current`` and ending with
       ``destination``, or ``None`` if a leg is unreachable.
     """
-    tree = shortest_path_tree(graph, jnp.array([current, via], jnp.int32), width=width)
+    tree = _tree_jit(graph, jnp.array([current, via], jnp.int32), width=_width(graph, width, False))
     parent = np.asarray(tree.parent)
     first = path_from_tree(parent[0], current, via)
     second = path_from_tree(parent[1], via, destination)
@@ -261,12 +267,40 @@ def route_via(graph: RoadGraph, current: int, via: int, destination: int, *, wid
     return first + second[1:]
 
 
+_tree_jit = jax.jit(shortest_path_tree, static_argnames=("width", "reverse"))
+
+
 def _unique_rows(x: jnp.ndarray, valid: jnp.ndarray, n: int, size: int) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Unique valid values of ``x`` padded to ``size`` with -1, and each entry's row."""
     keyed = jnp.where(valid, x, n)
     uniq = jnp.unique(keyed, size=size, fill_value=n)
     row = jnp.clip(jnp.searchsorted(uniq, keyed), 0, size - 1)
     return jnp.where(uniq >= n, -1, uniq).astype(jnp.int32), row
+
+
+def score_tasks_mm(
+    graph: RoadGraph,
+    current: jnp.ndarray,
+    shortage: jnp.ndarray,
+    destination: jnp.ndarray,
+    curr_len: jnp.ndarray | None = None,
+    valid: jnp.ndarray | None = None,
+    *,
+    table: jnp.ndarray | None = None,
+    width: int | None = None,
+    max_sources: int | None = None,
+) -> jnp.ndarray:
+    """:func:`score_tasks` in exact integer millimetres.
+
+    Returns:
+      ``(P,) int32`` millimetres, ``UNREACHABLE_MM`` where :func:`score_tasks`
+      gives ``+inf``. Use it where scores beyond 16 km must stay exact to the
+      millimetre (float32 metres have a 2 mm step there).
+    """
+    s = score_tasks(
+        graph, current, shortage, destination, curr_len, valid, table=table, width=width, max_sources=max_sources, _mm=True
+    )
+    return s
 
 
 def score_tasks(
@@ -280,6 +314,7 @@ def score_tasks(
     table: jnp.ndarray | None = None,
     width: int | None = None,
     max_sources: int | None = None,
+    _mm: bool = False,
 ) -> jnp.ndarray:
     """Route score of RV-task pairs, the paper's ``S = Dis + Len(new) - Len(curr)``.
 
@@ -306,14 +341,18 @@ def score_tasks(
       valid: ``(P,) bool`` pair mask; defaults to all valid.
       table: optional cached :func:`distance_table` ``(n, n) int32`` mm;
         then scoring is pure gathers.
-      width: static neighbour-table width when ``table`` is ``None``.
+      width: static neighbour-table width when ``table`` is ``None``; used
+        for predecessor and successor tables, so it must cover the largest
+        in- and out-degree (default: computed from a concrete graph).
       max_sources: static budget of distinct shortage (and, if needed,
         current) segments when ``table`` is ``None``; defaults to ``P``.
         Pairs whose segment does not fit get ``+inf``.
 
     Returns:
       ``(P,) float32`` score in metres; ``+inf`` where the pair is invalid,
-      ``curr_len`` is not finite, or a leg is unreachable.
+      ``curr_len`` is not finite, or a leg is unreachable. Computed exactly in
+      millimetres, then rounded once to float32 (step 1 mm below 16 km; see
+      :func:`score_tasks_mm` for the exact integers).
     """
     n = graph.n_segments
     current = jnp.asarray(current, jnp.int32)
@@ -346,11 +385,17 @@ def score_tasks(
     else:
         curr_len = jnp.asarray(curr_len, jnp.float32)
         ok = ok & jnp.isfinite(curr_len) & (jnp.abs(curr_len) < 1e6)
-        curr_mm = jnp.round(jnp.where(ok, curr_len, 0.0) * 1000.0).astype(jnp.int32)
+        safe = jnp.where(ok, curr_len, 0.0)
+        # Whole metres and the (exact) fraction separately: curr * 1000 in
+        # float32 would round to 2 mm beyond 16 km.
+        whole = jnp.floor(safe)
+        curr_mm = whole.astype(jnp.int32) * 1000 + jnp.round((safe - whole) * 1000.0).astype(jnp.int32)
     ok = ok & (d_cs < UNREACHABLE_MM) & (d_sd < UNREACHABLE_MM)
     d_cs, d_sd, curr_mm = (jnp.where(ok, a, 0) for a in (d_cs, d_sd, curr_mm))
     dis = jnp.where(cur == sh, 0, d_cs - lengths_mm(graph)[sh])
     score_mm = dis + (d_cs + d_sd - curr_mm)
+    if _mm:
+        return jnp.where(ok, score_mm, UNREACHABLE_MM)
     return jnp.where(ok, score_mm.astype(jnp.float32) / 1000.0, jnp.inf)
 
 

@@ -18,7 +18,8 @@ grid column are one contiguous run of the sorted array, found by
 Overflow policy: if a column run holds more than ``window`` vehicles, only
 the first ``window`` (in cell order) are checked, counts become lower bounds,
 and ``LocalRates.overflow`` is set; raise ``window`` (static) in that case.
-128 covers three 30 m cells of a fully jammed 4-lane two-way road.
+The default 64 covers three 30 m cells (90 m) of a jammed 2+2-lane road
+(about 48 vehicles); use 128 for wider jammed roads (about 2x the cost).
 
 Vehicles on internal junction lanes have ``segment == -1``: they are observed
 as neighbours (and may report ``P_v``) but contribute to no segment.
@@ -34,7 +35,7 @@ import numpy as np
 
 from mtjax.graph import RoadGraph
 
-__all__ = ["Vehicles", "LocalRates", "SegmentRates", "local_rates", "segment_rates", "crowdsense"]
+__all__ = ["Vehicles", "LocalRates", "SegmentRates", "SegmentViews", "local_rates", "segment_views", "segment_rates", "crowdsense"]
 
 
 class Vehicles(NamedTuple):
@@ -127,24 +128,17 @@ class SegmentRates(NamedTuple):
     observed: jnp.ndarray
 
 
-def local_rates(vehicles: Vehicles, radius: float | jnp.ndarray = 30.0, *, window: int = 128) -> LocalRates:
-    """Counts neighbours within ``radius`` for every vehicle with a cell list.
+def _neighbours(vehicles: Vehicles, radius: float | jnp.ndarray, window: int):
+    """Cell-list candidates: for each vehicle in cell order, its 3 x ``window`` candidates.
 
-    Args:
-      vehicles: padded snapshot, ``V`` slots.
-      radius: sensing radius in metres (traced; > 0). A neighbour at exactly
-        ``radius`` counts.
-      window: static candidates checked per grid column (see module
-        docstring for the overflow policy).
-
-    Returns:
-      :class:`LocalRates`. The grid key needs ``(extent / radius)^2 < 2^31``
-      (a 1,000 km square at 30 m).
+    Returns ``(order, cand, near, overflow)``: ``order`` ``(V,)`` the cell-order
+    permutation; ``cand`` ``(V, 3*window) int32`` candidate positions in cell
+    order; ``near`` ``(V, 3*window) bool`` candidate is a valid vehicle within
+    ``radius`` of the (valid) query; ``overflow`` ``() bool``.
     """
     x = jnp.asarray(vehicles.x, jnp.float32)
     y = jnp.asarray(vehicles.y, jnp.float32)
     valid = jnp.asarray(vehicles.valid, bool)
-    is_rv = jnp.asarray(vehicles.is_rv, bool) & valid
     v = x.shape[0]
     r = jnp.asarray(radius, jnp.float32)
     big = jnp.float32(np.inf)
@@ -160,25 +154,122 @@ def local_rates(vehicles: Vehicles, radius: float | jnp.ndarray = 30.0, *, windo
     key = jnp.where(valid, cx * stride + cy, jnp.iinfo(jnp.int32).max)
     order = jnp.argsort(key)
     sorted_key = key[order]
+    # Queries and candidates both run in cell order: neighbouring queries read
+    # overlapping, contiguous candidate ranges (cache friendly, one gather level).
+    xs, ys, vs = xr[order], yr[order], valid[order]
+    cxs, cys = cx[order], cy[order]
     offsets = jnp.arange(window, dtype=jnp.int32)
     r2 = r * r
-    count = jnp.zeros((v,), jnp.int32)
-    rv_count = jnp.zeros((v,), jnp.int32)
+    cands, nears = [], []
     overflow = jnp.array(False)
     for dx in (-1, 0, 1):
-        col = (cx + dx) * stride
-        lo = jnp.searchsorted(sorted_key, col + cy - 1, side="left").astype(jnp.int32)
-        hi = jnp.searchsorted(sorted_key, col + cy + 1, side="right").astype(jnp.int32)
+        col = (cxs + dx) * stride
+        lo = jnp.searchsorted(sorted_key, col + cys - 1, side="left").astype(jnp.int32)
+        hi = jnp.searchsorted(sorted_key, col + cys + 1, side="right").astype(jnp.int32)
         idx = lo[:, None] + offsets[None, :]  # (V, window)
-        inside = idx < hi[:, None]
-        j = order[jnp.minimum(idx, v - 1)]
-        d2 = jnp.square(xr[j] - xr[:, None]) + jnp.square(yr[j] - yr[:, None])
-        near = inside & valid[j] & (d2 <= r2) & valid[:, None]
-        count = count + near.sum(axis=1, dtype=jnp.int32)
-        rv_count = rv_count + (near & is_rv[j]).sum(axis=1, dtype=jnp.int32)
-        overflow = overflow | jnp.any(valid & (hi - lo > window))
+        j = jnp.minimum(idx, v - 1)
+        d2 = jnp.square(xs[j] - xs[:, None]) + jnp.square(ys[j] - ys[:, None])
+        cands.append(j)
+        nears.append((idx < hi[:, None]) & vs[j] & (d2 <= r2) & vs[:, None])
+        overflow = overflow | jnp.any(vs & (hi - lo > window))
+    return order, jnp.concatenate(cands, axis=1), jnp.concatenate(nears, axis=1), overflow
+
+
+def local_rates(vehicles: Vehicles, radius: float | jnp.ndarray = 30.0, *, window: int = 64) -> LocalRates:
+    """Counts neighbours within ``radius`` for every vehicle with a cell list.
+
+    Args:
+      vehicles: padded snapshot, ``V`` slots.
+      radius: sensing radius in metres (traced; > 0). A neighbour at exactly
+        ``radius`` counts.
+      window: static candidates checked per grid column (see module
+        docstring for the overflow policy).
+
+    Returns:
+      :class:`LocalRates`. The grid key needs ``(extent / radius)^2 < 2^31``
+      (a 1,000 km square at 30 m).
+    """
+    valid = jnp.asarray(vehicles.valid, bool)
+    is_rv = jnp.asarray(vehicles.is_rv, bool) & valid
+    v = valid.shape[0]
+    order, cand, near, overflow = _neighbours(vehicles, radius, window)
+    count_s = near.sum(axis=1, dtype=jnp.int32)
+    rv_count_s = (near & is_rv[order][cand]).sum(axis=1, dtype=jnp.int32)
+    count = jnp.zeros((v,), jnp.int32).at[order].set(count_s)
+    rv_count = jnp.zeros((v,), jnp.int32).at[order].set(rv_count_s)
     p_v = jnp.where(is_rv, rv_count.astype(jnp.float32) / jnp.maximum(count, 1).astype(jnp.float32), 0.0)
     return LocalRates(count=count, rv_count=rv_count, p_v=p_v, reports=is_rv, overflow=overflow)
+
+
+class SegmentViews(NamedTuple):
+    """What each vehicle sees within the radius, broken down by segment (``K`` slots).
+
+    Slot 0 is always the vehicle's own segment (if it is on one); the others
+    are the further segments its neighbours are on, in ascending index.
+
+    Attributes:
+      segment: ``(V, K) int32`` segment index (0 where not valid).
+      count: ``(V, K) int32`` vehicles seen on that segment (itself included on its own).
+      rv_count: ``(V, K) int32`` RVs among them.
+      valid: ``(V, K) bool``.
+      overflow: ``() bool`` a window was full or a vehicle saw more than ``K`` segments.
+    """
+
+    segment: jnp.ndarray
+    count: jnp.ndarray
+    rv_count: jnp.ndarray
+    valid: jnp.ndarray
+    overflow: jnp.ndarray
+
+
+def segment_views(
+    vehicles: Vehicles, radius: float | jnp.ndarray = 30.0, *, window: int = 64, max_segments: int = 4
+) -> SegmentViews:
+    """Per-vehicle, per-segment neighbour counts within ``radius`` (an extension beyond the paper).
+
+    An RV near a junction sees vehicles on the neighbouring segments too; a
+    segment holding only HVs sends no report of its own, and this is how it
+    can still be observed. Vehicles on internal lanes (``segment == -1``) are
+    not attributed to any segment.
+
+    Args:
+      vehicles: padded snapshot, ``V`` slots.
+      radius: metres (traced).
+      window: static candidates per grid column.
+      max_segments: static ``K`` segments kept per vehicle.
+
+    Returns:
+      :class:`SegmentViews` in the original vehicle order.
+    """
+    valid = jnp.asarray(vehicles.valid, bool)
+    is_rv = jnp.asarray(vehicles.is_rv, bool) & valid
+    seg = jnp.asarray(vehicles.segment, jnp.int32)
+    v = valid.shape[0]
+    order, cand, near, overflow = _neighbours(vehicles, radius, window)
+    seg_o, rv_o = seg[order], is_rv[order]
+    big = jnp.iinfo(jnp.int32).max
+    own = seg_o[:, None]
+    cs = seg_o[cand]
+    ok = near & (cs >= 0)
+    # own segment sorts first, then the others ascending, invalid last
+    key = jnp.where(ok, jnp.where(cs == own, -1, cs), big)
+    srt = jnp.argsort(key, axis=1)
+    key_s = jnp.take_along_axis(key, srt, axis=1)
+    rv_s = jnp.take_along_axis(rv_o[cand] & ok, srt, axis=1)
+    w = key_s.shape[1]
+    first = jnp.concatenate([jnp.ones((v, 1), bool), key_s[:, 1:] != key_s[:, :-1]], axis=1) & (key_s < big)
+    run = jnp.cumsum(first, axis=1) - 1  # run id per column (-1 never: col 0 is a start or invalid)
+    run = jnp.where(key_s < big, run, max_segments)
+    slot = jnp.clip(run, 0, max_segments)
+    rows = jnp.broadcast_to(jnp.arange(v)[:, None], (v, w))
+    count_s = jnp.zeros((v, max_segments + 1), jnp.int32).at[rows, slot].add((key_s < big).astype(jnp.int32))
+    rvc_s = jnp.zeros((v, max_segments + 1), jnp.int32).at[rows, slot].add(rv_s.astype(jnp.int32))
+    seg_k = jnp.zeros((v, max_segments + 1), jnp.int32).at[rows, slot].max(jnp.where(key_s < big, jnp.where(key_s == -1, own, key_s), 0))
+    count_s, rvc_s, seg_k = count_s[:, :max_segments], rvc_s[:, :max_segments], seg_k[:, :max_segments]
+    valid_k = count_s > 0
+    overflow = overflow | jnp.any(run[:, -1] >= max_segments) | jnp.any(first.sum(axis=1) > max_segments)
+    inv = lambda a: jnp.zeros_like(a).at[order].set(a)  # noqa: E731
+    return SegmentViews(inv(seg_k), inv(count_s), inv(rvc_s), inv(valid_k), overflow)
 
 
 def segment_rates(graph: RoadGraph, vehicles: Vehicles, local: LocalRates) -> SegmentRates:
@@ -207,7 +298,7 @@ def segment_rates(graph: RoadGraph, vehicles: Vehicles, local: LocalRates) -> Se
 
 
 def crowdsense(
-    graph: RoadGraph, vehicles: Vehicles, radius: float | jnp.ndarray = 30.0, *, window: int = 128
+    graph: RoadGraph, vehicles: Vehicles, radius: float | jnp.ndarray = 30.0, *, window: int = 64
 ) -> tuple[LocalRates, SegmentRates]:
     """:func:`local_rates` then :func:`segment_rates`: one crowdsensing round.
 

@@ -26,6 +26,7 @@ class RunMetrics:
     arrived: int = 0
     teleported: int = 0
     collided: int = 0
+    vehicle_m: float = 0.0
     _waiting: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
     _seen: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     _rv: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
@@ -36,6 +37,7 @@ class RunMetrics:
         self.arrived += counts.arrived
         self.teleported += counts.teleported
         self.collided += counts.collided
+        self.vehicle_m += float(snap.speed.sum()) * self.step_length_s
         if snap.vid.size:
             need = int(snap.vid.max()) + 1
             if need > self._waiting.size:
@@ -71,4 +73,5 @@ class RunMetrics:
             "teleports": self.teleported,
             "collisions": self.collided,
             "rv_share": round(self.rv_share, 4),
+            "vehicle_km": round(self.vehicle_m / 1000.0, 3),
         }

@@ -47,7 +47,7 @@ class TimeOfDay:
 
     Attributes:
       name: ``morning`` (10AM), ``evening`` (5:30PM rush) or ``night`` (10PM).
-      veh_per_hour_per_spawn: base inflow of each spawn segment, veh/h.
+      veh_per_hour_per_lane: base inflow of a spawn segment per lane, veh/h.
       west_weight: multiplier for spawns west of the network's centre
         (the morning commute flows in from one side).
       east_weight: multiplier for spawns east of the centre.
@@ -55,16 +55,16 @@ class TimeOfDay:
     """
 
     name: str
-    veh_per_hour_per_spawn: float
+    veh_per_hour_per_lane: float
     west_weight: float = 1.0
     east_weight: float = 1.0
     busy_weight: float = 1.0
 
 
 TIMES_OF_DAY: dict[str, TimeOfDay] = {
-    "morning": TimeOfDay("morning", 320.0, west_weight=1.4),
-    "evening": TimeOfDay("evening", 450.0, east_weight=1.3, busy_weight=1.5),
-    "night": TimeOfDay("night", 140.0),
+    "morning": TimeOfDay("morning", 220.0, west_weight=1.4),
+    "evening": TimeOfDay("evening", 300.0, east_weight=1.3, busy_weight=1.5),
+    "night": TimeOfDay("night", 90.0),
 }
 
 
@@ -157,8 +157,9 @@ def _sink_ids(net: RoadNetwork) -> list[str]:
 
 
 def _spawn_weights(net: RoadNetwork, tod: TimeOfDay, spawns: list[str], busy: set[str]) -> np.ndarray:
+    """Relative inflow of each spawn: lanes x side-of-town weight x busy weight."""
     centre_x = np.median(np.concatenate([s[:, 0] for s in net.shapes if len(s)]))
-    w = np.ones(len(spawns))
+    w = np.array([float(net.graph.lanes[net.index[e]]) for e in spawns])
     for k, e in enumerate(spawns):
         shape = net.shapes[net.index[e]]
         x0 = shape[0, 0] if len(shape) else centre_x
@@ -179,8 +180,8 @@ def choose_low_rv_spawns(
     """Picks the busy, low-RV spawn segments of a network.
 
     Candidates are spawn segments ranked by capacity (lanes x speed, then id);
-    they are taken greedily while the expected network RV share under the
-    evening demand stays >= ``target`` (default ``spawn_rv_rate - 0.05``, the
+    each is taken if the expected network RV share under the
+    evening demand still stays >= ``target`` (default ``spawn_rv_rate - 0.05``, the
     paper's surplus), so RVs stay in surplus as route selection requires.
     """
     spawns = _spawn_ids(net)
@@ -195,7 +196,7 @@ def choose_low_rv_spawns(
         is_low = np.array([e in trial for e in spawns])
         share = (w * np.where(is_low, low_rv_rate, spawn_rv_rate)).sum() / w.sum()
         if share + 1e-9 < target:
-            break
+            continue  # too big a share of the demand: try the next, smaller spawn
         chosen.append(cand)
     return tuple(chosen)
 
@@ -297,7 +298,7 @@ def build_scenario(net: RoadNetwork, config: ScenarioConfig, out_dir: str | Path
     """Writes ``<name>.rou.xml`` and ``<name>.sumocfg`` for ``config`` into ``out_dir``.
 
     Departures per spawn are a Poisson process of rate
-    ``veh_per_hour_per_spawn * weight * demand_scale``; each vehicle goes to a
+    ``veh_per_hour_per_lane * lanes * weight * demand_scale``; each vehicle goes to a
     sink drawn uniformly among the sinks its spawn can reach, and is an RV with
     probability ``spawn_rv_rate`` (``low_rv_rate`` at low-RV spawns).
     """
@@ -320,7 +321,7 @@ def build_scenario(net: RoadNetwork, config: ScenarioConfig, out_dir: str | Path
     rng = np.random.default_rng(config.seed)
     vehicles = []  # (depart, spawn, sink, is_rv)
     for k, s in enumerate(spawns):
-        rate = config.time_of_day.veh_per_hour_per_spawn * weights[k] * config.demand_scale / 3600.0
+        rate = config.time_of_day.veh_per_hour_per_lane * weights[k] * config.demand_scale / 3600.0
         if rate <= 0:
             continue
         n = rng.poisson(rate * config.departure_window_s)

@@ -69,7 +69,8 @@ def test_forecast_cli__quick_run_writes_json_and_csv(data_dir, tmp_path, capsys)
         assert set(res["10"]) >= {"mae", "rmse", "mape"} and res["10"]["mae"] >= 0
         assert report["fit_s"][name] >= 0 and report["predict_s"][name] >= 0
     assert report["windows"] <= 8 and report["seed"] == 3
-    rows = list(csv.DictReader((out_dir / "forecast.csv").open()))
+    with (out_dir / "forecast.csv").open() as f:
+        rows = list(csv.DictReader(f))
     assert len(rows) == 8 and {r["status"] for r in rows} == {"ok"}
     assert "MAE" in out and "*" in out and "dcrnn epoch 1/" in err
     assert sorted(p.name for p in (out_dir / "models").iterdir()) == [
@@ -104,7 +105,7 @@ def test_forecast_cli__bad_input_exits_2_with_one_line(case, data_dir, tmp_path,
     expect = {"unknown_model": "unknown model 'lstm'", "missing_dir": "not found", "nan": "NaN",
               "hash": "hash mismatch", "horizon": "needs 101 steps per test run", "no_data": "--data"}[case]
     if case == "unknown_model":
-        argv[5] = "const,lstm"
+        argv[4] = "const,lstm"
     elif case == "missing_dir":
         argv[1] = str(tmp_path / "nope")
     elif case == "nan":

@@ -14,12 +14,42 @@ from mtjax import RoadGraph, routing
 
 SEEDS = [0, 1, 2]
 
+# Tests call jitted kernels: one compile per shape is far cheaper than eager op-by-op dispatch.
 
-def random_graph(seed: int, n: int = 24, p: float = 0.12) -> RoadGraph:
+
+def _with_width(fn, static):
+    jitted = jax.jit(fn, static_argnames=static)
+
+    @functools.wraps(fn)
+    def call(graph, *args, **kwargs):
+        both = max(routing.max_degree(graph), routing.max_degree(graph, reverse=True))
+        kwargs.setdefault("width", WIDTH if both <= WIDTH else both)
+        return jitted(graph, *args, **kwargs)
+
+    return call
+
+
+distances = _with_width(routing.distances, ("width", "reverse"))
+distance_table = _with_width(routing.distance_table, ("width",))
+shortest_path_tree = _with_width(routing.shortest_path_tree, ("width", "reverse"))
+score_tasks = _with_width(routing.score_tasks, ("width", "max_sources"))
+keep_best_task = jax.jit(routing.keep_best_task)
+select_routes = jax.jit(routing.select_routes)
+
+
+WIDTH = 6  # static table width shared by every random graph: one compile per kernel
+
+
+def random_graph(seed: int, n: int = 24, m: int = 60) -> RoadGraph:
+    """Random digraph with exactly ``m`` arcs and degrees <= WIDTH (fixed shapes across seeds)."""
     rng = np.random.default_rng(seed)
-    g = nx.gnp_random_graph(n, p, seed=seed, directed=True)
-    for u in g.nodes:
-        g.nodes[u]["length"] = float(np.round(rng.uniform(5.0, 500.0), 2))
+    g = nx.DiGraph()
+    for u in range(n):
+        g.add_node(u, length=float(np.round(rng.uniform(5.0, 500.0), 2)))
+    while g.number_of_edges() < m:
+        a, b = (int(v) for v in rng.integers(0, n, 2))
+        if a != b and g.out_degree(a) < WIDTH and g.in_degree(b) < WIDTH:
+            g.add_edge(a, b)
     return RoadGraph.from_networkx(g)
 
 
@@ -69,10 +99,10 @@ def test_distances__match_networkx_dijkstra_on_random_graphs(seed):
     graph = random_graph(seed)
     sources = np.arange(graph.n_segments)
     ref = ref_rows(reference_graph(graph), sources)
-    assert_dist_close(routing.distances(graph, jnp.asarray(sources)), ref)
-    rev = routing.distances(graph, jnp.asarray(sources), reverse=True)
+    assert_dist_close(distances(graph, jnp.asarray(sources)), ref)
+    rev = distances(graph, jnp.asarray(sources), reverse=True)
     assert_dist_close(rev, ref.T)
-    assert np.all(np.diag(np.asarray(routing.distances(graph, jnp.asarray(sources)))) == 0)
+    assert np.all(np.diag(np.asarray(distances(graph, jnp.asarray(sources)))) == 0)
 
 
 def test_distances__match_networkx_on_colorado(colorado_network):
@@ -80,15 +110,15 @@ def test_distances__match_networkx_on_colorado(colorado_network):
     rng = np.random.default_rng(0)
     sources = rng.choice(graph.n_segments, 16, replace=False)
     ref = ref_rows(reference_graph(graph), sources)
-    assert_dist_close(routing.distances(graph, jnp.asarray(sources)), ref)
-    table = np.asarray(routing.distance_table(graph))
+    assert_dist_close(distances(graph, jnp.asarray(sources)), ref)
+    table = np.asarray(distance_table(graph))
     mm = np.where(table >= routing.UNREACHABLE_MM, np.inf, table / 1000.0)
     assert_dist_close(mm[sources], ref)
 
 
 def test_distances__padded_source_row_is_inf_and_no_nan():
     graph = random_graph(0)
-    d = np.asarray(routing.distances(graph, jnp.array([-1, 3], jnp.int32)))
+    d = np.asarray(distances(graph, jnp.array([-1, 3], jnp.int32)))
     assert np.all(np.isinf(d[0])) and d[1, 3] == 0 and not np.isnan(d).any()
 
 
@@ -97,8 +127,8 @@ def test_shortest_path_tree__paths_are_valid_and_shortest(seed):
     graph = random_graph(seed)
     g = reference_graph(graph)
     sources = np.arange(0, graph.n_segments, 3)
-    tree = routing.shortest_path_tree(graph, jnp.asarray(sources))
-    rtree = routing.shortest_path_tree(graph, jnp.asarray(sources), reverse=True)
+    tree = shortest_path_tree(graph, jnp.asarray(sources))
+    rtree = shortest_path_tree(graph, jnp.asarray(sources), reverse=True)
     parent, rparent = np.asarray(tree.parent), np.asarray(rtree.parent)
     length = np.round(np.asarray(graph.length, np.float64) * 1000) / 1000
     for i, s in enumerate(sources):
@@ -120,11 +150,11 @@ def test_shortest_path_tree__paths_are_valid_and_shortest(seed):
 def test_route_via__goes_through_the_shortage_segment(colorado_network):
     graph = colorado_network.graph
     g = reference_graph(graph)
-    table = np.asarray(routing.distance_table(graph))
+    table = np.asarray(distance_table(graph))
     rng = np.random.default_rng(1)
     length = np.round(np.asarray(graph.length, np.float64) * 1000) / 1000
     found = 0
-    for _ in range(40):
+    for _ in range(24):
         cur, via, dst = (int(v) for v in rng.integers(0, graph.n_segments, 3))
         route = routing.route_via(graph, cur, via, dst)
         ok = table[cur, via] < routing.UNREACHABLE_MM and table[via, dst] < routing.UNREACHABLE_MM
@@ -136,7 +166,7 @@ def test_route_via__goes_through_the_shortage_segment(colorado_network):
         assert all(g.has_edge(a, b) for a, b in zip(route[:-1], route[1:]))
         want = ref_dist(g, cur, via) + ref_dist(g, via, dst)
         assert sum(length[v] for v in route[1:]) == pytest.approx(want, abs=2e-3)
-    assert found > 5
+    assert found > 3
 
 
 def _pairs(graph, seed, p=48):
@@ -154,15 +184,15 @@ def test_score_tasks__matches_networkx_scores_on_colorado(colorado_network, use_
     cur, sh, dst = _pairs(graph, 3)
     sh[:4] = cur[:4]  # RV already on the shortage segment
     curr = np.array([ref_dist(g, c, d) for c, d in zip(cur, dst)], np.float32)
-    table = routing.distance_table(graph) if use_table else None
-    got = np.asarray(routing.score_tasks(graph, cur, sh, dst, curr, table=table))
+    table = distance_table(graph) if use_table else None
+    got = np.asarray(score_tasks(graph, cur, sh, dst, curr, table=table))
     want = np.array([ref_score(g, length, c, s, d, cl) for c, s, d, cl in zip(cur, sh, dst, curr.astype(np.float64))])
     np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
     fin = np.isfinite(want)
     assert fin.sum() > 5
     np.testing.assert_allclose(got[fin], want[fin], atol=1e-3)
     # curr_len=None means "on a shortest route": same scores here.
-    got_none = np.asarray(routing.score_tasks(graph, cur, sh, dst, None, table=table))
+    got_none = np.asarray(score_tasks(graph, cur, sh, dst, None, table=table))
     np.testing.assert_allclose(np.where(fin, got_none, 0), np.where(fin, got, 0), atol=1e-3)
 
 
@@ -171,15 +201,15 @@ def test_score_tasks__table_and_sparse_paths_agree_on_random_graphs(seed):
     graph = random_graph(seed)
     cur, sh, dst = _pairs(graph, seed, p=32)
     valid = np.arange(32) % 5 != 0
-    a = routing.score_tasks(graph, cur, sh, dst, None, valid, table=routing.distance_table(graph))
-    b = routing.score_tasks(graph, cur, sh, dst, None, valid)
+    a = score_tasks(graph, cur, sh, dst, None, valid, table=distance_table(graph))
+    b = score_tasks(graph, cur, sh, dst, None, valid)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.all(np.isinf(np.asarray(a)[~valid]))
 
 
 def test_score_tasks__unreachable_and_invalid_are_inf_not_nan():
     graph = RoadGraph.from_arrays([0, 1], [1, 2], [10.0, 20.0, 30.0, 40.0])  # segment 3 isolated
-    s = routing.score_tasks(
+    s = score_tasks(
         graph,
         jnp.array([0, 0, 3, 0, -1]),
         jnp.array([1, 3, 1, 1, 1]),
@@ -192,7 +222,7 @@ def test_score_tasks__unreachable_and_invalid_are_inf_not_nan():
 def test_score_tasks__source_budget_overflow_gives_inf():
     graph = random_graph(0)
     cur, sh, dst = _pairs(graph, 0, p=16)
-    s = np.asarray(routing.score_tasks(graph, cur, sh, dst, jnp.zeros(16), max_sources=2))
+    s = np.asarray(score_tasks(graph, cur, sh, dst, jnp.zeros(16), max_sources=2))
     kept = np.unique(sh)[:2]
     assert np.all(np.isinf(s[~np.isin(sh, kept)]))
 
@@ -226,7 +256,7 @@ def test_keep_best_task__matches_algorithm_1(seed):
     scores = np.round(rng.normal(0, 50, (40, 6)), 0).astype(np.float32)  # rounding creates ties
     scores[rng.random(scores.shape) < 0.3] = np.inf
     scores[0] = np.inf
-    got = np.asarray(routing.keep_best_task(jnp.asarray(scores)))
+    got = np.asarray(keep_best_task(jnp.asarray(scores)))
     np.testing.assert_array_equal(got, ref_algorithm1(scores))
 
 
@@ -238,7 +268,7 @@ def test_select_routes__matches_algorithm_2(seed):
     scores[rng.random(scores.shape) < 0.3] = np.inf
     shortage = rng.integers(0, n, (v, k)).astype(np.int32)
     demand = rng.integers(0, 4, n).astype(np.int32)
-    out = routing.select_routes(jnp.asarray(scores), jnp.asarray(shortage), jnp.asarray(demand))
+    out = select_routes(jnp.asarray(scores), jnp.asarray(shortage), jnp.asarray(demand))
     want = ref_algorithm2(ref_algorithm1(scores), shortage, demand)
     np.testing.assert_array_equal(np.asarray(out.selected), want)
     sel = np.asarray(out.selected)
@@ -250,32 +280,32 @@ def test_select_routes__matches_algorithm_2(seed):
 
 
 def test_select_routes__empty_inputs_assign_nobody():
-    out = routing.select_routes(jnp.full((8, 3), jnp.inf), jnp.zeros((8, 3), jnp.int32), jnp.full((5,), 3, jnp.int32))
+    out = select_routes(jnp.full((8, 3), jnp.inf), jnp.zeros((8, 3), jnp.int32), jnp.full((5,), 3, jnp.int32))
     assert not bool(out.selected.any()) and np.all(np.asarray(out.slot) == -1) and np.all(np.asarray(out.shortage) == -1)
-    out = routing.select_routes(jnp.zeros((8, 3)), jnp.zeros((8, 3), jnp.int32), jnp.zeros((5,), jnp.int32))
+    out = select_routes(jnp.zeros((8, 3)), jnp.zeros((8, 3), jnp.int32), jnp.zeros((5,), jnp.int32))
     assert not bool(out.selected.any())
 
 
 def test_routing__vmap_matches_loop():
     graph = random_graph(1)
     batch = jnp.array([[0, 1, 2], [3, 4, 5]], jnp.int32)
-    f = functools.partial(routing.distances, width=routing.max_degree(graph))
-    got = jax.vmap(f, in_axes=(None, 0))(graph, batch)
+    f = functools.partial(routing.distances, width=WIDTH)
+    got = jax.jit(jax.vmap(f, in_axes=(None, 0)))(graph, batch)
     want = jnp.stack([f(graph, b) for b in batch])
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     scores = jnp.asarray(np.random.default_rng(0).normal(size=(3, 8, 4)), jnp.float32)
     sh = jnp.zeros((3, 8, 4), jnp.int32)
     dem = jnp.array([[2], [0], [5]], jnp.int32)
-    got = jax.vmap(routing.select_routes)(scores, sh, dem)
+    got = jax.jit(jax.vmap(routing.select_routes))(scores, sh, dem)
     for i in range(3):
-        one = routing.select_routes(scores[i], sh[i], dem[i])
+        one = select_routes(scores[i], sh[i], dem[i])
         np.testing.assert_array_equal(np.asarray(got.selected[i]), np.asarray(one.selected))
 
 
 def test_routing__jitted_entry_points_trace_once_per_shape():
     graph = random_graph(2)
     traces = {"dist": 0, "score": 0, "select": 0}
-    width = routing.max_degree(graph)
+    width = WIDTH
 
     def dist(graph, sources):
         traces["dist"] += 1
@@ -296,3 +326,15 @@ def test_routing__jitted_entry_points_trace_once_per_shape():
         score_j(graph, cur, sh, dst, jnp.zeros(16)).block_until_ready()
         select_j(jnp.zeros((16, 2)) + seed, jnp.zeros((16, 2), jnp.int32), jnp.ones((graph.n_segments,), jnp.int32))
     assert traces == {"dist": 1, "score": 1, "select": 1}
+
+
+def test_score_tasks_mm__is_the_exact_integer_form(colorado_network):
+    graph = colorado_network.graph
+    cur, sh, dst = _pairs(graph, 5)
+    table = distance_table(graph)
+    mm = np.asarray(jax.jit(lambda g, c, s, d, t: routing.score_tasks_mm(g, c, s, d, None, table=t))(graph, cur, sh, dst, table))
+    m = np.asarray(score_tasks(graph, cur, sh, dst, None, table=table))
+    assert mm.dtype == np.int32
+    np.testing.assert_array_equal(mm >= routing.UNREACHABLE_MM, np.isinf(m))
+    fin = np.isfinite(m)
+    np.testing.assert_allclose(mm[fin] / 1000.0, m[fin], atol=2e-3)

@@ -78,8 +78,15 @@ def _propagation_module():
 
 
 @functools.lru_cache(maxsize=1)
-def _jitted_rollout_many() -> Callable:
-    return jax.jit(_propagation_module().rollout_many, static_argnames=("horizon",))
+def _jitted_rollouts() -> Callable:
+    """Jitted ``(params, graph, x0 (B, E), horizon) -> (B, horizon, E)``.
+
+    Built on the stable ``propagation.rollout`` (vmapped over start states) rather than
+    ``rollout_many``, whose batch layout is an internal performance choice.
+    """
+    prop = _propagation_module()
+    many = jax.vmap(prop.rollout, in_axes=(None, None, 0, None))
+    return jax.jit(many, static_argnums=(3,))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -101,13 +108,13 @@ class FittedPropagation:
         return self.fit_info
 
     def predict(self, history: np.ndarray, horizon: int) -> np.ndarray:
-        """``(B, K, E)`` -> ``(B, horizon, E)``: ``propagation.rollout_many`` from the last history step."""
+        """``(B, K, E)`` -> ``(B, horizon, E)``: ``propagation.rollout`` from the last history step."""
         h = check_history(history, n_segments=self.graph.n_segments, min_steps=1, horizon=horizon)
-        out = _jitted_rollout_many()(self.params, self.graph, jnp.asarray(h[:, -1, :]), horizon=int(horizon))
+        out = _jitted_rollouts()(self.params, self.graph, jnp.asarray(h[:, -1, :]), int(horizon))
         return np.asarray(out, dtype=np.float32)
 
     def save(self, path: str | os.PathLike) -> None:
-        arrays = {k: np.asarray(v) for k, v in self.params._asdict().items()}
+        arrays = {k: np.asarray(v) for k, v in self.params._asdict().items()}  # fields by name
         save_model_file(path, PROPAGATION, {"info": dict(self.fit_info)}, arrays)
 
 
@@ -136,9 +143,9 @@ class PropagationForecaster:
         if missing:
             raise ModelFileError(f"{path}: propagation model lacks {missing}")
         params = prop.PropagationParams(**{k: jnp.asarray(arrays[k]) for k in prop.PropagationParams._fields})
-        if params.alpha.shape[0] != graph.n_arcs or params.intercept.shape[0] != graph.n_segments:
-            raise ModelFileError(f"{path}: parameters for {params.intercept.shape[0]} segments / "
-                                 f"{params.alpha.shape[0]} arcs, graph has {graph.n_segments} / {graph.n_arcs}")
+        if params.intercept.shape[0] != graph.n_segments:
+            raise ModelFileError(f"{path}: parameters for {params.intercept.shape[0]} segments, "
+                                 f"graph has {graph.n_segments}")
         return FittedPropagation(params, graph, dict(meta.get("info", {})))
 
 

@@ -20,9 +20,10 @@ matrices of the *centred* regressors are accumulated in time chunks (so the
 least-squares solution as ``ridge -> 0``. Centring makes the float32 normal
 equations accurate and leaves the intercept unpenalised.
 
-Predict is a segment sum over arcs (jraph style, no dense adjacency). The
+Predict gathers over the padded predecessor table (no dense adjacency). The
 rollout is a ``lax.scan``; :func:`rollout_many` keeps the batch on the
-trailing axis, which measured faster than ``vmap`` over :func:`rollout` on CPU.
+trailing axis (in and out), which measured faster than ``vmap`` over
+:func:`rollout` on CPU.
 """
 
 from __future__ import annotations
@@ -36,15 +37,21 @@ import numpy as np
 
 from mtjax.graph import RoadGraph, max_degree, padded_neighbours
 
-__all__ = ["PropagationParams", "fit", "predict", "rollout", "rollout_many", "save", "load"]
+__all__ = ["PropagationParams", "fit", "predict", "rollout", "rollout_many", "arc_weights", "save", "load"]
 
 
 class PropagationParams(NamedTuple):
     """Fitted coefficients (a pytree; save with :func:`save`).
 
+    Coefficients are kept in the padded predecessor layout (a gather per
+    step, measured several times faster on CPU than a segment sum over arcs);
+    :func:`arc_weights` gives them per arc.
+
     Attributes:
-      alpha: ``(n_arcs, F) float32`` weight of the arc's sender in the
-        receiver's update, aligned with ``graph.senders``.
+      neighbours: ``(n_segments, W) int32`` predecessor table (the segment
+        itself where padded).
+      weight: ``(n_segments, W, F) float32`` ``alpha_p`` per predecessor slot
+        (0 where padded).
       self_weight: ``(n_segments, F) float32`` self term (0 if
         ``self_loop=False``).
       intercept: ``(n_segments, F) float32`` ``c_e``.
@@ -52,7 +59,8 @@ class PropagationParams(NamedTuple):
         segment has no data and predicts 0).
     """
 
-    alpha: jnp.ndarray
+    neighbours: jnp.ndarray
+    weight: jnp.ndarray
     self_weight: jnp.ndarray
     intercept: jnp.ndarray
     n_obs: jnp.ndarray
@@ -105,7 +113,7 @@ def fit(
         raise ValueError(f"series has {n} segments, graph has {graph.n_segments}")
     m = jnp.ones((r, t, n), bool) if mask is None else jnp.broadcast_to(jnp.asarray(mask, bool), (r, t, n))
     w = max_degree(graph) if width is None else int(width)
-    pred, pmask, arc_slot = padded_neighbours(graph, width=w)
+    pred, pmask, _ = padded_neighbours(graph, width=w)
     if self_loop:
         nb = jnp.concatenate([jnp.arange(n, dtype=jnp.int32)[:, None], pred], axis=1)
         nbm = jnp.concatenate([jnp.ones((n, 1), bool), pmask], axis=1)
@@ -170,22 +178,40 @@ def fit(
     coef = jnp.transpose(coef, (0, 2, 1))  # (n, k, F)
     off = 1 if self_loop else 0
     self_weight = coef[:, 0, :] if self_loop else jnp.zeros((n, f))
-    slot = arc_slot + off
-    kept = arc_slot < w
-    alpha = jnp.where(kept[:, None], coef[graph.receivers, jnp.minimum(slot, k - 1), :], 0.0)
+    weight = jnp.where(pmask[:, :, None], coef[:, off:, :], 0.0)
     return PropagationParams(
-        alpha=alpha.astype(jnp.float32),
+        neighbours=pred,
+        weight=weight.astype(jnp.float32),
         self_weight=self_weight.astype(jnp.float32),
         intercept=intercept.astype(jnp.float32),
         n_obs=cnt.astype(jnp.int32),
     )
 
 
+def arc_weights(params: PropagationParams, graph: RoadGraph) -> jnp.ndarray:
+    """``(n_arcs, F) float32`` coefficient of each arc ``senders[k] -> receivers[k]``.
+
+    Arcs missing from the table (duplicates beyond ``width``) get 0.
+    """
+    rows = params.neighbours[graph.receivers]  # (n_arcs, W)
+    w = params.weight[graph.receivers]  # (n_arcs, W, F)
+    hit = rows == graph.senders[:, None]
+    slot = jnp.argmax(hit, axis=1)
+    found = hit.any(axis=1)
+    return jnp.where(found[:, None], jnp.take_along_axis(w, slot[:, None, None], axis=1)[:, 0, :], 0.0)
+
+
 def _step(params: PropagationParams, graph: RoadGraph, x: jnp.ndarray) -> jnp.ndarray:
     """One step on ``(n, F, *batch)``."""
     extra = (None,) * (x.ndim - 2)
-    alpha = params.alpha[(slice(None), slice(None)) + extra]
-    flow = jax.ops.segment_sum(alpha * x[graph.senders], graph.receivers, num_segments=graph.n_segments)
+    wgt = params.weight[(slice(None), slice(None), slice(None)) + extra]  # (n, W, F, 1...)
+    # One row gather per table column from a 2-D view: measured ~5x faster on
+    # CPU than one (n, W, ...) gather, and 40x faster than gathering a 3-D operand.
+    n, width = params.neighbours.shape
+    flat = x.reshape(n, -1)
+    flow = jnp.zeros_like(x)
+    for j in range(width):
+        flow = flow + wgt[:, j] * flat[params.neighbours[:, j]].reshape(x.shape)
     sw = params.self_weight[(slice(None), slice(None)) + extra]
     c = params.intercept[(slice(None), slice(None)) + extra]
     return sw * x + flow + c
@@ -242,32 +268,41 @@ def rollout(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, horizo
 
 
 def rollout_many(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, horizon: int) -> jnp.ndarray:
-    """Batched :func:`rollout` with the batch on the trailing axis inside the scan.
+    """Batched :func:`rollout` with the batch on the **trailing** axis (in and out).
 
-    Same result as ``jax.vmap(rollout, (None, None, 0, None))`` but the
-    per-step gather and segment sum move contiguous batch rows.
+    Same numbers as ``jax.vmap(rollout, (None, None, 0, None))`` up to the
+    axis order, but the state is kept as a 2-D ``(n, F*B)`` array so every
+    per-step gather moves contiguous rows: measured ~3x faster than ``vmap``
+    and than transposing to a leading batch axis at 64 seeds on CPU.
 
     Args:
       params, graph, horizon: as in :func:`rollout` (``horizon`` static).
-      x0: ``(B, n)`` or ``(B, n, F)`` float32 start states.
+      x0: ``(n, B)`` (if ``F == 1``) or ``(n, F, B)`` float32 start states.
 
     Returns:
-      ``(B, H, n)`` or ``(B, H, n, F)`` float32.
+      ``(H, n, B)`` or ``(H, n, F, B)`` float32 predictions for ``t+1 .. t+H``.
     """
     x0 = jnp.asarray(x0, jnp.float32)
+    f = params.intercept.shape[1]
     squeeze = x0.ndim == 2
-    if squeeze and params.intercept.shape[1] != 1:
-        raise ValueError(f"states of shape {x0.shape} need a feature axis: params have F={params.intercept.shape[1]}")
-    xb = x0[..., None] if squeeze else x0  # (B, n, F)
-    xt = jnp.transpose(xb, (1, 2, 0))  # (n, F, B)
+    if squeeze and f != 1:
+        raise ValueError(f"states of shape {x0.shape} need a feature axis (n, F, B): params have F={f}")
+    xb = x0[:, None, :] if squeeze else x0  # (n, F, B)
+    n, _, b = xb.shape
+    xt = xb.reshape(n, f * b)  # features major
+    wgt = jnp.repeat(params.weight, b, axis=2)  # (n, W, F*B), broadcast once outside the scan
+    sw = jnp.repeat(params.self_weight, b, axis=1)
+    c = jnp.repeat(params.intercept, b, axis=1)
+    nb = params.neighbours
 
     def body(x, _):
-        y = _step(params, graph, x)
+        y = sw * x + c
+        for j in range(nb.shape[1]):
+            y = y + wgt[:, j] * x[nb[:, j]]
         return y, y
 
-    _, ys = jax.lax.scan(body, xt, None, length=int(horizon))  # (H, n, F, B)
-    out = jnp.transpose(ys, (3, 0, 1, 2))
-    return out[..., 0] if squeeze else out
+    _, ys = jax.lax.scan(body, xt, None, length=int(horizon))  # (H, n, F*B)
+    return ys.reshape(ys.shape[0], n, b) if squeeze else ys.reshape(ys.shape[0], n, f, b)
 
 
 def save(path: str | Path, params: PropagationParams) -> None:
@@ -291,9 +326,8 @@ def load(path: str | Path, graph: RoadGraph | None = None) -> PropagationParams:
             raise ValueError(f"{path}: not a propagation parameter file (missing {missing})")
         params = PropagationParams(**{k: jnp.asarray(data[k]) for k in PropagationParams._fields})
     if graph is not None:
-        if params.alpha.shape[0] != graph.n_arcs or params.intercept.shape[0] != graph.n_segments:
+        if params.intercept.shape[0] != graph.n_segments:
             raise ValueError(
-                f"{path}: parameters for {params.intercept.shape[0]} segments / {params.alpha.shape[0]} arcs,"
-                f" graph has {graph.n_segments} / {graph.n_arcs}"
+                f"{path}: parameters for {params.intercept.shape[0]} segments, graph has {graph.n_segments}"
             )
     return params

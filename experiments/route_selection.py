@@ -1,0 +1,353 @@
+"""``mtjax experiment route-selection``: baseline vs the paper's method vs ours.
+
+Each job (scenario, target, seed, method) is one SUMO process; results are
+written atomically per job into ``OUT/jobs/`` (so an interrupted experiment
+resumes) and gathered into ``OUT/summary.json`` plus figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from experiments.common import CliError, resolve_network
+from experiments.forecast_cmds import prior_path
+from experiments.progress import Progress
+from experiments.results import write_json_atomic
+
+METHODS = ("baseline", "paper", "ours", "floor")
+
+
+@dataclass(frozen=True)
+class RouteJob:
+    """One simulation of the route-selection experiment.
+
+    ``floor``: the baseline on the same demand with every vehicle's type drawn
+    at the network's overall RV share and no low-RV spawn points (what is not
+    removable by re-balancing).
+    """
+
+    net: str
+    scenario: str
+    target: float
+    seed: int
+    method: str
+    steps: int = 900
+    forecaster: str | None = None
+    ldp_epsilon: float | None = None
+    period_steps: int = 10
+
+    @property
+    def spawn_rate(self) -> float:
+        return round(min(1.0, self.target + 0.05), 4)
+
+    def key(self) -> str:
+        blob = json.dumps(asdict(self), sort_keys=True)
+        return f"{self.scenario}_t{self.target}_s{self.seed}_{self.method}" + (
+            f"_eps{self.ldp_epsilon}" if self.ldp_epsilon is not None else ""
+        ) + "_" + hashlib.sha256(blob.encode()).hexdigest()[:8]
+
+
+def _compilation_cache() -> None:
+    """Jobs run in fresh processes: share compiled kernels through JAX's persistent cache."""
+    import jax
+
+    from sumo_shell.default_net import cache_dir
+
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir() / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
+def run_job(job: RouteJob) -> dict:
+    """Runs one job in this process and returns its result dict."""
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    _compilation_cache()
+    from mtjax.forecast import propagation
+    from sumo_shell.framework import FrameworkController, method_by_name
+    from sumo_shell.loop import ShortestRouteBaseline, run_loop
+    from sumo_shell.network import load_network
+    from sumo_shell.observe import ground_truth
+    from sumo_shell.scenarios import build_scenario, scenario_config
+    from sumo_shell.session import SessionConfig, SumoSession
+    from sumo_shell.shortage_tracker import ShortageTracker
+
+    net = load_network(job.net)
+    cfg = scenario_config(job.scenario, spawn_rv_rate=job.spawn_rate, seed=job.seed)
+    with tempfile.TemporaryDirectory(prefix="mtjax_rs_") as tmp:
+        built = build_scenario(net, cfg, Path(tmp) / "base", end_s=job.steps + 1)
+        if job.method == "floor":
+            share = built.expected_rv_share
+            cfg = replace(built.config, spawn_rv_rate=share, low_rv_rate=share)
+            built = build_scenario(net, cfg, Path(tmp) / "floor", end_s=job.steps + 1)
+        tracker = ShortageTracker(net.n_segments, job.target)
+        if job.method in ("baseline", "floor"):
+            controller = ShortestRouteBaseline()
+        else:
+            method = method_by_name(job.method)
+            if job.ldp_epsilon is not None:
+                method = replace(method, rv=replace(method.rv, ldp_epsilon=job.ldp_epsilon))
+            method = replace(method, period_steps=job.period_steps)
+            params = propagation.load(job.forecaster, net.graph) if job.forecaster else None
+            prior_file = prior_path(job.forecaster) if job.forecaster else None
+            prior = np.load(prior_file) if prior_file is not None and prior_file.exists() else None
+            controller = FrameworkController(
+                net, method, job.target, params, prior=prior, seed=job.seed,
+                on_estimate=lambda est: tracker.update_estimate(est["p_e"], est["observed"]),
+            )  # fmt: skip
+        n = net.n_segments
+        with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=job.seed), net) as session:
+            res = run_loop(
+                session, job.steps, controller,
+                on_progress=lambda k, c, s: tracker.update_truth(ground_truth(s, n)), stop_when_empty=False,
+            )  # fmt: skip
+        return {
+            "job": asdict(job),
+            "metrics": res.metrics,
+            "controller": res.controller,
+            "wall_s": round(res.wall_s, 3),
+            "controller_s_per_step": round(res.controller_s / max(res.metrics["steps"], 1), 6),
+            "shortage": tracker.summary(),
+            "per_segment_si": [None if not np.isfinite(v) else round(float(v), 5) for v in tracker.per_segment()],
+            "expected_rv_share": built.expected_rv_share,
+            "low_rv_spawns": list(built.low_rv_spawns),
+        }
+
+
+def _run_and_store(job: RouteJob, path: str) -> str:
+    write_json_atomic(path, run_job(job))
+    return path
+
+
+def run_jobs(jobs: list[RouteJob], jobs_dir: Path, workers: int, *, label: str = "jobs") -> list[str]:
+    """Runs the jobs not yet stored; returns error lines of failed jobs."""
+    jobs_dir.mkdir(parents=True, exist_ok=True)
+    todo = [j for j in jobs if not (jobs_dir / f"{j.key()}.json").exists()]
+    if len(todo) < len(jobs):
+        print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} jobs already done", file=sys.stderr)
+    failed: list[str] = []
+    done = len(jobs) - len(todo)
+    with Progress(len(jobs), label) as bar:
+        bar.update(done)
+        if todo:
+            ctx = mp.get_context("spawn")  # one libsumo simulation per process
+            with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo))), mp_context=ctx) as pool:
+                futs = {pool.submit(_run_and_store, j, str(jobs_dir / f"{j.key()}.json")): j for j in todo}
+                for fut in as_completed(futs):
+                    try:
+                        fut.result()
+                    except Exception as exc:  # a failed job keeps its error; the others go on
+                        failed.append(f"{futs[fut].key()}: {type(exc).__name__}: {exc}")
+                    done += 1
+                    bar.update(done, f"({len(failed)} failed)")
+    return failed
+
+
+def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
+    """Gathers stored job results into the summary layout of the issue."""
+    res = {j.key(): json.loads((jobs_dir / f"{j.key()}.json").read_text()) for j in jobs if (jobs_dir / f"{j.key()}.json").exists()}
+    cells: dict[tuple, dict[str, dict]] = {}
+    for j in jobs:
+        if j.key() in res and j.ldp_epsilon is None:
+            cells.setdefault((j.scenario, j.target, j.seed), {})[j.method] = res[j.key()]
+    runs = []
+    for (scen, target, seed), by in sorted(cells.items()):
+        row = {"scenario": scen, "target": target, "seed": seed}
+        base = by.get("baseline")
+        if base is not None:
+            row["overall_rv_share"] = base["metrics"]["rv_share"]
+        defs = {}
+        for m, r in by.items():
+            row[f"si_{m}"] = r["shortage"]["segment_time_mean"]
+            defs[m] = {k: r["shortage"][k] for k in ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed")}
+            if m in ("paper", "ours"):
+                row[f"reroutes_{m}"] = r["controller"].get("reroutes", 0)
+                row[f"reroute_failed_{m}"] = r["controller"].get("reroute_failed", 0)
+                row[f"framework_ms_per_step_{m}"] = round(1000 * r["controller_s_per_step"], 3)
+                if base is not None and base["metrics"]["vehicle_km"] > 0:
+                    row[f"extra_vkm_{m}"] = round(r["metrics"]["vehicle_km"] / base["metrics"]["vehicle_km"] - 1, 4)
+        if base is not None:
+            for m, tag in (("ours", "reduction"), ("paper", "reduction_paper")):
+                if m in by and row["si_baseline"] > 0:
+                    row[tag] = round(1 - row[f"si_{m}"] / row["si_baseline"], 4)
+                    row[f"by_definition_{tag}"] = {
+                        d: (round(1 - defs[m][d] / defs["baseline"][d], 4) if defs["baseline"][d] > 0 else None)
+                        for d in ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed")
+                    }
+        if base is not None:
+            # the primary definition averages over the segments that held vehicles in *that*
+            # run; re-routed RVs touring empty roads add segments with index 0. This one uses
+            # the segments that held vehicles in the baseline run and in the method's run.
+            b = np.array([np.nan if v is None else v for v in base["per_segment_si"]], float)
+            for m, r in by.items():
+                v = np.array([np.nan if x is None else x for x in r["per_segment_si"]], float)
+                common = np.isfinite(b) & np.isfinite(v)
+                defs[m]["segment_time_mean_common"] = float(v[common].mean()) if common.any() else 0.0
+            defs["baseline"]["segment_time_mean_common"] = defs["baseline"]["segment_time_mean"]
+            for m, tag in (("ours", "reduction_common"), ("paper", "reduction_common_paper")):
+                if m in by:
+                    v = np.array([np.nan if x is None else x for x in by[m]["per_segment_si"]], float)
+                    common = np.isfinite(b) & np.isfinite(v)
+                    bm = b[common].mean() if common.any() else 0.0
+                    row[tag] = round(1 - defs[m]["segment_time_mean_common"] / bm, 4) if bm > 0 else None
+        row["by_definition"] = defs
+        runs.append(row)
+    ldp = []
+    for j in jobs:
+        if j.ldp_epsilon is not None and j.key() in res:
+            r = res[j.key()]
+            ldp.append({"scenario": j.scenario, "target": j.target, "seed": j.seed, "method": j.method,
+                        "epsilon": j.ldp_epsilon, "si": r["shortage"]["segment_time_mean"],
+                        "reroutes": r["controller"].get("reroutes", 0)})  # fmt: skip
+    return {"config": config, "runs": runs, "ldp": ldp}
+
+
+def _figures(summary: dict, jobs: list[RouteJob], jobs_dir: Path, out: Path, net) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    written = []
+    first = next((r for r in summary["runs"] if "si_baseline" in r and "si_ours" in r), None)
+    if first is None:
+        return written
+    pick = {}
+    for j in jobs:
+        if (j.scenario, j.target, j.seed) == (first["scenario"], first["target"], first["seed"]) and j.ldp_epsilon is None:
+            pick[j.method] = json.loads((jobs_dir / f"{j.key()}.json").read_text())
+    bins = np.linspace(0, 1, 11)
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    width = 0.1 / (len(pick) + 1)
+    for k, (m, r) in enumerate(sorted(pick.items())):
+        v = np.array([x for x in r["per_segment_si"] if x is not None])
+        h, _ = np.histogram(v, bins=bins)
+        ax.bar(bins[:-1] + (k + 0.5) * width, h, width=width, label=f"{m} (mean {v.mean():.3f})")
+    ax.set_xlabel("per-segment shortage index (segment time-mean)")
+    ax.set_ylabel("segments")
+    ax.set_title(f"{first['scenario']}, target {first['target']}, seed {first['seed']}")
+    ax.legend()
+    fig.tight_layout()
+    p = out / "edge_hist.png"
+    fig.savefig(p, dpi=120)
+    plt.close(fig)
+    written.append(str(p))
+    shown = [m for m in ("baseline", "ours") if m in pick]
+    fig, axes = plt.subplots(1, len(shown), figsize=(6 * len(shown), 5.5))
+    axes = np.atleast_1d(axes)
+    for ax, m in zip(axes, shown):
+        si = pick[m]["per_segment_si"]
+        segs = [s for s in net.shapes]
+        vals = np.array([np.nan if v is None else v for v in si])
+        lc = LineCollection([s for s in segs if len(s) >= 2], cmap="RdYlGn_r", linewidths=1.5)
+        lc.set_array(np.nan_to_num(np.array([vals[i] for i, s in enumerate(segs) if len(s) >= 2]), nan=0.0))
+        lc.set_clim(0, first["target"])
+        ax.add_collection(lc)
+        ax.autoscale()
+        ax.set_aspect("equal")
+        ax.set_axis_off()
+        ax.set_title(f"{m}: avg S.I. {np.nanmean(vals):.3f}")
+    fig.colorbar(lc, ax=list(axes), shrink=0.7, label="shortage index")
+    p = out / "edge_shortage.png"
+    fig.savefig(p, dpi=120)
+    plt.close(fig)
+    written.append(str(p))
+    return written
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
+    p.add_argument("--scenario", default="evening", help="comma list of morning, evening, night, or 'all'")
+    p.add_argument("--target", default="0.5", help="comma list of target RV rates (spawn rate = target + 0.05)")
+    p.add_argument("--seeds", type=int, default=3, help="runs seeds 0..N-1 (default 3)")
+    p.add_argument("--steps", type=int, default=900, help="steps per run (default 900, as the paper)")
+    p.add_argument("--methods", default="baseline,paper,ours,floor", help=f"comma list of {', '.join(METHODS)}")
+    p.add_argument("--forecaster", default=None, help="fitted propagation parameters (.npz from `mtjax forecast fit`); "
+                   "without it the coordinator detects on its current estimate")  # fmt: skip
+    p.add_argument("--ldp-eps", default="", help="comma list of epsilons: also run 'ours' with epsilon-LDP reports")
+    p.add_argument("--period", type=int, default=10, help="coordinator round every K steps (default 10)")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
+    p.add_argument("--out", required=True, help="output folder (jobs/, summary.json, figures)")
+
+
+def _floats(text: str, what: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise CliError(f"--{what} must be a comma list of numbers, got {text!r}") from None
+    return vals
+
+
+def main(args: argparse.Namespace) -> int:
+    from sumo_shell.scenarios import TIMES_OF_DAY
+
+    scenarios = list(TIMES_OF_DAY) if args.scenario == "all" else [s.strip() for s in args.scenario.split(",") if s.strip()]
+    for s in scenarios:
+        if s not in TIMES_OF_DAY:
+            raise CliError(f"unknown scenario {s!r}; choose from {', '.join(TIMES_OF_DAY)} or 'all'")
+    targets = _floats(args.target, "target")
+    if not targets or any(not 0 < t < 1 for t in targets):
+        raise CliError(f"--target values must be in (0, 1), got {args.target!r}")
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for m in methods:
+        if m not in METHODS:
+            raise CliError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    if args.seeds < 1 or args.steps < 1:
+        raise CliError("--seeds and --steps must be >= 1")
+    if args.forecaster and not Path(args.forecaster).exists():
+        raise CliError(f"forecaster file not found: {args.forecaster}")
+    eps = _floats(args.ldp_eps, "ldp-eps")
+    if any(e <= 0 for e in eps):
+        raise CliError("--ldp-eps values must be > 0")
+    net = resolve_network(args.net)
+    fc = str(Path(args.forecaster).resolve()) if args.forecaster else None
+    jobs = [
+        RouteJob(str(net.path), s, t, seed, m, args.steps, fc if m in ("paper", "ours") else None, None, args.period)
+        for s in scenarios for t in targets for seed in range(args.seeds) for m in methods
+    ]  # fmt: skip
+    jobs += [
+        RouteJob(str(net.path), s, t, seed, "ours", args.steps, fc, e, args.period)
+        for s in scenarios for t in targets for seed in range(args.seeds) for e in eps
+    ]  # fmt: skip
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    failed = run_jobs(jobs, out / "jobs", args.workers, label="route-selection")
+    config = {
+        "command": "mtjax experiment route-selection " + " ".join(sys.argv[3:]),
+        "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "targets": targets,
+        "seeds": args.seeds, "steps": args.steps, "methods": methods, "forecaster": fc, "ldp_eps": eps,
+        "period_steps": args.period, "primary_definition": "segment_time_mean",
+    }  # fmt: skip
+    summary = summarize(jobs, out / "jobs", config)
+    summary["wall_s"] = round(time.perf_counter() - t0, 1)
+    summary["failed"] = failed
+    write_json_atomic(out / "summary.json", summary)
+    figs = _figures(summary, jobs, out / "jobs", out, net)
+    _print_table(summary)
+    print(f"wrote {out / 'summary.json'}" + (f" and {', '.join(figs)}" if figs else ""))
+    if failed:
+        print(f"{len(failed)} job(s) failed; first: {failed[0]}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _print_table(summary: dict) -> None:
+    print(f"{'scenario':8} {'target':>6} {'seed':>4} {'share':>6} {'SI base':>8} {'paper':>8} {'ours':>8} {'floor':>8} "
+          f"{'red.ours':>8} {'red.paper':>9} {'red.common':>10} {'reroutes':>8} {'+vkm':>7}")  # fmt: skip
+    for r in summary["runs"]:
+        f = lambda k: f"{r[k]:.4f}" if isinstance(r.get(k), float) else "-"  # noqa: E731
+        print(f"{r['scenario']:8} {r['target']:6.2f} {r['seed']:4d} {r.get('overall_rv_share', float('nan')):6.3f} "
+              f"{f('si_baseline'):>8} {f('si_paper'):>8} {f('si_ours'):>8} {f('si_floor'):>8} {f('reduction'):>8} "
+              f"{f('reduction_paper'):>9} {f('reduction_common'):>10} {r.get('reroutes_ours', '-'):>8} "
+              f"{f('extra_vkm_ours'):>7}")  # fmt: skip

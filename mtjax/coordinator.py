@@ -1,0 +1,263 @@
+"""The central coordinator: estimates, forecasts, detects shortage, assigns RVs.
+
+It is built from the public map (the ``RoadGraph``) and a config only, never
+from the simulation, a vehicle snapshot, routes or destinations; its methods
+accept nothing but the message types of ``mtjax.messages`` (checked), so
+private data cannot reach it by construction. It imports kernels and message
+types only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mtjax import routing, shortage
+from mtjax.forecast import propagation
+from mtjax.graph import RoadGraph, max_degree
+from mtjax.messages import Assignments, RateReports, RerouteTasks, ScoreResponses, check_message
+
+__all__ = ["CoordinatorConfig", "Estimate", "Coordinator", "aggregate_reports"]
+
+
+@dataclass(frozen=True)
+class CoordinatorConfig:
+    """How the coordinator decides.
+
+    Attributes:
+      target: target RV rate ``P_target``.
+      lam: shortage threshold ``lambda`` (the paper: 0.05).
+      hops: donors up to this many arcs upstream (the paper: 1).
+      donor_rule: ``"surplus"``: donors need ``P_p > P_target`` (the paper);
+        ``"not_short"``: any observed donor not itself in shortage.
+      horizon: forecast steps for detection (0: detect on the current estimate).
+      window: steps of reports averaged into one estimate (the paper: 1).
+      demand_scale: multiplies ``D_e`` (>1 over-asks to cover RVs that decline).
+      inflight_rounds: RVs assigned to ``e`` in the last rounds are subtracted
+        from ``D_e`` for this many rounds (0: off, the paper).
+      max_tasks: static task budget per round.
+      use_prior: treat an unobserved segment with an offline occupancy prior
+        as holding ``prior`` HVs and no RV (the coordinator's blind spot:
+        segments with HVs only send no report).
+      prior_min: only segments whose prior is at least this many vehicles.
+    """
+
+    target: float = 0.5
+    lam: float = 0.05
+    hops: int = 1
+    donor_rule: str = "surplus"
+    horizon: int = 100
+    window: int = 1
+    demand_scale: float = 1.0
+    inflight_rounds: int = 0
+    max_tasks: int = 512
+    use_prior: bool = False
+    prior_min: float = 0.3
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.target <= 1.0:
+            raise ValueError(f"target must be in [0, 1], got {self.target}")
+        if self.donor_rule not in ("surplus", "not_short"):
+            raise ValueError(f"unknown donor rule {self.donor_rule!r}")
+        if self.hops < 1 or self.window < 1 or self.horizon < 0:
+            raise ValueError("hops and window must be >= 1 and horizon >= 0")
+
+
+class Estimate(dict):
+    """``p_e``, ``n_e`` ``(n,) float32`` and ``observed`` ``(n,) bool`` (numpy)."""
+
+
+@partial(jax.jit, static_argnames=("n",))
+def aggregate_reports(
+    segment: jnp.ndarray, rate: jnp.ndarray, own: jnp.ndarray, valid: jnp.ndarray, *, n: int
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Per-segment sum of reported rates, number of reports, and reports from RVs on it.
+
+    Args:
+      segment: ``(R,) int32`` padded report segments.
+      rate: ``(R,) float32``.
+      own: ``(R,) bool`` reporter is on the segment.
+      valid: ``(R,) bool`` real reports.
+      n: static number of segments.
+
+    Returns:
+      ``(rate_sum, count, own_count)``, each ``(n,) float32``.
+    """
+    idx = jnp.where(valid, segment, n)
+    total = jax.ops.segment_sum(jnp.where(valid, rate, 0.0), idx, num_segments=n + 1)[:n]
+    count = jax.ops.segment_sum(valid.astype(jnp.float32), idx, num_segments=n + 1)[:n]
+    own_count = jax.ops.segment_sum((valid & own).astype(jnp.float32), idx, num_segments=n + 1)[:n]
+    return total, count, own_count
+
+
+@partial(jax.jit, static_argnames=("max_tasks", "hops", "width", "horizon", "donor_rule"))
+def _plan_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported, *, max_tasks, hops, width, horizon, donor_rule):
+    if horizon > 0:
+        pred = propagation.rollout(params, graph, filled[:, None], horizon)[..., 0]
+        det = shortage.detect_horizon(jnp.clip(pred, 0.0, 1.0), n_e, observed, target, lam)
+    else:
+        det = shortage.detect(p_e, n_e, observed, target, lam)
+    demand = jnp.maximum(jnp.ceil(det.demand * demand_scale) - inflight, 0).astype(jnp.int32)
+    demand = jnp.where(det.is_shortage, demand, 0)
+    surplus = det.surplus & reported if donor_rule == "surplus" else reported & ~det.is_shortage
+    det = det._replace(demand=demand, surplus=surplus)
+    return det, shortage.make_tasks(graph, det, max_tasks=max_tasks, hops=hops, width=width)
+
+
+class Coordinator:
+    """Receives messages, returns messages; holds only what they told it.
+
+    Args:
+      graph: the public road graph.
+      config: decision settings.
+      forecaster: fitted ``propagation`` parameters (``F = 1``: the RV rate);
+        required when ``config.horizon > 0``.
+      prior: ``(n,) float32`` offline mean vehicle count of each segment at
+        steps no RV reported from it (public statistics from earlier runs).
+    """
+
+    def __init__(
+        self,
+        graph: RoadGraph,
+        config: CoordinatorConfig,
+        forecaster: propagation.PropagationParams | None = None,
+        prior: np.ndarray | None = None,
+    ) -> None:
+        if config.use_prior and prior is None:
+            raise ValueError("use_prior needs an occupancy prior (from `mtjax forecast fit`)")
+        self._prior = None if prior is None else np.asarray(prior, np.float32).reshape(graph.n_segments)
+        if config.horizon > 0 and forecaster is None:
+            raise ValueError("a forecast horizon needs fitted propagation parameters (or set horizon=0)")
+        self.graph = graph
+        self.config = config
+        self.forecaster = forecaster
+        n = graph.n_segments
+        self._n = n
+        self._width = max_degree(graph)
+        self._sums = np.zeros((config.window, n), np.float32)
+        self._counts = np.zeros((config.window, n), np.float32)
+        self._own = np.zeros((config.window, n), np.float32)
+        self._filled = np.full(n, config.target, np.float32)
+        self._steps = 0
+        self.round = 0
+        self._task_shortage: dict[int, int] = {}
+        self._demand = np.zeros(n, np.int32)
+        self._inflight = np.zeros((max(config.inflight_rounds, 1), n), np.int32)
+        self._next_task = 0
+        self.stats = {"rounds": 0, "tasks": 0, "shortage_segments": 0, "assigned": 0, "demand": 0}
+
+    # crowdsensing --------------------------------------------------------------
+    def receive_reports(self, reports: RateReports) -> None:
+        """One step's rate reports. Raises ValueError for a segment outside the graph."""
+        check_message(reports, RateReports)
+        seg = reports.segment
+        if seg.size and (seg.min() < 0 or seg.max() >= self._n):
+            bad = int(seg[(seg < 0) | (seg >= self._n)][0])
+            raise ValueError(f"rate report from segment {bad}, outside the graph (0..{self._n - 1})")
+        size = max(256, -(-seg.size // 256) * 256)
+        pad = size - seg.size
+        total, count, own = aggregate_reports(
+            jnp.asarray(np.pad(seg, (0, pad))),
+            jnp.asarray(np.pad(reports.rate, (0, pad))),
+            jnp.asarray(np.pad(reports.own, (0, pad))),
+            jnp.asarray(np.arange(size) < seg.size),
+            n=self._n,
+        )
+        slot = self._steps % self.config.window
+        self._sums[slot] = np.asarray(total)
+        self._counts[slot] = np.asarray(count)
+        self._own[slot] = np.asarray(own)
+        self._steps += 1
+        est = self.estimate()
+        self._filled = np.where(est["observed"], est["p_e"], self._filled)
+
+    def estimate(self) -> Estimate:
+        """``P_e`` (mean reported rate over the window), ``N_e = |RV_e| / P_e`` and the mask.
+
+        ``|RV_e|`` counts reports from RVs on ``e`` per step. A segment seen only
+        from a neighbouring segment (no RV on it: ``P_e`` is 0 or from others'
+        views) gets ``N_e`` = its occupancy prior, at least 1 vehicle.
+        """
+        k = min(self._steps, self.config.window)
+        if k == 0:
+            z = np.zeros(self._n, np.float32)
+            return Estimate(p_e=z, n_e=z, observed=np.zeros(self._n, bool))
+        sums, counts, own = self._sums.sum(0), self._counts.sum(0), self._own.sum(0)
+        observed = counts > 0
+        p_e = np.where(observed, sums / np.maximum(counts, 1), 0.0).astype(np.float32)
+        n_rv = own / k  # reports per step from RVs on the segment: |RV_e|
+        n_e = np.where((n_rv > 0) & (p_e > 0), n_rv / np.where(p_e > 0, p_e, 1.0), 0.0)
+        seen_only = observed & (n_e <= 0)
+        fallback = np.maximum(1.0, self._prior) if self._prior is not None else 1.0
+        n_e = np.where(seen_only, fallback, n_e).astype(np.float32)
+        return Estimate(p_e=p_e, n_e=n_e, observed=observed)
+
+    # route selection -----------------------------------------------------------
+    def plan(self) -> RerouteTasks:
+        """Detects shortage (on the forecast horizon) and broadcasts re-routing tasks."""
+        self.round += 1
+        cfg = self.config
+        est = self.estimate()
+        p_e, n_e, observed, filled = est["p_e"], est["n_e"], est["observed"], self._filled
+        if cfg.use_prior:
+            blind = ~observed & (self._prior >= cfg.prior_min)
+            p_e = np.where(blind, 0.0, p_e).astype(np.float32)
+            n_e = np.where(blind, self._prior, n_e).astype(np.float32)
+            filled = np.where(blind, 0.0, filled).astype(np.float32)
+            observed = observed | blind
+        det, tasks = _plan_kernel(
+            self.graph, self.forecaster, jnp.asarray(p_e), jnp.asarray(n_e),
+            jnp.asarray(observed), jnp.asarray(filled), jnp.float32(cfg.target), jnp.float32(cfg.lam),
+            jnp.float32(cfg.demand_scale), jnp.asarray(self._inflight.sum(0)), jnp.asarray(est["observed"]),
+            max_tasks=cfg.max_tasks, hops=cfg.hops, width=self._width, horizon=cfg.horizon, donor_rule=cfg.donor_rule,
+        )  # fmt: skip
+        valid = np.asarray(tasks.valid)
+        sh = np.asarray(tasks.shortage)[valid]
+        donor = np.asarray(tasks.source)[valid]
+        ids = np.arange(self._next_task, self._next_task + sh.size, dtype=np.int64)
+        self._next_task += sh.size
+        self._task_shortage = dict(zip(ids.tolist(), sh.tolist()))
+        self._demand = np.asarray(det.demand)
+        self.stats["rounds"] += 1
+        self.stats["tasks"] += int(sh.size)
+        self.stats["shortage_segments"] += int(np.asarray(det.is_shortage).sum())
+        self.stats["demand"] += int(self._demand.sum())
+        return RerouteTasks(round=self.round, task_id=ids, shortage=sh, donor=donor)
+
+    def assign(self, responses: ScoreResponses) -> Assignments:
+        """Algorithm 2 over the round's responses."""
+        check_message(responses, ScoreResponses)
+        if responses.round != self.round:
+            raise ValueError(f"responses for round {responses.round}, current round is {self.round}")
+        known = np.array([t in self._task_shortage for t in responses.task_id.tolist()], bool)
+        task_id, pseud, score = responses.task_id[known], responses.pseudonym[known], responses.score[known]
+        if self.config.inflight_rounds:
+            self._inflight = np.roll(self._inflight, 1, axis=0)
+            self._inflight[0] = 0
+        if pseud.size == 0:
+            return Assignments(round=self.round, pseudonym=np.zeros(0, np.int64))
+        uniq, row = np.unique(pseud, return_inverse=True)
+        order = np.argsort(row, kind="stable")
+        slot = np.empty_like(row)
+        counts = np.bincount(row)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot[order] = np.arange(row.size) - np.repeat(starts, counts)
+        n_rows = max(64, -(-uniq.size // 64) * 64)
+        n_slots = max(4, 1 << int(counts.max() - 1).bit_length())  # power of two: few compiles
+        scores = np.full((n_rows, n_slots), np.inf, np.float32)
+        segs = np.zeros((n_rows, n_slots), np.int32)
+        scores[row, slot] = score
+        segs[row, slot] = [self._task_shortage[t] for t in task_id.tolist()]
+        sel = _select(jnp.asarray(scores), jnp.asarray(segs), jnp.asarray(self._demand))
+        chosen = np.asarray(sel.slot)[: uniq.size] >= 0
+        if self.config.inflight_rounds:
+            np.add.at(self._inflight[0], np.asarray(sel.shortage)[: uniq.size][chosen], 1)
+        self.stats["assigned"] += int(chosen.sum())
+        return Assignments(round=self.round, pseudonym=uniq[chosen])
+
+
+_select = jax.jit(routing.select_routes)

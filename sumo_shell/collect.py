@@ -1,0 +1,97 @@
+"""Recording per-step, per-segment traffic series from SUMO for forecasting.
+
+One run = one scenario, one seed, ``steps`` seconds: per step the crowdsensed
+estimates (``mtjax.sensing``: P_e, N_e and their mask) and the ground truth
+(RV share, vehicle count, mean speed). Runs are independent processes' work;
+each is written atomically to its own ``.npz``, so an interrupted collection
+resumes by skipping the files that exist.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from mtjax import sensing
+from sumo_shell.network import load_network
+from sumo_shell.observe import ground_truth, padded_vehicles
+from sumo_shell.scenarios import build_scenario, scenario_config
+from sumo_shell.session import SessionConfig, SumoSession
+
+__all__ = ["RunSpec", "collect_run", "RUN_ARRAYS", "collect_rv_rate"]
+
+RUN_ARRAYS = ("est_rv_rate", "est_count", "est_mask", "true_rv_rate", "true_count", "true_mask", "mean_speed")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One collection run.
+
+    Attributes:
+      net: network file.
+      scenario: time-of-day name.
+      seed: demand and SUMO seed.
+      steps: simulated seconds recorded.
+      spawn_rv_rate: RV probability at spawn.
+      radius_m: sensing radius.
+    """
+
+    net: str
+    scenario: str
+    seed: int
+    steps: int
+    spawn_rv_rate: float = 0.55
+    radius_m: float = 30.0
+
+    def filename(self) -> str:
+        return f"run_{self.scenario}_s{self.seed}.npz"
+
+
+def collect_run(spec: RunSpec, out_file: str | Path | None = None, *, workdir: str | Path | None = None) -> dict[str, np.ndarray]:
+    """Simulates one run and returns (and optionally writes atomically) its ``(T, E)`` arrays."""
+    net = load_network(spec.net)
+    n = net.n_segments
+    cfg = scenario_config(spec.scenario, spawn_rv_rate=spec.spawn_rv_rate, seed=spec.seed, departure_window_s=float(spec.steps))
+    tmp = Path(tempfile.mkdtemp(prefix="mtjax_collect_", dir=workdir))
+    built = build_scenario(net, cfg, tmp, end_s=spec.steps + 1)
+    sense = jax.jit(lambda v: sensing.crowdsense(net.graph, v, spec.radius_m)[1])
+    out = {k: np.zeros((spec.steps, n), np.bool_ if k.endswith("mask") else np.float32) for k in RUN_ARRAYS}
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=spec.seed), net) as session:
+        for t in range(spec.steps):
+            session.step()
+            snap = session.snapshot()
+            est = sense(padded_vehicles(snap))
+            truth = ground_truth(snap, n)
+            out["est_rv_rate"][t] = np.asarray(est.p_e)
+            out["est_count"][t] = np.asarray(est.n_e)
+            out["est_mask"][t] = np.asarray(est.observed)
+            out["true_rv_rate"][t] = truth.rv_rate
+            out["true_count"][t] = truth.count
+            out["true_mask"][t] = truth.occupied
+            out["mean_speed"][t] = truth.mean_speed
+    for f in tmp.iterdir():
+        f.unlink()
+    tmp.rmdir()
+    if out_file is not None:
+        out_file = Path(out_file)
+        out_file.parent.mkdir(parents=True, exist_ok=True)
+        fd, part = tempfile.mkstemp(prefix=out_file.name, suffix=".part.npz", dir=out_file.parent)
+        os.close(fd)
+        np.savez_compressed(part, **out)
+        os.replace(part, out_file)
+    return out
+
+
+def collect_rv_rate(net_path: str | Path, routes_path: str | Path | None, steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, E)`` crowdsensed RV rate and its mask for one evening run (benchmarks' fallback).
+
+    ``routes_path`` is ignored: demand comes from the evening scenario so that
+    RVs and HVs are distinct types.
+    """
+    arrays = collect_run(RunSpec(str(net_path), "evening", seed, steps))
+    return arrays["est_rv_rate"], arrays["est_mask"]

@@ -1,0 +1,73 @@
+"""RV shortage index over a run, under every definition the experiments report.
+
+Per (step, segment) the index is ``max(0, P_target - P)``, 0 where
+``P > P_target`` (the paper's formula). Definitions (all over segments or
+pairs that held vehicles):
+
+- ``pair_mean``: mean over (step, segment) pairs that hold vehicles;
+- ``segment_time_mean`` (primary): per segment the mean over the steps it
+  holds vehicles, then the mean over segments that ever held vehicles;
+- ``cumulative``: per segment RV-steps / vehicle-steps over the run, then the index;
+- ``crowdsensed``: the segment time-mean of the coordinator's own ``P_e``
+  estimates (steps where an RV reported on the segment).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sumo_shell.observe import GroundTruth
+
+__all__ = ["ShortageTracker", "DEFINITIONS", "PRIMARY"]
+
+DEFINITIONS = ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed")
+PRIMARY = "segment_time_mean"
+
+
+class ShortageTracker:
+    """Accumulates shortage indices; ``summary()`` gives every definition."""
+
+    def __init__(self, n_segments: int, target: float) -> None:
+        self.target = float(target)
+        z = lambda dt=np.float64: np.zeros(n_segments, dt)  # noqa: E731
+        self._si_sum, self._occ_steps = z(), z()
+        self._rv_steps, self._veh_steps = z(), z()
+        self._est_sum, self._est_steps = z(), z()
+        self._pair_sum = 0.0
+        self._pairs = 0
+
+    def update_truth(self, truth: GroundTruth) -> None:
+        occ = truth.occupied
+        si = np.where(occ, np.maximum(0.0, self.target - truth.rv_rate), 0.0)
+        self._si_sum += si
+        self._occ_steps += occ
+        self._pair_sum += float(si.sum())
+        self._pairs += int(occ.sum())
+        self._rv_steps += truth.rv_count
+        self._veh_steps += truth.count
+
+    def update_estimate(self, p_e: np.ndarray, observed: np.ndarray) -> None:
+        self._est_sum += np.where(observed, np.maximum(0.0, self.target - p_e), 0.0)
+        self._est_steps += observed
+
+    def per_segment(self) -> np.ndarray:
+        """``(n,) float64`` segment time-mean index; NaN where the segment never held a vehicle."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self._occ_steps > 0, self._si_sum / self._occ_steps, np.nan)
+
+    def summary(self) -> dict:
+        seg = self.per_segment()
+        held = self._veh_steps > 0
+        cum_rate = np.where(held, self._rv_steps / np.maximum(self._veh_steps, 1), 0.0)
+        cum = np.maximum(0.0, self.target - cum_rate)[held]
+        seen = self._est_steps > 0
+        est = (self._est_sum[seen] / self._est_steps[seen]) if seen.any() else np.zeros(0)
+        hist, _ = np.histogram(seg[np.isfinite(seg)], bins=np.linspace(0.0, 1.0, 11))
+        return {
+            "pair_mean": self._pair_sum / self._pairs if self._pairs else 0.0,
+            "segment_time_mean": float(np.nanmean(seg)) if np.isfinite(seg).any() else 0.0,
+            "cumulative": float(cum.mean()) if cum.size else 0.0,
+            "crowdsensed": float(est.mean()) if est.size else 0.0,
+            "segments_with_vehicles": int(np.isfinite(seg).sum()),
+            "histogram_0.1": hist.tolist(),
+        }

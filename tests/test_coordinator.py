@@ -1,0 +1,122 @@
+"""Coordinator and RV side without SUMO: messages in, messages out."""
+
+from __future__ import annotations
+
+import inspect
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from mtjax import RoadGraph
+from mtjax.coordinator import Coordinator, CoordinatorConfig
+from mtjax.messages import Assignments, RateReports, RerouteTasks, ScoreResponses
+from mtjax.rv_side import RVFleet, RVPrivate, RVSideConfig
+
+
+def _graph():
+    # 0 -> 1 -> 2 -> 3 -> 4 and a bypass 1 -> 5 -> 4; 6 is an island
+    g = nx.DiGraph()
+    for i in range(7):
+        g.add_node(i, length=100.0)
+    g.add_edges_from([(0, 1), (1, 2), (2, 3), (3, 4), (1, 5), (5, 4)])
+    return RoadGraph.from_networkx(g)
+
+
+def _coordinator(**kw):
+    return Coordinator(_graph(), CoordinatorConfig(target=0.5, horizon=0, **kw))
+
+
+def _reports(seg_rates):
+    seg = [s for s, r, k in seg_rates for _ in range(k)]
+    rate = [r for s, r, k in seg_rates for _ in range(k)]
+    return RateReports(segment=np.array(seg), rate=np.array(rate))
+
+
+def test_coordinator__estimate_is_mean_rate_and_count():
+    c = _coordinator()
+    c.receive_reports(_reports([(1, 0.8, 4), (5, 0.2, 2)]))
+    est = c.estimate()
+    assert est["p_e"][1] == pytest.approx(0.8) and est["p_e"][5] == pytest.approx(0.2)
+    assert est["n_e"][1] == pytest.approx(4 / 0.8) and est["n_e"][5] == pytest.approx(2 / 0.2)
+    assert est["observed"].tolist() == [False, True, False, False, False, True, False]
+
+
+def test_coordinator__tasks_go_to_surplus_predecessors_only():
+    c = _coordinator()
+    c.receive_reports(_reports([(1, 0.9, 3), (5, 0.1, 1), (2, 0.3, 1)]))
+    tasks = c.plan()
+    assert isinstance(tasks, RerouteTasks)
+    pairs = set(zip(tasks.shortage.tolist(), tasks.donor.tolist()))
+    assert pairs == {(5, 1), (2, 1)}  # 1 is the only surplus predecessor
+    assert len(set(tasks.task_id.tolist())) == len(tasks)
+
+
+def test_coordinator__assigns_lowest_scores_up_to_demand():
+    c = _coordinator()
+    c.receive_reports(_reports([(1, 0.9, 3), (5, 0.1, 1)]))
+    tasks = c.plan()  # D_5 = ceil((0.5 - 0.1) * 10) = 4
+    t = int(tasks.task_id[0])
+    resp = ScoreResponses(round=tasks.round, task_id=[t] * 6, pseudonym=[11, 12, 13, 14, 15, 16],
+                          score=[50.0, 10.0, np.inf, 30.0, 20.0, 40.0])  # fmt: skip
+    got = c.assign(resp)
+    assert isinstance(got, Assignments)
+    assert sorted(got.pseudonym.tolist()) == [12, 14, 15, 16]  # the 4 lowest finite scores
+
+
+def test_coordinator__rejects_other_types_and_bad_segments():
+    c = _coordinator()
+    with pytest.raises(TypeError, match="only accepts RateReports"):
+        c.receive_reports({"segment": [1], "rate": [0.5]})
+    with pytest.raises(ValueError, match="segment 99, outside the graph"):
+        c.receive_reports(RateReports(segment=[1, 99], rate=[0.5, 0.5]))
+    with pytest.raises(ValueError, match="NaN"):
+        RateReports(segment=[1], rate=[float("nan")])
+
+
+def test_coordinator__constructed_without_private_data():
+    params = set(inspect.signature(Coordinator.__init__).parameters) - {"self"}
+    assert params == {"graph", "config", "forecaster", "prior"}
+
+
+def test_rv_side__unreachable_shortage_scores_inf_and_is_never_assigned():
+    g = _graph()
+    fleet = RVFleet(g, RVSideConfig())
+    c = Coordinator(g, CoordinatorConfig(target=0.5, horizon=0, hops=1))
+    c.receive_reports(_reports([(1, 0.9, 3), (5, 0.1, 1)]))
+    tasks = c.plan()
+    # RV 0 on segment 1 heading to 4 (reachable via 5); RV 1 on 1 heading to island 6 (unreachable)
+    priv = RVPrivate(row=np.array([0, 1]), segment=np.array([1, 1], np.int32), destination=np.array([4, 6], np.int32),
+                     remaining_m=np.array([300.0, np.inf], np.float32))  # fmt: skip
+    resp = fleet.respond(tasks, priv)
+    scores = dict(zip(resp.pseudonym.tolist(), resp.score.tolist()))
+    assert len(scores) == 2 and sum(np.isfinite(list(scores.values()))) == 1
+    got = c.assign(resp)
+    assert len(got.pseudonym) == 1
+    rows = fleet.resolve(got)
+    assert rows == [(0, 5)]
+
+
+def test_rv_side__score_matches_paper_formula():
+    g = _graph()
+    fleet = RVFleet(g)
+    tasks = RerouteTasks(round=1, task_id=[7], shortage=[5], donor=[1])
+    # on 1, destination 4 via 2-3-4 (300 m); via 5: Dis = 0 (5 follows 1), new = 5 + 4 = 200 m
+    priv = RVPrivate(row=np.array([0]), segment=np.array([1], np.int32), destination=np.array([4], np.int32),
+                     remaining_m=np.array([300.0], np.float32))  # fmt: skip
+    resp = fleet.respond(tasks, priv)
+    assert resp.score.tolist() == [pytest.approx(0.0 + 200.0 - 300.0)]
+
+
+def test_rv_side__pseudonyms_rotate_every_round():
+    g = _graph()
+    fleet = RVFleet(g, seed=1)
+    tasks = RerouteTasks(round=1, task_id=[7], shortage=[5], donor=[1])
+    priv = RVPrivate(row=np.array([0]), segment=np.array([1], np.int32), destination=np.array([4], np.int32),
+                     remaining_m=np.array([300.0], np.float32))  # fmt: skip
+    seen = set()
+    for r in range(20):
+        resp = fleet.respond(tasks, priv)
+        p = int(resp.pseudonym[0])
+        assert p not in seen and p != 0
+        seen.add(p)

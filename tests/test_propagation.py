@@ -1,0 +1,185 @@
+"""Propagation forecaster against numpy.linalg.lstsq and a numpy rollout."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import networkx as nx
+import numpy as np
+import pytest
+
+from mtjax import RoadGraph, predecessor_table, propagation
+
+WIDTH = 6
+fit = jax.jit(propagation.fit, static_argnames=("self_loop", "ridge", "width", "chunk"))
+rollout = jax.jit(propagation.rollout, static_argnames=("horizon",))
+
+
+def random_graph(seed: int, n: int = 24, m: int = 60) -> RoadGraph:
+    rng = np.random.default_rng(seed)
+    g = nx.DiGraph()
+    for u in range(n):
+        g.add_node(u, length=float(rng.uniform(5.0, 500.0)))
+    while g.number_of_edges() < m:
+        a, b = (int(v) for v in rng.integers(0, n, 2))
+        if a != b and g.out_degree(a) < WIDTH and g.in_degree(b) < WIDTH:
+            g.add_edge(a, b)
+    return RoadGraph.from_networkx(g)
+
+
+def simulate(graph: RoadGraph, seed: int, runs: int = 2, steps: int = 150, features: int = 1) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    n = graph.n_segments
+    s, r = np.asarray(graph.senders), np.asarray(graph.receivers)
+    w = rng.uniform(0.05, 0.3, (s.size, features))
+    a_self = rng.uniform(0.2, 0.5, (n, features))
+    c = rng.uniform(0.0, 0.2, (n, features))
+    x = np.zeros((runs, steps, n, features))
+    x[:, 0] = rng.uniform(0, 1, (runs, n, features))
+    for t in range(steps - 1):
+        flow = np.zeros((runs, n, features))
+        np.add.at(flow, (slice(None), r), w[None] * x[:, t][:, s])
+        x[:, t + 1] = np.clip(a_self * x[:, t] + 0.4 * flow + c + rng.normal(0, 0.05, (runs, n, features)), 0, 2)
+    return x.astype(np.float32)
+
+
+def ref_fit(graph, x, mask, self_loop=True):
+    """numpy.linalg.lstsq per segment and feature; returns (self, alpha per arc, intercept)."""
+    runs, t, n, f = x.shape
+    pred, pm = predecessor_table(graph)
+    s, r = np.asarray(graph.senders), np.asarray(graph.receivers)
+    alpha = np.zeros((s.size, f))
+    self_w, icpt = np.zeros((n, f)), np.zeros((n, f))
+    for e in range(n):
+        preds = pred[e][pm[e]].tolist()
+        cols = ([e] if self_loop else []) + preds
+        xin = x[:, :-1].reshape(-1, n, f)
+        yout = x[:, 1:].reshape(-1, n, f)
+        ok = mask[:, 1:].reshape(-1, n)[:, e] & mask[:, :-1].reshape(-1, n)[:, cols].all(1)
+        for k in range(f):
+            design = np.concatenate([xin[ok][:, cols, k], np.ones((ok.sum(), 1))], axis=1).astype(np.float64)
+            coef = np.linalg.lstsq(design, yout[ok][:, e, k], rcond=None)[0]
+            icpt[e, k] = coef[-1]
+            if self_loop:
+                self_w[e, k] = coef[0]
+            for j, q in enumerate(preds):
+                arc = np.flatnonzero((s == q) & (r == e))[0]
+                alpha[arc, k] = coef[j + (1 if self_loop else 0)]
+    return self_w, alpha, icpt
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fit__matches_numpy_lstsq_with_mask(seed):
+    graph = random_graph(seed)
+    x = simulate(graph, seed)
+    mask = np.random.default_rng(seed).random(x.shape[:3]) > 0.1
+    params = fit(graph, x[..., 0], mask, width=WIDTH, chunk=64)
+    self_w, alpha, icpt = ref_fit(graph, x, mask)
+    np.testing.assert_allclose(np.asarray(params.self_weight), self_w, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(propagation.arc_weights(params, graph)), alpha, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(params.intercept), icpt, atol=2e-3)
+
+
+def test_fit__multi_feature_and_no_self_term():
+    graph = random_graph(0)
+    x = simulate(graph, 5, features=2)
+    mask = np.ones(x.shape[:3], bool)
+    params = fit(graph, x, mask, self_loop=False, width=WIDTH)
+    self_w, alpha, icpt = ref_fit(graph, x, mask, self_loop=False)
+    assert propagation.arc_weights(params, graph).shape == (graph.n_arcs, 2) and float(jnp.abs(params.self_weight).max()) == 0.0
+    np.testing.assert_allclose(np.asarray(propagation.arc_weights(params, graph)), alpha, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(params.intercept), icpt, atol=2e-3)
+
+
+def test_fit__rank_deficient_and_unobserved_segments_stay_finite():
+    graph = random_graph(1)
+    x = simulate(graph, 1)
+    x[:, :, 3] = 0.25  # constant segment: its self column is collinear with the intercept
+    mask = np.ones(x.shape[:3], bool)
+    mask[:, :, 5] = False  # never observed
+    params = fit(graph, x[..., 0], mask, width=WIDTH)
+    for leaf in params:
+        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+    assert int(params.n_obs[5]) == 0 and float(params.intercept[5, 0]) == 0.0
+    y = propagation.predict(params, graph, jnp.asarray(x[0, 10, :, 0]))
+    assert np.all(np.isfinite(np.asarray(y)))
+
+
+def test_fit__colorado_reaches_lstsq_residual(colorado_network):
+    graph = colorado_network.graph
+    x = simulate(graph, 0, runs=1, steps=120)
+    mask = np.ones(x.shape[:3], bool)
+    params = fit(graph, x[..., 0], mask, width=4)
+    self_w, alpha, icpt = ref_fit(graph, x, mask)
+    pred, pm = predecessor_table(graph, pad_to=params.neighbours.shape[1])
+    s, r = np.asarray(graph.senders), np.asarray(graph.receivers)
+    weight = np.zeros(params.weight.shape, np.float32)
+    for arc, (a, b) in enumerate(zip(s, r)):
+        weight[b, np.flatnonzero(pm[b] & (pred[b] == a))[0]] = alpha[arc]
+    ref = params._replace(weight=jnp.asarray(weight), self_weight=jnp.asarray(self_w, jnp.float32), intercept=jnp.asarray(icpt, jnp.float32))
+    xin, yout = jnp.asarray(x[0, :-1, :, 0]), x[0, 1:, :, 0]
+    step = jax.jit(jax.vmap(propagation.predict, in_axes=(None, None, 0)))
+    rss = float(np.sum((np.asarray(step(params, graph, xin)) - yout) ** 2))
+    rss_ref = float(np.sum((np.asarray(step(ref, graph, xin)) - yout) ** 2))
+    assert rss <= rss_ref * (1 + 1e-3)
+
+
+def ref_rollout(params, graph, x0, horizon):
+    s, r = np.asarray(graph.senders), np.asarray(graph.receivers)
+    alpha, sw, c = (
+        np.asarray(a, np.float64)[:, 0] for a in (propagation.arc_weights(params, graph), params.self_weight, params.intercept)
+    )
+    x, out = np.asarray(x0, np.float64), []
+    for _ in range(horizon):
+        flow = np.zeros_like(x)
+        np.add.at(flow, r, alpha * x[s])
+        x = sw * x + flow + c
+        out.append(x)
+    return np.stack(out)
+
+
+def test_rollout__matches_numpy_loop_and_vmap_matches_batched():
+    graph = random_graph(2)
+    x = simulate(graph, 2)
+    params = fit(graph, x[..., 0], width=WIDTH)
+    starts = jnp.asarray(x[0, :4, :, 0])
+    ys = rollout(params, graph, starts[0], horizon=100)
+    np.testing.assert_allclose(np.asarray(ys), ref_rollout(params, graph, starts[0], 100), atol=1e-4)
+    batched = jax.jit(propagation.rollout_many, static_argnames=("horizon",))(params, graph, starts.T, horizon=100)
+    batched = jnp.transpose(batched, (2, 0, 1))  # (H, n, B) -> (B, H, n)
+    vm = jax.jit(jax.vmap(functools.partial(propagation.rollout, horizon=100), in_axes=(None, None, 0)))(params, graph, starts)
+    np.testing.assert_allclose(np.asarray(batched), np.asarray(vm), atol=1e-5)
+    for i in range(4):
+        np.testing.assert_allclose(np.asarray(vm[i]), np.asarray(rollout(params, graph, starts[i], horizon=100)), atol=1e-5)
+
+
+def test_save_load__roundtrip(tmp_path):
+    graph = random_graph(0)
+    params = fit(graph, simulate(graph, 0)[..., 0], width=WIDTH)
+    propagation.save(tmp_path / "p.npz", params)
+    back = propagation.load(tmp_path / "p.npz", graph)
+    for a, b in zip(params, back):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError):
+        propagation.load(tmp_path / "p.npz", RoadGraph.from_arrays([0], [1], [1.0, 1.0, 1.0]))
+
+
+def test_propagation__jitted_entry_points_trace_once_per_shape():
+    graph = random_graph(0)
+    traces = {"fit": 0, "rollout": 0}
+
+    def f(graph, series):
+        traces["fit"] += 1
+        return propagation.fit(graph, series, width=WIDTH)
+
+    def g(params, graph, x0):
+        traces["rollout"] += 1
+        return propagation.rollout(params, graph, x0, 10)
+
+    jf, jg = jax.jit(f), jax.jit(g)
+    for s in range(3):
+        x = simulate(graph, s)[..., 0]
+        jg(jf(graph, x), graph, jnp.asarray(x[0, 0]))
+    assert traces == {"fit": 1, "rollout": 1}

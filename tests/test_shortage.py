@@ -1,0 +1,175 @@
+"""Shortage detection and task generation against plain numpy / networkx references."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import networkx as nx
+import numpy as np
+import pytest
+
+from mtjax import RoadGraph, shortage
+
+WIDTH = 6
+
+
+def random_graph(seed: int, n: int = 24, m: int = 60) -> RoadGraph:
+    rng = np.random.default_rng(seed)
+    g = nx.DiGraph()
+    for u in range(n):
+        g.add_node(u, length=float(rng.uniform(5.0, 500.0)))
+    while g.number_of_edges() < m:
+        a, b = (int(v) for v in rng.integers(0, n, 2))
+        if a != b and g.out_degree(a) < WIDTH and g.in_degree(b) < WIDTH:
+            g.add_edge(a, b)
+    return RoadGraph.from_networkx(g)
+
+
+def state(seed: int, n: int):
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(0, 1, n).astype(np.float32)
+    n_e = rng.integers(1, 30, n).astype(np.float32)
+    obs = rng.random(n) < 0.8
+    return p, n_e, obs
+
+
+detect = jax.jit(shortage.detect)
+make_tasks = jax.jit(shortage.make_tasks, static_argnames=("max_tasks", "hops", "width"))
+
+
+def ref_tasks(graph, p, n_e, obs, p_target, lam, hops):
+    g = graph.to_networkx()
+    short = obs & (p < p_target - lam)
+    out = set()
+    for e in np.flatnonzero(short):
+        demand = math.ceil((p_target - p[e]) * n_e[e] - 1e-4)
+        if demand <= 0:
+            continue
+        up = nx.single_source_shortest_path_length(g.reverse(copy=False), int(e), cutoff=hops)
+        for q, h in up.items():
+            if q != e and obs[q] and p[q] > p_target:
+                out.add((int(e), int(q), int(h), demand))
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_detect__matches_numpy(seed):
+    p, n_e, obs = state(seed, 40)
+    det = detect(p, n_e, obs, 0.5, 0.05)
+    idx = np.where(obs, np.maximum(0, 0.5 - p), 0)
+    short = obs & (p < 0.45)
+    dem = np.where(short, np.ceil((0.5 - p.astype(np.float64)) * n_e - 1e-4), 0)
+    np.testing.assert_allclose(np.asarray(det.index), idx, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(det.is_shortage), short)
+    np.testing.assert_array_equal(np.asarray(det.demand), dem)
+    np.testing.assert_array_equal(np.asarray(det.surplus), obs & (p > 0.5))
+
+
+def test_detect__exact_demand_is_not_rounded_up_and_masked_segments_are_inert():
+    det = detect(jnp.array([0.1, 0.0, 0.3]), jnp.array([10.0, 0.0, 5.0]), jnp.array([True, False, True]), 0.3, 0.05)
+    assert np.asarray(det.demand).tolist() == [2, 0, 0]
+    assert np.asarray(det.index).tolist()[1:] == [0.0, 0.0] and not bool(det.is_shortage[1])
+
+
+@pytest.mark.parametrize("hops", [1, 2])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_make_tasks__matches_networkx_reference(seed, hops):
+    graph = random_graph(seed)
+    p, n_e, obs = state(seed + 10, graph.n_segments)
+    det = detect(p, n_e, obs, 0.5, 0.05)
+    tasks = make_tasks(graph, det, max_tasks=256, hops=hops, width=WIDTH)
+    valid = np.asarray(tasks.valid)
+    got = {
+        (int(e), int(q), int(h), int(d))
+        for e, q, h, d, v in zip(tasks.shortage, tasks.source, tasks.hops, tasks.demand, valid)
+        if v
+    }
+    assert got == ref_tasks(graph, p, n_e, obs, 0.5, 0.05, hops)
+    assert not bool(tasks.overflow) and len(got) == valid.sum() > 0
+    idx = np.asarray(det.index)[np.asarray(tasks.shortage)[valid]]
+    assert np.all(np.diff(idx) <= 0)  # largest shortage first
+
+
+def test_make_tasks__budget_overflow_keeps_worst_shortages():
+    graph = random_graph(0)
+    p, n_e, obs = state(10, graph.n_segments)
+    det = detect(p, n_e, obs, 0.5, 0.05)
+    full = make_tasks(graph, det, max_tasks=256, width=WIDTH)
+    small = make_tasks(graph, det, max_tasks=2, width=WIDTH)
+    assert bool(small.overflow) and int(small.valid.sum()) == 2
+    assert np.asarray(small.shortage).tolist() == np.asarray(full.shortage)[:2].tolist()
+
+
+def test_make_tasks__no_shortage_gives_no_tasks(colorado_network):
+    graph = colorado_network.graph
+    n = graph.n_segments
+    det = detect(jnp.full((n,), 0.6), jnp.ones((n,)), jnp.ones((n,), bool), 0.5, 0.05)
+    tasks = jax.jit(functools.partial(shortage.make_tasks, max_tasks=64, width=4))(graph, det)
+    assert not bool(tasks.valid.any()) and not bool(tasks.overflow)
+    task, valid, overflow = shortage.tasks_per_rv(tasks, jnp.arange(16), jnp.ones(16, bool), max_per_rv=4)
+    assert not bool(valid.any()) and not bool(overflow)
+
+
+def test_make_tasks__on_colorado_matches_reference(colorado_network):
+    graph = colorado_network.graph
+    p, n_e, obs = state(3, graph.n_segments)
+    det = detect(p, n_e, obs, 0.5, 0.05)
+    tasks = jax.jit(functools.partial(shortage.make_tasks, max_tasks=1024, width=4))(graph, det)
+    got = {
+        (int(e), int(q), int(h), int(d))
+        for e, q, h, d, v in zip(tasks.shortage, tasks.source, tasks.hops, tasks.demand, tasks.valid)
+        if v
+    }
+    assert got == ref_tasks(graph, p, n_e, obs, 0.5, 0.05, 1)
+
+
+def test_tasks_per_rv__brute_force():
+    graph = random_graph(1)
+    p, n_e, obs = state(11, graph.n_segments)
+    tasks = make_tasks(graph, detect(p, n_e, obs, 0.5, 0.05), max_tasks=64, width=WIDTH)
+    rv_seg = jnp.asarray(np.random.default_rng(0).integers(-1, graph.n_segments, 50), jnp.int32)
+    rv_valid = jnp.arange(50) < 45
+    task, valid, overflow = jax.jit(functools.partial(shortage.tasks_per_rv, max_per_rv=8))(tasks, rv_seg, rv_valid)
+    assert not bool(overflow)
+    src, tv = np.asarray(tasks.source), np.asarray(tasks.valid)
+    for v in range(50):
+        want = [i for i in range(64) if tv[i] and src[i] == int(rv_seg[v])] if v < 45 and int(rv_seg[v]) >= 0 else []
+        assert np.asarray(task[v])[np.asarray(valid[v])].tolist() == want
+
+
+def test_detect_horizon__mean_over_rollout():
+    rng = np.random.default_rng(0)
+    p_h = rng.uniform(0, 1, (100, 30)).astype(np.float32)
+    det = jax.jit(shortage.detect_horizon)(p_h, jnp.full((30,), 10.0), jnp.ones(30, bool), 0.5, 0.05)
+    ref = shortage.detect(p_h.mean(0), jnp.full((30,), 10.0), jnp.ones(30, bool), 0.5, 0.05)
+    for a, b in zip(det, ref):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+
+
+def test_detect__vmap_over_traced_target_and_lambda_matches_loop():
+    p, n_e, obs = state(0, 40)
+    targets, lams = jnp.array([0.3, 0.5, 0.7]), jnp.array([0.0, 0.05, 0.1])
+    got = jax.jit(jax.vmap(shortage.detect, in_axes=(None, None, None, 0, 0)))(p, n_e, obs, targets, lams)
+    for i in range(3):
+        one = detect(p, n_e, obs, targets[i], lams[i])
+        for a, b in zip(one, got):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[i])
+
+
+def test_shortage__jitted_entry_points_trace_once_per_shape():
+    graph = random_graph(2)
+    traces = []
+
+    def f(graph, p, n_e, obs, target, lam):
+        traces.append(1)
+        return shortage.make_tasks(graph, shortage.detect(p, n_e, obs, target, lam), max_tasks=64, width=WIDTH)
+
+    jf = jax.jit(f)
+    for s in range(3):
+        p, n_e, obs = state(s, graph.n_segments)
+        jf(graph, p, n_e, obs, 0.4 + 0.1 * s, 0.05)
+    jf(random_graph(3), p, n_e, obs, 0.5, 0.05)  # same shapes, new topology: no retrace
+    assert len(traces) == 1
