@@ -1,9 +1,11 @@
 """Side-by-side timings of the mtjax kernels against networkx, scipy, numpy and statsmodels.
 
 Run ``python -m benchmarks.kernels --json`` (``--quick`` for a smoke run,
-``--data FILE.npz`` for the forecasting data of ``mtjax data collect``).
+``--data DIR`` for a forecasting dataset folder (``dataset.npz`` + ``meta.json``,
+see ``mtjax.forecast.dataset``) or ``--data FILE.npz`` for a plain npz).
 Ratios are speed-ups: ``reference_time / mtjax_time`` (below 1 = mtjax slower).
-Times are medians after compilation; compile times are reported separately.
+Times are medians after compilation, with the mtjax and reference repeats
+interleaved (the machine is shared); compile times are reported separately.
 The last stdout line is one JSON object.
 """
 
@@ -17,6 +19,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +43,21 @@ def median_time(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def interleaved_medians(fns: dict, repeats: int) -> dict:
+    """Median wall time in seconds of each ``fn()``, the calls interleaved round-robin.
+
+    Interleaving spreads a noisy neighbour's load over every candidate instead
+    of one; each ``fn`` must block until done.
+    """
+    times: dict = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def compile_and_run(fn, *args):
@@ -114,20 +132,48 @@ def bench_routing(graph: RoadGraph, n_pairs: int, repeats: int, *, with_networkx
 
     sparse_fn = jax.jit(functools.partial(routing.score_tasks, width=width, max_sources=n_shortage))
     got_sparse, res["jax_sparse_compile_s"] = compile_and_run(sparse_fn, *args)
-    res["jax_sparse_ms"] = 1e3 * median_time(lambda: jax.block_until_ready(sparse_fn(*args)), repeats)
-
-    t_scipy = median_time(lambda: scipy_scores(csr, csr_t, length, cur, sh, dst, curr), repeats)
+    # Warm: the sweep order depends only on the topology, so it is cached per
+    # network (built once, timed separately); cold: rebuilt inside every call.
+    order_fn = jax.jit(functools.partial(routing.sweep_order, width=width))
+    order, res["sweep_order_compile_s"] = compile_and_run(order_fn, graph)
+    warm_fn = jax.jit(lambda g, c, s, d, l, o: routing.score_tasks(g, c, s, d, l, width=width, max_sources=n_shortage, order=o))
+    got_warm, res["jax_sparse_warm_compile_s"] = compile_and_run(warm_fn, *args, order)
+    med = interleaved_medians(
+        {
+            "cold": lambda: jax.block_until_ready(sparse_fn(*args)),
+            "warm": lambda: jax.block_until_ready(warm_fn(*args, order)),
+            "order": lambda: jax.block_until_ready(order_fn(graph)),
+            "scipy": lambda: scipy_scores(csr, csr_t, length, cur, sh, dst, curr),
+        },
+        repeats,
+    )
+    res["jax_sparse_ms"] = 1e3 * med["cold"]
+    res["jax_sparse_warm_ms"] = 1e3 * med["warm"]
+    res["sweep_order_build_ms"] = 1e3 * med["order"]
+    t_scipy = med["scipy"]
     ref = scipy_scores(csr, csr_t, length, cur, sh, dst, curr)
     res["scipy_ms"] = 1e3 * t_scipy
     res["jax_sparse_vs_scipy_max_abs_m"] = float(np.max(np.abs(np.asarray(got_sparse) - ref)))
-    t_jax = res["jax_sparse_ms"] / 1e3
+    res["jax_sparse_warm_vs_scipy_max_abs_m"] = float(np.max(np.abs(np.asarray(got_warm) - ref)))
+    res["sparse_vs_scipy"] = t_scipy / med["cold"]
+    res["sparse_warm_vs_scipy"] = t_scipy / med["warm"]
+    t_jax = med["cold"]
 
     if with_table:
-        table_fn = jax.jit(functools.partial(routing.distance_table, width=width))
+        table_fn = jax.jit(functools.partial(routing.distance_table, width=width))  # order built in-kernel
         table, res["table_build_s"] = compile_and_run(table_fn, graph)  # once per network (compile + all pairs)
         table_score = jax.jit(lambda g, c, s, d, l, t: routing.score_tasks_mm(g, c, s, d, l, table=t))
         got_mm, res["jax_table_compile_s"] = compile_and_run(table_score, *args, table)
-        res["jax_table_ms"] = 1e3 * median_time(lambda: jax.block_until_ready(table_score(*args, table)), repeats)
+        tab = interleaved_medians(
+            {
+                "table": lambda: jax.block_until_ready(table_score(*args, table)),
+                "scipy": lambda: scipy_scores(csr, csr_t, length, cur, sh, dst, curr),
+            },
+            repeats,
+        )
+        res["jax_table_ms"] = 1e3 * tab["table"]
+        res["scipy_ms_table_run"] = 1e3 * tab["scipy"]
+        t_scipy = tab["scipy"]
         got_table = np.where(np.asarray(got_mm) >= routing.UNREACHABLE_MM, np.inf, np.asarray(got_mm) / 1000.0)
         res["jax_table_vs_scipy_max_abs_m"] = float(np.max(np.abs(got_table - ref)))
         f32 = jax.jit(lambda g, c, s, d, l, t: routing.score_tasks(g, c, s, d, l, table=t))(*args, table)
@@ -204,11 +250,23 @@ def bench_rollout(graph: RoadGraph, params: propagation.PropagationParams, horiz
             vm = jax.jit(jax.vmap(functools.partial(propagation.rollout, horizon=horizon), in_axes=(None, None, 0)))
             varg = jnp.asarray(x0)
             _, res["rollout64_vmap_compile_s"] = compile_and_run(vm, params, graph, varg)
-            res["jax_vmap64_ms"] = 1e3 * median_time(lambda: jax.block_until_ready(vm(params, graph, varg)), repeats)
         out, res[f"rollout{b}_compile_s"] = compile_and_run(fn, params, graph, arg)
-        res[f"jax{b}_ms"] = 1e3 * median_time(lambda: jax.block_until_ready(fn(params, graph, arg)), repeats)
-        res[f"numpy{b}_ms"] = 1e3 * median_time(numpy_loop, repeats)
-        res[f"scipy{b}_ms"] = 1e3 * median_time(scipy_loop, repeats)
+        fns = {
+            "jax": lambda: jax.block_until_ready(fn(params, graph, arg)),
+            "scipy": scipy_loop,
+            "numpy": numpy_loop,
+        }
+        if b > 1:
+            fns["vmap"] = lambda: jax.block_until_ready(vm(params, graph, varg))
+        for _ in range(2):  # warm caches and allocators before timing
+            for f in fns.values():
+                f()
+        med = interleaved_medians(fns, repeats)
+        if b > 1:
+            res["jax_vmap64_ms"] = 1e3 * med["vmap"]
+        res[f"jax{b}_ms"] = 1e3 * med["jax"]
+        res[f"numpy{b}_ms"] = 1e3 * med["numpy"]
+        res[f"scipy{b}_ms"] = 1e3 * med["scipy"]
         ref = scipy_loop()
         mine = np.asarray(out)
         mine = mine[:, :, None] if b == 1 else mine
@@ -221,19 +279,64 @@ def bench_rollout(graph: RoadGraph, params: propagation.PropagationParams, horiz
 # ----------------------------------------------------------------------------- fit
 
 
-def load_forecast_data(data: str | None, quick: bool, graph: RoadGraph):
-    """``(rv_rate, mask, source)``: the --data file, else a small real SUMO collection, else None."""
+class ForecastData(NamedTuple):
+    """RV-rate series for the fit benchmark, already split.
+
+    Attributes:
+      train_rate, test_rate: ``(R, T, n) float32`` fractions (0 where masked).
+      train_mask, test_mask: ``(R, T, n) bool``.
+      source: one line saying where the data came from.
+      split: one line saying what went where.
+    """
+
+    train_rate: np.ndarray
+    train_mask: np.ndarray
+    test_rate: np.ndarray
+    test_mask: np.ndarray
+    source: str
+    split: str
+
+
+def _split_arrays(rate: np.ndarray, mask: np.ndarray, source: str) -> ForecastData:
+    """By run as ``mtjax.forecast.dataset.split_by_run`` (>= 3 runs), else 70 / 30 along time."""
+    runs, t, _ = rate.shape
+    if runs >= 3:
+        n_test, n_val = max(1, round(0.2 * runs)), max(1, round(0.1 * runs))
+        n_train = runs - n_test - n_val
+        desc = f"by run: runs 0-{n_train - 1} train, last {n_test} test (validation runs unused)"
+        return ForecastData(rate[:n_train], mask[:n_train], rate[-n_test:], mask[-n_test:], source, desc)
+    split = int(0.7 * t)
+    desc = f"by time ({runs} run(s)): steps 0-{split - 1} train, {split}-{t - 1} test"
+    return ForecastData(rate[:, :split], mask[:, :split], rate[:, split:], mask[:, split:], source, desc)
+
+
+def load_forecast_data(data: str | None, quick: bool, graph: RoadGraph) -> ForecastData | str:
+    """The --data dataset folder or npz file, else a small real SUMO collection; a reason string if none."""
+    if data and Path(data).is_dir():
+        from mtjax.forecast.dataset import load_dataset, split_by_run
+
+        ds = load_dataset(data)
+        if ds.n_segments != graph.n_segments:
+            return f"dataset {data} has {ds.n_segments} segments, graph {graph.n_segments}"
+        parts = split_by_run(ds)
+        rate = lambda d: np.asarray(d.est_rv_rate, np.float32)  # noqa: E731
+        mask = lambda d: np.asarray(d.est_mask, bool)  # noqa: E731
+        source = f"dataset {data} ({ds.n_runs} runs x {ds.n_steps} steps, {ds.scenario})"
+        split = parts.description + " (validation runs unused)"
+        return ForecastData(rate(parts.train), mask(parts.train), rate(parts.test), mask(parts.test), source, split)
     if data and Path(data).exists():
         with np.load(data) as f:
             rate = f["rv_rate"] if "rv_rate" in f else f["est_rv_rate"]
             mask = f["mask"] if "mask" in f else f["est_mask"]
-            return np.asarray(rate, np.float32), np.asarray(mask, bool), f"file {data}"
+            return _split_arrays(np.asarray(rate, np.float32), np.asarray(mask, bool), f"file {data}")
+    if data:
+        return f"--data {data} does not exist"
     try:
         from sumo_shell.collect import collect_rv_rate
     except ImportError:
-        return None, None, "sumo_shell.collect.collect_rv_rate not available"
+        return "sumo_shell.collect.collect_rv_rate not available"
     runs, steps = (2, 300) if quick else (4, 1000)
-    log(f"[fit] no --data file: collecting {runs} x {steps} steps of real SUMO data (Colorado Springs)")
+    log(f"[fit] no --data: collecting {runs} x {steps} steps of real SUMO data (Colorado Springs)")
     rates, masks = [], []
     for seed in range(runs):
         rate, mask = collect_rv_rate(COLORADO_NET, COLORADO_ROUTES, steps, seed)
@@ -241,29 +344,38 @@ def load_forecast_data(data: str | None, quick: bool, graph: RoadGraph):
         masks.append(mask)
     rate, mask = np.stack(rates).astype(np.float32), np.stack(masks).astype(bool)
     if rate.shape[-1] != graph.n_segments:
-        return None, None, f"collected data has {rate.shape[-1]} segments, graph {graph.n_segments}"
-    return rate, mask, f"sumo_shell.collect.collect_rv_rate {runs} runs x {steps} steps"
+        return f"collected data has {rate.shape[-1]} segments, graph {graph.n_segments}"
+    return _split_arrays(rate, mask, f"sumo_shell.collect.collect_rv_rate {runs} runs x {steps} steps")
 
 
-def bench_fit(graph: RoadGraph, rate: np.ndarray, mask: np.ndarray, repeats: int):
+def bench_fit(graph: RoadGraph, data: ForecastData, repeats: int):
     from statsmodels.tsa.api import VAR
 
-    rate = np.where(mask, np.nan_to_num(rate), 0.0).astype(np.float32)
-    runs, t, n = rate.shape
-    split = int(0.7 * t)
-    train, test = rate[:, :split], rate[:, split:]
-    mtrain, mtest = mask[:, :split], mask[:, split:]
+    train = np.where(data.train_mask, np.nan_to_num(data.train_rate), 0.0).astype(np.float32)
+    test = np.where(data.test_mask, np.nan_to_num(data.test_rate), 0.0).astype(np.float32)
+    mtrain, mtest = data.train_mask, data.test_mask
+    runs, t, n = train.shape
     width = routing.max_degree(graph)
     fit_fn = jax.jit(functools.partial(propagation.fit, width=width))
-    params, compile_s = compile_and_run(fit_fn, graph, jnp.asarray(train), jnp.asarray(mtrain))
-    fit_s = median_time(lambda: jax.block_until_ready(fit_fn(graph, jnp.asarray(train), jnp.asarray(mtrain))), repeats)
+    # Host-to-device copies are made once, outside the timed calls (VAR gets its array ready too).
+    train_d, mtrain_d = jax.block_until_ready((jnp.asarray(train), jnp.asarray(mtrain)))
+    params, first_call_s = compile_and_run(fit_fn, graph, train_d, mtrain_d)
 
-    # statsmodels VAR(1) with a constant on the same training windows, runs concatenated.
+    # statsmodels VAR(1) with a constant on the same training runs, concatenated
+    # (VAR takes one series: runs - 1 of its transitions cross a run boundary).
     endog = train.reshape(-1, n).astype(np.float64)
     keep = endog.std(axis=0) > 0  # VAR rejects constant columns
-    t0 = time.perf_counter()
-    var = VAR(endog[:, keep]).fit(1, trend="c")
-    var_s = time.perf_counter() - t0
+    var_times = []
+
+    def var_fit():
+        return VAR(endog[:, keep]).fit(1, trend="c")
+
+    med = interleaved_medians(
+        {"fit": lambda: jax.block_until_ready(fit_fn(graph, train_d, mtrain_d)), "var": lambda: var_times.append(var_fit())},
+        repeats,
+    )
+    fit_s, var_s = med["fit"], med["var"]
+    var = var_times[-1]
 
     step = jax.jit(jax.vmap(propagation.predict, in_axes=(None, None, 0)))
     xin, yout = test[:, :-1].reshape(-1, n), test[:, 1:].reshape(-1, n)
@@ -276,10 +388,15 @@ def bench_fit(graph: RoadGraph, rate: np.ndarray, mask: np.ndarray, repeats: int
     mae_ours = float(np.abs(ours - yout)[ok].mean())
     mae_var = float(np.abs(var_pred - yout)[ok].mean())
     return {
-        "fit_rows": int(runs * (split - 1)),
+        "fit_rows": int(runs * (t - 1)),
+        "fit_train_shape": list(train.shape),
+        "fit_test_shape": list(test.shape),
+        "fit_split": data.split,
         "fit_s": fit_s,
-        "fit_compile_s": compile_s,
+        "fit_compile_s": max(first_call_s - fit_s, 0.0),
+        "fit_first_call_s": first_call_s,
         "var_fit_s": var_s,
+        "var_columns": int(keep.sum()),
         "test_mae_1step_ours": mae_ours,
         "test_mae_1step_var": mae_var,
         "fit_vs_var": var_s / fit_s,
@@ -313,7 +430,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print the JSON summary as the last line")
     parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller grid, short data")
-    parser.add_argument("--data", default=None, help="npz with rv_rate (runs, T, n) and mask, from `mtjax data collect`")
+    parser.add_argument(
+        "--data",
+        default=None,
+        help="dataset folder (dataset.npz + meta.json, mtjax.forecast.dataset) or npz with rv_rate/est_rv_rate (runs, T, n) and mask/est_mask",
+    )
     args = parser.parse_args(argv)
 
     from sumo_shell.network import load_network
@@ -330,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     summary.update(
         route_vs_networkx=col["vs_networkx"],
         route_vs_scipy=col["vs_scipy"],
-        route_sparse_vs_scipy=col["scipy_ms"] / col["jax_sparse_ms"],
+        route_sparse_vs_scipy=col["sparse_vs_scipy"],
         route_ms=col["jax_table_ms"],
         route_compile_s=col["jax_table_compile_s"],
         route_table_build_s=col["table_build_s"],
@@ -347,25 +468,29 @@ def main(argv: list[str] | None = None) -> int:
     log(json.dumps(gr, indent=1))
     summary.update(
         route_grid_vs_scipy=gr["vs_scipy"],
+        route_grid_warm_vs_scipy=gr["sparse_warm_vs_scipy"],
         route_grid_ms=gr["jax_sparse_ms"],
+        route_grid_warm_ms=gr["jax_sparse_warm_ms"],
+        route_grid_scipy_ms=gr["scipy_ms"],
+        route_grid_sweep_order_ms=gr["sweep_order_build_ms"],
         route_grid_compile_s=gr["jax_sparse_compile_s"],
         route_grid_segments=grid.n_segments,
     )
 
-    rate, mask, source = load_forecast_data(args.data, args.quick, graph)
-    if rate is None:
-        log(f"[fit] skipped: {source}")
+    data = load_forecast_data(args.data, args.quick, graph)
+    if isinstance(data, str):
+        log(f"[fit] skipped: {data}")
         summary["fit_vs_var"] = None
     else:
-        log(f"[fit] data: {source}, shape {rate.shape}")
-        fit_res = bench_fit(graph, rate, mask, 3)
+        log(f"[fit] data: {data.source}; {data.split}; train {data.train_rate.shape}, test {data.test_rate.shape}")
+        fit_res = bench_fit(graph, data, 3)
         log(json.dumps(fit_res, indent=1))
         summary.update(fit_res)
-        summary["fit_data"] = source
+        summary["fit_data"] = data.source
 
     horizon = 100
     log(f"[rollout] {horizon} steps on Colorado Springs, random stable parameters (values do not change the timing)")
-    ro = bench_rollout(graph, _stable_params(graph), horizon, repeats * 3)
+    ro = bench_rollout(graph, _stable_params(graph), horizon, repeats * 5)
     log(json.dumps(ro, indent=1))
     summary.update(
         rollout1_vs_scipy=ro["rollout1_vs_scipy"],

@@ -28,7 +28,7 @@ def add_collect_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spawn-rv-rate", type=rate, default=0.55, help="RV probability at spawn (default 0.55)")
     p.add_argument("--radius", type=float, default=30.0, help="sensing radius, m (default 30)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
-    p.add_argument("--out", required=True, help="dataset folder (runs are kept in OUT/runs/ for resuming)")
+    p.add_argument("--out", required=True, help="dataset folder (finished runs are kept in OUT.runs/ for resuming)")
 
 
 def _run_one(spec: RunSpec, path: str) -> str:
@@ -46,7 +46,7 @@ def collect(args: argparse.Namespace) -> int:
         raise CliError("--runs, --steps and --workers must be >= 1")
     net = resolve_network(args.net)
     out = Path(args.out)
-    runs_dir = out / "runs"
+    runs_dir = out.with_name(out.name + ".runs")  # per-run cache beside the dataset (save replaces OUT whole)
     runs_dir.mkdir(parents=True, exist_ok=True)
     specs = [
         RunSpec(str(net.path), names[r % len(names)], args.seed + r, args.steps, args.spawn_rv_rate, args.radius)

@@ -19,6 +19,7 @@ makes ties exact. Paths must stay below about 500 km (``int32`` headroom).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -35,6 +36,7 @@ __all__ = [
     "distances_mm",
     "distances",
     "distance_table",
+    "sweep_order",
     "shortest_path_tree",
     "path_from_tree",
     "route_via",
@@ -45,6 +47,7 @@ __all__ = [
 ]
 
 UNREACHABLE_MM = 2**30  # int32 sentinel for "no path", about 1,074 km
+_CHUNK = 64  # segments relaxed together in one Gauss-Seidel step (measured best of 32/64/128 on a 14k grid)
 
 
 class PathTree(NamedTuple):
@@ -96,31 +99,121 @@ def _relax_table(graph: RoadGraph, width: int, reverse: bool) -> tuple[jnp.ndarr
     return table, jnp.where(mask, w, 0), mask
 
 
-@jax.jit
-def _bellman_ford(table: jnp.ndarray, w: jnp.ndarray, d0: jnp.ndarray) -> jnp.ndarray:
-    """Relaxes ``d0`` of shape ``(n, S)`` int32 to convergence.
+def _hop_levels(nb: jnp.ndarray, root: jnp.ndarray) -> jnp.ndarray:
+    """Undirected hop count from ``root`` over a self-padded ``(n, K)`` neighbour table; ``n`` if unreachable."""
+    n = nb.shape[0]
+    big = jnp.int32(n)
+    lvl0 = jnp.full((n,), big, jnp.int32).at[root].set(0)
 
-    Jitted at module level so eager callers reuse one compiled loop per shape
-    (inside an outer ``jit`` it is simply inlined).
+    def relax(lvl):
+        # Padded slots point at the segment itself: lvl + 1 never wins there.
+        return jnp.minimum(lvl, jnp.minimum(lvl.at[nb].get(mode="promise_in_bounds").min(axis=1) + 1, big))
+
+    def body(carry):
+        lvl, _ = carry
+        new = relax(relax(lvl))  # two rounds per test: the test costs about one
+        return new, jnp.any(new != lvl)
+
+    lvl, _ = jax.lax.while_loop(lambda c: c[1], body, (lvl0, jnp.array(True)))
+    return lvl
+
+
+def sweep_order(graph: RoadGraph, *, width: int | None = None) -> jnp.ndarray:
+    """Two segment orders for the Gauss-Seidel sweeps of :func:`distances_mm`.
+
+    Each order sorts the segments by undirected hop count from a peripheral
+    root: one root at the end of a (double-sweep) diameter, the other at the
+    far end of the band half-way along it. On a street grid these are the two
+    diagonal directions, so every shortest path is monotone in one of them and
+    a forward plus a backward sweep in that order settles it. Depends only on
+    the topology: compute it once per network and pass it as ``order=`` to
+    skip about four breadth-first searches per call. Jittable.
+
+    Args:
+      graph: the road graph.
+      width: static neighbour-table width covering in- and out-degrees
+        (default: computed from a concrete graph).
+
+    Returns:
+      ``(2, n_segments) int32``, each row a permutation of the segments.
     """
-    n = table.shape[0]
+    n = graph.n_segments
+    if width is None:
+        width = max(max_degree(graph), max_degree(graph, reverse=True))
+    pred, _, _ = padded_neighbours(graph, width=width)
+    succ, _, _ = padded_neighbours(graph, width=width, reverse=True)
+    nb = jnp.concatenate([pred, succ], axis=1)
+    a = _hop_levels(nb, jnp.int32(0))
+    r1 = jnp.argmax(jnp.where(a < n, a, -1))
+    l1 = _hop_levels(nb, r1)
+    reach = l1 < n
+    half = jnp.max(jnp.where(reach, l1, 0)) // 2
+    band = reach & (jnp.abs(l1 - half) <= 1)
+    r2 = jnp.argmax(jnp.where(band & (a < n), a, -1))
+    l2 = _hop_levels(nb, r2)
+    return jnp.stack([jnp.argsort(l1, stable=True), jnp.argsort(l2, stable=True)]).astype(jnp.int32)
 
-    def relax(d):
-        cand = d.at[table].get(mode="promise_in_bounds") + w[:, :, None]
-        return jnp.minimum(jnp.minimum(d, cand.min(axis=1)), UNREACHABLE_MM)
 
-    def cond(carry):
-        _, changed, it = carry
-        return changed & (it < n)
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def _sweep_solve(table: jnp.ndarray, w: jnp.ndarray, d0: jnp.ndarray, order: jnp.ndarray, *, chunk: int = _CHUNK) -> jnp.ndarray:
+    """Relaxes ``d0`` of shape ``(n, S)`` int32 to the exact fixpoint by block Gauss-Seidel sweeps.
+
+    For each order, ``d`` is permuted so that the order is contiguous, then
+    relaxed chunk by chunk (``chunk`` segments pull from their neighbours
+    at once; later chunks see the values earlier chunks just wrote), first
+    forwards, then backwards. One such schedule settles every path that is
+    monotone in one of the orders; schedules repeat until nothing changes, so
+    the result is exact whatever the order (a bad order only costs time).
+    Jitted at module level so eager callers reuse one compiled loop per shape.
+    """
+    n, width = table.shape
+    s = d0.shape[1]
+    k_ord = order.shape[0]
+    n_chunks = -(-n // chunk)
+    n_pad = n_chunks * chunk
+    inv = jnp.zeros_like(order).at[jnp.arange(k_ord)[:, None], order].set(jnp.arange(n, dtype=jnp.int32)[None])
+    tabs, ws = [], []
+    for k in range(k_ord):
+        p = order[k]
+        # Padded rows pull from the padded row n (always UNREACHABLE_MM) with weight 0.
+        t = jnp.concatenate([inv[k][table[p]], jnp.full((n_pad - n, width), n, jnp.int32)])
+        wk = jnp.concatenate([w[p], jnp.zeros((n_pad - n, width), w.dtype)])
+        tabs.append(t.reshape(n_chunks, chunk, width))
+        ws.append(wk.reshape(n_chunks, chunk, width))
+
+    def sweep(dp, t, wk, backwards):
+        def step(dp, i):
+            pulled = dp.at[t[i]].get(mode="promise_in_bounds") + wk[i][:, :, None]  # (chunk, W, S)
+            cur = jax.lax.dynamic_slice_in_dim(dp, i * chunk, chunk)
+            # No change flag is carried here: it stops XLA updating dp in place.
+            return jax.lax.dynamic_update_slice_in_dim(dp, jnp.minimum(cur, pulled.min(axis=1)), i * chunk, 0), None
+
+        idx = jnp.arange(n_chunks - 1, -1, -1) if backwards else jnp.arange(n_chunks)
+        return jax.lax.scan(step, dp, idx)[0]
+
+    def schedule(d):
+        for k in range(k_ord):
+            p = order[k]
+            dp = jnp.concatenate([d[p], jnp.full((n_pad - n, s), UNREACHABLE_MM, d.dtype)])
+            dp = sweep(sweep(dp, tabs[k], ws[k], False), tabs[k], ws[k], True)
+            d = d.at[p].set(dp[:n], unique_indices=True)
+        return d
 
     def body(carry):
         d, _, it = carry
-        # Two relaxations per convergence test: the test costs as much as one.
-        d_new = relax(relax(d))
-        return d_new, jnp.any(d_new != d), it + 2
+        new = schedule(d)
+        return new, jnp.any(new != d), it + 1
 
-    d, _, _ = jax.lax.while_loop(cond, body, (d0, jnp.array(True), jnp.array(0, jnp.int32)))
+    # Each schedule includes a full Jacobi round, so n schedules always suffice.
+    d, _, _ = jax.lax.while_loop(lambda c: c[1] & (c[2] < n), body, (d0, jnp.array(True), jnp.array(0, jnp.int32)))
     return d
+
+
+def _solve(graph: RoadGraph, d0: jnp.ndarray, width: int, reverse: bool, order: jnp.ndarray | None):
+    table, w, mask = _relax_table(graph, width, reverse)
+    if order is None:
+        order = sweep_order(graph, width=width)
+    return _sweep_solve(table, w, d0, jnp.asarray(order, jnp.int32)), table, w, mask
 
 
 def _init(n: int, sources: jnp.ndarray) -> jnp.ndarray:
@@ -130,7 +223,14 @@ def _init(n: int, sources: jnp.ndarray) -> jnp.ndarray:
     return jnp.full((n, s), UNREACHABLE_MM, jnp.int32).at[col, jnp.arange(s)].set(0, mode="drop")
 
 
-def distances_mm(graph: RoadGraph, sources: jnp.ndarray, *, width: int | None = None, reverse: bool = False) -> jnp.ndarray:
+def distances_mm(
+    graph: RoadGraph,
+    sources: jnp.ndarray,
+    *,
+    width: int | None = None,
+    reverse: bool = False,
+    order: jnp.ndarray | None = None,
+) -> jnp.ndarray:
     """Exact shortest-path distances in integer millimetres.
 
     Args:
@@ -141,6 +241,9 @@ def distances_mm(graph: RoadGraph, sources: jnp.ndarray, *, width: int | None = 
         in-degree (out-degree if ``reverse``), which needs a concrete graph.
         Pass it when calling under ``jit`` with a traced graph.
       reverse: distances *to* the roots instead of from them.
+      order: optional cached :func:`sweep_order` ``(2, n_segments) int32``;
+        computed in-kernel when ``None`` (any permutations give the same,
+        exact result; good ones converge in fewer sweeps).
 
     Returns:
       ``(S, n_segments) int32`` millimetres; ``[i, v]`` is the distance from
@@ -148,11 +251,18 @@ def distances_mm(graph: RoadGraph, sources: jnp.ndarray, *, width: int | None = 
       ``UNREACHABLE_MM`` where there is no path.
     """
     w_ = _width(graph, width, reverse)
-    table, w, _ = _relax_table(graph, w_, reverse)
-    return _bellman_ford(table, w, _init(graph.n_segments, sources)).T
+    d = _solve(graph, _init(graph.n_segments, sources), w_, reverse, order)[0]
+    return d.T
 
 
-def distances(graph: RoadGraph, sources: jnp.ndarray, *, width: int | None = None, reverse: bool = False) -> jnp.ndarray:
+def distances(
+    graph: RoadGraph,
+    sources: jnp.ndarray,
+    *,
+    width: int | None = None,
+    reverse: bool = False,
+    order: jnp.ndarray | None = None,
+) -> jnp.ndarray:
     """Shortest-path distances in metres from many source segments at once.
 
     The source's own length is not counted, the target's is; a segment's
@@ -164,26 +274,32 @@ def distances(graph: RoadGraph, sources: jnp.ndarray, *, width: int | None = Non
       width: static neighbour-table width (see :func:`distances_mm`).
       reverse: distances *to* the sources instead (``[i, v]``: from ``v`` to
         ``sources[i]``).
+      order: optional cached :func:`sweep_order`.
 
     Returns:
       ``(S, n_segments) float32`` metres, ``inf`` where unreachable.
     """
-    d = distances_mm(graph, sources, width=width, reverse=reverse)
+    d = distances_mm(graph, sources, width=width, reverse=reverse, order=order)
     return jnp.where(d >= UNREACHABLE_MM, jnp.inf, d.astype(jnp.float32) / 1000.0)
 
 
-def distance_table(graph: RoadGraph, *, width: int | None = None) -> jnp.ndarray:
+def distance_table(graph: RoadGraph, *, width: int | None = None, order: jnp.ndarray | None = None) -> jnp.ndarray:
     """All-pairs table ``(n, n) int32`` millimetres, ``[s, t]`` = from s to t.
 
     Worth caching per network when ``n`` is small (Colorado Springs: 611
     segments, 1.5 MB); at 14,000 segments it would take 0.8 GB, so use
     :func:`score_tasks` without a table there.
     """
-    return distances_mm(graph, jnp.arange(graph.n_segments, dtype=jnp.int32), width=width)
+    return distances_mm(graph, jnp.arange(graph.n_segments, dtype=jnp.int32), width=width, order=order)
 
 
 def shortest_path_tree(
-    graph: RoadGraph, sources: jnp.ndarray, *, width: int | None = None, reverse: bool = False
+    graph: RoadGraph,
+    sources: jnp.ndarray,
+    *,
+    width: int | None = None,
+    reverse: bool = False,
+    order: jnp.ndarray | None = None,
 ) -> PathTree:
     """Distances plus parent (or next-hop, if ``reverse``) pointers.
 
@@ -196,15 +312,15 @@ def shortest_path_tree(
       sources: ``(S,) int32`` roots (``-1``: padded).
       width: static neighbour-table width (see :func:`distances_mm`).
       reverse: build trees towards the roots (next-hop pointers).
+      order: optional cached :func:`sweep_order`.
 
     Returns:
       A :class:`PathTree` with ``(S, n_segments)`` arrays.
     """
     w_ = _width(graph, width, reverse)
     sources = jnp.asarray(sources, jnp.int32)
-    table, w, mask = _relax_table(graph, w_, reverse)
     d0 = _init(graph.n_segments, sources)
-    d = _bellman_ford(table, w, d0)  # (n, S)
+    d, table, w, mask = _solve(graph, d0, w_, reverse, order)  # (n, S)
     cand = d[table] + w[:, :, None]  # (n, W, S)
     not_root = jnp.ones_like(d0, bool).at[jnp.where(sources >= 0, sources, graph.n_segments), jnp.arange(d0.shape[1])].set(
         False, mode="drop"
@@ -289,6 +405,7 @@ def score_tasks_mm(
     table: jnp.ndarray | None = None,
     width: int | None = None,
     max_sources: int | None = None,
+    order: jnp.ndarray | None = None,
 ) -> jnp.ndarray:
     """:func:`score_tasks` in exact integer millimetres.
 
@@ -298,7 +415,7 @@ def score_tasks_mm(
       millimetre (float32 metres have a 2 mm step there).
     """
     s = score_tasks(
-        graph, current, shortage, destination, curr_len, valid, table=table, width=width, max_sources=max_sources, _mm=True
+        graph, current, shortage, destination, curr_len, valid, table=table, width=width, max_sources=max_sources, order=order, _mm=True
     )
     return s
 
@@ -314,6 +431,7 @@ def score_tasks(
     table: jnp.ndarray | None = None,
     width: int | None = None,
     max_sources: int | None = None,
+    order: jnp.ndarray | None = None,
     _mm: bool = False,
 ) -> jnp.ndarray:
     """Route score of RV-task pairs, the paper's ``S = Dis + Len(new) - Len(curr)``.
@@ -347,6 +465,8 @@ def score_tasks(
       max_sources: static budget of distinct shortage (and, if needed,
         current) segments when ``table`` is ``None``; defaults to ``P``.
         Pairs whose segment does not fit get ``+inf``.
+      order: optional cached :func:`sweep_order` (without a table); computed
+        once per call, shared by all searches, when ``None``.
 
     Returns:
       ``(P,) float32`` score in metres; ``+inf`` where the pair is invalid,
@@ -367,15 +487,19 @@ def score_tasks(
         d_cs, d_sd, d_cd = table[cur, sh], table[sh, dst], table[cur, dst]
     else:
         size = p if max_sources is None else int(max_sources)
+        if width is None:
+            width = max(max_degree(graph), max_degree(graph, reverse=True))
+        if order is None:
+            order = sweep_order(graph, width=width)
         uniq, row = _unique_rows(sh, ok, n, size)
-        fwd = distances_mm(graph, uniq, width=width)  # from each shortage segment
-        rev = distances_mm(graph, uniq, width=width, reverse=True)  # to each shortage segment
+        fwd = distances_mm(graph, uniq, width=width, order=order)  # from each shortage segment
+        rev = distances_mm(graph, uniq, width=width, reverse=True, order=order)  # to each shortage segment
         fits = uniq[row] == sh
         ok = ok & fits
         d_sd, d_cs = fwd[row, dst], rev[row, cur]
         if curr_len is None:
             uniq_c, row_c = _unique_rows(cur, ok, n, size)
-            d_cd = distances_mm(graph, uniq_c, width=width)[row_c, dst]
+            d_cd = distances_mm(graph, uniq_c, width=width, order=order)[row_c, dst]
             ok = ok & (uniq_c[row_c] == cur)
         else:
             d_cd = jnp.zeros((p,), jnp.int32)

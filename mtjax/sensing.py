@@ -267,7 +267,7 @@ def segment_views(
     seg_k = jnp.zeros((v, max_segments + 1), jnp.int32).at[rows, slot].max(jnp.where(key_s < big, jnp.where(key_s == -1, own, key_s), 0))
     count_s, rvc_s, seg_k = count_s[:, :max_segments], rvc_s[:, :max_segments], seg_k[:, :max_segments]
     valid_k = count_s > 0
-    overflow = overflow | jnp.any(run[:, -1] >= max_segments) | jnp.any(first.sum(axis=1) > max_segments)
+    overflow = overflow | jnp.any(first.sum(axis=1) > max_segments)
     inv = lambda a: jnp.zeros_like(a).at[order].set(a)  # noqa: E731
     return SegmentViews(inv(seg_k), inv(count_s), inv(rvc_s), inv(valid_k), overflow)
 

@@ -338,3 +338,73 @@ def test_score_tasks_mm__is_the_exact_integer_form(colorado_network):
     np.testing.assert_array_equal(mm >= routing.UNREACHABLE_MM, np.isinf(m))
     fin = np.isfinite(m)
     np.testing.assert_allclose(mm[fin] / 1000.0, m[fin], atol=2e-3)
+
+
+sweep_order = _with_width(routing.sweep_order, ("width",))
+
+
+def test_sweep_order__rows_are_permutations(colorado_network):
+    for graph in (random_graph(0), colorado_network.graph):
+        order = np.asarray(sweep_order(graph))
+        assert order.shape == (2, graph.n_segments) and order.dtype == np.int32
+        for row in order:
+            np.testing.assert_array_equal(np.sort(row), np.arange(graph.n_segments))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_distances__exact_whatever_the_sweep_order(seed):
+    # The order only changes how fast the sweeps converge, never the result:
+    # cached, identity and random orders all give networkx's distances.
+    graph = random_graph(seed)
+    n = graph.n_segments
+    rng = np.random.default_rng(seed)
+    sources = jnp.arange(n, dtype=jnp.int32)
+    ref = ref_rows(reference_graph(graph), range(n))
+    orders = (
+        sweep_order(graph),
+        jnp.stack([jnp.arange(n), jnp.arange(n)[::-1]]).astype(jnp.int32),
+        jnp.asarray(np.stack([rng.permutation(n), rng.permutation(n)]), jnp.int32),
+    )
+    for order in orders:
+        assert_dist_close(distances(graph, sources, order=order), ref)
+        assert_dist_close(distances(graph, sources, reverse=True, order=order), ref.T)
+
+
+def test_distances__exact_on_a_long_grid_and_a_disconnected_part():
+    # A 12 x 12 two-way street grid (many sweeps' worth of hops) plus a separate
+    # one-way ring that no root of the sweep order reaches.
+    g = nx.DiGraph()
+    rng = np.random.default_rng(7)
+    k = 12
+    seg = {}
+    for x in range(k):
+        for y in range(k):
+            for dx, dy in ((1, 0), (0, 1), (-1, 0), (0, -1)):
+                if 0 <= x + dx < k and 0 <= y + dy < k:
+                    seg[(x, y, x + dx, y + dy)] = len(seg)
+    for i in range(len(seg) + 5):
+        g.add_node(i, length=float(np.round(rng.uniform(20.0, 200.0), 2)))
+    for (x0, y0, x1, y1), a in seg.items():
+        for (u0, v0, u1, v1), b in seg.items():
+            if (u0, v0) == (x1, y1) and (u1, v1) != (x0, y0):
+                g.add_edge(a, b)
+    ring = list(range(len(seg), len(seg) + 5))
+    g.add_edges_from(zip(ring, ring[1:] + ring[:1]))
+    graph = RoadGraph.from_networkx(g)
+    sources = np.array([0, 5, len(seg) // 2, len(seg) - 1, ring[0], ring[3]])
+    ref = ref_rows(reference_graph(graph), sources)
+    fn = jax.jit(functools.partial(routing.distances_mm, width=4))
+    mm = np.asarray(fn(graph, jnp.asarray(sources, jnp.int32)))
+    mine = np.where(mm >= routing.UNREACHABLE_MM, np.inf, mm / 1000.0)
+    assert_dist_close(mine, ref, atol=1.5e-3)
+    np.testing.assert_array_equal(mine[np.isfinite(ref)], np.round(ref[np.isfinite(ref)] * 1000) / 1000)
+
+
+def test_score_tasks__cached_order_gives_identical_scores(colorado_network):
+    graph = colorado_network.graph
+    cur, sh, dst = _pairs(graph, 11)
+    order = sweep_order(graph)
+    a = score_tasks(graph, cur, sh, dst, None, max_sources=16)
+    b = score_tasks(graph, cur, sh, dst, None, max_sources=16, order=order)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.isfinite(np.asarray(a)).sum() > 5

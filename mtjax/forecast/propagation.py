@@ -86,8 +86,11 @@ def fit(
     ridge: float = 1e-5,
     width: int | None = None,
     chunk: int = 512,
+    observed_inputs: bool = True,
+    huber: float | None = None,
+    iterations: int = 6,
 ) -> PropagationParams:
-    """Least-squares fit of the propagation model, one problem per segment.
+    """Least-squares (or Huber) fit of the propagation model, one problem per segment.
 
     Args:
       graph: the road graph (``n`` segments).
@@ -96,13 +99,23 @@ def fit(
         crosses from one run into the next.
       mask: same leading shape ``(T, n)`` / ``(R, T, n)`` bool, True where
         observed. A transition ``t -> t+1`` of segment ``e`` is used only if
-        ``X_{t+1}[e]`` and every regressor ``X_t[.]`` are observed (all
-        features share the mask). ``None``: all observed.
+        ``X_{t+1}[e]`` is observed and (with ``observed_inputs``) every
+        regressor ``X_t[.]`` is too (all features share the mask). ``None``:
+        all observed.
       self_loop: static; include the self term ``a_e X_t[e]``.
       ridge: relative ridge ``ridge * mean(diag(Gram))`` (static float).
       width: static predecessor-table width (default: largest in-degree;
         required under ``jit`` with a traced graph).
       chunk: static number of time steps per accumulation chunk.
+      observed_inputs: static; if False only the target ``X_{t+1}[e]`` has to
+        be observed and the regressors are taken as given (e.g. a series whose
+        gaps were filled, which is what the model is fed when forecasting).
+      huber: static Huber threshold (in units of the series) or ``None`` for
+        plain least squares. Huber is fitted by iteratively reweighted least
+        squares (row weight ``min(1, huber / |residual|)``), starting from the
+        least-squares fit: robust to the jumps of a crowdsensed estimate and
+        closer to the median, which is what MAE scores.
+      iterations: static number of reweighting passes when ``huber`` is set.
 
     Returns:
       :class:`PropagationParams`.
@@ -121,9 +134,14 @@ def fit(
         nb, nbm = pred, pmask
     k = nb.shape[1]
 
+    # A fixed per-segment shift (the unweighted mean) keeps the one-pass float32
+    # moment sums accurate; the exact weighted centring is applied afterwards,
+    # which leaves the intercept unpenalised.
+    shift = jnp.mean(x, axis=(0, 1))  # (n, F)
+    x = jnp.transpose(x - shift[None, None], (0, 1, 3, 2))  # (R, T, F, n): segments on the fast axis
     # Transitions as rows, padded to whole chunks (padding rows have weight 0).
-    xin = x[:, :-1].reshape(-1, n, f)
-    yout = x[:, 1:].reshape(-1, n, f)
+    xin = x[:, :-1].reshape(-1, f, n)
+    yout = x[:, 1:].reshape(-1, f, n)
     min_ = m[:, :-1].reshape(-1, n)
     mout = m[:, 1:].reshape(-1, n)
     rows = xin.shape[0]
@@ -136,45 +154,72 @@ def fit(
         return a.reshape((n_chunks, c) + a.shape[1:])
 
     xin, yout, min_, mout = chunked(xin), chunked(yout), chunked(min_), chunked(mout)
+    zshift = jnp.where(nbm[:, :, None], shift[nb], 0.0)  # (n, k, F)
+    nbm_t = nbm.T  # (k, n)
+    pairs = [(i, j) for i in range(k + 1) for j in range(i, k + 1)]  # upper triangle of [z, y]
 
-    def design(xc, mc, oc):
-        z = jnp.where(nbm[None, :, :, None], xc[:, nb], 0.0)  # (c, n, k, F)
-        ok = oc & jnp.all(mc[:, nb] | ~nbm[None], axis=2)  # (c, n)
-        return z, ok.astype(jnp.float32)
+    def columns(xc, yc, mc, oc):
+        """Regressor columns ``k x (c, F, n)`` (0 where padded), the target, row weights ``(c, n)``."""
+        cols = [jnp.where(nbm_t[j][None, None], xc[:, :, nb[:, j]], 0.0) for j in range(k)]
+        ok = oc
+        if observed_inputs:
+            for j in range(k):
+                ok = ok & (mc[:, nb[:, j]] | ~nbm_t[j][None])
+        return cols + [yc], ok.astype(jnp.float32)
 
-    def sums(carry, data):
-        xc, yc, mc, oc = data
-        z, wgt = design(xc, mc, oc)
-        sz, sy, cnt = carry
-        return (sz + jnp.einsum("cn,cnkf->nkf", wgt, z), sy + jnp.einsum("cn,cnf->nf", wgt, yc), cnt + wgt.sum(0)), None
+    def moments(coef, icpt, reweight):
+        """Weighted sums ``S0 (n,F)``, ``S1 (n,F,k+1)``, ``S2 (n,F,k+1,k+1)`` of ``[z, y]``."""
 
-    init = (jnp.zeros((n, k, f)), jnp.zeros((n, f)), jnp.zeros((n,)))
-    (sz, sy, cnt), _ = jax.lax.scan(sums, init, (xin, yout, min_, mout))
-    safe = jnp.maximum(cnt, 1.0)
-    zbar, ybar = sz / safe[:, None, None], sy / safe[:, None]
+        def body(carry, data):
+            u, wgt = columns(*data)
+            wf = jnp.broadcast_to(wgt[:, None, :], u[0].shape)  # (c, F, n)
+            if reweight:
+                res = u[k] - icpt.T[None]
+                for j in range(k):
+                    res = res - coef[:, :, j].T[None] * u[j]
+                wf = wf * jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(res), 1e-12))
+            s0, s1, s2 = carry
+            wu = [wf * a for a in u]
+            # One fused multiply-reduce per column pair, vectorised over segments.
+            s1 = s1 + jnp.stack([a.sum(0) for a in wu])
+            s2 = s2 + jnp.stack([jnp.sum(wu[i] * u[j], axis=0) for i, j in pairs])
+            return (s0 + wf.sum(0), s1, s2), None
 
-    def grams(carry, data):
-        xc, yc, mc, oc = data
-        z, wgt = design(xc, mc, oc)
-        zc = jnp.where(nbm[None, :, :, None], z - zbar[None], 0.0)
-        yc_ = yc - ybar[None]
-        a, b = carry
-        wz = wgt[:, :, None, None] * zc
-        return (a + jnp.einsum("cnkf,cnjf->nfkj", wz, zc), b + jnp.einsum("cnkf,cnf->nfk", wz, yc_)), None
+        init = (jnp.zeros((f, n)), jnp.zeros((k + 1, f, n)), jnp.zeros((len(pairs), f, n)))
+        (s0, s1, s2), _ = jax.lax.scan(body, init, (xin, yout, min_, mout))
+        full = [[None] * (k + 1) for _ in range(k + 1)]
+        for p, (i, j) in enumerate(pairs):
+            full[i][j] = full[j][i] = s2[p]
+        s2 = jnp.stack([jnp.stack(row) for row in full])  # (k+1, k+1, F, n)
+        return s0.T, jnp.transpose(s1, (2, 1, 0)), jnp.transpose(s2, (3, 2, 0, 1))
 
-    init = (jnp.zeros((n, f, k, k)), jnp.zeros((n, f, k)))
-    (a, b), _ = jax.lax.scan(grams, init, (xin, yout, min_, mout))
-    diag = jnp.diagonal(a, axis1=2, axis2=3)  # (n, F, k)
-    scale = jnp.sum(diag, axis=-1, keepdims=True) / jnp.maximum(nbm.sum(1), 1)[:, None, None]
-    eye = jnp.eye(k)[None, None]
-    # Padded columns get a unit diagonal so the system stays regular; their
-    # coefficient is then exactly 0 (zero right-hand side).
-    pad_diag = jnp.where(nbm, 0.0, 1.0)[:, None, :]
-    reg = ridge * scale + 1e-12
-    a = a + eye * (reg + pad_diag)[..., None]
-    coef = jnp.linalg.solve(a, b[..., None])[..., 0]  # (n, F, k)
-    coef = jnp.where(cnt[:, None, None] > 0, coef, 0.0)
-    intercept = jnp.where(cnt[:, None] > 0, ybar - jnp.einsum("nfk,nkf->nf", coef, zbar), 0.0)
+    def solve(s0, s1, s2):
+        safe = jnp.maximum(s0, 1e-12)
+        mean = s1 / safe[..., None]  # (n, F, k+1)
+        cov = s2 - s1[..., :, None] * mean[..., None, :]
+        a, b = cov[..., :k, :k], cov[..., :k, k]
+        diag = jnp.diagonal(a, axis1=2, axis2=3)  # (n, F, k)
+        scale = jnp.sum(diag, axis=-1, keepdims=True) / jnp.maximum(nbm.sum(1), 1)[:, None, None]
+        eye = jnp.eye(k)[None, None]
+        # Padded columns get a unit diagonal so the system stays regular; their
+        # coefficient is then exactly 0 (zero right-hand side).
+        pad_diag = jnp.where(nbm, 0.0, 1.0)[:, None, :]
+        reg = ridge * scale + 1e-12
+        coef = jnp.linalg.solve(a + eye * (reg + pad_diag)[..., None], b[..., None])[..., 0]  # (n, F, k)
+        icpt = mean[..., k] - jnp.sum(coef * mean[..., :k], axis=-1)  # shifted units
+        return coef, icpt
+
+    s0, s1, s2 = moments(None, None, False)
+    cnt = s0[:, 0]
+    coef, icpt = solve(s0, s1, s2)
+    if huber is not None:
+        for _ in range(int(iterations)):
+            coef, icpt = solve(*moments(coef, icpt, True))
+    seen = cnt > 0
+    coef = jnp.where(seen[:, None, None], coef, 0.0)
+    # Back to the original units: y = coef . (z - zshift) + icpt + yshift.
+    intercept = icpt + shift - jnp.einsum("nfk,nkf->nf", coef, zshift)
+    intercept = jnp.where(seen[:, None], intercept, 0.0)
     coef = jnp.transpose(coef, (0, 2, 1))  # (n, k, F)
     off = 1 if self_loop else 0
     self_weight = coef[:, 0, :] if self_loop else jnp.zeros((n, f))

@@ -1,0 +1,74 @@
+"""The experiment CLIs end to end on the embedded city, small."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from experiments.cli import main
+
+
+@pytest.mark.slow
+def test_data_collect__writes_dataset_and_resumes(tmp_path, capsys):
+    out = tmp_path / "ds"
+    argv = ["data", "collect", "--scenario", "morning,night", "--runs", "3", "--steps", "40", "--workers", "2", "--out", str(out)]
+    assert main(argv) == 0
+    from mtjax.forecast.dataset import load_dataset
+
+    ds = load_dataset(out)
+    assert (ds.n_runs, ds.n_steps) == (3, 40) and ds.scenario == "morning,night" and ds.seeds == (0, 1, 2)
+    assert ds.true_mask.any() and ds.est_mask.any()
+    assert (ds.est_mask <= ds.true_mask).all()  # an estimate exists only where vehicles are
+    runs = sorted(p.name for p in (tmp_path / "ds.runs").iterdir())
+    stamp = {p: (tmp_path / "ds.runs" / p).stat().st_mtime_ns for p in runs}
+    (tmp_path / "ds.runs" / runs[0]).unlink()  # as if interrupted before this run finished
+    capsys.readouterr()
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "resuming: 2 of 3" in err
+    assert all((tmp_path / "ds.runs" / p).stat().st_mtime_ns == stamp[p] for p in runs[1:])  # not redone
+    assert main(["forecast", "fit", "--data", str(out), "--out", str(tmp_path / "p.npz")]) == 0
+    assert (tmp_path / "p.npz").exists() and (tmp_path / "p.prior.npy").exists()
+
+
+@pytest.mark.slow
+def test_route_selection__summary_layout(tmp_path):
+    out = tmp_path / "rs"
+    argv = ["experiment", "route-selection", "--scenario", "evening", "--seeds", "1", "--steps", "120",
+            "--methods", "baseline,paper,ours", "--period", "5", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["config"]["steps"] == 120 and s["config"]["primary_definition"] == "segment_time_mean"
+    run = s["runs"][0]
+    for key in ("scenario", "target", "seed", "overall_rv_share", "si_baseline", "si_paper", "si_ours", "reduction",
+                "reduction_paper", "by_definition"):  # fmt: skip
+        assert key in run, key
+    assert set(run["by_definition"]["baseline"]) >= {"pair_mean", "segment_time_mean", "cumulative", "crowdsensed"}
+    assert (out / "edge_hist.png").exists() and (out / "edge_shortage.png").exists()
+    # rerunning finds every job done
+    assert main(argv) == 0
+
+
+def test_route_selection__bad_input(capsys, tmp_path):
+    for argv, needle in (
+        (["--scenario", "noon"], "unknown scenario"),
+        (["--target", "1.5"], "--target"),
+        (["--methods", "magic"], "unknown method"),
+        (["--forecaster", str(tmp_path / "none.npz")], "forecaster file not found"),
+    ):
+        code = main(["experiment", "route-selection", *argv, "--out", str(tmp_path / "x")])
+        err = capsys.readouterr().err
+        assert code == 2 and needle in err and len(err.strip().splitlines()) == 1
+
+
+def test_data_collect__bad_input(capsys, tmp_path):
+    code = main(["data", "collect", "--scenario", "noon", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "unknown scenario" in err
+
+
+def test_forecast_fit__missing_data(capsys, tmp_path):
+    code = main(["forecast", "fit", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "p.npz")])
+    err = capsys.readouterr().err
+    assert code == 2 and "not found" in err
