@@ -356,7 +356,10 @@ def bench_fit(graph: RoadGraph, data: ForecastData, repeats: int):
     mtrain, mtest = data.train_mask, data.test_mask
     runs, t, n = train.shape
     width = routing.max_degree(graph)
-    fit_fn = jax.jit(functools.partial(propagation.fit, width=width))
+    # chunk is fit's static accumulation block; 64 steps measured about 2x
+    # faster than the default 512 on this 2-core CPU (16-32 alike, 8 and 2048 slower).
+    chunk = 64
+    fit_fn = jax.jit(functools.partial(propagation.fit, width=width, chunk=chunk))
     # Host-to-device copies are made once, outside the timed calls (VAR gets its array ready too).
     train_d, mtrain_d = jax.block_until_ready((jnp.asarray(train), jnp.asarray(mtrain)))
     params, first_call_s = compile_and_run(fit_fn, graph, train_d, mtrain_d)
@@ -365,17 +368,21 @@ def bench_fit(graph: RoadGraph, data: ForecastData, repeats: int):
     # (VAR takes one series: runs - 1 of its transitions cross a run boundary).
     endog = train.reshape(-1, n).astype(np.float64)
     keep = endog.std(axis=0) > 0  # VAR rejects constant columns
-    var_times = []
+    # One VAR fit (about a minute at 28k rows x 400 columns) between the fit repeats.
+    fit_times = []
 
-    def var_fit():
-        return VAR(endog[:, keep]).fit(1, trend="c")
+    def timed_fit():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fit_fn(graph, train_d, mtrain_d))
+        fit_times.append(time.perf_counter() - t0)
 
-    med = interleaved_medians(
-        {"fit": lambda: jax.block_until_ready(fit_fn(graph, train_d, mtrain_d)), "var": lambda: var_times.append(var_fit())},
-        repeats,
-    )
-    fit_s, var_s = med["fit"], med["var"]
-    var = var_times[-1]
+    timed_fit()
+    t0 = time.perf_counter()
+    var = VAR(endog[:, keep]).fit(1, trend="c")
+    var_s = time.perf_counter() - t0
+    for _ in range(max(repeats - 1, 1)):
+        timed_fit()
+    fit_s = statistics.median(fit_times)
 
     step = jax.jit(jax.vmap(propagation.predict, in_axes=(None, None, 0)))
     xin, yout = test[:, :-1].reshape(-1, n), test[:, 1:].reshape(-1, n)
@@ -392,6 +399,8 @@ def bench_fit(graph: RoadGraph, data: ForecastData, repeats: int):
         "fit_train_shape": list(train.shape),
         "fit_test_shape": list(test.shape),
         "fit_split": data.split,
+        "fit_chunk": chunk,
+        "fit_repeats": len(fit_times),
         "fit_s": fit_s,
         "fit_compile_s": max(first_call_s - fit_s, 0.0),
         "fit_first_call_s": first_call_s,

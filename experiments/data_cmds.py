@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
 
 from experiments.common import CliError, rate, resolve_network
-from experiments.progress import Progress
+from experiments.parallel import run_parallel
 from mtjax.forecast.dataset import ForecastDataset, save_dataset
 from sumo_shell.collect import RUN_ARRAYS, RunSpec, collect_run
 from sumo_shell.scenarios import TIMES_OF_DAY
@@ -55,22 +53,8 @@ def collect(args: argparse.Namespace) -> int:
     todo = [s for s in specs if not (runs_dir / s.filename()).exists()]
     if len(todo) < len(specs):
         print(f"resuming: {len(specs) - len(todo)} of {len(specs)} runs already collected", file=sys.stderr)
-    failed: list[str] = []
-    with Progress(len(specs), "runs") as bar:
-        bar.update(len(specs) - len(todo))
-        done = len(specs) - len(todo)
-        if todo:
-            ctx = mp.get_context("spawn")  # libsumo: one simulation per process; JAX is not fork-safe
-            with ProcessPoolExecutor(max_workers=min(args.workers, len(todo)), mp_context=ctx) as pool:
-                futures = {pool.submit(_run_one, s, str(runs_dir / s.filename())): s for s in todo}
-                for fut in as_completed(futures):
-                    spec = futures[fut]
-                    try:
-                        fut.result()
-                    except Exception as exc:  # one failed run must not stop the others
-                        failed.append(f"{spec.filename()}: {type(exc).__name__}: {exc}")
-                    done += 1
-                    bar.update(done, f"({len(failed)} failed)")
+    tasks = [(s.filename(), _run_one, (s, str(runs_dir / s.filename()))) for s in todo]
+    failed = run_parallel(tasks, args.workers, label="runs", already_done=len(specs) - len(todo))
     if failed:
         raise CliError(f"{len(failed)} run(s) failed, dataset not assembled; first: {failed[0]}")
     arrays = {k: [] for k in RUN_ARRAYS}

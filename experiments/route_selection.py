@@ -10,12 +10,10 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -23,7 +21,7 @@ import numpy as np
 
 from experiments.common import CliError, resolve_network
 from experiments.forecast_cmds import prior_path
-from experiments.progress import Progress
+from experiments.parallel import run_parallel
 from experiments.results import write_json_atomic
 
 METHODS = ("baseline", "paper", "ours", "floor")
@@ -135,21 +133,8 @@ def run_jobs(jobs: list[RouteJob], jobs_dir: Path, workers: int, *, label: str =
     todo = [j for j in jobs if not (jobs_dir / f"{j.key()}.json").exists()]
     if len(todo) < len(jobs):
         print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} jobs already done", file=sys.stderr)
-    failed: list[str] = []
-    done = len(jobs) - len(todo)
-    with Progress(len(jobs), label) as bar:
-        bar.update(done)
-        if todo:
-            ctx = mp.get_context("spawn")  # one libsumo simulation per process
-            with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo))), mp_context=ctx) as pool:
-                futs = {pool.submit(_run_and_store, j, str(jobs_dir / f"{j.key()}.json")): j for j in todo}
-                for fut in as_completed(futs):
-                    try:
-                        fut.result()
-                    except Exception as exc:  # a failed job keeps its error; the others go on
-                        failed.append(f"{futs[fut].key()}: {type(exc).__name__}: {exc}")
-                    done += 1
-                    bar.update(done, f"({len(failed)} failed)")
+    tasks = [(j.key(), _run_and_store, (j, str(jobs_dir / f"{j.key()}.json"))) for j in todo]
+    failed = run_parallel(tasks, workers, label=label, already_done=len(jobs) - len(todo))
     return failed
 
 
@@ -248,16 +233,19 @@ def _figures(summary: dict, jobs: list[RouteJob], jobs_dir: Path, out: Path, net
     axes = np.atleast_1d(axes)
     for ax, m in zip(axes, shown):
         si = pick[m]["per_segment_si"]
-        segs = [s for s in net.shapes]
         vals = np.array([np.nan if v is None else v for v in si])
-        lc = LineCollection([s for s in segs if len(s) >= 2], cmap="RdYlGn_r", linewidths=1.5)
-        lc.set_array(np.nan_to_num(np.array([vals[i] for i, s in enumerate(segs) if len(s) >= 2]), nan=0.0))
+        drawn = [i for i, s in enumerate(net.shapes) if len(s) >= 2]
+        held = [i for i in drawn if np.isfinite(vals[i])]
+        empty = [i for i in drawn if not np.isfinite(vals[i])]
+        ax.add_collection(LineCollection([net.shapes[i] for i in empty], colors="0.8", linewidths=0.6))
+        lc = LineCollection([net.shapes[i] for i in held], cmap="RdYlGn_r", linewidths=1.6)
+        lc.set_array(vals[held])
         lc.set_clim(0, first["target"])
         ax.add_collection(lc)
         ax.autoscale()
         ax.set_aspect("equal")
         ax.set_axis_off()
-        ax.set_title(f"{m}: avg S.I. {np.nanmean(vals):.3f}")
+        ax.set_title(f"{m}: avg S.I. {np.nanmean(vals):.3f} (grey: no vehicle)")
     fig.colorbar(lc, ax=list(axes), shrink=0.7, label="shortage index")
     p = out / "edge_shortage.png"
     fig.savefig(p, dpi=120)

@@ -8,12 +8,21 @@ the distance from a segment to itself is 0. An arc ``u -> v`` therefore
 weighs ``length[v]``.
 
 Distances are computed exactly in integer millimetres (``int32``; SUMO writes
-lengths to 0.01 m, so rounding to the millimetre loses nothing) by a
-Bellman-Ford that *pulls* over a padded neighbour table inside
-``lax.while_loop`` (a gather, not a scatter: measured about 4x faster on CPU
-than ``segment_min``; no dense adjacency anywhere). Many sources run at once,
-the batch on the trailing axis. Integer arithmetic keeps scores exact to the
-millimetre where float32 would drift by centimetres over 10 km routes, and
+lengths to 0.01 m, so rounding to the millimetre loses nothing) by block
+Gauss-Seidel sweeps (the "fast sweeping" idea): segments are visited in two
+fixed orders, by hop count from two peripheral roots (:func:`sweep_order`,
+topology only, so it can be cached per network), forwards and backwards, each
+step *pulling* ``d[v] <- min(d[v], d[p] + w)`` for a block of segments over a
+padded neighbour table (gathers and in-place block updates; the only
+scatter is one permutation per order and schedule; no dense adjacency). Later
+blocks see the values earlier blocks just wrote, so one sweep carries a
+distance along a whole path that is monotone in the order: on a 60 x 60 street
+grid two schedules of four sweeps converge and a third confirms, where the
+former Jacobi Bellman-Ford needed about 120 full rounds (measured 3-5x faster
+there, the same speed on Colorado Springs). Sweeps repeat until nothing
+changes, so the result is the exact fixpoint whatever the order. Many sources
+run at once, the batch on the trailing axis. Integer arithmetic keeps scores exact to
+the millimetre where float32 would drift by centimetres over 10 km routes, and
 makes ties exact. Paths must stay below about 500 km (``int32`` headroom).
 """
 
@@ -47,7 +56,6 @@ __all__ = [
 ]
 
 UNREACHABLE_MM = 2**30  # int32 sentinel for "no path", about 1,074 km
-_CHUNK = 64  # segments relaxed together in one Gauss-Seidel step (measured best of 32/64/128 on a 14k grid)
 
 
 class PathTree(NamedTuple):
@@ -127,7 +135,8 @@ def sweep_order(graph: RoadGraph, *, width: int | None = None) -> jnp.ndarray:
     diagonal directions, so every shortest path is monotone in one of them and
     a forward plus a backward sweep in that order settles it. Depends only on
     the topology: compute it once per network and pass it as ``order=`` to
-    skip about four breadth-first searches per call. Jittable.
+    skip its three breadth-first searches per call (about a third of a cold
+    :func:`score_tasks` on a 14k-segment grid). Jittable.
 
     Args:
       graph: the road graph.
@@ -154,8 +163,24 @@ def sweep_order(graph: RoadGraph, *, width: int | None = None) -> jnp.ndarray:
     return jnp.stack([jnp.argsort(l1, stable=True), jnp.argsort(l2, stable=True)]).astype(jnp.int32)
 
 
+# Eager callers reuse one compiled order per shape (inlined under an outer jit).
+_sweep_order_jit = jax.jit(sweep_order, static_argnames=("width",))
+
+
+def _chunk_for(n: int) -> int:
+    """Segments relaxed together per Gauss-Seidel step (static, from the graph size).
+
+    Measured with 64 sources: on Colorado Springs (611 segments) 16 is 3x
+    faster than 64 (finer steps propagate further per sweep); on a 14k-segment
+    grid 16 to 128 are within 15 %, 64 the best (fewer, larger steps).
+    """
+    return 16 if n <= 4096 else 64
+
+
 @functools.partial(jax.jit, static_argnames=("chunk",))
-def _sweep_solve(table: jnp.ndarray, w: jnp.ndarray, d0: jnp.ndarray, order: jnp.ndarray, *, chunk: int = _CHUNK) -> jnp.ndarray:
+def _sweep_solve(
+    table: jnp.ndarray, w: jnp.ndarray, d0: jnp.ndarray, order: jnp.ndarray, *, chunk: int | None = None
+) -> jnp.ndarray:
     """Relaxes ``d0`` of shape ``(n, S)`` int32 to the exact fixpoint by block Gauss-Seidel sweeps.
 
     For each order, ``d`` is permuted so that the order is contiguous, then
@@ -169,6 +194,7 @@ def _sweep_solve(table: jnp.ndarray, w: jnp.ndarray, d0: jnp.ndarray, order: jnp
     n, width = table.shape
     s = d0.shape[1]
     k_ord = order.shape[0]
+    chunk = _chunk_for(n) if chunk is None else int(chunk)
     n_chunks = -(-n // chunk)
     n_pad = n_chunks * chunk
     inv = jnp.zeros_like(order).at[jnp.arange(k_ord)[:, None], order].set(jnp.arange(n, dtype=jnp.int32)[None])
@@ -212,7 +238,7 @@ def _sweep_solve(table: jnp.ndarray, w: jnp.ndarray, d0: jnp.ndarray, order: jnp
 def _solve(graph: RoadGraph, d0: jnp.ndarray, width: int, reverse: bool, order: jnp.ndarray | None):
     table, w, mask = _relax_table(graph, width, reverse)
     if order is None:
-        order = sweep_order(graph, width=width)
+        order = _sweep_order_jit(graph, width=width)
     return _sweep_solve(table, w, d0, jnp.asarray(order, jnp.int32)), table, w, mask
 
 
@@ -490,7 +516,7 @@ def score_tasks(
         if width is None:
             width = max(max_degree(graph), max_degree(graph, reverse=True))
         if order is None:
-            order = sweep_order(graph, width=width)
+            order = _sweep_order_jit(graph, width=width)
         uniq, row = _unique_rows(sh, ok, n, size)
         fwd = distances_mm(graph, uniq, width=width, order=order)  # from each shortage segment
         rev = distances_mm(graph, uniq, width=width, reverse=True, order=order)  # to each shortage segment

@@ -244,30 +244,30 @@ def segment_views(
     valid = jnp.asarray(vehicles.valid, bool)
     is_rv = jnp.asarray(vehicles.is_rv, bool) & valid
     seg = jnp.asarray(vehicles.segment, jnp.int32)
-    v = valid.shape[0]
     order, cand, near, overflow = _neighbours(vehicles, radius, window)
-    seg_o, rv_o = seg[order], is_rv[order]
+    seg_o = seg[order]
     big = jnp.iinfo(jnp.int32).max
     own = seg_o[:, None]
     cs = seg_o[cand]
     ok = near & (cs >= 0)
-    # own segment sorts first, then the others ascending, invalid last
-    key = jnp.where(ok, jnp.where(cs == own, -1, cs), big)
-    srt = jnp.argsort(key, axis=1)
-    key_s = jnp.take_along_axis(key, srt, axis=1)
-    rv_s = jnp.take_along_axis(rv_o[cand] & ok, srt, axis=1)
-    w = key_s.shape[1]
-    first = jnp.concatenate([jnp.ones((v, 1), bool), key_s[:, 1:] != key_s[:, :-1]], axis=1) & (key_s < big)
-    run = jnp.cumsum(first, axis=1) - 1  # run id per column (-1 never: col 0 is a start or invalid)
-    run = jnp.where(key_s < big, run, max_segments)
-    slot = jnp.clip(run, 0, max_segments)
-    rows = jnp.broadcast_to(jnp.arange(v)[:, None], (v, w))
-    count_s = jnp.zeros((v, max_segments + 1), jnp.int32).at[rows, slot].add((key_s < big).astype(jnp.int32))
-    rvc_s = jnp.zeros((v, max_segments + 1), jnp.int32).at[rows, slot].add(rv_s.astype(jnp.int32))
-    seg_k = jnp.zeros((v, max_segments + 1), jnp.int32).at[rows, slot].max(jnp.where(key_s < big, jnp.where(key_s == -1, own, key_s), 0))
-    count_s, rvc_s, seg_k = count_s[:, :max_segments], rvc_s[:, :max_segments], seg_k[:, :max_segments]
+    rv_c = is_rv[order][cand] & ok
+    # K small: extract the segments one at a time (min over the row) instead of sorting rows.
+    on_own = ok & (cs == own)
+    segs = [jnp.where(seg_o >= 0, seg_o, 0)]
+    counts = [on_own.sum(axis=1, dtype=jnp.int32)]
+    rvcs = [(rv_c & on_own).sum(axis=1, dtype=jnp.int32)]
+    others = jnp.where(ok & (cs != own), cs, big)
+    prev = jnp.full(seg_o.shape, -1, jnp.int32)
+    for _ in range(max_segments - 1):
+        nxt = jnp.min(jnp.where(others > prev[:, None], others, big), axis=1)
+        hit = others == nxt[:, None]
+        segs.append(jnp.where(nxt < big, nxt, 0))
+        counts.append(jnp.where(nxt < big, hit.sum(axis=1, dtype=jnp.int32), 0))
+        rvcs.append(jnp.where(nxt < big, (hit & rv_c).sum(axis=1, dtype=jnp.int32), 0))
+        prev = jnp.where(nxt < big, nxt, big)
+    overflow = overflow | jnp.any((others > prev[:, None]) & (others < big))
+    seg_k, count_s, rvc_s = (jnp.stack(a, axis=1) for a in (segs, counts, rvcs))
     valid_k = count_s > 0
-    overflow = overflow | jnp.any(first.sum(axis=1) > max_segments)
     inv = lambda a: jnp.zeros_like(a).at[order].set(a)  # noqa: E731
     return SegmentViews(inv(seg_k), inv(count_s), inv(rvc_s), inv(valid_k), overflow)
 

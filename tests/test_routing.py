@@ -404,7 +404,7 @@ def test_score_tasks__cached_order_gives_identical_scores(colorado_network):
     graph = colorado_network.graph
     cur, sh, dst = _pairs(graph, 11)
     order = sweep_order(graph)
-    a = score_tasks(graph, cur, sh, dst, None, max_sources=16)
-    b = score_tasks(graph, cur, sh, dst, None, max_sources=16, order=order)
+    a = score_tasks(graph, cur, sh, dst, None)
+    b = score_tasks(graph, cur, sh, dst, None, order=order)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.isfinite(np.asarray(a)).sum() > 5
