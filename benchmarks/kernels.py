@@ -45,8 +45,8 @@ def median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def interleaved_medians(fns: dict, repeats: int) -> dict:
-    """Median wall time in seconds of each ``fn()``, the calls interleaved round-robin.
+def interleaved_times(fns: dict, repeats: int) -> dict:
+    """Wall times in seconds of each ``fn()``, ``repeats`` rounds with the calls interleaved round-robin.
 
     Interleaving spreads a noisy neighbour's load over every candidate instead
     of one; each ``fn`` must block until done.
@@ -57,7 +57,22 @@ def interleaved_medians(fns: dict, repeats: int) -> dict:
             t0 = time.perf_counter()
             fn()
             times[k].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in times.items()}
+    return times
+
+
+def interleaved_medians(fns: dict, repeats: int) -> dict:
+    """Median of :func:`interleaved_times` per candidate, seconds."""
+    return {k: statistics.median(v) for k, v in interleaved_times(fns, repeats).items()}
+
+
+def paired_ratio(ref: list, mine: list) -> tuple[float, float, float]:
+    """Quartiles (25, 50, 75 %) of the per-round speed-ups ``ref[i] / mine[i]``.
+
+    Each round's two calls ran back to back, so a load spike on the shared
+    machine hits both and largely cancels in their ratio.
+    """
+    q = np.percentile(np.asarray(ref) / np.asarray(mine), [25, 50, 75])
+    return float(q[0]), float(q[1]), float(q[2])
 
 
 def compile_and_run(fn, *args):
@@ -261,7 +276,12 @@ def bench_rollout(graph: RoadGraph, params: propagation.PropagationParams, horiz
         for _ in range(2):  # warm caches and allocators before timing
             for f in fns.values():
                 f()
-        med = interleaved_medians(fns, repeats)
+        raw = interleaved_times(fns, repeats)
+        med = {k: statistics.median(v) for k, v in raw.items()}
+        lo, mid, hi = paired_ratio(raw["scipy"], raw["jax"])
+        res[f"rollout{b}_vs_scipy_paired_median"] = mid
+        res[f"rollout{b}_vs_scipy_paired_iqr"] = [lo, hi]
+        res[f"rollout{b}_repeats"] = repeats
         if b > 1:
             res["jax_vmap64_ms"] = 1e3 * med["vmap"]
         res[f"jax{b}_ms"] = 1e3 * med["jax"]
@@ -499,11 +519,13 @@ def main(argv: list[str] | None = None) -> int:
 
     horizon = 100
     log(f"[rollout] {horizon} steps on Colorado Springs, random stable parameters (values do not change the timing)")
-    ro = bench_rollout(graph, _stable_params(graph), horizon, repeats * 5)
+    ro = bench_rollout(graph, _stable_params(graph), horizon, repeats * 9)  # cheap: many rounds for a steady median
     log(json.dumps(ro, indent=1))
     summary.update(
         rollout1_vs_scipy=ro["rollout1_vs_scipy"],
         rollout64_vs_scipy=ro["rollout64_vs_scipy"],
+        rollout64_vs_scipy_paired_median=ro["rollout64_vs_scipy_paired_median"],
+        rollout64_vs_scipy_paired_iqr=ro["rollout64_vs_scipy_paired_iqr"],
         rollout64_vs_numpy=ro["rollout64_vs_numpy"],
         rollout64_vmap_vs_scipy=ro["scipy64_ms"] / ro["jax_vmap64_ms"],
         rollout64_ms=ro["jax64_ms"],

@@ -5,7 +5,8 @@ Three ways to run the same 1000 steps of the same demand:
   libsumo   libsumo stepping from Python, reading nothing;
   snapshot  libsumo stepping and reading the per-step numpy snapshot
             (getters; getters plus lane positions; subscriptions).
-Prints medians over ``--repeats`` runs and the ratios; the last line with
+Prints medians over ``--repeats`` runs and the ratios, of wall time and of CPU
+time (the CPU ratio is the robust one on a shared machine); the last line with
 ``--json`` is one JSON object (``bare_s``, ``libsumo_s``, ``snapshot_s``,
 ``snapshot_over_bare``, ...).
 
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import subprocess
 import sys
@@ -30,22 +32,29 @@ REPO = Path(__file__).resolve().parents[1]
 COLORADO = REPO.parent / "shared" / "data" / "colorado_springs"
 
 
-def _bare(cfg: SessionConfig, steps: int) -> float:
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _bare(cfg: SessionConfig, steps: int) -> tuple[float, float]:
+    """``(wall_s, cpu_s)`` of the sumo binary (CPU time of the child process)."""
     cmd = [binary("sumo"), *cfg.command()[1:], "--end", str(steps)]
-    t0 = time.perf_counter()
+    c0, t0 = _children_cpu(), time.perf_counter()
     subprocess.run(cmd, check=True, capture_output=True)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, _children_cpu() - c0
 
 
-def _libsumo(cfg: SessionConfig, net, steps: int, *, read: bool) -> tuple[float, int]:
+def _libsumo(cfg: SessionConfig, net, steps: int, *, read: bool) -> tuple[float, float, int]:
+    """``(wall_s, cpu_s, vehicle_steps)``; SUMO runs inside this process, so its CPU time counts."""
     seen = 0
     with SumoSession(cfg, net, rv_type="__none__") as s:
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         for _ in range(steps):
             s.step()
             if read:
                 seen += len(s.snapshot().vid)
-        return time.perf_counter() - t0, seen
+        return time.perf_counter() - t0, time.process_time() - c0, seen
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -64,19 +73,27 @@ def main(argv: list[str] | None = None) -> int:
     base = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0)
     sub = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0, reader="subscriptions")
     lanepos = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0, lane_positions=True)
-    times: dict[str, list[float]] = {
-        "bare": [], "libsumo": [], "snapshot": [], "snapshot_lane_pos": [], "snapshot_subscriptions": []
-    }  # fmt: skip
+    names = ("bare", "libsumo", "snapshot", "snapshot_lane_pos", "snapshot_subscriptions")
+    times: dict[str, list[float]] = {k: [] for k in names}  # wall seconds
+    cpu: dict[str, list[float]] = {k: [] for k in names}  # CPU seconds: robust on a shared machine
     seen = 0
     for r in range(args.repeats):  # interleaved, so drift hits all variants alike
-        times["bare"].append(_bare(base, args.steps))
-        times["libsumo"].append(_libsumo(base, net, args.steps, read=False)[0])
-        t, seen = _libsumo(base, net, args.steps, read=True)
-        times["snapshot"].append(t)
-        times["snapshot_lane_pos"].append(_libsumo(lanepos, net, args.steps, read=True)[0])
-        times["snapshot_subscriptions"].append(_libsumo(sub, net, args.steps, read=True)[0])
-        print(f"repeat {r + 1}/{args.repeats}: " + ", ".join(f"{k} {v[-1]:.2f}s" for k, v in times.items()), file=sys.stderr)
+        for name, fn in (
+            ("bare", lambda: _bare(base, args.steps)),
+            ("libsumo", lambda: _libsumo(base, net, args.steps, read=False)[:2]),
+            ("snapshot", lambda: _libsumo(base, net, args.steps, read=True)),
+            ("snapshot_lane_pos", lambda: _libsumo(lanepos, net, args.steps, read=True)[:2]),
+            ("snapshot_subscriptions", lambda: _libsumo(sub, net, args.steps, read=True)[:2]),
+        ):
+            res = fn()
+            times[name].append(res[0])
+            cpu[name].append(res[1])
+            if name == "snapshot":
+                seen = res[2]
+        print(f"repeat {r + 1}/{args.repeats}: " + ", ".join(f"{k} {times[k][-1]:.2f}s/{cpu[k][-1]:.2f}cpu" for k in names),
+              file=sys.stderr)  # fmt: skip
     med = {k: statistics.median(v) for k, v in times.items()}
+    mcpu = {k: statistics.median(v) for k, v in cpu.items()}
     out = {
         "net": args.net,
         "steps": args.steps,
@@ -91,12 +108,19 @@ def main(argv: list[str] | None = None) -> int:
         "libsumo_over_bare": round(med["libsumo"] / med["bare"], 3),
         "snapshot_over_bare": round(med["snapshot"] / med["bare"], 3),
         "subscriptions_over_getters": round(med["snapshot_subscriptions"] / med["snapshot"], 3),
-        "snapshot_us_per_vehicle": round(1e6 * (med["snapshot"] - med["libsumo"]) / max(seen, 1), 3),
+        "snapshot_us_per_vehicle": round(1e6 * (mcpu["snapshot"] - mcpu["libsumo"]) / max(seen, 1), 3),
+        "bare_cpu_s": round(mcpu["bare"], 4),
+        "libsumo_cpu_s": round(mcpu["libsumo"], 4),
+        "snapshot_cpu_s": round(mcpu["snapshot"], 4),
+        "snapshot_over_bare_cpu": round(mcpu["snapshot"] / mcpu["bare"], 3),
+        "lane_pos_over_bare_cpu": round(mcpu["snapshot_lane_pos"] / mcpu["bare"], 3),
+        "subscriptions_over_getters_cpu": round(mcpu["snapshot_subscriptions"] / mcpu["snapshot"], 3),
     }
-    print(f"median of {args.repeats} runs, {args.steps} steps on {Path(args.net).name}:")
-    print(f"  bare sumo binary        {out['bare_s']:.3f} s")
-    print(f"  libsumo, no reads       {out['libsumo_s']:.3f} s  ({out['libsumo_over_bare']:.2f} x bare)")
-    print(f"  libsumo + snapshot      {out['snapshot_s']:.3f} s  ({out['snapshot_over_bare']:.2f} x bare, target <= 1.3)")
+    print(f"median of {args.repeats} runs, {args.steps} steps on {Path(args.net).name} (wall; CPU time in brackets):")
+    print(f"  bare sumo binary        {out['bare_s']:.3f} s  [{out['bare_cpu_s']:.3f} s]")
+    print(f"  libsumo, no reads       {out['libsumo_s']:.3f} s  ({out['libsumo_over_bare']:.2f} x bare) [{out['libsumo_cpu_s']:.3f} s]")
+    print(f"  libsumo + snapshot      {out['snapshot_s']:.3f} s  ({out['snapshot_over_bare']:.2f} x bare, target <= 1.3) "
+          f"[{out['snapshot_cpu_s']:.3f} s, {out['snapshot_over_bare_cpu']:.2f} x bare]")
     print(f"  ... plus lane positions {out['snapshot_lane_pos_s']:.3f} s  ({out['lane_pos_over_bare']:.2f} x bare)")
     print(f"  ... with subscriptions  {out['snapshot_subscriptions_s']:.3f} s  ({out['subscriptions_over_getters']:.2f} x getters)")
     print(f"  snapshot cost           {out['snapshot_us_per_vehicle']:.2f} us per vehicle-step")

@@ -8,6 +8,7 @@ from typing import Callable
 
 from experiments import data_cmds, forecast_cmds, main_job, net_cmds, route_selection, scenario_cmds
 from experiments.common import OneLineParser, run_cli
+from experiments.sweep import cli as sweep_cli
 
 # (group, command, help, description, add_arguments, run); group None: a top-level command.
 COMMANDS: tuple[tuple[str | None, str, str, str, Callable, Callable], ...] = (
@@ -33,6 +34,15 @@ COMMANDS: tuple[tuple[str | None, str, str, str, Callable, Callable], ...] = (
      "Runs the shortest-route baseline, the paper's route selection, ours and the noise floor with "
      "identical demand and seeds; writes OUT/summary.json and figures.",
      route_selection.add_arguments, route_selection.main),
+    ("sweep", "run", "run a TOML sweep of simulation jobs in parallel, resumable",
+     "Expand SWEEP.toml (networks x scenarios x RV targets x methods x seeds per experiment kind) into jobs and "
+     "run the ones not yet done in parallel processes; each finished job is one SQLite transaction.",
+     sweep_cli.add_run_arguments, sweep_cli.run),
+    ("sweep", "status", "done / pending / failed jobs of a sweep",
+     "Count the sweep's jobs by their row in the store (no row: pending).", sweep_cli.add_status_arguments, sweep_cli.status),
+    ("sweep", "example", "write an example sweep TOML",
+     "Write a sweep file to start from (--tiny: a few short jobs on the embedded city).",
+     sweep_cli.add_example_arguments, sweep_cli.example),
 )  # fmt: skip
 
 GROUPS = {
@@ -41,6 +51,7 @@ GROUPS = {
     "data": "collect forecasting data from SUMO",
     "forecast": "fit the coordinator's forecaster",
     "experiment": "the paper's experiments",
+    "sweep": "grids of simulation jobs with a resumable results store",
 }
 
 

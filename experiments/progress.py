@@ -24,7 +24,8 @@ class Progress:
         frac = min(1.0, done / self.total)
         elapsed = time.perf_counter() - self.t0
         eta = elapsed / frac - elapsed if frac > 0 else float("nan")
-        text = f"{self.label} {done}/{self.total} {frac:6.1%} {elapsed:6.1f}s eta {eta:5.1f}s {extra}"
+        eta_text = f"{eta:5.1f}s" if frac > 0 else "    ?"  # no estimate before the first task ends
+        text = f"{self.label} {done}/{self.total} {frac:6.1%} {elapsed:6.1f}s eta {eta_text} {extra}"
         if self.tty:
             width = 24
             filled = int(width * frac)

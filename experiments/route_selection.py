@@ -67,8 +67,12 @@ def _compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
-def run_job(job: RouteJob) -> dict:
-    """Runs one job in this process and returns its result dict."""
+def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
+    """Runs one job in this process and returns its result dict.
+
+    ``sumo_args``: further SUMO options (e.g. ``sumo_shell.outputs.native_outputs``'s);
+    they add output files and change nothing simulated, so they are not part of the job key.
+    """
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     _compilation_cache()
     from mtjax.forecast import propagation
@@ -104,7 +108,7 @@ def run_job(job: RouteJob) -> dict:
                 on_estimate=lambda est: tracker.update_estimate(est["p_e"], est["observed"]),
             )  # fmt: skip
         n = net.n_segments
-        with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=job.seed), net) as session:
+        with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=job.seed, extra_args=tuple(sumo_args)), net) as session:
             res = run_loop(
                 session, job.steps, controller,
                 on_progress=lambda k, c, s: tracker.update_truth(ground_truth(s, n)), stop_when_empty=False,
@@ -117,6 +121,7 @@ def run_job(job: RouteJob) -> dict:
             "controller_s_per_step": round(res.controller_s / max(res.metrics["steps"], 1), 6),
             "shortage": tracker.summary(),
             "per_segment_si": [None if not np.isfinite(v) else round(float(v), 5) for v in tracker.per_segment()],
+            "per_segment_rv_rate": [None if not np.isfinite(v) else round(float(v), 5) for v in tracker.cumulative_rates()],
             "expected_rv_share": built.expected_rv_share,
             "low_rv_spawns": list(built.low_rv_spawns),
         }
@@ -320,7 +325,9 @@ def main(args: argparse.Namespace) -> int:
     summary = summarize(jobs, out / "jobs", config)
     summary["wall_s"] = round(time.perf_counter() - t0, 1)
     summary["failed"] = failed
+    summary["aggregate"] = aggregate(summary)
     write_json_atomic(out / "summary.json", summary)
+    (out / "summary.md").write_text(aggregate_markdown(summary))
     figs = _figures(summary, jobs, out / "jobs", out, net)
     _print_table(summary)
     print(f"wrote {out / 'summary.json'}" + (f" and {', '.join(figs)}" if figs else ""))
@@ -328,6 +335,56 @@ def main(args: argparse.Namespace) -> int:
         print(f"{len(failed)} job(s) failed; first: {failed[0]}", file=sys.stderr)
         return 1
     return 0
+
+
+def aggregate(summary: dict) -> list[dict]:
+    """Mean and standard deviation over seeds per (scenario, target)."""
+    cells: dict[tuple, list[dict]] = {}
+    for r in summary["runs"]:
+        cells.setdefault((r["scenario"], r["target"]), []).append(r)
+    keys = ("overall_rv_share", "si_baseline", "si_paper", "si_ours", "si_floor", "reduction", "reduction_paper",
+            "reduction_common", "reduction_common_paper", "reroutes_paper", "reroutes_ours", "extra_vkm_paper",
+            "extra_vkm_ours", "framework_ms_per_step_paper", "framework_ms_per_step_ours")  # fmt: skip
+    out = []
+    for (scen, target), rows in sorted(cells.items()):
+        agg = {"scenario": scen, "target": target, "seeds": len(rows)}
+        for k in keys:
+            vals = [r[k] for r in rows if isinstance(r.get(k), (int, float))]
+            if vals:
+                agg[k] = {"mean": float(np.mean(vals)), "std": float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0}
+        out.append(agg)
+    return out
+
+
+def aggregate_markdown(summary: dict) -> str:
+    """The per-cell table (mean ± std over seeds) as markdown."""
+    lines = [
+        "| scenario | target | seeds | RV share | SI baseline | SI paper | SI ours | SI floor | reduction paper | "
+        "reduction ours | reduction ours (common segments) | re-routings ours | extra veh-km ours | framework ms/step ours |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for a in aggregate(summary):
+        def f(k, pct=False, digits=3):
+            v = a.get(k)
+            if v is None:
+                return "-"
+            m, sd = (100 * v["mean"], 100 * v["std"]) if pct else (v["mean"], v["std"])
+            return f"{m:.{digits}f} ± {sd:.{digits}f}" + (" %" if pct else "")
+        lines.append(
+            f"| {a['scenario']} | {a['target']} | {a['seeds']} | {f('overall_rv_share')} | {f('si_baseline')} | "
+            f"{f('si_paper')} | {f('si_ours')} | {f('si_floor')} | {f('reduction_paper', True, 1)} | "
+            f"{f('reduction', True, 1)} | {f('reduction_common', True, 1)} | {f('reroutes_ours', digits=0)} | "
+            f"{f('extra_vkm_ours', True, 2)} | {f('framework_ms_per_step_ours', digits=1)} |"
+        )
+    if summary.get("ldp"):
+        lines += ["", "| scenario | target | epsilon | seeds | SI ours with LDP |", "|---|---|---|---|---|"]
+        cells: dict[tuple, list[float]] = {}
+        for r in summary["ldp"]:
+            cells.setdefault((r["scenario"], r["target"], r["epsilon"]), []).append(r["si"])
+        for (scen, t, e), v in sorted(cells.items()):
+            sd = float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
+            lines.append(f"| {scen} | {t} | {e} | {len(v)} | {np.mean(v):.4f} ± {sd:.4f} |")
+    return "\n".join(lines) + "\n"
 
 
 def _print_table(summary: dict) -> None:

@@ -52,8 +52,13 @@ class RunSpec:
         return f"run_{self.scenario}_s{self.seed}.npz"
 
 
-def collect_run(spec: RunSpec, out_file: str | Path | None = None, *, workdir: str | Path | None = None) -> dict[str, np.ndarray]:
-    """Simulates one run and returns (and optionally writes atomically) its ``(T, E)`` arrays."""
+def collect_run(
+    spec: RunSpec, out_file: str | Path | None = None, *, workdir: str | Path | None = None, extra_args: tuple[str, ...] = ()
+) -> dict[str, np.ndarray]:
+    """Simulates one run and returns (and optionally writes atomically) its ``(T, E)`` arrays.
+
+    ``extra_args``: further SUMO options (output files, ``sumo_shell.outputs``).
+    """
     net = load_network(spec.net)
     n = net.n_segments
     cfg = scenario_config(spec.scenario, spawn_rv_rate=spec.spawn_rv_rate, seed=spec.seed, departure_window_s=float(spec.steps))
@@ -61,7 +66,7 @@ def collect_run(spec: RunSpec, out_file: str | Path | None = None, *, workdir: s
     built = build_scenario(net, cfg, tmp, end_s=spec.steps + 1)
     sense = jax.jit(lambda v: sensing.crowdsense(net.graph, v, spec.radius_m)[1])
     out = {k: np.zeros((spec.steps, n), np.bool_ if k.endswith("mask") else np.float32) for k in RUN_ARRAYS}
-    with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=spec.seed), net) as session:
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=spec.seed, extra_args=tuple(extra_args)), net) as session:
         for t in range(spec.steps):
             session.step()
             snap = session.snapshot()

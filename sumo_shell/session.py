@@ -10,6 +10,7 @@ ignored by SUMO (``ignore-route-errors``) and counted by us on ``set_routes``.
 from __future__ import annotations
 
 import contextlib
+from itertools import repeat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, NamedTuple, Sequence
@@ -188,15 +189,17 @@ class SumoSession:
 
     # state ---------------------------------------------------------------
     def _register(self, ids: Sequence[str]) -> np.ndarray:
-        veh = self.traci.vehicle
-        out = np.empty(len(ids), dtype=np.int32)
-        for k, v in enumerate(ids):
-            i = self._vid.get(v)
-            if i is None:
+        # one C-level dict lookup per vehicle; only new vehicles take the Python path
+        out = np.fromiter(map(self._vid.get, ids, repeat(-1)), dtype=np.int32, count=len(ids))
+        new = np.flatnonzero(out < 0)
+        if new.size:
+            veh = self.traci.vehicle
+            for k in new.tolist():
+                v = ids[k]
                 i = len(self._vid_rv)
                 self._vid[v] = i
                 self._vid_rv.append(veh.getTypeID(v) == self.rv_type)
-            out[k] = i
+                out[k] = i
         return out
 
     def snapshot(self) -> Snapshot:
@@ -223,13 +226,10 @@ class SumoSession:
                 lane_pos = np.fromiter(map(veh.getLanePosition, ids), dtype=np.float32, count=n)
             else:
                 lane_pos = np.full(n, np.nan, dtype=np.float32)
-        segment = np.fromiter(map(self._edge_get, road), dtype=np.int32, count=n)
+        segment = np.fromiter(map(self._edge_index.get, road, repeat(-1)), dtype=np.int32, count=n)
         waiting = self._accumulate_waiting(vid, speed)
         rv = self._rv_of(vid)
         return Snapshot(self.time_s, vid, segment, lane_pos, pos[:, 0], pos[:, 1], speed, waiting, rv)
-
-    def _edge_get(self, road: str) -> int:
-        return self._edge_index.get(road, -1)
 
     def _rv_of(self, vid: np.ndarray) -> np.ndarray:
         if self._rv_arr.size < len(self._vid_rv):

@@ -55,6 +55,11 @@ class ShortageTracker:
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(self._occ_steps > 0, self._si_sum / self._occ_steps, np.nan)
 
+    def cumulative_rates(self) -> np.ndarray:
+        """``(n,) float64`` per segment RV-steps / vehicle-steps over the run (the ``cumulative`` basis); NaN where never held."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self._veh_steps > 0, self._rv_steps / self._veh_steps, np.nan)
+
     def summary(self) -> dict:
         seg = self.per_segment()
         held = self._veh_steps > 0

@@ -13,7 +13,7 @@ import pytest
 from mtjax import RoadGraph, predecessor_table, propagation
 
 WIDTH = 6
-fit = jax.jit(propagation.fit, static_argnames=("self_loop", "ridge", "width", "chunk"))
+fit = jax.jit(propagation.fit, static_argnames=("self_loop", "ridge", "width", "chunk", "observed_inputs", "huber", "iterations"))
 rollout = jax.jit(propagation.rollout, static_argnames=("horizon",))
 
 
@@ -183,3 +183,60 @@ def test_propagation__jitted_entry_points_trace_once_per_shape():
         x = simulate(graph, s)[..., 0]
         jg(jf(graph, x), graph, jnp.asarray(x[0, 0]))
     assert traces == {"fit": 1, "rollout": 1}
+
+
+def test_fit__target_only_mask_matches_numpy_lstsq():
+    graph = random_graph(3)
+    x = simulate(graph, 3)
+    mask = np.random.default_rng(3).random(x.shape[:3]) > 0.3
+    params = fit(graph, x[..., 0], mask, width=WIDTH, observed_inputs=False)
+    # Reference: rows kept where the target is observed, inputs taken as given.
+    self_w, alpha, icpt = ref_fit_target_only(graph, x, mask)
+    np.testing.assert_allclose(np.asarray(params.self_weight), self_w, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(propagation.arc_weights(params, graph)), alpha, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(params.intercept), icpt, atol=2e-3)
+
+
+def ref_fit_target_only(graph, x, mask):
+    runs, t, n, f = x.shape
+    pred, pm = predecessor_table(graph)
+    s, r = np.asarray(graph.senders), np.asarray(graph.receivers)
+    alpha, self_w, icpt = np.zeros((s.size, f)), np.zeros((n, f)), np.zeros((n, f))
+    xin, yout = x[:, :-1].reshape(-1, n, f), x[:, 1:].reshape(-1, n, f)
+    for e in range(n):
+        preds = pred[e][pm[e]].tolist()
+        ok = mask[:, 1:].reshape(-1, n)[:, e]
+        design = np.concatenate([xin[ok][:, [e] + preds, 0], np.ones((ok.sum(), 1))], axis=1).astype(np.float64)
+        coef = np.linalg.lstsq(design, yout[ok][:, e, 0], rcond=None)[0]
+        self_w[e, 0], icpt[e, 0] = coef[0], coef[-1]
+        for j, q in enumerate(preds):
+            alpha[np.flatnonzero((s == q) & (r == e))[0], 0] = coef[j + 1]
+    return self_w, alpha, icpt
+
+
+def test_fit__huber_matches_numpy_irls():
+    graph = random_graph(4)
+    x = simulate(graph, 4)
+    rng = np.random.default_rng(4)
+    hit = rng.random(x.shape) < 0.03
+    x[hit] += rng.choice([-1.0, 1.0], hit.sum())  # rare jumps, as in a crowdsensed estimate
+    delta, iters = 0.05, 4
+    params = fit(graph, x[..., 0], width=WIDTH, huber=delta, iterations=iters)
+    pred, pm = predecessor_table(graph)
+    s, r = np.asarray(graph.senders), np.asarray(graph.receivers)
+    n = graph.n_segments
+    xin, yout = x[:, :-1, :, 0].reshape(-1, n), x[:, 1:, :, 0].reshape(-1, n)
+    alpha = np.zeros(s.size)
+    for e in range(n):
+        preds = pred[e][pm[e]].tolist()
+        z = np.concatenate([xin[:, [e] + preds], np.ones((xin.shape[0], 1))], axis=1).astype(np.float64)
+        y = yout[:, e].astype(np.float64)
+        w = np.ones_like(y)
+        for it in range(iters + 1):
+            coef = np.linalg.solve((z * w[:, None]).T @ z, (z * w[:, None]).T @ y)
+            w = np.minimum(1.0, delta / np.maximum(np.abs(y - z @ coef), 1e-12))
+        np.testing.assert_allclose(float(params.self_weight[e, 0]), coef[0], atol=3e-3)
+        np.testing.assert_allclose(float(params.intercept[e, 0]), coef[-1], atol=3e-3)
+        for j, q in enumerate(preds):
+            alpha[np.flatnonzero((s == q) & (r == e))[0]] = coef[j + 1]
+    np.testing.assert_allclose(np.asarray(propagation.arc_weights(params, graph))[:, 0], alpha, atol=3e-3)

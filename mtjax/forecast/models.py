@@ -81,12 +81,39 @@ def _propagation_module():
 def _jitted_rollouts() -> Callable:
     """Jitted ``(params, graph, x0 (B, E), horizon) -> (B, horizon, E)``.
 
-    Built on the stable ``propagation.rollout`` (vmapped over start states) rather than
-    ``rollout_many``, whose batch layout is an internal performance choice.
+    Uses ``propagation.rollout_many`` (batch on the trailing axis; measured ~3x
+    faster than ``vmap`` over ``rollout`` on CPU) and transposes once outside the scan.
     """
     prop = _propagation_module()
-    many = jax.vmap(prop.rollout, in_axes=(None, None, 0, None))
+
+    def many(params, graph, x0, horizon):
+        return jnp.transpose(prop.rollout_many(params, graph, x0.T, horizon), (2, 0, 1))
+
     return jax.jit(many, static_argnums=(3,))
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_fit(width: int, huber: float | None, iterations: int, masked: bool) -> Callable:
+    """Jitted ``propagation.fit(graph, inputs, mask)`` per static option set (inputs taken as given)."""
+    prop = _propagation_module()
+    f = functools.partial(prop.fit, width=width, observed_inputs=False, huber=huber, iterations=iterations,
+                          chunk=512)
+    return jax.jit(f) if masked else jax.jit(lambda g, x, _m: f(g, x))
+
+
+def _validation_mae(params: Any, val: ForecastSeries, horizon: int, stride: int = 50) -> float:
+    """Masked MAE of ``horizon``-step rollouts from every ``stride``-th validation step."""
+    r, t, _ = val.inputs.shape
+    h = max(1, min(int(horizon), t - 1))
+    starts = np.arange(0, t - h, stride)
+    if starts.size == 0:
+        return float("inf")
+    x0 = val.inputs[:, starts].reshape(-1, val.inputs.shape[-1])  # (R*S, E)
+    pred = np.asarray(_jitted_rollouts()(params, val.graph, jnp.asarray(x0), h))  # (R*S, h, E)
+    idx = starts[:, None] + np.arange(1, h + 1)[None]  # (S, h)
+    truth = val.targets[:, idx].reshape(pred.shape)
+    mask = val.mask[:, idx].reshape(pred.shape)
+    return float(np.abs(pred - truth)[mask].mean()) if mask.any() else float("inf")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -120,21 +147,69 @@ class FittedPropagation:
 
 @dataclasses.dataclass(frozen=True)
 class PropagationForecaster:
-    """Fits ``propagation.fit(graph, series)`` (least squares, self term on).
+    """Fits ``propagation.fit`` (self term on) where the target is observed.
 
-    It is fitted on the filled training inputs (the series it is fed when
-    forecasting), without a mask; forecasts start from the last history step.
+    Regressors are the filled training inputs (what the model is fed when
+    forecasting); a transition counts only where its target was observed, the
+    points the benchmark scores (fitting the carried-forward gaps as if they
+    were data taught the model that nothing changes). The loss is Huber with
+    threshold ``huber_scale`` x the standard deviation of the observed
+    training targets (``None``: least squares), fitted by ``iterations``
+    reweighting passes: the crowdsensed estimate jumps (one RV entering a
+    segment of few vehicles), and least squares chases those jumps at the
+    expense of the typical point that MAE scores.
+
+    With ``select_on_val`` both this fit and the paper's plain least squares
+    on the filled series (every transition, masked or not) are fitted, and the
+    one with the lower validation MAE over ``val_horizon``-step rollouts is
+    kept (``info["fit_on"]``): which is better depends on the target (RV rate
+    or vehicle count) and was measured, not assumed.
+
+    Attributes:
+      history: input window (only the last step is used).
+      huber_scale: Huber threshold relative to the target's spread.
+      iterations: reweighting passes.
+      select_on_val: choose between the two fits on the validation runs.
+      val_horizon: rollout length of that validation score.
     """
 
     history: int = 1
+    huber_scale: float | None = 0.5
+    iterations: int = 3
+    select_on_val: bool = True
+    val_horizon: int = 100
     name: str = PROPAGATION
 
     def fit(self, train: ForecastSeries, val: ForecastSeries) -> FittedPropagation:
-        prop = _propagation_module()
-        params = prop.fit(train.graph, jnp.asarray(train.inputs, dtype=jnp.float32))
+        from mtjax.graph import max_degree
+
+        seen = train.mask
+        spread = float(np.std(train.targets[seen])) if seen.any() else 1.0
+        huber = None if self.huber_scale is None else float(self.huber_scale * max(spread, 1e-6))
+        width = max(1, int(max_degree(train.graph)))
+        x = jnp.asarray(train.inputs, dtype=jnp.float32)
+        candidates = {
+            # The paper's least squares on the filled series (every transition).
+            "filled": lambda: _jitted_fit(width, None, 0, False)(train.graph, x, None),
+            # Only transitions with an observed target, Huber loss.
+            "observed": lambda: _jitted_fit(width, huber, int(self.iterations), True)(
+                train.graph, x, jnp.asarray(seen)),
+        }
+        if not self.select_on_val:
+            candidates = {"observed": candidates["observed"]}
+        scores, fitted = {}, {}
+        for name, make in candidates.items():
+            fitted[name] = make()
+            scores[name] = _validation_mae(fitted[name], val, self.val_horizon) if len(candidates) > 1 else 0.0
+        best = min(scores, key=lambda k: scores[k])
+        params = fitted[best]
         n_obs = np.asarray(params.n_obs)
-        return FittedPropagation(params, train.graph, {"history_used": 1, "self_loop": True,
-                                                       "segments_without_data": int(np.sum(n_obs == 0))})
+        return FittedPropagation(params, train.graph, {
+            "history_used": 1, "self_loop": True, "fit_on": best,
+            "huber": huber if best == "observed" else None,
+            "iterations": int(self.iterations) if best == "observed" and huber is not None else 0,
+            "val_mae": {k: float(v) for k, v in scores.items()},
+            "segments_without_data": int(np.sum(n_obs == 0))})
 
     def load(self, path: str | os.PathLike, graph: RoadGraph) -> FittedPropagation:
         prop = _propagation_module()

@@ -11,14 +11,17 @@ gives the paper's formula literally.
 With ``F`` features every feature has its own coefficients (no mixing
 across features): ``alpha`` is per arc *and* feature.
 
-Fit: for each segment, a least-squares problem over all training
-transitions whose input and target are observed. The per-segment Gram
-matrices of the *centred* regressors are accumulated in time chunks (so the
-``(T, n, width)`` design never sits in memory) and solved in one batched
-``solve``; a ridge term ``ridge * mean(diag)`` keeps rank-deficient segments
-(constant or duplicated predecessors) solvable and tends to the minimum-norm
-least-squares solution as ``ridge -> 0``. Centring makes the float32 normal
-equations accurate and leaves the intercept unpenalised.
+Fit: for each segment, a least-squares problem over the training
+transitions whose target (and, with ``observed_inputs``, every regressor) is
+observed; optionally a Huber loss by iteratively reweighted least squares.
+The per-segment moment sums of ``[regressors, target]`` are accumulated in one
+pass over row chunks, in a ``(F*n, rows)`` layout (row gathers from a 2-D
+view, sums along the contiguous axis), around a fixed per-segment shift that
+keeps float32 accurate; the exact weighted centring follows, so the
+intercept is unpenalised. One batched ``solve``; a ridge term
+``ridge * mean(diag)`` keeps rank-deficient segments (constant or duplicated
+predecessors) solvable and tends to the minimum-norm least-squares solution
+as ``ridge -> 0``.
 
 Predict gathers over the padded predecessor table (no dense adjacency). The
 rollout is a ``lax.scan``; :func:`rollout_many` keeps the batch on the
@@ -138,60 +141,65 @@ def fit(
     # moment sums accurate; the exact weighted centring is applied afterwards,
     # which leaves the intercept unpenalised.
     shift = jnp.mean(x, axis=(0, 1))  # (n, F)
-    x = jnp.transpose(x - shift[None, None], (0, 1, 3, 2))  # (R, T, F, n): segments on the fast axis
-    # Transitions as rows, padded to whole chunks (padding rows have weight 0).
-    xin = x[:, :-1].reshape(-1, f, n)
-    yout = x[:, 1:].reshape(-1, f, n)
-    min_ = m[:, :-1].reshape(-1, n)
-    mout = m[:, 1:].reshape(-1, n)
-    rows = xin.shape[0]
-    c = max(1, min(chunk, rows))
+    # Layout (F*n, rows): a segment's rows are contiguous, so each regressor
+    # column is a gather of whole rows from a 2-D view (the fast path on CPU,
+    # as in the rollout) and every sum runs along the contiguous axis.
+    x = x - shift[None, None]
+    xin = jnp.transpose(x[:, :-1], (3, 2, 0, 1)).reshape(f * n, -1)  # (F*n, rows)
+    yout = jnp.transpose(x[:, 1:], (3, 2, 0, 1)).reshape(f * n, -1)
+    min_ = jnp.transpose(m[:, :-1], (2, 0, 1)).reshape(n, -1)  # (n, rows)
+    mout = jnp.transpose(m[:, 1:], (2, 0, 1)).reshape(n, -1)
+    rows = xin.shape[1]
+    c = max(1, min(chunk * 8, rows))  # rows per chunk (wider chunks: the work per row is small)
     n_chunks = -(-rows // c)
     pad = n_chunks * c - rows
 
     def chunked(a):
-        a = jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))
-        return a.reshape((n_chunks, c) + a.shape[1:])
+        a = jnp.pad(a, [(0, 0), (0, pad)])  # padding rows have weight 0
+        return jnp.transpose(a.reshape(a.shape[0], n_chunks, c), (1, 0, 2))
 
     xin, yout, min_, mout = chunked(xin), chunked(yout), chunked(min_), chunked(mout)
     zshift = jnp.where(nbm[:, :, None], shift[nb], 0.0)  # (n, k, F)
-    nbm_t = nbm.T  # (k, n)
+    flat_nb = (nb[None, :, :] + n * jnp.arange(f, dtype=jnp.int32)[:, None, None]).reshape(f * n, k)
+    nbm_f = jnp.tile(nbm, (f, 1))  # (F*n, k)
     pairs = [(i, j) for i in range(k + 1) for j in range(i, k + 1)]  # upper triangle of [z, y]
 
     def columns(xc, yc, mc, oc):
-        """Regressor columns ``k x (c, F, n)`` (0 where padded), the target, row weights ``(c, n)``."""
-        cols = [jnp.where(nbm_t[j][None, None], xc[:, :, nb[:, j]], 0.0) for j in range(k)]
+        """Regressor columns ``k x (F*n, c)`` (0 where padded), the target, row weights ``(F*n, c)``."""
+        cols = [jnp.where(nbm_f[:, j:j + 1], xc[flat_nb[:, j]], 0.0) for j in range(k)]
         ok = oc
         if observed_inputs:
             for j in range(k):
-                ok = ok & (mc[:, nb[:, j]] | ~nbm_t[j][None])
-        return cols + [yc], ok.astype(jnp.float32)
+                ok = ok & (mc[nb[:, j]] | ~nbm[:, j:j + 1])
+        return cols + [yc], jnp.tile(ok.astype(jnp.float32), (f, 1))
 
     def moments(coef, icpt, reweight):
         """Weighted sums ``S0 (n,F)``, ``S1 (n,F,k+1)``, ``S2 (n,F,k+1,k+1)`` of ``[z, y]``."""
+        cf = None if coef is None else jnp.transpose(coef, (1, 0, 2)).reshape(f * n, k)
+        ic = None if icpt is None else icpt.T.reshape(f * n, 1)
 
         def body(carry, data):
-            u, wgt = columns(*data)
-            wf = jnp.broadcast_to(wgt[:, None, :], u[0].shape)  # (c, F, n)
+            u, wf = columns(*data)
             if reweight:
-                res = u[k] - icpt.T[None]
+                res = u[k] - ic
                 for j in range(k):
-                    res = res - coef[:, :, j].T[None] * u[j]
+                    res = res - cf[:, j:j + 1] * u[j]
                 wf = wf * jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(res), 1e-12))
             s0, s1, s2 = carry
             wu = [wf * a for a in u]
-            # One fused multiply-reduce per column pair, vectorised over segments.
-            s1 = s1 + jnp.stack([a.sum(0) for a in wu])
-            s2 = s2 + jnp.stack([jnp.sum(wu[i] * u[j], axis=0) for i, j in pairs])
-            return (s0 + wf.sum(0), s1, s2), None
+            # One fused multiply-reduce per column pair, along the contiguous axis.
+            s1 = s1 + jnp.stack([a.sum(1) for a in wu])
+            s2 = s2 + jnp.stack([jnp.sum(wu[i] * u[j], axis=1) for i, j in pairs])
+            return (s0 + wf.sum(1), s1, s2), None
 
-        init = (jnp.zeros((f, n)), jnp.zeros((k + 1, f, n)), jnp.zeros((len(pairs), f, n)))
+        init = (jnp.zeros((f * n,)), jnp.zeros((k + 1, f * n)), jnp.zeros((len(pairs), f * n)))
         (s0, s1, s2), _ = jax.lax.scan(body, init, (xin, yout, min_, mout))
         full = [[None] * (k + 1) for _ in range(k + 1)]
         for p, (i, j) in enumerate(pairs):
             full[i][j] = full[j][i] = s2[p]
-        s2 = jnp.stack([jnp.stack(row) for row in full])  # (k+1, k+1, F, n)
-        return s0.T, jnp.transpose(s1, (2, 1, 0)), jnp.transpose(s2, (3, 2, 0, 1))
+        s2 = jnp.stack([jnp.stack(row) for row in full]).reshape(k + 1, k + 1, f, n)
+        s1 = s1.reshape(k + 1, f, n)
+        return s0.reshape(f, n).T, jnp.transpose(s1, (2, 1, 0)), jnp.transpose(s2, (3, 2, 0, 1))
 
     def solve(s0, s1, s2):
         safe = jnp.maximum(s0, 1e-12)

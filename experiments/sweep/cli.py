@@ -1,0 +1,153 @@
+"""``mtjax sweep run | status | example``: the command-line edge of the sweep runner."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from experiments.common import CliError
+from experiments.sweep.config import SweepConfig, SweepConfigError, load_sweep
+
+TINY = """\
+# A tiny sweep on the embedded default city: 6 route-selection jobs of 120 steps
+# and 2 forecasting-data runs of 60 steps (about a minute with 2 workers).
+[sweep]
+name = "tiny"
+store = "tiny.sqlite"        # relative to this file; artefacts go to tiny.sqlite.files/
+sumo_outputs = false         # true (or --sumo-outputs): SUMO tripinfo + per-step edgeData per job
+
+[route_selection]
+networks = ["default"]       # "default": the embedded city; otherwise .net.xml[.gz] paths
+scenarios = ["evening"]
+targets = [0.5]
+methods = ["baseline", "paper", "ours"]
+seeds = [0, 1]
+steps = 120
+period_steps = 10
+
+[forecast_data]
+networks = ["default"]
+scenarios = ["morning", "night"]
+spawn_rv_rates = [0.55]
+seeds = [0]
+steps = 60
+"""
+
+FULL = """\
+# The paper-sized sweep on the embedded default city (hours of CPU time).
+[sweep]
+name = "paper"
+store = "paper.sqlite"
+sumo_outputs = false
+
+[route_selection]
+networks = ["default"]
+scenarios = ["morning", "evening", "night"]
+targets = [0.5]
+methods = ["baseline", "paper", "ours", "floor"]
+seeds = 3                    # a count means seeds 0, 1, 2
+steps = 900
+period_steps = 10
+# forecaster = "prop.npz"    # from `mtjax forecast fit`; without it the coordinator detects on its estimate
+
+[forecast_data]
+networks = ["default"]
+scenarios = ["morning", "evening", "night"]
+spawn_rv_rates = [0.55]
+seeds = 7
+steps = 2000
+radius_m = 30.0
+"""
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sweep", help="the sweep's TOML file")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a value of the file, e.g. route_selection.steps=60 or 'route_selection.seeds=[0,1]' "
+                   "(repeatable; give status the same overrides as run)")  # fmt: skip
+    p.add_argument("--store", default=None, help="results store (default: the file's [sweep] store)")
+    p.add_argument("--sumo-outputs", action="store_true",
+                   help="SUMO tripinfo + per-step edgeData per job (same as --set sweep.sumo_outputs=true)")  # fmt: skip
+
+
+def _load(args: argparse.Namespace) -> tuple[SweepConfig, list]:
+    from experiments.sweep.jobs import expand
+
+    overrides = list(args.overrides) + (["sweep.sumo_outputs=true"] if args.sumo_outputs else [])
+    try:
+        config = load_sweep(args.sweep, overrides, store=args.store)
+    except SweepConfigError as exc:
+        raise CliError(str(exc)) from None
+    return config, expand(config)
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    _common(p)
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the jobs as Ray tasks on a cluster (needs the 'ray' extra); 'local' starts one here")  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    from experiments.sweep.runner import RayUnavailable, run_jobs, run_jobs_ray
+
+    if args.workers < 1:
+        raise CliError("--workers must be >= 1")
+    config, jobs = _load(args)
+    if args.ray:
+        try:
+            rep = run_jobs_ray(jobs, config.store, address=args.ray, workers=args.workers, label=config.name)
+        except RayUnavailable as exc:
+            raise CliError(str(exc)) from None
+    else:
+        rep = run_jobs(jobs, config.store, workers=args.workers, label=config.name)
+    rate = f", {rep.jobs_per_hour:.0f} jobs/hour" if rep.ran else ""
+    print(f"{config.name}: {rep.done} done, {rep.failed} failed, {rep.pending} pending of {rep.total}; "
+          f"ran {rep.ran} in {rep.wall_s:.1f} s{rate}; store {config.store}")  # fmt: skip
+    if rep.failed:
+        print(f"{rep.failed} job(s) failed (errors in the store; `mtjax sweep run` again retries them)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_status_arguments(p: argparse.ArgumentParser) -> None:
+    _common(p)
+    p.add_argument("--json", action="store_true", help='one JSON object {"done", "pending", "failed"}')
+
+
+def status(args: argparse.Namespace) -> int:
+    from experiments.sweep.store import SweepStore
+
+    config, jobs = _load(args)
+    keys = {j.key() for j in jobs}
+    if config.store.exists():
+        with SweepStore(config.store) as store:
+            counts = store.counts(keys)
+            errors = [r for r in store.rows() if r.status == "failed" and r.key in keys]
+    else:
+        counts, errors = {"done": 0, "pending": len(keys), "failed": 0}, []
+    if args.json:
+        print(json.dumps(counts))
+        return 0
+    print(f"{config.name}: {counts['done']} done, {counts['pending']} pending, {counts['failed']} failed "
+          f"of {len(keys)} jobs; store {config.store}")  # fmt: skip
+    for r in errors[:5]:
+        print(f"  failed {r.kind} {r.key} (attempt {r.attempts}): {(r.error or '').splitlines()[0]}")
+    return 0
+
+
+def add_example_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tiny", action="store_true", help="a few short jobs (about a minute with 2 workers)")
+    p.add_argument("--out", required=True, help="the TOML file to write")
+
+
+def example(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if out.parent and not out.parent.exists():
+        raise CliError(f"folder does not exist: {out.parent}")
+    out.write_text(TINY if args.tiny else FULL)
+    print(f"wrote {out}; run it with: mtjax sweep run {out}")
+    return 0

@@ -1,0 +1,245 @@
+"""Typed sweep configs: a TOML file (``tomllib``) plus ``--set KEY=VALUE`` overrides.
+
+A sweep is one ``[sweep]`` table and one table per experiment kind; each kind
+is a grid (networks x scenarios x RV targets x methods x seeds) expanded into
+jobs by ``experiments.sweep.jobs.expand``. Paths in the file (networks, the
+store, a forecaster) are relative to the file's folder; network ``"default"``
+is the embedded city.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "SweepConfigError", "RouteSelectionGrid", "ForecastDataGrid", "SweepConfig", "KINDS", "load_sweep", "parse_override",
+]  # fmt: skip
+
+KINDS = ("route_selection", "forecast_data")
+NOT_YET = {"coordination": "the coordination experiment does not exist yet"}
+
+
+class SweepConfigError(ValueError):
+    """A malformed or inconsistent sweep file (reported as one line)."""
+
+
+@dataclass(frozen=True)
+class RouteSelectionGrid:
+    """``[route_selection]``: jobs of ``experiments.route_selection.run_job``.
+
+    Attributes:
+      networks: network files or ``"default"``.
+      scenarios: times of day (``sumo_shell.scenarios.TIMES_OF_DAY``).
+      targets: target RV rates in (0, 1); spawn rate = target + 0.05.
+      methods: of ``experiments.route_selection.METHODS``.
+      seeds: demand and SUMO seeds.
+      steps: simulated seconds per job.
+      period_steps: coordinator round every K steps.
+      forecaster: fitted propagation parameters (.npz) for paper/ours, or None.
+      ldp_epsilon: epsilon-LDP rate reports for paper/ours, or None.
+    """
+
+    networks: tuple[str, ...] = ("default",)
+    scenarios: tuple[str, ...] = ("evening",)
+    targets: tuple[float, ...] = (0.5,)
+    methods: tuple[str, ...] = ("baseline", "paper", "ours", "floor")
+    seeds: tuple[int, ...] = (0,)
+    steps: int = 900
+    period_steps: int = 10
+    forecaster: str | None = None
+    ldp_epsilon: float | None = None
+
+    def validate(self) -> None:
+        from experiments.route_selection import METHODS
+
+        _check_scenarios(self.scenarios, "route_selection")
+        _check_members(self.methods, METHODS, "route_selection.methods")
+        if not self.targets or any(not 0 < t < 1 for t in self.targets):
+            raise SweepConfigError(f"route_selection.targets must be numbers in (0, 1), got {list(self.targets)}")
+        _check_common(self, "route_selection")
+        if self.period_steps < 1:
+            raise SweepConfigError("route_selection.period_steps must be >= 1")
+        if self.ldp_epsilon is not None and self.ldp_epsilon <= 0:
+            raise SweepConfigError("route_selection.ldp_epsilon must be > 0")
+        if self.forecaster is not None and not Path(self.forecaster).exists():
+            raise SweepConfigError(f"route_selection.forecaster not found: {self.forecaster}")
+
+
+@dataclass(frozen=True)
+class ForecastDataGrid:
+    """``[forecast_data]``: runs of ``sumo_shell.collect.collect_run`` (arrays stored as .npz).
+
+    Attributes:
+      networks: network files or ``"default"``.
+      scenarios: times of day.
+      spawn_rv_rates: RV probabilities at spawn (this kind's RV-target axis).
+      seeds: demand and SUMO seeds.
+      steps: simulated seconds per run.
+      radius_m: sensing radius, m.
+    """
+
+    networks: tuple[str, ...] = ("default",)
+    scenarios: tuple[str, ...] = ("evening",)
+    spawn_rv_rates: tuple[float, ...] = (0.55,)
+    seeds: tuple[int, ...] = (0,)
+    steps: int = 2000
+    radius_m: float = 30.0
+
+    def validate(self) -> None:
+        _check_scenarios(self.scenarios, "forecast_data")
+        if not self.spawn_rv_rates or any(not 0 <= r <= 1 for r in self.spawn_rv_rates):
+            raise SweepConfigError(f"forecast_data.spawn_rv_rates must be in [0, 1], got {list(self.spawn_rv_rates)}")
+        if self.radius_m <= 0:
+            raise SweepConfigError("forecast_data.radius_m must be > 0")
+        _check_common(self, "forecast_data")
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """One sweep.
+
+    Attributes:
+      name: a label for progress lines.
+      store: the SQLite results store (artefacts go to ``<store>.files/``).
+      sumo_outputs: also write SUMO's tripinfo and edgeData per simulation job.
+      route_selection, forecast_data: the grids; None when the file has no such table.
+    """
+
+    name: str
+    store: Path
+    sumo_outputs: bool = False
+    route_selection: RouteSelectionGrid | None = None
+    forecast_data: ForecastDataGrid | None = None
+
+    def grids(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in KINDS if getattr(self, k) is not None}
+
+
+def _check_scenarios(names: tuple[str, ...], where: str) -> None:
+    from sumo_shell.scenarios import TIMES_OF_DAY
+
+    _check_members(names, tuple(TIMES_OF_DAY), f"{where}.scenarios")
+
+
+def _check_members(values: tuple, allowed: tuple, where: str) -> None:
+    if not values:
+        raise SweepConfigError(f"{where} is empty")
+    for v in values:
+        if v not in allowed:
+            raise SweepConfigError(f"{where}: unknown {v!r}; choose from {', '.join(allowed)}")
+
+
+def _check_common(grid, where: str) -> None:
+    if not grid.networks:
+        raise SweepConfigError(f"{where}.networks is empty")
+    if not grid.seeds or any(s < 0 for s in grid.seeds):
+        raise SweepConfigError(f"{where}.seeds must be a non-empty list of integers >= 0 (or a count)")
+    if grid.steps < 1:
+        raise SweepConfigError(f"{where}.steps must be >= 1")
+
+
+def _coerce(value: Any, default: Any, key: str) -> Any:
+    """Converts a TOML value to the type of the field's default (tuples from lists, ints to floats)."""
+    if isinstance(default, tuple):
+        if key.endswith(".seeds") and isinstance(value, int) and not isinstance(value, bool):
+            value = list(range(value))  # seeds = 3 means seeds 0, 1, 2
+        if not isinstance(value, list):
+            value = [value]
+        kind = type(default[0])
+        return tuple(_coerce(v, kind(), key) for v in value)
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise SweepConfigError(f"{key} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, float) or (default is None and key.endswith("epsilon")):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SweepConfigError(f"{key} must be a number, got {value!r}")
+        return float(value)
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SweepConfigError(f"{key} must be an integer, got {value!r}")
+        return value
+    if not isinstance(value, str):
+        raise SweepConfigError(f"{key} must be a string, got {value!r}")
+    return value
+
+
+def _grid(cls, table: dict, section: str, base: Path):
+    names = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(table) - set(names))
+    if unknown:
+        raise SweepConfigError(f"[{section}]: unknown key(s) {', '.join(unknown)}; known: {', '.join(names)}")
+    proto = cls()
+    kw = {k: _coerce(v, getattr(proto, k), f"{section}.{k}") for k, v in table.items()}
+    if "networks" in kw:
+        kw["networks"] = tuple(n if n == "default" else str((base / n).resolve()) for n in kw["networks"])
+    if kw.get("forecaster"):
+        kw["forecaster"] = str((base / kw["forecaster"]).resolve())
+    grid = replace(proto, **kw)
+    grid.validate()
+    return grid
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"route_selection.steps=60"`` -> (``["route_selection", "steps"]``, 60); the value is read as TOML, else a string."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise SweepConfigError(f"--set wants KEY=VALUE (e.g. route_selection.steps=60), got {text!r}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return [p.strip() for p in key.split(".")], value
+
+
+def load_sweep(path: str | Path, overrides: tuple[str, ...] | list[str] = (), *, store: str | Path | None = None) -> SweepConfig:
+    """Reads a sweep TOML file, applies ``--set`` overrides, validates.
+
+    Raises:
+      SweepConfigError: unreadable TOML, unknown tables or keys, bad values,
+        a kind that does not exist yet (``coordination``).
+      FileNotFoundError: no such file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"sweep file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepConfigError(f"{path}: not valid TOML: {exc}") from None
+    for text in overrides:
+        keys, value = parse_override(text)
+        node = data
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise SweepConfigError(f"--set {text!r}: {k!r} is not a table")
+        node[keys[-1]] = value
+    for kind, why in NOT_YET.items():
+        if kind in data:
+            raise SweepConfigError(f"[{kind}]: {why}; supported kinds: {', '.join(KINDS)}")
+    unknown = sorted(set(data) - {"sweep", *KINDS})
+    if unknown:
+        raise SweepConfigError(f"unknown table(s) {', '.join(unknown)}; known: sweep, {', '.join(KINDS)}")
+    head = dict(data.get("sweep", {}))
+    extra = sorted(set(head) - {"name", "store", "sumo_outputs"})
+    if extra:
+        raise SweepConfigError(f"[sweep]: unknown key(s) {', '.join(extra)}; known: name, store, sumo_outputs")
+    base = path.resolve().parent
+    grids = {
+        "route_selection": _grid(RouteSelectionGrid, data["route_selection"], "route_selection", base)
+        if "route_selection" in data else None,
+        "forecast_data": _grid(ForecastDataGrid, data["forecast_data"], "forecast_data", base) if "forecast_data" in data else None,
+    }  # fmt: skip
+    if not any(grids.values()):
+        raise SweepConfigError(f"{path}: no experiment table; add one of {', '.join(f'[{k}]' for k in KINDS)}")
+    store_path = Path(store) if store is not None else base / str(_coerce(head.get("store", path.stem + ".sqlite"), "", "sweep.store"))
+    return SweepConfig(
+        name=_coerce(head.get("name", path.stem), "", "sweep.name"),
+        store=store_path.resolve(),
+        sumo_outputs=_coerce(head.get("sumo_outputs", False), False, "sweep.sumo_outputs"),
+        **grids,
+    )

@@ -1,0 +1,166 @@
+"""Sweep jobs: one SUMO simulation each, keyed by a hash of its config.
+
+Each job knows its kind, its config (a JSON-able dict, stored with the row),
+its key and how to run itself in a worker process into a folder for its
+artefacts. The key hashes the config with the network's *content* hash in
+place of its path, so moving a network file does not redo finished jobs and
+editing it does.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Protocol
+
+from experiments.sweep.config import SweepConfig
+
+__all__ = ["Job", "RouteSelectionJob", "ForecastDataJob", "expand", "job_key"]
+
+
+class Job(Protocol):
+    """What the runner and the store need of a job."""
+
+    kind: str
+
+    def config(self) -> dict: ...
+
+    def key(self) -> str: ...
+
+    def run(self, folder: Path) -> tuple[dict, list[str]]:
+        """Runs in this process; artefacts go into ``folder``; returns (result, artefact names)."""
+        ...
+
+
+def job_key(kind: str, config: dict) -> str:
+    """16 hex digits of sha256 over the kind and the config (without the network's path label)."""
+    blob = json.dumps({"kind": kind, **{k: v for k, v in config.items() if k != "net"}}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+@lru_cache(maxsize=None)
+def _network(label: str) -> tuple[str, str]:
+    """``(path, sha256 of the file)`` of a network label (``default``: the embedded city)."""
+    if label == "default":
+        from sumo_shell.default_net import default_network
+
+        path = Path(default_network())
+    else:
+        path = Path(label)
+        if not path.exists():
+            raise FileNotFoundError(f"network not found: {label}")
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return str(path), h.hexdigest()
+
+
+def _sumo_args(folder: Path, on: bool) -> tuple[str, ...]:
+    if not on:
+        return ()
+    from sumo_shell.outputs import native_outputs
+
+    return native_outputs(folder).args
+
+
+def _artefacts(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir()) if folder.exists() else []
+
+
+@dataclass(frozen=True)
+class RouteSelectionJob:
+    """A route-selection simulation (``experiments.route_selection.run_job``)."""
+
+    net_label: str
+    net_sha256: str
+    spec: "object"  # experiments.route_selection.RouteJob
+    sumo_outputs: bool = False
+    kind: str = "route_selection"
+
+    def config(self) -> dict:
+        cfg = {**asdict(self.spec), "net": self.net_label, "net_sha256": self.net_sha256}
+        if self.sumo_outputs:  # only then: the key of a job without outputs stays as it was
+            cfg["sumo_outputs"] = True
+        return cfg
+
+    def key(self) -> str:
+        return job_key(self.kind, self.config())
+
+    def run(self, folder: Path) -> tuple[dict, list[str]]:
+        from experiments.route_selection import run_job
+
+        result = run_job(self.spec, sumo_args=_sumo_args(folder, self.sumo_outputs))
+        return result, _artefacts(folder)
+
+
+@dataclass(frozen=True)
+class ForecastDataJob:
+    """A forecasting-data run (``sumo_shell.collect.collect_run``); its arrays go to ``run.npz``."""
+
+    net_label: str
+    net_sha256: str
+    spec: "object"  # sumo_shell.collect.RunSpec
+    sumo_outputs: bool = False
+    kind: str = "forecast_data"
+
+    def config(self) -> dict:
+        cfg = {**asdict(self.spec), "net": self.net_label, "net_sha256": self.net_sha256}
+        if self.sumo_outputs:
+            cfg["sumo_outputs"] = True
+        return cfg
+
+    def key(self) -> str:
+        return job_key(self.kind, self.config())
+
+    def run(self, folder: Path) -> tuple[dict, list[str]]:
+        os.environ.setdefault("JAX_PLATFORMS", "cpu")  # before sumo_shell.collect imports jax
+        from sumo_shell.collect import collect_run
+
+        arrays = collect_run(self.spec, folder / "run.npz", extra_args=_sumo_args(folder, self.sumo_outputs))
+        true_mask, est_mask = arrays["true_mask"], arrays["est_mask"]
+        result = {
+            "job": asdict(self.spec),
+            "shape": list(true_mask.shape),
+            "occupied_pairs": int(true_mask.sum()),
+            "observed_pairs": int(est_mask.sum()),
+            "mean_true_rv_rate": float(arrays["true_rv_rate"][true_mask].mean()) if true_mask.any() else 0.0,
+            "arrays": "run.npz",
+        }
+        return result, _artefacts(folder)
+
+
+def expand(config: SweepConfig) -> list[Job]:
+    """Every job of a sweep, in a stable order (kind, network, scenario, target, seed, method)."""
+    from experiments.route_selection import RouteJob
+    from sumo_shell.collect import RunSpec
+
+    jobs: list[Job] = []
+    rs = config.route_selection
+    if rs is not None:
+        for label in rs.networks:
+            path, sha = _network(label)
+            for scen in rs.scenarios:
+                for target in rs.targets:
+                    for seed in rs.seeds:
+                        for m in rs.methods:
+                            learned = m in ("paper", "ours")
+                            spec = RouteJob(
+                                path, scen, target, seed, m, rs.steps, rs.forecaster if learned else None,
+                                rs.ldp_epsilon if learned else None, rs.period_steps,
+                            )  # fmt: skip
+                            jobs.append(RouteSelectionJob(label, sha, spec, config.sumo_outputs))
+    fd = config.forecast_data
+    if fd is not None:
+        for label in fd.networks:
+            path, sha = _network(label)
+            for scen in fd.scenarios:
+                for rate in fd.spawn_rv_rates:
+                    for seed in fd.seeds:
+                        spec = RunSpec(path, scen, seed, fd.steps, rate, fd.radius_m)
+                        jobs.append(ForecastDataJob(label, sha, spec, config.sumo_outputs))
+    return jobs

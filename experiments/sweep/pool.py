@@ -1,0 +1,122 @@
+"""A small pool of spawned worker processes that knows which job each worker holds.
+
+``concurrent.futures.ProcessPoolExecutor`` breaks as a whole when one worker
+dies (every pending future fails, the other workers are terminated), so a
+crash cannot be pinned on the job that caused it. Here each worker has its own
+pipe and takes one job at a time; when a worker's process ends unexpectedly,
+exactly its job is reported as crashed and a fresh worker takes its place.
+Workers are spawned, never forked (libsumo is one simulation per process; JAX
+is not fork-safe), and reused for further jobs (imports and JAX's compilation
+cache are paid once per worker).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+from collections import deque
+from dataclasses import dataclass, field
+from multiprocessing.connection import wait
+from typing import Any, Callable, Iterable
+
+__all__ = ["run_pool"]
+
+
+def _serve(conn, fn: Callable) -> None:
+    """Worker loop: receive ``args``, send back ``("ok", value)`` or ``("error", text)``; ``None`` ends it."""
+    while True:
+        try:
+            args = conn.recv()
+        except EOFError:  # the parent is gone: stop after the job in hand
+            return
+        if args is None:
+            return
+        try:
+            reply = ("ok", fn(*args))
+        except Exception as exc:  # noqa: BLE001 - reported to the parent, the worker lives on
+            reply = ("error", "".join(traceback.format_exception_only(exc)).strip())
+        conn.send(reply)
+
+
+@dataclass
+class _Worker:
+    process: Any
+    conn: Any
+    item: Any = field(default=None)
+
+
+def _give(w: _Worker, queue: deque, args_of: Callable) -> None:
+    item = queue.popleft()
+    try:
+        w.conn.send(args_of(item))
+    except (BrokenPipeError, OSError):  # the worker is gone; the item goes back, its death shows on the sentinel
+        queue.appendleft(item)
+        return
+    w.item = item
+
+
+def run_pool(
+    items: Iterable, workers: int, fn: Callable, args_of: Callable[[Any], tuple],
+    on_result: Callable[[Any, str, Any], Iterable], *, ctx=None,
+) -> None:  # fmt: skip
+    """Runs ``fn(*args_of(item))`` for every item in at most ``workers`` spawned processes.
+
+    Args:
+      items: the work, in order.
+      workers: processes at once.
+      fn: a module-level function (picklable by reference).
+      args_of: item -> the arguments sent to the worker.
+      on_result: called in the parent as ``on_result(item, kind, value)`` with kind
+        ``ok`` (``value`` = what ``fn`` returned), ``error`` (an exception's text)
+        or ``crashed`` (``value`` = the process's exit code); it returns items
+        to queue again (e.g. a crashed one to retry), usually none.
+    """
+    ctx = ctx or mp.get_context("spawn")
+    queue = deque(items)
+    pool: list[_Worker] = []
+
+    def start() -> _Worker:
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=_serve, args=(child, fn), daemon=True)
+        proc.start()
+        child.close()
+        return _Worker(proc, parent)
+
+    try:
+        while queue or any(w.item is not None for w in pool):
+            for w in [w for w in pool if w.item is None and not w.process.is_alive()]:
+                pool.remove(w)  # died between jobs: nothing to blame it on
+            for w in pool:  # hand out work to idle workers, starting workers up to the limit
+                if w.item is None and queue:
+                    _give(w, queue, args_of)
+            while queue and len(pool) < workers:
+                w = start()
+                pool.append(w)
+                _give(w, queue, args_of)
+            busy = [w for w in pool if w.item is not None]
+            if not busy:  # only dead idle workers: drop them and start fresh ones
+                continue
+            ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy]))
+            for w in busy:
+                if w.conn not in ready and w.process.sentinel not in ready:
+                    continue
+                item, w.item = w.item, None
+                try:
+                    kind, value = w.conn.recv()
+                except (EOFError, OSError):  # the process died with the job in hand
+                    w.process.join()
+                    kind, value = "crashed", w.process.exitcode
+                    w.conn.close()
+                    pool.remove(w)
+                queue.extend(on_result(item, kind, value) or ())
+    finally:
+        for w in pool:
+            try:
+                w.conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        for w in pool:
+            w.process.join(timeout=10)
+            if w.process.is_alive():
+                w.process.terminate()
+                w.process.join()

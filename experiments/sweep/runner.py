@@ -1,0 +1,207 @@
+"""Running a sweep's pending jobs: spawned processes (or Ray tasks), rows written by the workers.
+
+``execute`` is the one job function, run in a worker process: it runs the
+job, moves its artefacts into ``<store>.files/<key>/`` (one rename) and then
+writes the job's row in one transaction, ``done`` with its result or
+``failed`` with its error. The parent only schedules and shows progress, so a
+``kill -9`` of the parent or of a worker at any moment loses at most the jobs
+that were running, never leaves a partial row, and the next run starts
+exactly the jobs without a ``done`` row (failed ones are retried).
+
+A worker that dies (signal, segfault in SUMO) is pinned on the one job it
+held (``experiments.sweep.pool``): that job is retried in a fresh worker, and
+recorded as failed after ``max_crashes`` retries, so one bad job cannot stall
+a sweep and the others are not disturbed.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import time
+import traceback
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+from experiments.progress import Progress
+from experiments.sweep.pool import run_pool
+from experiments.sweep.store import SweepStore, files_dir
+
+__all__ = ["execute", "run_jobs", "run_jobs_ray", "SweepReport", "RayUnavailable"]
+
+
+class RayUnavailable(RuntimeError):
+    """``--ray`` was asked for but ``ray`` cannot be imported."""
+
+
+@dataclass(frozen=True)
+class SweepReport:
+    """What one ``run_jobs`` call did (counts over the sweep's distinct jobs)."""
+
+    total: int
+    done: int
+    failed: int
+    pending: int
+    ran: int
+    wall_s: float
+
+    @property
+    def jobs_per_hour(self) -> float:
+        return 3600.0 * self.ran / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def _publish(tmp: Path, final: Path) -> None:
+    """Moves a finished job's artefact folder into place (a leftover from an uncommitted attempt is replaced)."""
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+
+
+def execute(store_path: str, job) -> str:
+    """Runs one job in this (worker) process and records its row; returns ``done`` or ``failed``."""
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    key = job.key()
+    root = files_dir(store_path)
+    tmp = root / f".tmp-{key}-{os.getpid()}"
+    t0 = time.perf_counter()
+    result, files, error = None, [], None
+    try:
+        result, files = job.run(tmp)
+        if tmp.exists():
+            _publish(tmp, root / key)
+    except Exception as exc:  # the job's error goes into its row; the sweep goes on
+        tail = "".join(traceback.format_exception(exc)[-6:])
+        error = f"{type(exc).__name__}: {exc}\n{tail}"
+        files = []
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    status = "failed" if error is not None else "done"
+    with SweepStore(store_path) as store:
+        store.record(key, job.kind, job.config(), status, result=result, error=error, files=files,
+                     wall_s=round(time.perf_counter() - t0, 3))  # fmt: skip
+    return status
+
+
+def _distinct(jobs: Sequence) -> list:
+    seen: dict[str, object] = {}
+    for j in jobs:
+        seen.setdefault(j.key(), j)
+    return list(seen.values())
+
+
+def _start(jobs: Sequence, store_path: Path, label: str) -> tuple[list, list, dict[str, int]]:
+    with SweepStore(store_path) as store:  # creates the file and schema before any worker opens it
+        before = store.statuses()
+        attempts = store.attempts()
+    todo = [j for j in jobs if before.get(j.key()) != "done"]
+    if len(todo) < len(jobs):
+        retried = sum(before.get(j.key()) == "failed" for j in todo)
+        print(f"{label}: resuming: {len(jobs) - len(todo)} of {len(jobs)} jobs already done"
+              + (f", retrying {retried} failed" if retried else ""), file=sys.stderr)  # fmt: skip
+    return todo, list(jobs), attempts
+
+
+def _report(jobs: Sequence, store_path: Path, ran: int, t0: float) -> SweepReport:
+    with SweepStore(store_path) as store:
+        c = store.counts(j.key() for j in jobs)
+    return SweepReport(len(jobs), c["done"], c["failed"], c["pending"], ran, time.perf_counter() - t0)
+
+
+def run_jobs(
+    jobs: Sequence, store_path: str | Path, *, workers: int, label: str = "sweep",
+    job_fn: Callable[[str, object], str] = execute, max_crashes: int = 2,
+) -> SweepReport:  # fmt: skip
+    """Runs the jobs without a ``done`` row in ``workers`` spawned processes, with a progress bar and ETA.
+
+    Args:
+      jobs: the sweep's jobs (``experiments.sweep.jobs.Job``); duplicates by key run once.
+      store_path: the SQLite store.
+      workers: parallel processes (one libsumo simulation each).
+      job_fn: the worker function ``(store_path, job) -> status`` (tests inject one).
+      max_crashes: times a job may take its worker process down (signal, segfault) and be
+        retried in a fresh worker before it is recorded as failed.
+    """
+    store_path = Path(store_path)
+    t0 = time.perf_counter()
+    jobs = _distinct(jobs)
+    todo, jobs, _ = _start(jobs, store_path, label)
+    crashes: Counter = Counter()
+    tally = {"done": len(jobs) - len(todo), "failed": 0, "ran": 0}
+
+    with Progress(len(jobs), label) as bar:
+        bar.update(tally["done"])
+
+        def on_result(job, kind: str, value) -> list:
+            status = value if kind == "ok" else "failed"
+            if kind == "crashed":
+                with SweepStore(store_path) as store:
+                    row = store.get(job.key())
+                    if row is not None and row.status == "done":  # it committed, then its worker died
+                        status = "done"
+                    else:
+                        crashes[job.key()] += 1
+                        print(f"{label}: a worker died (exit code {value}) running {job.kind} {job.key()}", file=sys.stderr)
+                        if crashes[job.key()] <= max_crashes:
+                            return [job]  # retried in a fresh worker
+                        store.record(job.key(), job.kind, job.config(), "failed",
+                                     error=f"WorkerDied: its worker process died {crashes[job.key()]} times "
+                                     f"(last exit code {value})")  # fmt: skip
+            elif kind == "error":  # job_fn itself failed (execute records the job's own errors)
+                with SweepStore(store_path) as store:
+                    store.record(job.key(), job.kind, job.config(), "failed", error=str(value))
+            tally["done"] += 1
+            tally["ran"] += 1
+            tally["failed"] += status == "failed"
+            bar.update(tally["done"], f"({tally['failed']} failed)")
+            return []
+
+        run_pool(todo, workers, job_fn, lambda j: (str(store_path), j), on_result)
+    return _report(jobs, store_path, tally["ran"], t0)
+
+
+def run_jobs_ray(
+    jobs: Sequence, store_path: str | Path, *, address: str, workers: int, label: str = "sweep", max_crashes: int = 2
+) -> SweepReport:
+    """The same ``execute`` as Ray tasks (``address="local"`` starts a local instance of ``workers`` CPUs).
+
+    The store must be on a file system every Ray node sees (the workers write their rows).
+    """
+    try:
+        import ray
+    except ImportError:
+        raise RayUnavailable("ray is not installed; install the extra: pip install 'mtjax[ray]'") from None
+    store_path = Path(store_path)
+    t0 = time.perf_counter()
+    jobs = _distinct(jobs)
+    todo, jobs, _ = _start(jobs, store_path, label)
+    if not todo:
+        return _report(jobs, store_path, 0, t0)
+    local = address == "local"
+    ray.init(address=None if local else address, num_cpus=workers if local else None, include_dashboard=False,
+             log_to_driver=False, ignore_reinit_error=True)  # fmt: skip
+    try:
+        task = ray.remote(num_cpus=1, max_retries=max_crashes)(execute)
+        pending = {task.remote(str(store_path), j): j for j in todo}
+        done, failed = len(jobs) - len(todo), 0
+        with Progress(len(jobs), label + " (ray)") as bar:
+            bar.update(done)
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                for ref in ready:
+                    job = pending.pop(ref)
+                    try:
+                        status = ray.get(ref)
+                    except ray.exceptions.RayError as exc:  # the worker died max_retries + 1 times
+                        with SweepStore(store_path) as store:
+                            store.record(job.key(), job.kind, job.config(), "failed", error=f"{type(exc).__name__}: {exc}")
+                        status = "failed"
+                    done, failed = done + 1, failed + (status == "failed")
+                    bar.update(done, f"({failed} failed)")
+    finally:
+        if local:
+            ray.shutdown()
+    return _report(jobs, store_path, len(todo), t0)

@@ -1,0 +1,46 @@
+"""Fake sweep jobs (no SUMO) for the runner tests; importable by spawned workers."""
+
+from __future__ import annotations
+
+import os
+import signal
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from experiments.sweep.jobs import job_key
+
+
+@dataclass(frozen=True)
+class FakeJob:
+    """A job whose behaviour is chosen by the test.
+
+    ``behaviour``: ``ok``; ``raise`` (a ValueError while ``flag`` exists);
+    ``kill_once`` (SIGKILLs its worker the first time, marked by ``flag``);
+    ``kill`` (always SIGKILLs its worker); ``files`` (writes an artefact).
+    """
+
+    name: str
+    behaviour: str = "ok"
+    flag: str = ""
+    kind: str = "fake"
+
+    def config(self) -> dict:
+        return {"name": self.name, "behaviour": self.behaviour}
+
+    def key(self) -> str:
+        return job_key(self.kind, self.config())
+
+    def run(self, folder: Path) -> tuple[dict, list[str]]:
+        if self.behaviour == "raise" and Path(self.flag).exists():
+            raise ValueError(f"{self.name} was told to fail")
+        if self.behaviour == "kill_once" and not Path(self.flag).exists():
+            Path(self.flag).write_text("killed once")
+            os.kill(os.getpid(), signal.SIGKILL)
+        if self.behaviour == "kill":
+            os.kill(os.getpid(), signal.SIGKILL)
+        files = []
+        if self.behaviour == "files":
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / "out.txt").write_text(self.name)
+            files = ["out.txt"]
+        return {"job": asdict(self), "value": len(self.name)}, files

@@ -1,0 +1,119 @@
+"""Sweep TOML configs and job keys (no SUMO: networks are stand-in files, only hashed)."""
+
+from __future__ import annotations
+
+import pytest
+
+from experiments.route_selection import RouteJob
+from experiments.sweep.config import ForecastDataGrid, RouteSelectionGrid, SweepConfigError, load_sweep
+from experiments.sweep.jobs import expand
+
+SWEEP = """
+[sweep]
+name = "t"
+store = "out/t.sqlite"
+
+[route_selection]
+networks = ["a.net.xml"]
+scenarios = ["evening", "night"]
+targets = [0.4, 0.5]
+methods = ["baseline", "ours"]
+seeds = 2
+steps = 30
+
+[forecast_data]
+networks = ["a.net.xml"]
+scenarios = ["morning"]
+spawn_rv_rates = [0.55, 0.6]
+seeds = [3]
+steps = 20
+"""
+
+
+@pytest.fixture()
+def sweep_file(tmp_path):
+    (tmp_path / "a.net.xml").write_text("<net/>")
+    path = tmp_path / "t.toml"
+    path.write_text(SWEEP)
+    return path
+
+
+def test_sweep_config__reads_grid_and_paths(sweep_file):
+    cfg = load_sweep(sweep_file)
+    assert cfg.name == "t" and cfg.store == (sweep_file.parent / "out" / "t.sqlite").resolve()
+    assert cfg.route_selection == RouteSelectionGrid(
+        networks=(str((sweep_file.parent / "a.net.xml").resolve()),), scenarios=("evening", "night"),
+        targets=(0.4, 0.5), methods=("baseline", "ours"), seeds=(0, 1), steps=30,
+    )  # fmt: skip
+    assert cfg.forecast_data.spawn_rv_rates == (0.55, 0.6) and cfg.forecast_data.seeds == (3,)
+    jobs = expand(cfg)
+    assert len(jobs) == 2 * 2 * 2 * 2 + 2
+    assert len({j.key() for j in jobs}) == len(jobs)
+    assert [j.kind for j in jobs].count("forecast_data") == 2
+
+
+def test_sweep_config__overrides(sweep_file):
+    cfg = load_sweep(sweep_file, ["route_selection.steps=60", "route_selection.methods=['paper']", "sweep.sumo_outputs=true",
+                                  "forecast_data.radius_m=25"])  # fmt: skip
+    assert cfg.route_selection.steps == 60 and cfg.route_selection.methods == ("paper",)
+    assert cfg.sumo_outputs and cfg.forecast_data.radius_m == 25.0
+    assert all(j.config().get("sumo_outputs") for j in expand(cfg))
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        ("[coordination]\nsteps = 3\n", "coordination experiment does not exist yet"),
+        ("[elsewhere]\n", "unknown table"),
+        ("", None),
+    ],
+)
+def test_sweep_config__tables(sweep_file, extra, needle):
+    sweep_file.write_text(SWEEP + extra)
+    if needle is None:
+        load_sweep(sweep_file)
+        return
+    with pytest.raises(SweepConfigError, match=needle):
+        load_sweep(sweep_file)
+
+
+@pytest.mark.parametrize(
+    "override, needle",
+    [
+        ("route_selection.steps=0", "steps must be >= 1"),
+        ("route_selection.steps='ten'", "must be an integer"),
+        ("route_selection.targets=[1.5]", "targets must be numbers in"),
+        ("route_selection.methods=['magic']", "unknown 'magic'"),
+        ("route_selection.scenarios=['noon']", "unknown 'noon'"),
+        ("route_selection.colour=3", "unknown key"),
+        ("forecast_data.spawn_rv_rates=[2]", "spawn_rv_rates"),
+        ("route_selection.forecaster='none.npz'", "forecaster not found"),
+        ("nokey", "KEY=VALUE"),
+    ],
+)
+def test_sweep_config__bad_values(sweep_file, override, needle):
+    with pytest.raises(SweepConfigError, match=needle):
+        load_sweep(sweep_file, [override])
+
+
+def test_sweep_jobs__key_hashes_network_content_not_path(sweep_file, tmp_path):
+    base = {j.key() for j in expand(load_sweep(sweep_file))}
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    (moved / "b.net.xml").write_text("<net/>")  # same bytes, other path
+    same = load_sweep(sweep_file, [f"route_selection.networks=['{moved / 'b.net.xml'}']",
+                                   f"forecast_data.networks=['{moved / 'b.net.xml'}']"])  # fmt: skip
+    assert {j.key() for j in expand(same)} == base
+    (moved / "b.net.xml").write_text("<net>edited</net>")
+    from experiments.sweep import jobs as jobs_mod
+
+    jobs_mod._network.cache_clear()
+    assert not {j.key() for j in expand(same)} & base
+    outputs = load_sweep(sweep_file, ["sweep.sumo_outputs=true"])
+    assert not {j.key() for j in expand(outputs)} & base  # outputs requested: distinct jobs
+
+
+def test_route_job__key_unchanged():
+    # RouteJob keys name the per-job files of `mtjax experiment route-selection`; the sweep must not move them
+    assert RouteJob("n.net.xml", "evening", 0.5, 0, "ours", 120).key() == "evening_t0.5_s0_ours_486ffef1"
+    assert ForecastDataGrid().steps == 2000

@@ -1,0 +1,118 @@
+"""The sweep store and runner without SUMO: atomic rows, resume, failed rows, dead workers."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from contextlib import closing
+
+import pytest
+
+from experiments.sweep.runner import run_jobs
+from experiments.sweep.store import SweepStore, files_dir
+from tests.sweep_fakes import FakeJob
+
+# A writer that records rows 0..N-1 that are missing, each with a large result (so a kill lands mid-write).
+WRITER = """
+import sys
+from experiments.sweep.store import SweepStore
+path, n = sys.argv[1], int(sys.argv[2])
+with SweepStore(path) as s:
+    have = s.statuses()
+    print("writing", flush=True)
+    for i in range(n):
+        k = f"k{i:04d}"
+        if k not in have:
+            s.record(k, "fake", {"i": i}, "done", result={"i": i, "blob": [i] * 20000})
+"""
+
+
+def test_store__record_counts_and_ignores_other_rows(tmp_path):
+    with SweepStore(tmp_path / "s.sqlite") as s:
+        assert s.record("a", "fake", {"x": 1}, "done", result={"v": 1}, files=["f.txt"], wall_s=0.5)
+        assert s.record("b", "fake", {"x": 2}, "failed", error="ValueError: no")
+        s.record("other", "fake", {}, "done", result={})
+        assert s.counts(["a", "b", "c"]) == {"done": 1, "pending": 1, "failed": 1}
+        row = s.get("a")
+        assert (row.status, row.result, row.files, row.attempts, row.wall_s) == ("done", {"v": 1}, ["f.txt"], 1, 0.5)
+        assert s.get("b").error.startswith("ValueError") and s.get("b").result is None
+        assert s.get("c") is None
+        with pytest.raises(ValueError, match="status"):
+            s.record("d", "fake", {}, "running")
+
+
+def test_store__done_row_is_final_failed_row_is_retried(tmp_path):
+    with SweepStore(tmp_path / "s.sqlite") as s:
+        s.record("a", "fake", {}, "done", result={"v": 1})
+        assert not s.record("a", "fake", {}, "failed", error="late duplicate")  # kept as it was
+        assert s.get("a").status == "done" and s.get("a").attempts == 1
+        s.record("b", "fake", {}, "failed", error="E: first")
+        s.record("b", "fake", {}, "done", result={"v": 2})
+        b = s.get("b")
+        assert (b.status, b.attempts, b.error, b.result) == ("done", 2, None, {"v": 2})
+    with closing(sqlite3.connect(tmp_path / "s.sqlite")) as raw:
+        assert raw.execute("SELECT COUNT(*) FROM jobs").fetchone()[0] == 2
+        assert raw.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_store__kill9_mid_write_leaves_whole_rows_only(tmp_path):
+    path, n = tmp_path / "s.sqlite", 400
+    counts = []
+    for delay in (0.05, 0.15, 0.3):
+        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path), str(n)], stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "writing"
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        proc.stdout.close()
+        with SweepStore(path) as s:
+            assert s.integrity_ok()
+            rows = s.rows()
+            for r in rows:  # every row present is whole
+                i = r.config["i"]
+                assert r.key == f"k{i:04d}" and r.result == {"i": i, "blob": [i] * 20000}
+        counts.append(len(rows))
+    assert counts[0] < n, counts  # the kills landed while rows were being written
+    subprocess.run([sys.executable, "-c", WRITER, str(path), str(n)], check=True, stdout=subprocess.DEVNULL)
+    with closing(sqlite3.connect(path)) as raw:  # the rerun wrote only what was missing: each row once, first attempt
+        assert raw.execute("SELECT COUNT(*), COUNT(DISTINCT key), MAX(attempts) FROM jobs").fetchone() == (n, n, 1)
+
+
+def test_runner__failed_job_kept_others_done_rerun_retries(tmp_path):
+    store = tmp_path / "s.sqlite"
+    flag = tmp_path / "fail.flag"
+    flag.write_text("")
+    jobs = [FakeJob("a"), FakeJob("bb", "raise", str(flag)), FakeJob("ccc", "files"), FakeJob("a")]
+    rep = run_jobs(jobs, store, workers=2, label="fake")
+    assert (rep.total, rep.done, rep.failed, rep.pending, rep.ran) == (3, 2, 1, 0, 3)  # "a" twice: one job
+    with SweepStore(store) as s:
+        bad = s.get(jobs[1].key())
+        assert bad.status == "failed" and "ValueError: bb was told to fail" in bad.error
+        files = s.get(jobs[2].key()).files
+    assert files == ["out.txt"] and (files_dir(store) / jobs[2].key() / "out.txt").read_text() == "ccc"
+    assert not [p for p in files_dir(store).iterdir() if p.name.startswith(".tmp")]
+    flag.unlink()
+    with SweepStore(store) as s:
+        stamp = s.get(jobs[0].key()).finished_at
+    rep = run_jobs(jobs, store, workers=2, label="fake")
+    assert (rep.done, rep.failed, rep.ran) == (3, 0, 1)  # only the failed job ran again
+    with SweepStore(store) as s:
+        assert s.get(jobs[1].key()).attempts == 2 and s.get(jobs[0].key()).finished_at == stamp
+
+
+def test_runner__sigkilled_worker_is_survived(tmp_path):
+    store = tmp_path / "s.sqlite"
+    jobs = [FakeJob("ok1"), FakeJob("once", "kill_once", str(tmp_path / "killed")), FakeJob("ok2"),
+            FakeJob("always", "kill")]  # fmt: skip
+    rep = run_jobs(jobs, store, workers=2, label="fake", max_crashes=1)
+    assert (rep.done, rep.failed, rep.pending) == (3, 1, 0)
+    with SweepStore(store) as s:
+        assert s.get(jobs[1].key()).status == "done"  # retried in a fresh pool
+        dead = s.get(jobs[3].key())
+        assert dead.status == "failed" and dead.error.startswith("WorkerDied")
+        assert json.loads(json.dumps(dead.config)) == {"name": "always", "behaviour": "kill"}
+        assert s.integrity_ok()
