@@ -10,23 +10,11 @@ import networkx as nx
 import numpy as np
 import pytest
 
+from tests.graphs import WIDTH, random_graph
 from mtjax import RoadGraph, predecessor_table, propagation
 
-WIDTH = 6
 fit = jax.jit(propagation.fit, static_argnames=("self_loop", "ridge", "width", "chunk", "observed_inputs", "huber", "iterations"))
 rollout = jax.jit(propagation.rollout, static_argnames=("horizon",))
-
-
-def random_graph(seed: int, n: int = 24, m: int = 60) -> RoadGraph:
-    rng = np.random.default_rng(seed)
-    g = nx.DiGraph()
-    for u in range(n):
-        g.add_node(u, length=float(rng.uniform(5.0, 500.0)))
-    while g.number_of_edges() < m:
-        a, b = (int(v) for v in rng.integers(0, n, 2))
-        if a != b and g.out_degree(a) < WIDTH and g.in_degree(b) < WIDTH:
-            g.add_edge(a, b)
-    return RoadGraph.from_networkx(g)
 
 
 def simulate(graph: RoadGraph, seed: int, runs: int = 2, steps: int = 150, features: int = 1) -> np.ndarray:

@@ -10,6 +10,8 @@ import networkx as nx
 import numpy as np
 import pytest
 
+from tests.graphs import WIDTH
+from tests.graphs import random_graph as _random_graph
 from mtjax import RoadGraph, routing
 
 SEEDS = [0, 1, 2]
@@ -37,20 +39,11 @@ keep_best_task = jax.jit(routing.keep_best_task)
 select_routes = jax.jit(routing.select_routes)
 
 
-WIDTH = 6  # static table width shared by every random graph: one compile per kernel
 
 
 def random_graph(seed: int, n: int = 24, m: int = 60) -> RoadGraph:
     """Random digraph with exactly ``m`` arcs and degrees <= WIDTH (fixed shapes across seeds)."""
-    rng = np.random.default_rng(seed)
-    g = nx.DiGraph()
-    for u in range(n):
-        g.add_node(u, length=float(np.round(rng.uniform(5.0, 500.0), 2)))
-    while g.number_of_edges() < m:
-        a, b = (int(v) for v in rng.integers(0, n, 2))
-        if a != b and g.out_degree(a) < WIDTH and g.in_degree(b) < WIDTH:
-            g.add_edge(a, b)
-    return RoadGraph.from_networkx(g)
+    return _random_graph(seed, n, m, decimals=2)
 
 
 def reference_graph(graph: RoadGraph) -> nx.DiGraph:

@@ -11,21 +11,8 @@ import networkx as nx
 import numpy as np
 import pytest
 
+from tests.graphs import WIDTH, random_graph
 from mtjax import RoadGraph, shortage
-
-WIDTH = 6
-
-
-def random_graph(seed: int, n: int = 24, m: int = 60) -> RoadGraph:
-    rng = np.random.default_rng(seed)
-    g = nx.DiGraph()
-    for u in range(n):
-        g.add_node(u, length=float(rng.uniform(5.0, 500.0)))
-    while g.number_of_edges() < m:
-        a, b = (int(v) for v in rng.integers(0, n, 2))
-        if a != b and g.out_degree(a) < WIDTH and g.in_degree(b) < WIDTH:
-            g.add_edge(a, b)
-    return RoadGraph.from_networkx(g)
 
 
 def state(seed: int, n: int):

@@ -13,6 +13,7 @@ cache are paid once per worker).
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import traceback
 from collections import deque
 from dataclasses import dataclass, field
@@ -22,8 +23,9 @@ from typing import Any, Callable, Iterable
 __all__ = ["run_pool"]
 
 
-def _serve(conn, fn: Callable) -> None:
+def _serve(conn, fn: Callable, env: dict[str, str]) -> None:
     """Worker loop: receive ``args``, send back ``("ok", value)`` or ``("error", text)``; ``None`` ends it."""
+    os.environ.update(env)  # before any job's imports (JAX reads XLA_FLAGS once)
     while True:
         try:
             args = conn.recv()
@@ -57,7 +59,7 @@ def _give(w: _Worker, queue: deque, args_of: Callable) -> None:
 
 def run_pool(
     items: Iterable, workers: int, fn: Callable, args_of: Callable[[Any], tuple],
-    on_result: Callable[[Any, str, Any], Iterable], *, ctx=None,
+    on_result: Callable[[Any, str, Any], Iterable], *, env: dict[str, str] | None = None, ctx=None,
 ) -> None:  # fmt: skip
     """Runs ``fn(*args_of(item))`` for every item in at most ``workers`` spawned processes.
 
@@ -70,6 +72,7 @@ def run_pool(
         ``ok`` (``value`` = what ``fn`` returned), ``error`` (an exception's text)
         or ``crashed`` (``value`` = the process's exit code); it returns items
         to queue again (e.g. a crashed one to retry), usually none.
+      env: environment variables set in each worker before its first job.
     """
     ctx = ctx or mp.get_context("spawn")
     queue = deque(items)
@@ -77,7 +80,7 @@ def run_pool(
 
     def start() -> _Worker:
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_serve, args=(child, fn), daemon=True)
+        proc = ctx.Process(target=_serve, args=(child, fn, dict(env or {})), daemon=True)
         proc.start()
         child.close()
         return _Worker(proc, parent)

@@ -30,7 +30,21 @@ from experiments.progress import Progress
 from experiments.sweep.pool import run_pool
 from experiments.sweep.store import SweepStore, files_dir
 
-__all__ = ["execute", "run_jobs", "run_jobs_ray", "SweepReport", "RayUnavailable"]
+__all__ = ["execute", "run_jobs", "run_jobs_ray", "SweepReport", "RayUnavailable", "worker_env"]
+
+
+# One XLA thread per worker: N workers on N cores. JAX's default thread pool spans every core,
+# so parallel workers fought over the cores (tiny sweep at 600 steps, 2 cores: 27 s with 1 worker
+# either way; 2 workers 29 s with XLA's threads, 17 s with these). Kept when the user sets XLA_FLAGS.
+SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def worker_env() -> dict[str, str]:
+    """Environment of sweep workers (set before their first import of JAX)."""
+    env = {"JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
+    if "XLA_FLAGS" not in os.environ:
+        env["XLA_FLAGS"] = SINGLE_THREAD_XLA
+    return env
 
 
 class RayUnavailable(RuntimeError):
@@ -159,7 +173,7 @@ def run_jobs(
             bar.update(tally["done"], f"({tally['failed']} failed)")
             return []
 
-        run_pool(todo, workers, job_fn, lambda j: (str(store_path), j), on_result)
+        run_pool(todo, workers, job_fn, lambda j: (str(store_path), j), on_result, env=worker_env())
     return _report(jobs, store_path, tally["ran"], t0)
 
 
@@ -182,7 +196,7 @@ def run_jobs_ray(
         return _report(jobs, store_path, 0, t0)
     local = address == "local"
     ray.init(address=None if local else address, num_cpus=workers if local else None, include_dashboard=False,
-             log_to_driver=False, ignore_reinit_error=True)  # fmt: skip
+             log_to_driver=False, ignore_reinit_error=True, runtime_env={"env_vars": worker_env()})  # fmt: skip
     try:
         task = ray.remote(num_cpus=1, max_retries=max_crashes)(execute)
         pending = {task.remote(str(store_path), j): j for j in todo}
