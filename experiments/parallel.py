@@ -2,39 +2,44 @@
 
 from __future__ import annotations
 
-import multiprocessing as mp
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 from experiments.progress import Progress
+from experiments.sweep.pool import run_pool
+from experiments.sweep.runner import worker_env
+
+
+def _call(fn: Callable, args: tuple) -> Any:
+    return fn(*args)
 
 
 def run_parallel(
     tasks: Sequence[tuple[str, Callable, tuple]], workers: int, *, label: str, already_done: int = 0
 ) -> list[str]:
-    """Runs ``fn(*args)`` for each ``(name, fn, args)`` in a process pool.
+    """Runs ``fn(*args)`` for each ``(name, fn, args)`` in spawned worker processes.
 
-    Processes are spawned, never forked (libsumo allows one simulation per
-    process; JAX is not fork-safe). A failing task does not stop the others.
+    Uses the sweep runner's pool (``experiments.sweep.pool``): one XLA thread per
+    worker, and a worker that dies is pinned on exactly its task. A failing
+    task does not stop the others.
 
     Returns:
       One ``"name: Error: message"`` line per failed task.
     """
     failed: list[str] = []
-    total = len(tasks) + already_done
-    done = already_done
-    with Progress(total, label) as bar:
-        bar.update(done)
+    state = {"done": already_done}
+    with Progress(len(tasks) + already_done, label) as bar:
+        bar.update(state["done"])
         if not tasks:
             return failed
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=max(1, min(workers, len(tasks))), mp_context=ctx) as pool:
-            futures = {pool.submit(fn, *args): name for name, fn, args in tasks}
-            for fut in as_completed(futures):
-                try:
-                    fut.result()
-                except Exception as exc:  # a failed task keeps its error; the others go on
-                    failed.append(f"{futures[fut]}: {type(exc).__name__}: {exc}")
-                done += 1
-                bar.update(done, f"({len(failed)} failed)")
+
+        def on_result(task, kind: str, value) -> list:
+            if kind == "error":
+                failed.append(f"{task[0]}: {str(value).strip().splitlines()[-1] if value else 'error'}")
+            elif kind == "crashed":
+                failed.append(f"{task[0]}: WorkerDied: exit code {value}")
+            state["done"] += 1
+            bar.update(state["done"], f"({len(failed)} failed)")
+            return []
+
+        run_pool(list(tasks), max(1, workers), _call, lambda t: (t[1], t[2]), on_result, env=worker_env())
     return failed

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -118,7 +119,8 @@ def test_sweep_cli__resume_after_kill9_of_the_whole_run(tmp_path, capsys):
         if store_path.exists():
             with SweepStore(store_path) as store:
                 done = sum(s == "done" for s in store.statuses().values())
-    os.killpg(proc.pid, signal.SIGKILL)  # the parent and its workers, mid-run
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)  # the parent and its workers, mid-run
     proc.wait()
     first = _status(capsys, toml)
     assert first["done"] >= 1 and first["pending"] >= 1 and first["failed"] == 0, first

@@ -13,7 +13,7 @@ from experiments.sweep.config import SweepConfig, SweepConfigError, load_sweep
 
 TINY = """\
 # A tiny sweep on the embedded default city: 6 route-selection jobs of 120 steps
-# and 2 forecasting-data runs of 60 steps (about a minute with 2 workers).
+# and 2 forecasting-data runs of 60 steps (under a minute; about 6 s with 2 free cores).
 [sweep]
 name = "tiny"
 store = "tiny.sqlite"        # relative to this file; artefacts go to tiny.sqlite.files/
@@ -140,7 +140,7 @@ def status(args: argparse.Namespace) -> int:
 
 
 def add_example_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--tiny", action="store_true", help="a few short jobs (about a minute with 2 workers)")
+    p.add_argument("--tiny", action="store_true", help="a few short jobs (under a minute with 2 workers)")
     p.add_argument("--out", required=True, help="the TOML file to write")
 
 

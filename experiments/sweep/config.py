@@ -19,6 +19,7 @@ __all__ = [
 ]  # fmt: skip
 
 KINDS = ("route_selection", "forecast_data")
+_OPTIONAL_NUMBERS = {"route_selection.ldp_epsilon"}  # fields whose default is None but whose values are numbers
 NOT_YET = {"coordination": "the coordination experiment does not exist yet"}
 
 
@@ -154,7 +155,7 @@ def _coerce(value: Any, default: Any, key: str) -> Any:
         if not isinstance(value, bool):
             raise SweepConfigError(f"{key} must be true or false, got {value!r}")
         return value
-    if isinstance(default, float) or (default is None and key.endswith("epsilon")):
+    if isinstance(default, float) or key in _OPTIONAL_NUMBERS:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise SweepConfigError(f"{key} must be a number, got {value!r}")
         return float(value)

@@ -1,0 +1,39 @@
+"""Stop/Go reward ``r = lambda_L * r_L + p_c`` (Wang et al. 2023).
+
+``r_L = +w`` for Go and ``-w`` for Stop, where ``w`` in [0, 1] is the
+normalised average waiting time of the ego's direction (after the step);
+``p_c = -conflict_penalty`` for a Go that conflicts with a vehicle already
+cleared into the junction (the coordination mechanism overrides it), else 0.
+Pure and elementwise: any leading shape broadcasts.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["STOP", "GO", "local_reward", "conflict_penalty", "reward"]
+
+STOP, GO = 0, 1  # action indices
+
+
+def local_reward(action, wait_norm) -> jax.Array:
+    """``r_L``: ``+w`` for Go, ``-w`` for Stop. ``action`` int (0 Stop, 1 Go), ``wait_norm`` in [0, 1]."""
+    w = jnp.asarray(wait_norm, jnp.float32)
+    return jnp.where(jnp.asarray(action) == GO, w, -w)
+
+
+def conflict_penalty(action, conflicted, *, penalty=1.0) -> jax.Array:
+    """``p_c``: ``-penalty`` where a Go conflicts (``conflicted`` bool), else 0."""
+    bad = (jnp.asarray(action) == GO) & jnp.asarray(conflicted, bool)
+    return jnp.where(bad, -jnp.asarray(penalty, jnp.float32), 0.0)
+
+
+def reward(action, wait_norm, conflicted, *, lambda_l=1.0, penalty=1.0) -> jax.Array:
+    """``lambda_L * r_L + p_c``, float32 of the broadcast shape.
+
+    ``lambda_l`` and ``penalty`` may be traced (vmap over them for sweeps).
+    """
+    return jnp.asarray(lambda_l, jnp.float32) * local_reward(action, wait_norm) + conflict_penalty(
+        action, conflicted, penalty=penalty
+    )

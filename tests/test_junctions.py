@@ -1,0 +1,162 @@
+"""Junction layouts for Stop/Go control, on netconvert-built nets and Colorado Springs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sumo_shell import junctions as jn
+from sumo_shell.junctions import LEFT, N_MOVEMENTS, STRAIGHT, load_junctions
+from sumo_shell.network import NetworkError
+from sumo_shell.tools import run_tool
+
+
+def _cross_and_t(folder, node_type: str):
+    """A 4-way cross C (2 lanes per arm) and a 3-way T (1 lane), joined by one road."""
+    nodes = folder / f"x_{node_type}.nod.xml"
+    edges = folder / f"x_{node_type}.edg.xml"
+    nodes.write_text(
+        "<nodes>"
+        f'<node id="C" x="0" y="0" type="{node_type}"/><node id="N" x="0" y="200"/><node id="S" x="0" y="-200"/>'
+        '<node id="E" x="200" y="0"/><node id="W" x="-200" y="0"/>'
+        f'<node id="T" x="600" y="0" type="{node_type}"/><node id="TE" x="800" y="0"/><node id="TS" x="600" y="-200"/>'
+        "</nodes>"
+    )
+    pairs = [("N", "C", 2), ("S", "C", 2), ("W", "C", 2), ("E", "C", 2), ("E", "T", 1), ("TE", "T", 1), ("TS", "T", 1)]
+    xml = ["<edges>"]
+    for a, b, lanes in pairs:
+        xml.append(f'<edge id="{a}2{b}" from="{a}" to="{b}" numLanes="{lanes}" speed="13.9"/>')
+        xml.append(f'<edge id="{b}2{a}" from="{b}" to="{a}" numLanes="{lanes}" speed="13.9"/>')
+    xml.append("</edges>")
+    edges.write_text("".join(xml))
+    out = folder / f"x_{node_type}.net.xml"
+    run_tool("netconvert", ["-n", str(nodes), "-e", str(edges), "-o", str(out), "--no-warnings", "true"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def small_nets(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("junction_nets")
+    return {"tl": _cross_and_t(folder, "traffic_light"), "priority": _cross_and_t(folder, "priority")}
+
+
+@pytest.fixture(scope="module")
+def small_layout(small_nets):
+    return load_junctions(small_nets["tl"]).by_id()
+
+
+def _slot_of(j, edge):
+    return next(s for s, inc in enumerate(j.approaches) if edge in inc)
+
+
+def test_junctions__cross_has_eight_movements_ccw(small_layout):
+    c = small_layout["C"]
+    assert c.legs == 4 and c.movement_mask.all()
+    assert c.approaches == (("E2C",), ("N2C",), ("W2C",), ("S2C",))  # from east, counter-clockwise
+    np.testing.assert_allclose(c.approach_bearing_deg, [0.0, 90.0, 180.0, 270.0], atol=1.0)
+    for m in c.movements:
+        assert m.index == 2 * m.approach + m.turn and m.length_m > 0
+    # From the east, straight goes west, left goes south.
+    assert c.movements[0].to_edges == ("C2W",) and c.movements[1].to_edges == ("C2S",)
+    assert c.edge_movement[("E2C", "C2W")] == 0 and ("E2C", "C2N") not in c.edge_movement  # right turn is free
+
+
+def test_junctions__lane_to_movement_and_split_internal_lanes(small_layout):
+    c = small_layout["C"]
+    assert c.lane_movements["E2C_0"] == (0,)  # right lane: straight (its right turn is free)
+    assert c.lane_movements["E2C_1"] == (0, 1)  # left lane: straight and left
+    left = c.movements[1]
+    assert len(left.internal_lanes) == 2  # the left turn waits at an internal junction halfway
+    first, second = left.internal_lanes
+    m0, off0, total = c.internal_position[first]
+    m1, off1, total1 = c.internal_position[second]
+    assert m0 == m1 == 1 and off0 == 0.0 and 0.0 < off1 < total == total1 == pytest.approx(left.length_m)
+
+
+def test_junctions__conflicts_from_sumo_foes(small_layout):
+    c = small_layout["C"]
+    k = c.conflicts
+    assert k.shape == (N_MOVEMENTS, N_MOVEMENTS) and k.dtype == bool
+    np.testing.assert_array_equal(k, k.T)
+    assert not k.diagonal().any()
+    for a in range(4):
+        s, crossing, opposite = 2 * a + STRAIGHT, 2 * ((a + 1) % 4) + STRAIGHT, 2 * ((a + 2) % 4) + STRAIGHT
+        assert k[s, crossing], "straight vs crossing straight"
+        assert not k[s, opposite], "straight vs opposing straight"
+        assert k[2 * a + LEFT, opposite], "left vs opposing straight"
+        assert not k[s, 2 * a + LEFT], "same approach"
+    assert c.asymmetric_foes == 0
+
+
+def test_junctions__t_junction_masks(small_layout):
+    t = small_layout["T"]
+    assert t.legs == 3
+    empty = [s for s, inc in enumerate(t.approaches) if not inc]
+    assert len(empty) == 1
+    mask = t.movement_mask
+    assert not mask[2 * empty[0]] and not mask[2 * empty[0] + 1]
+    stem = _slot_of(t, "TS2T")
+    assert not mask[2 * stem + STRAIGHT] and mask[2 * stem + LEFT]
+    east_in = _slot_of(t, "E2T")  # travelling east: straight, and a free right into the stem
+    assert mask[2 * east_in + STRAIGHT] and not mask[2 * east_in + LEFT]
+    assert int(mask.sum()) == 4
+    k = t.conflicts
+    np.testing.assert_array_equal(k, k.T)
+    assert not k[~mask].any() and not k[:, ~mask].any()
+    assert k[2 * stem + LEFT, 2 * east_in + STRAIGHT]
+
+
+def test_junctions__request_order_matches_link_index(small_nets):
+    """Without ``linkIndex`` (priority junctions) rows follow incLanes order; check it on a TL net."""
+    edges, edge_to, internal_len, junctions, conns, internal_next = jn._parse(small_nets["tl"])
+    for jid in ("C", "T"):
+        incoming = [c for c in conns if edge_to.get(c.frm) == jid]
+        with_tl = jn._request_indices(incoming, junctions[jid]["incLanes"])
+        bare = [dataclasses.replace(c, link_index=None) for c in incoming]
+        assert jn._request_indices(bare, junctions[jid]["incLanes"]) == with_tl
+
+
+def test_junctions__priority_only_on_request(small_nets):
+    assert load_junctions(small_nets["priority"]).controlled == ()
+    layout = load_junctions(small_nets["priority"], include_priority=True).by_id()
+    assert set(layout) == {"C", "T"}
+    k = layout["C"].conflicts
+    np.testing.assert_array_equal(k, k.T)
+    assert k[0, 2] and not k[0, 4]
+    assert int(layout["T"].movement_mask.sum()) == 4
+
+
+def test_junctions__colorado_springs(colorado_net_path):
+    layout = load_junctions(colorado_net_path)
+    assert len(layout.controlled) + len(layout.uncontrolled) == 18
+    assert len(layout.controlled) >= 12
+    for reason in layout.uncontrolled.values():
+        assert reason
+    fours = 0
+    for j in layout.controlled:
+        assert j.type in jn.SIGNALIZED_TYPES and j.legs in (3, 4)
+        k = j.conflicts
+        np.testing.assert_array_equal(k, k.T)
+        assert not k.diagonal().any()
+        assert not k[~j.movement_mask].any()
+        assert j.movement_mask.sum() >= 3
+        for m in j.movements:
+            if m is None:
+                continue
+            assert m.internal_lanes and m.link_indices and m.length_m > 0
+            for lane in m.from_lanes:
+                assert m.index in j.lane_movements[lane]
+        if j.legs == 4 and j.movement_mask[0::2].all():
+            fours += 1
+            for a in range(4):
+                assert k[2 * a, 2 * ((a + 1) % 4)], (j.id, a)
+    assert fours >= 8
+
+
+def test_junctions__not_a_network(tmp_path):
+    bad = tmp_path / "x.net.xml"
+    bad.write_text("<routes/>")
+    with pytest.raises(NetworkError, match="not a SUMO network"):
+        load_junctions(bad)
