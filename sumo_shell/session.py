@@ -131,6 +131,7 @@ class SumoSession:
         self._traci = None
         self._vid: dict[str, int] = {}
         self._vid_rv: list[bool] = []
+        self._names: list[str] = []  # vid -> SUMO id
         self._edge_index = dict(network.index)
         self._subscribed: set[str] = set()
         self._rv_arr = np.zeros(0, bool)
@@ -198,6 +199,7 @@ class SumoSession:
                 v = ids[k]
                 i = len(self._vid_rv)
                 self._vid[v] = i
+                self._names.append(v)
                 self._vid_rv.append(veh.getTypeID(v) == self.rv_type)
                 out[k] = i
         return out
@@ -274,13 +276,7 @@ class SumoSession:
 
     def sumo_id(self, vid: int) -> str:
         """SUMO id of a stable vehicle index (host side only)."""
-        return self._vid_sumo()[vid]
-
-    def _vid_sumo(self) -> list[str]:
-        names = [""] * len(self._vid_rv)
-        for k, i in self._vid.items():
-            names[i] = k
-        return names
+        return self._names[vid]
 
     # actions -------------------------------------------------------------
     def set_routes(self, vids: Sequence[int], routes: Sequence[Sequence[int]]) -> tuple[int, int]:
@@ -291,7 +287,7 @@ class SumoSession:
           they left the network or SUMO rejected the route (they keep the old one).
         """
         veh = self.traci.vehicle
-        names = self._vid_sumo()
+        names = self._names
         present = set(veh.getIDList())
         ids = self.network.segment_ids
         applied = failed = 0
@@ -310,7 +306,7 @@ class SumoSession:
     def current_route(self, vid: int) -> tuple[int, list[int]]:
         """``(route_index, segment indices of the route)`` of a vehicle (RV side only)."""
         veh = self.traci.vehicle
-        name = self._vid_sumo()[vid]
+        name = self._names[vid]
         return veh.getRouteIndex(name), [self._edge_index.get(e, -1) for e in veh.getRoute(name)]
 
 
