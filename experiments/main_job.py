@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -66,6 +65,3 @@ def main(args: argparse.Namespace) -> int:
     print(f"results    {path}")
     return 0
 
-
-def summary_json(path: Path) -> dict:
-    return json.loads(Path(path).read_text())

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import gzip
 import hashlib
-import math
 import xml.etree.ElementTree as ET
 from collections import Counter
 from dataclasses import dataclass, field
@@ -274,9 +273,3 @@ def load_network(path: str | Path) -> RoadNetwork:
         index=index,
     )
 
-
-def euclidean_extent(net: RoadNetwork) -> float:
-    """Diagonal of the network's bounding box, metres (for plot scaling)."""
-    pts = np.concatenate([s for s in net.shapes if len(s)], axis=0)
-    span = pts.max(axis=0) - pts.min(axis=0)
-    return float(math.hypot(*span))

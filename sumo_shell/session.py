@@ -13,7 +13,7 @@ import contextlib
 from itertools import repeat
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -309,9 +309,3 @@ class SumoSession:
         name = self._names[vid]
         return veh.getRouteIndex(name), [self._edge_index.get(e, -1) for e in veh.getRoute(name)]
 
-
-def run_steps(session: SumoSession, steps: int) -> Iterator[tuple[StepCounts, Snapshot]]:
-    """Steps ``steps`` times, yielding each step's events and snapshot."""
-    for _ in range(steps):
-        counts = session.step()
-        yield counts, session.snapshot()

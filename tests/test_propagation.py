@@ -6,7 +6,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import networkx as nx
 import numpy as np
 import pytest
 

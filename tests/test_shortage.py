@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tests.graphs import WIDTH, random_graph
-from mtjax import RoadGraph, shortage
+from mtjax import shortage
 
 
 def state(seed: int, n: int):
