@@ -143,6 +143,7 @@ class Coordinator:
         self._own = np.zeros((config.window, n), np.float32)
         self._filled = np.full(n, config.target, np.float32)
         self._steps = 0
+        self._estimate: Estimate | None = None
         self.round = 0
         self._task_shortage: dict[int, int] = {}
         self._demand = np.zeros(n, np.int32)
@@ -172,6 +173,7 @@ class Coordinator:
         self._counts[slot] = np.asarray(count)
         self._own[slot] = np.asarray(own)
         self._steps += 1
+        self._estimate = None
         est = self.estimate()
         self._filled = np.where(est["observed"], est["p_e"], self._filled)
 
@@ -182,6 +184,12 @@ class Coordinator:
         from a neighbouring segment (no RV on it: ``P_e`` is 0 or from others'
         views) gets ``N_e`` = its occupancy prior, at least 1 vehicle.
         """
+        if self._estimate is not None:  # computed once per step of reports, however often asked
+            return self._estimate
+        self._estimate = self._compute_estimate()
+        return self._estimate
+
+    def _compute_estimate(self) -> Estimate:
         k = min(self._steps, self.config.window)
         if k == 0:
             z = np.zeros(self._n, np.float32)

@@ -25,13 +25,12 @@ reason. Host-side only; nothing here is jittable.
 from __future__ import annotations
 
 import math
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from sumo_shell.network import NetworkError, _open_xml, lane_allows_passenger
+from sumo_shell.network import iter_net_elements, lane_allows_passenger
 
 __all__ = [
     "N_MOVEMENTS",
@@ -241,71 +240,51 @@ def _parse(path: Path):
     junctions: dict[str, dict] = {}
     conns: list[_Conn] = []
     internal_next: dict[str, str] = {}  # internal lane -> the next internal lane of its chain
-    root_tag = None
-    try:
-        with _open_xml(path) as fh:
-            for event, el in ET.iterparse(fh, events=("start", "end")):
-                if event == "start":
-                    if root_tag is None:
-                        root_tag = el.tag
-                        if root_tag != "net":
-                            raise NetworkError(f"{path}: not a SUMO network (root element <{root_tag}>, expected <net>)")
-                    continue
-                tag = el.tag
-                if tag == "edge":
-                    lanes = el.findall("lane")
-                    if el.get("function") == "internal":
-                        for ln in lanes:
-                            internal_len[ln.get("id")] = float(ln.get("length", 0.0))
-                    elif el.get("function") in (None, "normal"):
-                        edge_to[el.get("id")] = el.get("to")
-                        good = [ln for ln in lanes if lane_allows_passenger(ln.get("allow"), ln.get("disallow"))]
-                        if good:
-                            edges[el.get("id")] = {
-                                "from": el.get("from"),
-                                "to": el.get("to"),
-                                "lanes": {ln.get("id") for ln in good},
-                                "shape": good[0].get("shape"),
-                            }
-                    el.clear()
-                elif tag == "junction":
-                    if el.get("type") != "internal":
-                        requests = {int(r.get("index")): r.get("foes", "") for r in el.findall("request")}
-                        junctions[el.get("id")] = {
-                            "type": el.get("type", "unknown"),
-                            "x": float(el.get("x", 0.0)),
-                            "y": float(el.get("y", 0.0)),
-                            "incLanes": (el.get("incLanes") or "").split(),
-                            "foes": requests,
-                        }
-                    el.clear()
-                elif tag == "connection":
-                    frm = el.get("from")
-                    if frm.startswith(":"):
-                        if el.get("via"):
-                            internal_next[f"{frm}_{el.get('fromLane')}"] = el.get("via")
-                    else:
-                        li = el.get("linkIndex")
-                        conns.append(
-                            _Conn(
-                                frm,
-                                el.get("to"),
-                                int(el.get("fromLane")),
-                                int(el.get("toLane")),
-                                el.get("via"),
-                                el.get("dir", ""),
-                                None if li is None else int(li),
-                            )
-                        )
-                    el.clear()
-    except ET.ParseError as exc:
-        raise NetworkError(f"{path}: malformed XML ({exc})") from None
-    except (OSError, EOFError) as exc:
-        if isinstance(exc, NetworkError):
-            raise
-        raise NetworkError(f"{path}: cannot read ({exc})") from None
-    if root_tag is None:
-        raise NetworkError(f"{path}: empty file")
+    for el in iter_net_elements(path):
+        tag = el.tag
+        if tag == "edge":
+            lanes = el.findall("lane")
+            if el.get("function") == "internal":
+                for ln in lanes:
+                    internal_len[ln.get("id")] = float(ln.get("length", 0.0))
+            elif el.get("function") in (None, "normal"):
+                edge_to[el.get("id")] = el.get("to")
+                good = [ln for ln in lanes if lane_allows_passenger(ln.get("allow"), ln.get("disallow"))]
+                if good:
+                    edges[el.get("id")] = {
+                        "from": el.get("from"),
+                        "to": el.get("to"),
+                        "lanes": {ln.get("id") for ln in good},
+                        "shape": good[0].get("shape"),
+                    }
+        elif tag == "junction":
+            if el.get("type") != "internal":
+                requests = {int(r.get("index")): r.get("foes", "") for r in el.findall("request")}
+                junctions[el.get("id")] = {
+                    "type": el.get("type", "unknown"),
+                    "x": float(el.get("x", 0.0)),
+                    "y": float(el.get("y", 0.0)),
+                    "incLanes": (el.get("incLanes") or "").split(),
+                    "foes": requests,
+                }
+        else:  # connection
+            frm = el.get("from")
+            if frm.startswith(":"):
+                if el.get("via"):
+                    internal_next[f"{frm}_{el.get('fromLane')}"] = el.get("via")
+            else:
+                li = el.get("linkIndex")
+                conns.append(
+                    _Conn(
+                        frm,
+                        el.get("to"),
+                        int(el.get("fromLane")),
+                        int(el.get("toLane")),
+                        el.get("via"),
+                        el.get("dir", ""),
+                        None if li is None else int(li),
+                    )
+                )
     return edges, edge_to, internal_len, junctions, conns, internal_next
 
 

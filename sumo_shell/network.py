@@ -15,12 +15,13 @@ import xml.etree.ElementTree as ET
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 from mtjax import RoadGraph
 
-__all__ = ["NetworkError", "Junction", "RoadNetwork", "load_network", "lane_allows_passenger"]
+__all__ = ["NetworkError", "Junction", "RoadNetwork", "load_network", "iter_net_elements", "lane_allows_passenger"]
 
 
 class NetworkError(ValueError):
@@ -143,22 +144,18 @@ def _parse_shape(text: str | None) -> np.ndarray:
     return np.asarray(pts, dtype=np.float64).reshape(-1, 2)
 
 
-def load_network(path: str | Path) -> RoadNetwork:
-    """Reads a SUMO network (``.net.xml`` or ``.net.xml.gz``) into a ``RoadNetwork``.
+def iter_net_elements(path: str | Path, tags: tuple[str, ...] = ("edge", "junction", "connection")) -> Iterator[ET.Element]:
+    """Streams the completed top-level ``tags`` elements of a SUMO network (children intact).
 
-    Raises:
-      NetworkError: file missing, not SUMO XML, or holding no passenger road.
+    Each element is cleared after the caller has seen it, so memory stays flat
+    on city-sized files. Raises ``NetworkError`` (one line) for a missing,
+    empty, non-SUMO, malformed or unreadable file.
     """
     path = Path(path)
     if path.exists() and path.is_file() and path.stat().st_size == 0:
         raise NetworkError(f"{path}: empty file")
     if path.exists() and not path.is_file():
         raise NetworkError(f"{path}: not a file")
-    edges: dict[str, dict] = {}
-    internal_ok: dict[str, bool] = {}  # internal lane id -> passenger allowed
-    lane_ok: dict[str, bool] = {}
-    conns: list[tuple[str, str, str, str, str | None, str]] = []
-    junction_xml: dict[str, tuple[str, float, float]] = {}
     root_tag = None
     try:
         with _open_xml(path) as fh:
@@ -169,48 +166,59 @@ def load_network(path: str | Path) -> RoadNetwork:
                         if root_tag != "net":
                             raise NetworkError(f"{path}: not a SUMO network (root element <{root_tag}>, expected <net>)")
                     continue
-                tag = el.tag
-                if tag == "edge":
-                    eid = el.get("id")
-                    lanes = el.findall("lane")
-                    if el.get("function") == "internal":
-                        for ln in lanes:
-                            internal_ok[ln.get("id")] = lane_allows_passenger(ln.get("allow"), ln.get("disallow"))
-                    elif el.get("function") in (None, "normal"):
-                        oks = []
-                        for ln in lanes:
-                            ok = lane_allows_passenger(ln.get("allow"), ln.get("disallow"))
-                            lane_ok[ln.get("id")] = ok
-                            oks.append((ln, ok))
-                        good = [ln for ln, ok in oks if ok]
-                        if good:
-                            shape = el.get("shape") or good[0].get("shape")
-                            edges[eid] = {
-                                "from": el.get("from"),
-                                "to": el.get("to"),
-                                "length": max(float(ln.get("length", 0.0)) for ln in good),
-                                "speed": max(float(ln.get("speed", 13.89)) for ln in good),
-                                "lanes": tuple(ln.get("id") for ln in good),
-                                "shape": _parse_shape(shape),
-                            }
-                    el.clear()
-                elif tag == "junction":
-                    if el.get("type") != "internal":
-                        junction_xml[el.get("id")] = (el.get("type", "unknown"), float(el.get("x", 0)), float(el.get("y", 0)))
-                    el.clear()
-                elif tag == "connection":
-                    conns.append(
-                        (el.get("from"), el.get("to"), el.get("fromLane"), el.get("toLane"), el.get("via"), el.get("dir", ""))
-                    )
+                if el.tag in tags:
+                    yield el
                     el.clear()
     except ET.ParseError as exc:
         raise NetworkError(f"{path}: malformed XML ({exc})") from None
     except (OSError, EOFError, gzip.BadGzipFile) as exc:
-        if isinstance(exc, NetworkError):
-            raise
         raise NetworkError(f"{path}: cannot read ({exc})") from None
     if root_tag is None:
         raise NetworkError(f"{path}: empty file")
+
+
+def load_network(path: str | Path) -> RoadNetwork:
+    """Reads a SUMO network (``.net.xml`` or ``.net.xml.gz``) into a ``RoadNetwork``.
+
+    Raises:
+      NetworkError: file missing, not SUMO XML, or holding no passenger road.
+    """
+    path = Path(path)
+    edges: dict[str, dict] = {}
+    internal_ok: dict[str, bool] = {}  # internal lane id -> passenger allowed
+    lane_ok: dict[str, bool] = {}
+    conns: list[tuple[str, str, str, str, str | None, str]] = []
+    junction_xml: dict[str, tuple[str, float, float]] = {}
+    for el in iter_net_elements(path):
+        tag = el.tag
+        if tag == "edge":
+            eid = el.get("id")
+            lanes = el.findall("lane")
+            if el.get("function") == "internal":
+                for ln in lanes:
+                    internal_ok[ln.get("id")] = lane_allows_passenger(ln.get("allow"), ln.get("disallow"))
+            elif el.get("function") in (None, "normal"):
+                good = []
+                for ln in lanes:
+                    ok = lane_allows_passenger(ln.get("allow"), ln.get("disallow"))
+                    lane_ok[ln.get("id")] = ok
+                    if ok:
+                        good.append(ln)
+                if good:
+                    shape = el.get("shape") or good[0].get("shape")
+                    edges[eid] = {
+                        "from": el.get("from"),
+                        "to": el.get("to"),
+                        "length": max(float(ln.get("length", 0.0)) for ln in good),
+                        "speed": max(float(ln.get("speed", 13.89)) for ln in good),
+                        "lanes": tuple(ln.get("id") for ln in good),
+                        "shape": _parse_shape(shape),
+                    }
+        elif tag == "junction":
+            if el.get("type") != "internal":
+                junction_xml[el.get("id")] = (el.get("type", "unknown"), float(el.get("x", 0)), float(el.get("y", 0)))
+        else:  # connection
+            conns.append((el.get("from"), el.get("to"), el.get("fromLane"), el.get("toLane"), el.get("via"), el.get("dir", "")))
     if not edges:
         raise NetworkError(f"{path}: no road segment open to passenger cars")
 
