@@ -6,7 +6,7 @@ import os
 import sys
 from typing import Callable
 
-from experiments import data_cmds, forecast_cmds, main_job, net_cmds, route_selection, scenario_cmds
+from experiments import data_cmds, forecast_cmds, main_job, net_cmds, coordination, report, route_selection, scenario_cmds, train_intersection
 from experiments.common import OneLineParser, run_cli
 from experiments.sweep import cli as sweep_cli
 
@@ -34,6 +34,18 @@ COMMANDS: tuple[tuple[str | None, str, str, str, Callable, Callable], ...] = (
      "Runs the shortest-route baseline, the paper's route selection, ours and the noise floor with "
      "identical demand and seeds; writes OUT/summary.json and figures.",
      route_selection.add_arguments, route_selection.main),
+    ("experiment", "coordination", "average waiting: NoTL / TL / Wang (RL Stop/Go) / ours (RL + routing)",
+     "Runs no lights, the network's signals, RL Stop/Go on shortest routes (Wang et al.) and RL Stop/Go with our "
+     "route selection at several RV rates; writes OUT/summary.json, OUT/summary.csv and OUT/waiting_bar.png.",
+     coordination.add_arguments, coordination.main),
+    ("train", "intersection", "train the shared Stop/Go RV policy (double DQN) on SUMO episodes",
+     "Train one Stop/Go policy for every RV-controlled junction (the network's 3-/4-way signalized junctions, run "
+     "unsignalized) with double DQN on SUMO episodes; writes OUT.msgpack (parameters), OUT.json (config, command, "
+     "wall time, curve) and OUT.png (training curve).", train_intersection.add_arguments, train_intersection.main),
+    (None, "report", "sweep stores -> experiments/REPORT.md with the paper's tables and figures",
+     "Turn the results stores of one or more sweep files into a Markdown report: the forecasting table, the "
+     "shortage index (table, map, histogram, bars) and the coordination comparison, each with mean and 95 % CI over "
+     "seeds, the paper's numbers beside them and the configs that made them.", report.add_arguments, report.main),
     ("sweep", "run", "run a TOML sweep of simulation jobs in parallel, resumable",
      "Expand SWEEP.toml (networks x scenarios x RV targets x methods x seeds per experiment kind) into jobs and "
      "run the ones not yet done in parallel processes; each finished job is one SQLite transaction.",
@@ -51,6 +63,7 @@ GROUPS = {
     "data": "collect forecasting data from SUMO",
     "forecast": "fit the coordinator's forecaster",
     "experiment": "the paper's experiments",
+    "train": "train learned controllers",
     "sweep": "grids of simulation jobs with a resumable results store",
 }
 

@@ -26,11 +26,15 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def resolve_network(net: str | None) -> RoadNetwork:
-    """``None`` or ``default`` -> the embedded default city; otherwise a path."""
+    """``None`` or ``default`` -> the embedded default city; ``sumo:REL`` -> a network shipped with SUMO; else a path."""
     if net in (None, "", "default"):
         from sumo_shell.default_net import default_network
 
         return load_network(default_network())
+    if net.startswith("sumo:"):
+        from sumo_shell.tools import sumo_file
+
+        return load_network(sumo_file(net[len("sumo:") :]))
     return load_network(Path(net))
 
 

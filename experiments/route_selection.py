@@ -203,60 +203,20 @@ def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
 
 
 def _figures(summary: dict, jobs: list[RouteJob], jobs_dir: Path, out: Path, net) -> list[str]:
-    import matplotlib
+    from experiments.figures import as_array, shortage_histogram, shortage_map
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.collections import LineCollection
-
-    written = []
     first = next((r for r in summary["runs"] if "si_baseline" in r and "si_ours" in r), None)
     if first is None:
-        return written
+        return []
     pick = {}
     for j in jobs:
         if (j.scenario, j.target, j.seed) == (first["scenario"], first["target"], first["seed"]) and j.ldp_epsilon is None:
-            pick[j.method] = json.loads((jobs_dir / f"{j.key()}.json").read_text())
-    bins = np.linspace(0, 1, 11)
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    width = 0.1 / (len(pick) + 1)
-    for k, (m, r) in enumerate(sorted(pick.items())):
-        v = np.array([x for x in r["per_segment_si"] if x is not None])
-        h, _ = np.histogram(v, bins=bins)
-        ax.bar(bins[:-1] + (k + 0.5) * width, h, width=width, label=f"{m} (mean {v.mean():.3f})")
-    ax.set_xlabel("per-segment shortage index (segment time-mean)")
-    ax.set_ylabel("segments")
-    ax.set_title(f"{first['scenario']}, target {first['target']}, seed {first['seed']}")
-    ax.legend()
-    fig.tight_layout()
-    p = out / "edge_hist.png"
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
-    written.append(str(p))
-    shown = [m for m in ("baseline", "ours") if m in pick]
-    fig, axes = plt.subplots(1, len(shown), figsize=(6 * len(shown), 5.5))
-    axes = np.atleast_1d(axes)
-    for ax, m in zip(axes, shown):
-        si = pick[m]["per_segment_si"]
-        vals = np.array([np.nan if v is None else v for v in si])
-        drawn = [i for i, s in enumerate(net.shapes) if len(s) >= 2]
-        held = [i for i in drawn if np.isfinite(vals[i])]
-        empty = [i for i in drawn if not np.isfinite(vals[i])]
-        ax.add_collection(LineCollection([net.shapes[i] for i in empty], colors="0.8", linewidths=0.6))
-        lc = LineCollection([net.shapes[i] for i in held], cmap="RdYlGn_r", linewidths=1.6)
-        lc.set_array(vals[held])
-        lc.set_clim(0, first["target"])
-        ax.add_collection(lc)
-        ax.autoscale()
-        ax.set_aspect("equal")
-        ax.set_axis_off()
-        ax.set_title(f"{m}: avg S.I. {np.nanmean(vals):.3f} (grey: no vehicle)")
-    fig.colorbar(lc, ax=list(axes), shrink=0.7, label="shortage index")
-    p = out / "edge_shortage.png"
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
-    written.append(str(p))
-    return written
+            pick[j.method] = as_array(json.loads((jobs_dir / f"{j.key()}.json").read_text())["per_segment_si"])
+    title = f"{first['scenario']}, target {first['target']}, seed {first['seed']}"
+    hist = shortage_histogram(dict(sorted(pick.items())), out / "edge_hist.png", title)
+    shown = {m: pick[m] for m in ("baseline", "ours") if m in pick}
+    smap = shortage_map(net.shapes, shown, first["target"], out / "edge_shortage.png")
+    return [str(hist), str(smap)]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -25,8 +25,9 @@ reason. Host-side only; nothing here is jittable.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
@@ -130,6 +131,7 @@ class JunctionLayout:
     path: Path
     controlled: tuple[ControlledJunction, ...]
     uncontrolled: dict[str, str]  # junction id -> reason
+    crossing_m: dict[tuple[str, str], float] = field(default_factory=dict)  # (from, to) edge -> internal path, m
 
     def by_id(self) -> dict[str, ControlledJunction]:
         return {j.id: j for j in self.controlled}
@@ -311,13 +313,18 @@ def _is_foe(foes: dict[int, str], a: int, b: int) -> bool:
     return row[len(row) - 1 - b] == "1"  # SUMO writes link 0 as the rightmost bit
 
 
-def load_junctions(path: str | Path, *, include_priority: bool = False) -> JunctionLayout:
+def load_junctions(
+    path: str | Path, *, include_priority: bool = False, only: Iterable[str] | None = None
+) -> JunctionLayout:
     """Reads the controllable junction layouts of a SUMO network.
 
     Args:
       path: ``.net.xml`` or ``.net.xml.gz``.
       include_priority: also take priority-type junctions (``PRIORITY_TYPES``)
         with 3 or 4 legs, not only signalized ones.
+      only: if given, exactly these junction ids are the candidates, whatever
+        their type (e.g. the formerly signalized junctions of an unsignalized
+        copy of a network); an id the network lacks is listed as uncontrolled.
 
     Raises:
       NetworkError: file missing, malformed, or not a SUMO network.
@@ -336,9 +343,12 @@ def load_junctions(path: str | Path, *, include_priority: bool = False) -> Junct
         if c.frm in edge_to:
             conns_into.setdefault(edge_to[c.frm], []).append(c)
     controlled, uncontrolled = [], {}
+    wanted = None if only is None else set(only)
+    for jid in sorted(wanted - set(junctions)) if wanted is not None else ():
+        uncontrolled[jid] = "no such junction in the network"
     for jid in sorted(junctions):
         j = junctions[jid]
-        if j["type"] not in types:
+        if (j["type"] not in types) if wanted is None else (jid not in wanted):
             continue
         near = {e: edges[e] for e in touching.get(jid, [])}
         result = _layout(jid, j, near, internal_len, conns_into.get(jid, []), internal_next)
@@ -346,7 +356,23 @@ def load_junctions(path: str | Path, *, include_priority: bool = False) -> Junct
             uncontrolled[jid] = result
         else:
             controlled.append(result)
-    return JunctionLayout(path=path, controlled=tuple(controlled), uncontrolled=uncontrolled)
+    return JunctionLayout(
+        path=path, controlled=tuple(controlled), uncontrolled=uncontrolled, crossing_m=_crossing_lengths(conns, internal_len, internal_next)
+    )
+
+
+def _crossing_lengths(conns, internal_len, internal_next) -> dict[tuple[str, str], float]:
+    """Metres driven inside junctions between two normal edges (shortest lane pair; 0 without internal lanes)."""
+    out: dict[tuple[str, str], float] = {}
+    for c in conns:
+        total, lane, seen = 0.0, c.via, set()
+        while lane is not None and lane not in seen:
+            seen.add(lane)
+            total += internal_len.get(lane, 0.0)
+            lane = internal_next.get(lane)
+        key = (c.frm, c.to)
+        out[key] = min(out.get(key, total), total)
+    return out
 
 
 def _layout(jid, j, edges, internal_len, incoming, internal_next) -> ControlledJunction | str:

@@ -136,6 +136,7 @@ class SumoSession:
         self._subscribed: set[str] = set()
         self._rv_arr = np.zeros(0, bool)
         self._wait = np.zeros(0, np.float64)
+        self.route_changes: dict[int, int] = {}  # vid -> routes applied by set_routes (route caches check it)
 
     # lifecycle -----------------------------------------------------------
     def start(self) -> "SumoSession":
@@ -299,6 +300,7 @@ class SumoSession:
             try:
                 veh.setRoute(name, [ids[int(i)] for i in route])
                 applied += 1
+                self.route_changes[int(vid)] = self.route_changes.get(int(vid), 0) + 1
             except self.traci.TraCIException:
                 failed += 1
         return applied, failed

@@ -7,7 +7,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-__all__ = ["sumo_home", "binary", "run_tool", "SumoToolError"]
+__all__ = ["sumo_home", "sumo_file", "binary", "run_tool", "SumoToolError"]
 
 
 class SumoToolError(RuntimeError):
@@ -50,3 +50,15 @@ def run_tool(name: str, args: list[str], *, cwd: str | Path | None = None) -> su
         errs = [ln for ln in lines if ln.startswith("Error")] or lines or ["(no output)"]
         raise SumoToolError(f"{name} failed: {errs[0]}")
     return proc
+
+
+def sumo_file(relative: str) -> Path:
+    """A file shipped inside the SUMO installation (``SUMO_HOME``), e.g. ``tools/game/DRT/osm.net.xml``.
+
+    Raises:
+      FileNotFoundError: naming the path looked for.
+    """
+    path = sumo_home() / relative
+    if not path.exists():
+        raise FileNotFoundError(f"no file {relative!r} in the SUMO installation ({sumo_home()})")
+    return path

@@ -45,3 +45,26 @@ def tiny_osm(folder: Path) -> Path:
     path = folder / "tiny.osm"
     path.write_text("\n".join(xml) + "\n")
     return path
+
+
+def cross_and_t(folder, node_type: str):
+    """A 4-way cross C (2 lanes per arm) and a 3-way T (1 lane), joined by one road."""
+    nodes = folder / f"x_{node_type}.nod.xml"
+    edges = folder / f"x_{node_type}.edg.xml"
+    nodes.write_text(
+        "<nodes>"
+        f'<node id="C" x="0" y="0" type="{node_type}"/><node id="N" x="0" y="200"/><node id="S" x="0" y="-200"/>'
+        '<node id="E" x="200" y="0"/><node id="W" x="-200" y="0"/>'
+        f'<node id="T" x="600" y="0" type="{node_type}"/><node id="TE" x="800" y="0"/><node id="TS" x="600" y="-200"/>'
+        "</nodes>"
+    )
+    pairs = [("N", "C", 2), ("S", "C", 2), ("W", "C", 2), ("E", "C", 2), ("E", "T", 1), ("TE", "T", 1), ("TS", "T", 1)]
+    xml = ["<edges>"]
+    for a, b, lanes in pairs:
+        xml.append(f'<edge id="{a}2{b}" from="{a}" to="{b}" numLanes="{lanes}" speed="13.9"/>')
+        xml.append(f'<edge id="{b}2{a}" from="{b}" to="{a}" numLanes="{lanes}" speed="13.9"/>')
+    xml.append("</edges>")
+    edges.write_text("".join(xml))
+    out = folder / f"x_{node_type}.net.xml"
+    run_tool("netconvert", ["-n", str(nodes), "-e", str(edges), "-o", str(out), "--no-warnings", "true"])
+    return out

@@ -61,6 +61,13 @@ def test_cli__network_without_border(capsys, tmp_path):
     _one_line_error(code, err, "no border")
 
 
+def test_cli__net_info_of_a_network_shipped_with_sumo(capsys):
+    code, out, _ = _run(capsys, "net", "info", "sumo:tools/game/DRT/osm.net.xml", "--json")
+    assert code == 0 and json.loads(out)["segments"] == 740
+    code, _, err = _run(capsys, "net", "info", "sumo:tools/nothing.net.xml")
+    assert code == 2 and "no file 'tools/nothing.net.xml' in the SUMO installation" in err
+
+
 def test_cli__net_info_json(capsys, colorado_net_path):
     code, out, _ = _run(capsys, "net", "info", str(colorado_net_path), "--json")
     assert code == 0

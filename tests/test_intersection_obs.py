@@ -9,7 +9,6 @@ import pytest
 
 from mtjax.intersection import reward as rw
 from mtjax.intersection.obs import (
-    N_DIRECTIONS,
     JunctionTraffic,
     ObsConfig,
     direction_features,

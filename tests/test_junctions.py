@@ -10,36 +10,13 @@ import pytest
 from sumo_shell import junctions as jn
 from sumo_shell.junctions import LEFT, N_MOVEMENTS, STRAIGHT, load_junctions
 from sumo_shell.network import NetworkError
-from sumo_shell.tools import run_tool
-
-
-def _cross_and_t(folder, node_type: str):
-    """A 4-way cross C (2 lanes per arm) and a 3-way T (1 lane), joined by one road."""
-    nodes = folder / f"x_{node_type}.nod.xml"
-    edges = folder / f"x_{node_type}.edg.xml"
-    nodes.write_text(
-        "<nodes>"
-        f'<node id="C" x="0" y="0" type="{node_type}"/><node id="N" x="0" y="200"/><node id="S" x="0" y="-200"/>'
-        '<node id="E" x="200" y="0"/><node id="W" x="-200" y="0"/>'
-        f'<node id="T" x="600" y="0" type="{node_type}"/><node id="TE" x="800" y="0"/><node id="TS" x="600" y="-200"/>'
-        "</nodes>"
-    )
-    pairs = [("N", "C", 2), ("S", "C", 2), ("W", "C", 2), ("E", "C", 2), ("E", "T", 1), ("TE", "T", 1), ("TS", "T", 1)]
-    xml = ["<edges>"]
-    for a, b, lanes in pairs:
-        xml.append(f'<edge id="{a}2{b}" from="{a}" to="{b}" numLanes="{lanes}" speed="13.9"/>')
-        xml.append(f'<edge id="{b}2{a}" from="{b}" to="{a}" numLanes="{lanes}" speed="13.9"/>')
-    xml.append("</edges>")
-    edges.write_text("".join(xml))
-    out = folder / f"x_{node_type}.net.xml"
-    run_tool("netconvert", ["-n", str(nodes), "-e", str(edges), "-o", str(out), "--no-warnings", "true"])
-    return out
+from tests.helpers_sumo import cross_and_t
 
 
 @pytest.fixture(scope="module")
 def small_nets(tmp_path_factory):
     folder = tmp_path_factory.mktemp("junction_nets")
-    return {"tl": _cross_and_t(folder, "traffic_light"), "priority": _cross_and_t(folder, "priority")}
+    return {"tl": cross_and_t(folder, "traffic_light"), "priority": cross_and_t(folder, "priority")}
 
 
 @pytest.fixture(scope="module")
@@ -126,6 +103,14 @@ def test_junctions__priority_only_on_request(small_nets):
     np.testing.assert_array_equal(k, k.T)
     assert k[0, 2] and not k[0, 4]
     assert int(layout["T"].movement_mask.sum()) == 4
+
+
+def test_junctions__only_these_ids_whatever_their_type(small_nets):
+    layout = load_junctions(small_nets["priority"], only=["C", "nowhere"])
+    assert [j.id for j in layout.controlled] == ["C"]
+    assert layout.uncontrolled == {"nowhere": "no such junction in the network"}
+    # the crossing lengths cover every connection, controlled or not
+    assert layout.crossing_m[("W2C", "C2E")] > 0 and ("E2T", "T2TE") in layout.crossing_m
 
 
 def test_junctions__colorado_springs(colorado_net_path):

@@ -16,6 +16,7 @@ import pytest
 
 from experiments.cli import main
 from experiments.sweep.config import load_sweep
+from experiments.sweep.jobs import expand
 from experiments.sweep.store import SweepStore, files_dir
 
 SMALL = """
@@ -45,21 +46,22 @@ def _one_line_error(capsys, argv, needle):
 
 
 def test_sweep_example__tiny_and_full_are_valid_sweeps(tmp_path, capsys):
-    for flag, kinds in ((["--tiny"], 8), ([], None)):
+    for flag, kinds in ((["--tiny"], 12), ([], None)):
         out = tmp_path / f"s{len(flag)}.toml"
         assert main(["sweep", "example", *flag, "--out", str(out)]) == 0
         cfg = load_sweep(out)
-        assert cfg.route_selection is not None and cfg.forecast_data is not None
-        if kinds:  # 1 scenario x 1 target x 2 seeds x 3 methods + 2 scenarios x 1 seed, all short
-            rs, fd = cfg.route_selection, cfg.forecast_data
-            assert len(rs.scenarios) * len(rs.targets) * len(rs.seeds) * len(rs.methods) + len(fd.scenarios) * len(fd.seeds) == kinds
-            assert rs.steps <= 120 and fd.steps <= 120 and rs.networks == ("default",)
+        assert cfg.route_selection is not None and cfg.forecast_data is not None and cfg.coordination is not None
+        if kinds:  # 1 scenario x 1 target x 2 seeds x 3 methods + 2 scenarios x 1 seed + 4 coordination, all short
+            rs, fd, co = cfg.route_selection, cfg.forecast_data, cfg.coordination
+            assert len(rs.scenarios) * len(rs.targets) * len(rs.seeds) * len(rs.methods) + len(fd.scenarios) * len(fd.seeds) + 4 == kinds
+            assert len(expand(cfg)) == kinds
+            assert rs.steps <= 120 and fd.steps <= 120 and co.steps <= 120 and rs.networks == ("default",)
 
 
 def test_sweep_cli__bad_input_is_one_line(tmp_path, capsys, monkeypatch):
     bad = tmp_path / "bad.toml"
-    bad.write_text("[coordination]\nsteps = 3\n")
-    _one_line_error(capsys, ["sweep", "run", str(bad)], "coordination experiment does not exist yet")
+    bad.write_text("[coordination]\nrates = [2.0]\n")
+    _one_line_error(capsys, ["sweep", "run", str(bad)], "coordination.rates must be numbers in (0, 1]")
     _one_line_error(capsys, ["sweep", "status", str(tmp_path / "none.toml")], "sweep file not found")
     bad.write_text("[route_selection\n")
     _one_line_error(capsys, ["sweep", "status", str(bad)], "not valid TOML")
@@ -83,15 +85,17 @@ def test_sweep_cli__help():
 def test_sweep_cli__tiny_example_end_to_end(tmp_path, capsys):
     toml = tmp_path / "tiny.toml"
     assert main(["sweep", "example", "--tiny", "--out", str(toml)]) == 0
-    assert _status(capsys, toml) == {"done": 0, "pending": 8, "failed": 0}
+    assert _status(capsys, toml) == {"done": 0, "pending": 12, "failed": 0}
     assert main(["sweep", "run", str(toml), "--workers", "2"]) == 0
-    assert "8 done, 0 failed, 0 pending of 8" in capsys.readouterr().out
-    assert _status(capsys, toml) == {"done": 8, "pending": 0, "failed": 0}
+    assert "12 done, 0 failed, 0 pending of 12" in capsys.readouterr().out
+    assert _status(capsys, toml) == {"done": 12, "pending": 0, "failed": 0}
     with SweepStore(tmp_path / "tiny.sqlite") as store:
         rows = store.rows()
-    assert sorted(r.kind for r in rows) == ["forecast_data"] * 2 + ["route_selection"] * 6
+    assert sorted(r.kind for r in rows) == ["coordination"] * 4 + ["forecast_data"] * 2 + ["route_selection"] * 6
     for r in rows:
-        if r.kind == "route_selection":
+        if r.kind == "coordination":
+            assert r.result["metrics"]["steps"] == 100 and r.result["method"] in ("notl", "tl", "wang", "ours")
+        elif r.kind == "route_selection":
             assert r.result["metrics"]["steps"] == 120 and r.result["metrics"]["vehicles"] > 0 and r.files == []
         else:
             assert r.files == ["run.npz"] and r.result["shape"][0] == 60
@@ -99,9 +103,17 @@ def test_sweep_cli__tiny_example_end_to_end(tmp_path, capsys):
                 assert z["true_mask"].shape == tuple(r.result["shape"]) and z["true_mask"].any()
     assert main(["sweep", "run", str(toml), "--workers", "2"]) == 0  # all done: runs nothing
     out = capsys.readouterr()
-    assert "ran 0" in out.out and "resuming: 8 of 8" in out.err
+    assert "ran 0" in out.out and "resuming: 12 of 12" in out.err
     # an override makes other jobs: two pending, the rest of the file's jobs unaffected
-    assert _status(capsys, toml, "--set", "forecast_data.steps=30") == {"done": 6, "pending": 2, "failed": 0}
+    assert _status(capsys, toml, "--set", "forecast_data.steps=30") == {"done": 10, "pending": 2, "failed": 0}
+    # the report reads exactly this sweep's rows
+    report = tmp_path / "REPORT.md"
+    assert main(["report", str(toml), "--out", str(report)]) == 0
+    text = report.read_text()
+    assert "12 of 12 jobs done" in text and "### city_s7_j70: average shortage index (2 seeds per cell)" in text
+    assert "| night | notl | – | 1 |" in text and "| evening | 50% |" in text
+    for fig in ("rs_avg_si_city_s7_j70.png", "rs_map_city_s7_j70.png", "rs_hist_city_s7_j70.png", "coordination_city_s7_j70.png"):
+        assert (tmp_path / "report_figures" / fig).stat().st_size > 1000 and fig in text
 
 
 @pytest.mark.slow

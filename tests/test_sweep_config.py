@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from experiments.route_selection import RouteJob
@@ -63,7 +65,8 @@ def test_sweep_config__overrides(sweep_file):
 @pytest.mark.parametrize(
     "extra, needle",
     [
-        ("[coordination]\nsteps = 3\n", "coordination experiment does not exist yet"),
+        ("[coordination]\nrates = [2.0]\n", "coordination.rates must be numbers in (0, 1]"),
+        ("[coordination]\ncheckpoint = 'nowhere'\n", "coordination.checkpoint: checkpoint file"),
         ("[elsewhere]\n", "unknown table"),
         ("", None),
     ],
@@ -73,7 +76,7 @@ def test_sweep_config__tables(sweep_file, extra, needle):
     if needle is None:
         load_sweep(sweep_file)
         return
-    with pytest.raises(SweepConfigError, match=needle):
+    with pytest.raises(SweepConfigError, match=re.escape(needle)):
         load_sweep(sweep_file)
 
 

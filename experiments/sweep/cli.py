@@ -12,8 +12,9 @@ from experiments.common import CliError
 from experiments.sweep.config import SweepConfig, SweepConfigError, load_sweep
 
 TINY = """\
-# A tiny sweep on the embedded default city: 6 route-selection jobs of 120 steps
-# and 2 forecasting-data runs of 60 steps (under a minute; about 6 s with 2 free cores).
+# A tiny sweep on the embedded default city: 6 route-selection jobs of 120 steps,
+# 2 forecasting-data runs of 60 steps and 4 coordination jobs of 100 steps
+# (under a minute with 2 free cores).
 [sweep]
 name = "tiny"
 store = "tiny.sqlite"        # relative to this file; artefacts go to tiny.sqlite.files/
@@ -34,6 +35,15 @@ scenarios = ["morning", "night"]
 spawn_rv_rates = [0.55]
 seeds = [0]
 steps = 60
+
+[coordination]
+networks = ["default"]
+scenarios = ["night"]
+rates = [0.6]
+methods = ["notl", "tl", "wang", "ours"]
+seeds = [0]
+steps = 100
+checkpoint = ""              # empty: the shipped Stop/Go policy (experiments/checkpoints/stopgo_colorado)
 """
 
 FULL = """\
@@ -60,6 +70,15 @@ spawn_rv_rates = [0.55]
 seeds = 7
 steps = 2000
 radius_m = 30.0
+
+[coordination]
+networks = ["default"]
+scenarios = ["morning", "evening", "night"]
+rates = [0.5, 0.6, 0.8]
+methods = ["notl", "tl", "wang", "ours"]
+seeds = 3
+steps = 1000
+checkpoint = ""              # or a stem written by `mtjax train intersection`
 """
 
 

@@ -15,12 +15,13 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
-    "SweepConfigError", "RouteSelectionGrid", "ForecastDataGrid", "SweepConfig", "KINDS", "load_sweep", "parse_override",
+    "SweepConfigError", "RouteSelectionGrid", "ForecastDataGrid", "CoordinationGrid", "SweepConfig", "KINDS",
+    "load_sweep", "parse_override",
 ]  # fmt: skip
 
-KINDS = ("route_selection", "forecast_data")
+KINDS = ("route_selection", "forecast_data", "coordination")
 _OPTIONAL_NUMBERS = {"route_selection.ldp_epsilon"}  # fields whose default is None but whose values are numbers
-NOT_YET = {"coordination": "the coordination experiment does not exist yet"}
+NOT_YET: dict[str, str] = {}  # kinds named in the docs that do not exist yet
 
 
 class SweepConfigError(ValueError):
@@ -99,6 +100,54 @@ class ForecastDataGrid:
 
 
 @dataclass(frozen=True)
+class CoordinationGrid:
+    """``[coordination]``: jobs of ``experiments.coordination.run_job`` (NoTL / TL / Wang / ours).
+
+    Attributes:
+      networks: network files, ``"default"`` or ``"sumo:<path inside SUMO_HOME>"``.
+      scenarios: times of day.
+      rates: RV rates of the RL methods (wang, ours); notl and tl run once per scenario and seed.
+      methods: of ``experiments.coordination.METHODS``.
+      seeds: demand and SUMO seeds.
+      steps: simulated seconds per job.
+      checkpoint: Stop/Go checkpoint stem; empty: the shipped Colorado Springs one.
+      forecaster: propagation parameters (.npz) for ours' coordinator, or None.
+    """
+
+    networks: tuple[str, ...] = ("default",)
+    scenarios: tuple[str, ...] = ("evening",)
+    rates: tuple[float, ...] = (0.5, 0.6, 0.8)
+    methods: tuple[str, ...] = ("notl", "tl", "wang", "ours")
+    seeds: tuple[int, ...] = (0,)
+    steps: int = 1000
+    checkpoint: str = ""
+    forecaster: str | None = None
+
+    def validate(self) -> None:
+        from experiments.coordination import METHODS
+
+        _check_scenarios(self.scenarios, "coordination")
+        _check_members(self.methods, METHODS, "coordination.methods")
+        if not self.rates or any(not 0 < r <= 1 for r in self.rates):
+            raise SweepConfigError(f"coordination.rates must be numbers in (0, 1], got {list(self.rates)}")
+        _check_common(self, "coordination")
+        if self.forecaster is not None and not Path(self.forecaster).exists():
+            raise SweepConfigError(f"coordination.forecaster not found: {self.forecaster}")
+        from mtjax.intersection import checkpoint as ckpt
+
+        try:
+            ckpt.load(self.checkpoint_path)
+        except ckpt.CheckpointError as exc:
+            raise SweepConfigError(f"coordination.checkpoint: {exc}") from None
+
+    @property
+    def checkpoint_path(self) -> str:
+        from experiments.coordination import DEFAULT_CHECKPOINT
+
+        return self.checkpoint or str(DEFAULT_CHECKPOINT)
+
+
+@dataclass(frozen=True)
 class SweepConfig:
     """One sweep.
 
@@ -106,7 +155,7 @@ class SweepConfig:
       name: a label for progress lines.
       store: the SQLite results store (artefacts go to ``<store>.files/``).
       sumo_outputs: also write SUMO's tripinfo and edgeData per simulation job.
-      route_selection, forecast_data: the grids; None when the file has no such table.
+      route_selection, forecast_data, coordination: the grids; None when the file has no such table.
     """
 
     name: str
@@ -114,6 +163,7 @@ class SweepConfig:
     sumo_outputs: bool = False
     route_selection: RouteSelectionGrid | None = None
     forecast_data: ForecastDataGrid | None = None
+    coordination: CoordinationGrid | None = None
 
     def grids(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in KINDS if getattr(self, k) is not None}
@@ -176,9 +226,13 @@ def _grid(cls, table: dict, section: str, base: Path):
     proto = cls()
     kw = {k: _coerce(v, getattr(proto, k), f"{section}.{k}") for k, v in table.items()}
     if "networks" in kw:
-        kw["networks"] = tuple(n if n == "default" else str((base / n).resolve()) for n in kw["networks"])
+        kw["networks"] = tuple(
+            n if n == "default" or n.startswith("sumo:") else str((base / n).resolve()) for n in kw["networks"]
+        )
     if kw.get("forecaster"):
         kw["forecaster"] = str((base / kw["forecaster"]).resolve())
+    if kw.get("checkpoint"):
+        kw["checkpoint"] = str((base / kw["checkpoint"]).resolve())
     grid = replace(proto, **kw)
     grid.validate()
     return grid
@@ -201,7 +255,7 @@ def load_sweep(path: str | Path, overrides: tuple[str, ...] | list[str] = (), *,
 
     Raises:
       SweepConfigError: unreadable TOML, unknown tables or keys, bad values,
-        a kind that does not exist yet (``coordination``).
+        a kind that does not exist yet.
       FileNotFoundError: no such file.
     """
     path = Path(path)
@@ -234,6 +288,7 @@ def load_sweep(path: str | Path, overrides: tuple[str, ...] | list[str] = (), *,
         "route_selection": _grid(RouteSelectionGrid, data["route_selection"], "route_selection", base)
         if "route_selection" in data else None,
         "forecast_data": _grid(ForecastDataGrid, data["forecast_data"], "forecast_data", base) if "forecast_data" in data else None,
+        "coordination": _grid(CoordinationGrid, data["coordination"], "coordination", base) if "coordination" in data else None,
     }  # fmt: skip
     if not any(grids.values()):
         raise SweepConfigError(f"{path}: no experiment table; add one of {', '.join(f'[{k}]' for k in KINDS)}")

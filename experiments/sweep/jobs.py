@@ -19,7 +19,7 @@ from typing import Protocol
 
 from experiments.sweep.config import SweepConfig
 
-__all__ = ["Job", "RouteSelectionJob", "ForecastDataJob", "expand", "job_key"]
+__all__ = ["Job", "RouteSelectionJob", "ForecastDataJob", "CoordinationSweepJob", "expand", "job_key"]
 
 
 class Job(Protocol):
@@ -49,6 +49,10 @@ def _network(label: str) -> tuple[str, str]:
         from sumo_shell.default_net import default_network
 
         path = Path(default_network())
+    elif label.startswith("sumo:"):
+        from sumo_shell.tools import sumo_file
+
+        path = sumo_file(label[len("sumo:") :])
     else:
         path = Path(label)
         if not path.exists():
@@ -73,49 +77,46 @@ def _artefacts(folder: Path) -> list[str]:
 
 
 @dataclass(frozen=True)
-class RouteSelectionJob:
-    """A route-selection simulation (``experiments.route_selection.run_job``)."""
+class _SpecJob:
+    """A job made of a spec dataclass on one network; its config is the spec's fields plus the network."""
 
     net_label: str
     net_sha256: str
-    spec: "object"  # experiments.route_selection.RouteJob
+    spec: "object"
     sumo_outputs: bool = False
-    kind: str = "route_selection"
 
     def config(self) -> dict:
         cfg = {**asdict(self.spec), "net": self.net_label, "net_sha256": self.net_sha256}
+        cfg.update(self._identity(cfg))
         if self.sumo_outputs:  # only then: the key of a job without outputs stays as it was
             cfg["sumo_outputs"] = True
         return cfg
 
+    def _identity(self, cfg: dict) -> dict:
+        """Config entries to replace (e.g. a file path by the file's hash)."""
+        return {}
+
     def key(self) -> str:
         return job_key(self.kind, self.config())
+
+
+@dataclass(frozen=True)
+class RouteSelectionJob(_SpecJob):
+    """A route-selection simulation (``experiments.route_selection.run_job``); spec a ``RouteJob``."""
+
+    kind: str = "route_selection"
 
     def run(self, folder: Path) -> tuple[dict, list[str]]:
         from experiments.route_selection import run_job
 
-        result = run_job(self.spec, sumo_args=_sumo_args(folder, self.sumo_outputs))
-        return result, _artefacts(folder)
+        return run_job(self.spec, sumo_args=_sumo_args(folder, self.sumo_outputs)), _artefacts(folder)
 
 
 @dataclass(frozen=True)
-class ForecastDataJob:
-    """A forecasting-data run (``sumo_shell.collect.collect_run``); its arrays go to ``run.npz``."""
+class ForecastDataJob(_SpecJob):
+    """A forecasting-data run (``sumo_shell.collect.collect_run``); spec a ``RunSpec``; arrays go to ``run.npz``."""
 
-    net_label: str
-    net_sha256: str
-    spec: "object"  # sumo_shell.collect.RunSpec
-    sumo_outputs: bool = False
     kind: str = "forecast_data"
-
-    def config(self) -> dict:
-        cfg = {**asdict(self.spec), "net": self.net_label, "net_sha256": self.net_sha256}
-        if self.sumo_outputs:
-            cfg["sumo_outputs"] = True
-        return cfg
-
-    def key(self) -> str:
-        return job_key(self.kind, self.config())
 
     def run(self, folder: Path) -> tuple[dict, list[str]]:
         os.environ.setdefault("JAX_PLATFORMS", "cpu")  # before sumo_shell.collect imports jax
@@ -132,6 +133,27 @@ class ForecastDataJob:
             "arrays": "run.npz",
         }
         return result, _artefacts(folder)
+
+
+@dataclass(frozen=True)
+class CoordinationSweepJob(_SpecJob):
+    """A coordination simulation (``experiments.coordination.run_job``); spec a ``CoordinationJob``."""
+
+    kind: str = "coordination"
+
+    def _identity(self, cfg: dict) -> dict:
+        # the checkpoint's content, not its path, identifies it
+        return {"checkpoint": _file_sha(cfg["checkpoint"] + ".msgpack")} if cfg.get("checkpoint") else {}
+
+    def run(self, folder: Path) -> tuple[dict, list[str]]:
+        from experiments.coordination import run_job
+
+        return run_job(self.spec, sumo_args=_sumo_args(folder, self.sumo_outputs)), _artefacts(folder)
+
+
+@lru_cache(maxsize=None)
+def _file_sha(path: str) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 def expand(config: SweepConfig) -> list[Job]:
@@ -163,4 +185,15 @@ def expand(config: SweepConfig) -> list[Job]:
                     for seed in fd.seeds:
                         spec = RunSpec(path, scen, seed, fd.steps, rate, fd.radius_m)
                         jobs.append(ForecastDataJob(label, sha, spec, config.sumo_outputs))
+    co = config.coordination
+    if co is not None:
+        from experiments.coordination import build_jobs
+
+        for label in co.networks:
+            path, sha = _network(label)
+            specs = build_jobs(
+                path, co.scenarios, co.rates, co.methods, len(co.seeds), co.steps, co.checkpoint_path, co.forecaster,
+                seeds_list=co.seeds,
+            )  # fmt: skip
+            jobs.extend(CoordinationSweepJob(label, sha, spec, config.sumo_outputs) for spec in specs)
     return jobs

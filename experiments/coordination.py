@@ -1,0 +1,330 @@
+"""``mtjax experiment coordination``: NoTL / TL / Wang / ours, average waiting time over the network.
+
+Methods (the paper's Fig. "eval"):
+
+* ``notl``: the controlled junctions run unsignalized (priority), no RVs;
+* ``tl``: the network's own signal programs, no RVs;
+* ``wang``: unsignalized, RVs at the given rate run the Stop/Go policy (Wang
+  et al. 2023) on their shortest routes;
+* ``ours``: as ``wang`` plus our route selection (``sumo_shell.framework.OURS``)
+  keeping each road's RV rate near the target.
+
+Each job is one SUMO process, stored atomically in ``OUT/jobs/`` (resumable);
+``OUT/summary.json``, ``OUT/summary.csv`` and ``OUT/waiting_bar.png`` gather them.
+For ``notl``/``tl`` the RV rate does not apply (no RVs): one job per scenario
+and seed, its row carries ``rv_rate: 0``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from experiments.common import CliError, resolve_network
+from experiments.parallel import run_parallel
+from experiments.results import write_json_atomic
+
+METHODS = ("notl", "tl", "wang", "ours")
+RV_METHODS = ("wang", "ours")
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "stopgo_colorado"
+
+
+@dataclass(frozen=True)
+class CoordinationJob:
+    """One simulation of the coordination comparison (``rv_rate`` 0 for notl / tl)."""
+
+    net: str
+    scenario: str
+    method: str
+    rv_rate: float
+    seed: int
+    steps: int = 1000
+    checkpoint: str | None = None
+    forecaster: str | None = None
+
+    def key(self) -> str:
+        blob = json.dumps(asdict(self), sort_keys=True)
+        return f"{self.scenario}_{self.method}_r{self.rv_rate}_s{self.seed}_" + hashlib.sha256(blob.encode()).hexdigest()[:8]
+
+
+def _scenario(net, job: CoordinationJob):
+    from sumo_shell.scenarios import scenario_config
+
+    if job.method in RV_METHODS:
+        # as the route-selection experiment: spawns at rate + 0.05, the low-RV spawns at 0.2
+        return scenario_config(job.scenario, spawn_rv_rate=round(min(1.0, job.rv_rate + 0.05), 4), seed=job.seed)
+    return scenario_config(job.scenario, spawn_rv_rate=0.0, low_rv_rate=0.0, seed=job.seed)
+
+
+def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
+    """Runs one job in this process and returns its result dict."""
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    from experiments.route_selection import _compilation_cache
+
+    _compilation_cache()
+    from experiments.forecast_cmds import prior_path
+    from mtjax.forecast import propagation
+    from mtjax.intersection import checkpoint as ckpt
+    from mtjax.intersection.dqn import QNetwork
+    from sumo_shell.framework import OURS, FrameworkController
+    from sumo_shell.loop import run_loop
+    from sumo_shell.network import load_network
+    from sumo_shell.scenarios import build_scenario
+    from sumo_shell.session import SessionConfig, SumoSession
+    from sumo_shell.stopgo import StopGoController
+    from sumo_shell.unsignalize import unsignalized
+
+    base = load_network(job.net)
+    net, layout = (base, None) if job.method == "tl" else unsignalized(base)
+    controllers = []
+    if job.method == "ours":
+        params = propagation.load(job.forecaster, net.graph) if job.forecaster else None
+        prior_file = prior_path(job.forecaster) if job.forecaster else None
+        prior = np.load(prior_file) if prior_file is not None and prior_file.exists() else None
+        controllers.append(FrameworkController(net, OURS, job.rv_rate, params, prior=prior, seed=job.seed))
+    if job.method in RV_METHODS:
+        if job.checkpoint is None:
+            raise CliError(f"method {job.method} needs a Stop/Go checkpoint")
+        cp = ckpt.load(job.checkpoint)
+        controllers.append(
+            StopGoController(net, layout, cp.params, QNetwork(hidden=cp.dqn.hidden), obs_config=cp.obs, seed=job.seed)
+        )
+    with tempfile.TemporaryDirectory(prefix="mtjax_coord_") as tmp:
+        built = build_scenario(net, _scenario(net, job), Path(tmp), end_s=job.steps + 1)
+        cfg = SessionConfig(sumocfg=built.sumocfg, seed=job.seed, lane_positions=bool(controllers), extra_args=tuple(sumo_args))
+        with SumoSession(cfg, net) as session:
+            res = run_loop(session, job.steps, _Chain(controllers), stop_when_empty=False)
+    m = res.metrics
+    return {
+        "job": asdict(job),
+        "method": job.method,
+        "rv_rate": job.rv_rate,
+        "scenario": job.scenario,
+        "seed": job.seed,
+        "avg_waiting_s": m["avg_waiting_s"],
+        "arrived": m["arrived"],
+        "collisions": m["collisions"],
+        "teleports": m["teleports"],
+        "junction_collisions": res.controller.get("junction_collisions", 0),
+        "metrics": m,
+        "controller": res.controller,
+        "controlled_junctions": len(layout.controlled) if layout is not None else 0,
+        "wall_s": round(res.wall_s, 2),
+    }
+
+
+class _Chain:
+    """Runs controllers in order each step (route selection first, then Stop/Go)."""
+
+    def __init__(self, controllers: list) -> None:
+        self.controllers = controllers
+        self.name = "+".join(c.name for c in controllers) or "none"
+
+    def on_step(self, session, snap) -> None:
+        for c in self.controllers:
+            c.on_step(session, snap)
+
+    def stats(self) -> dict:
+        out: dict = {}
+        for c in self.controllers:
+            out.update(c.stats())
+        return out
+
+
+def _run_and_store(job: CoordinationJob, path: str) -> str:
+    write_json_atomic(path, run_job(job))
+    return path
+
+
+RUN_FIELDS = ("method", "rv_rate", "scenario", "seed", "avg_waiting_s", "arrived", "collisions", "teleports")
+
+
+def summarize(results: list[dict], config: dict) -> dict:
+    """``{"config", "runs": [...], "cells": [...]}``; cells hold mean and 95 % CI over seeds."""
+    runs = [{**{k: r[k] for k in RUN_FIELDS}, "junction_collisions": r["junction_collisions"]} for r in results]
+    runs.sort(key=lambda r: (r["scenario"], METHODS.index(r["method"]), r["rv_rate"], r["seed"]))
+    cells = []
+    groups: dict[tuple, list[dict]] = {}
+    for r in runs:
+        groups.setdefault((r["scenario"], r["method"], r["rv_rate"]), []).append(r)
+    for (scen, method, rate_), rows in groups.items():
+        w = np.array([r["avg_waiting_s"] for r in rows], float)
+        ci = 1.96 * w.std(ddof=1) / np.sqrt(len(w)) if len(w) > 1 else float("nan")
+        cells.append({
+            "scenario": scen, "method": method, "rv_rate": rate_, "seeds": len(rows),
+            "avg_waiting_s": round(float(w.mean()), 3), "ci95_s": None if not np.isfinite(ci) else round(float(ci), 3),
+            "arrived": round(float(np.mean([r["arrived"] for r in rows])), 1),
+            "collisions": int(sum(r["collisions"] for r in rows)),
+            "junction_collisions": int(sum(r["junction_collisions"] for r in rows)),
+            "teleports": int(sum(r["teleports"] for r in rows)),
+        })  # fmt: skip
+    return {"config": config, "runs": runs, "cells": cells}
+
+
+def write_csv(summary: dict, path: Path) -> Path:
+    fields = [*RUN_FIELDS, "junction_collisions"]
+    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        for r in summary["runs"]:
+            w.writerow({k: r[k] for k in fields})
+    os.replace(tmp, path)
+    return path
+
+
+def bar_chart(summary: dict, path: Path) -> Path:
+    """The paper's Fig. "eval": average waiting per method, grouped by RV rate, one panel per scenario."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cells = summary["cells"]
+    scenarios = sorted({c["scenario"] for c in cells})
+    rates = sorted({c["rv_rate"] for c in cells if c["method"] in RV_METHODS})
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(4.6 * len(scenarios), 3.6), squeeze=False)
+    colours = {"notl": "0.55", "tl": "0.3", "wang": "tab:orange", "ours": "tab:blue"}
+    for ax, scen in zip(axes[0], scenarios):
+        by = {(c["method"], c["rv_rate"]): c for c in cells if c["scenario"] == scen}
+        groups = rates or [0.0]
+        width = 0.2
+        for k, m in enumerate(METHODS):
+            xs, ys, es = [], [], []
+            for g, r in enumerate(groups):
+                c = by.get((m, r if m in RV_METHODS else 0.0))
+                if c is None:
+                    continue
+                xs.append(g + (k - 1.5) * width)
+                ys.append(c["avg_waiting_s"])
+                es.append(c["ci95_s"] or 0.0)
+            if xs:
+                ax.bar(xs, ys, width=width, yerr=es, capsize=2, color=colours[m], label=m.upper() if m != "ours" else "ours")
+        ax.set_xticks(range(len(groups)))
+        ax.set_xticklabels([f"{r:.0%}" for r in groups])
+        ax.set_xlabel("RV rate")
+        ax.set_ylabel("average waiting time (s)")
+        ax.set_title(scen)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def build_jobs(
+    net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None
+) -> list[CoordinationJob]:
+    """The grid: notl / tl once per scenario and seed, wang / ours per RV rate too."""
+    jobs = []
+    for s in scenarios:
+        for seed in seeds_list if seeds_list is not None else range(seeds):
+            for m in methods:
+                if m in RV_METHODS:
+                    for r in rates:
+                        fc = forecaster if m == "ours" else None
+                        jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, checkpoint, fc))
+                else:
+                    jobs.append(CoordinationJob(net_path, s, m, 0.0, seed, steps))
+    return jobs
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
+    p.add_argument("--scenario", default="all", help="comma list of morning, evening, night, or 'all' (default)")
+    p.add_argument("--rates", default="0.5,0.6,0.8", help="comma list of RV rates for wang / ours (default 0.5,0.6,0.8)")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {', '.join(METHODS)} (default all)")
+    p.add_argument("--seeds", type=int, default=3, help="runs seeds 0..N-1 (default 3)")
+    p.add_argument("--steps", type=int, default=1000, help="steps of 1 s per run (default 1000)")
+    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
+                   help="Stop/Go checkpoint stem from `mtjax train intersection` (default: the shipped Colorado Springs one)")
+    p.add_argument("--forecaster", default=None, help="propagation parameters (.npz) for ours' coordinator (optional)")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
+    p.add_argument("--out", required=True, help="output folder (jobs/, summary.json, summary.csv, waiting_bar.png)")
+
+
+def main(args: argparse.Namespace) -> int:
+    from experiments.route_selection import _floats
+    from mtjax.intersection import checkpoint as ckpt
+    from sumo_shell.scenarios import TIMES_OF_DAY
+
+    scenarios = list(TIMES_OF_DAY) if args.scenario == "all" else [s.strip() for s in args.scenario.split(",") if s.strip()]
+    for s in scenarios:
+        if s not in TIMES_OF_DAY:
+            raise CliError(f"unknown scenario {s!r}; choose from {', '.join(TIMES_OF_DAY)} or 'all'")
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for m in methods:
+        if m not in METHODS:
+            raise CliError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    rates = _floats(args.rates, "rates")
+    if any(not 0 < r <= 1 for r in rates) or (not rates and any(m in RV_METHODS for m in methods)):
+        raise CliError(f"--rates values must be in (0, 1], got {args.rates!r}")
+    if args.seeds < 1 or args.steps < 1:
+        raise CliError("--seeds and --steps must be >= 1")
+    checkpoint = None
+    if any(m in RV_METHODS for m in methods):
+        try:
+            cp = ckpt.load(args.checkpoint)
+        except ckpt.CheckpointError as exc:
+            raise CliError(str(exc)) from None
+        checkpoint = str(Path(args.checkpoint).resolve())
+    if args.forecaster and not Path(args.forecaster).exists():
+        raise CliError(f"forecaster file not found: {args.forecaster}")
+    net = resolve_network(args.net)
+    if checkpoint and cp.meta.get("net_sha256") not in (None, net.sha256):
+        print(f"note: checkpoint trained on {Path(cp.meta.get('net', '?')).name}; applying the shared policy to "
+              f"{net.path.name}", file=sys.stderr)  # fmt: skip
+    layout = None
+    if any(m != "tl" for m in methods):
+        from sumo_shell.unsignalize import unsignalized
+
+        _, layout = unsignalized(net)
+        print(f"RV-controlled junctions: {len(layout.controlled)}; left uncontrolled: {len(layout.uncontrolled)}", file=sys.stderr)
+        for jid, why in sorted(layout.uncontrolled.items()):
+            print(f"  {jid}: {why}", file=sys.stderr)
+    fc = str(Path(args.forecaster).resolve()) if args.forecaster else None
+    jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, args.steps, checkpoint, fc)
+    out = Path(args.out)
+    jobs_dir = out / "jobs"
+    jobs_dir.mkdir(parents=True, exist_ok=True)
+    todo = [j for j in jobs if not (jobs_dir / f"{j.key()}.json").exists()]
+    if len(todo) < len(jobs):
+        print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} jobs already done", file=sys.stderr)
+    t0 = time.perf_counter()
+    tasks = [(j.key(), _run_and_store, (j, str(jobs_dir / f"{j.key()}.json"))) for j in todo]
+    failed = run_parallel(tasks, args.workers, label="coordination", already_done=len(jobs) - len(todo))
+    results = [json.loads((jobs_dir / f"{j.key()}.json").read_text()) for j in jobs if (jobs_dir / f"{j.key()}.json").exists()]
+    config = {
+        "command": "mtjax experiment coordination " + " ".join(sys.argv[3:]),
+        "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "rates": rates,
+        "methods": methods, "seeds": args.seeds, "steps": args.steps, "checkpoint": checkpoint, "forecaster": fc,
+        "controlled_junctions": [j.id for j in layout.controlled] if layout else [],
+        "uncontrolled_junctions": dict(layout.uncontrolled) if layout else {},
+    }  # fmt: skip
+    summary = summarize(results, config)
+    summary["wall_s"] = round(time.perf_counter() - t0, 1)
+    summary["failed"] = failed
+    write_json_atomic(out / "summary.json", summary)
+    write_csv(summary, out / "summary.csv")
+    png = bar_chart(summary, out / "waiting_bar.png") if summary["cells"] else None
+    print(f"{'scenario':8} {'method':5} {'rate':>5} {'seeds':>5} {'wait s':>8} {'ci95':>6} {'arrived':>8} {'coll':>5} {'jcoll':>5} {'telep':>5}")
+    for c in summary["cells"]:
+        ci = "" if c["ci95_s"] is None else f"{c['ci95_s']:.2f}"
+        print(f"{c['scenario']:8} {c['method']:5} {c['rv_rate']:5.2f} {c['seeds']:5d} {c['avg_waiting_s']:8.2f} {ci:>6} "
+              f"{c['arrived']:8.1f} {c['collisions']:5d} {c['junction_collisions']:5d} {c['teleports']:5d}")  # fmt: skip
+    print(f"wrote {out / 'summary.json'}, {out / 'summary.csv'}" + (f", {png}" if png else ""))
+    if failed:
+        print(f"{len(failed)} job(s) failed; first: {failed[0]}", file=sys.stderr)
+        return 1
+    return 0

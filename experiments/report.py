@@ -1,0 +1,297 @@
+"""``mtjax report SWEEP.toml [...]``: the sweep store(s) -> ``experiments/REPORT.md`` with tables and figures.
+
+Reads only rows of jobs the given sweeps expand to (a store may hold other
+jobs too), so a report always matches its configs. Every cell gives the mean
+and the 95 % confidence interval over seeds (Student t, ``n - 1`` degrees of
+freedom); reductions are paired per seed (same demand). The forecasting
+table comes from ``mtjax-bench forecast --json`` result files (errors pooled
+over the test runs' windows, as the benchmark reports them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from experiments.common import CliError
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = REPO / "experiments" / "REPORT.md"
+DEFAULT_FORECASTS = sorted((REPO / "experiments" / "results" / "forecast").glob("*.json"))
+
+PAPER_FORECAST = {  # the paper's Table "forecasting_comparison" (RV rate), CONST / VAR / DCRNN / Ours
+    (10, "mae"): (0.898, 0.099, 0.069, 0.068), (10, "rmse"): (1.364, 0.201, 0.187, 0.117), (10, "mape"): (1.097, 0.123, 0.093, 0.092),
+    (50, "mae"): (1.102, 0.125, 0.105, 0.101), (50, "rmse"): (1.672, 0.252, 0.237, 0.138), (50, "mape"): (1.341, 0.174, 0.149, 0.138),
+    (100, "mae"): (1.505, 0.145, 0.119, 0.109), (100, "rmse"): (2.283, 0.273, 0.251, 0.144), (100, "mape"): (1.824, 0.195, 0.167, 0.150),
+}  # fmt: skip
+MODEL_ORDER = ("const", "var", "dcrnn", "propagation")
+
+
+def mean_ci(values) -> tuple[float, float, int]:
+    """``(mean, 95 % CI half-width, n)``; the half-width is NaN for fewer than 2 values."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], float)
+    if v.size == 0:
+        return float("nan"), float("nan"), 0
+    if v.size < 2:
+        return float(v.mean()), float("nan"), 1
+    from scipy import stats
+
+    half = stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
+    return float(v.mean()), float(half), int(v.size)
+
+
+def fmt(m: float, h: float, digits: int = 3, pct: bool = False) -> str:
+    if not np.isfinite(m):
+        return "–"
+    scale, unit = (100.0, " %") if pct else (1.0, "")
+    text = f"{m * scale:.{digits}f}"
+    return text + (f" ± {h * scale:.{digits}f}" if np.isfinite(h) else "") + unit
+
+
+def _sweep_rows(paths: list[Path]):
+    """``(configs, rows by kind)`` for the jobs of the given sweep files."""
+    from experiments.sweep.config import SweepConfigError, load_sweep
+    from experiments.sweep.jobs import expand
+    from experiments.sweep.store import SweepStore
+
+    configs, rows = [], defaultdict(list)
+    for p in paths:
+        try:
+            cfg = load_sweep(p)
+        except SweepConfigError as exc:
+            raise CliError(str(exc)) from None
+        jobs = {j.key(): j for j in expand(cfg)}
+        found = {}
+        if cfg.store.exists():
+            with SweepStore(cfg.store) as store:
+                found = {r.key: r for r in store.rows() if r.key in jobs}
+        done = [r for r in found.values() if r.status == "done"]
+        configs.append({"file": str(p), "toml": Path(p).read_text(), "jobs": len(jobs), "done": len(done),
+                        "failed": sum(r.status == "failed" for r in found.values()),
+                        "job_wall_s": round(sum(r.wall_s or 0 for r in done), 1),
+                        "span_s": _span(done), "store": str(cfg.store)})  # fmt: skip
+        for r in done:
+            rows[r.kind].append(r)
+    return configs, rows
+
+
+def _span(rows) -> float | None:
+    """Seconds from the first to the last finished job (the sweep's wall time, when run in one go)."""
+    stamps = sorted(r.finished_at for r in rows if r.finished_at)
+    if len(stamps) < 2:
+        return None
+    first = next((r for r in rows if r.finished_at == stamps[0]), None)
+    return round(float(stamps[-1]) - float(stamps[0]) + float(first.wall_s or 0), 1)
+
+
+def _net_name(path: str) -> str:
+    name = Path(path).name.split(".")[0]
+    return "berlin_drt" if name == "osm" and "DRT" in path else name
+
+
+# ---------------------------------------------------------------- forecasting
+def forecast_section(files: list[Path]) -> list[str]:
+    by_target: dict[str, dict] = defaultdict(dict)
+    meta = {}
+    for f in files:
+        doc = json.loads(Path(f).read_text())
+        by_target[doc["target"]].update(doc["results"])
+        meta.setdefault(doc["target"], []).append((Path(f).name, doc))
+    if not by_target:
+        return ["No forecasting results were given (`--forecast`)."]
+    out = []
+    for target, results in by_target.items():
+        models = [m for m in MODEL_ORDER if m in results]
+        docs = meta[target]
+        d0 = docs[0][1]
+        out += [f"### Forecast target: `{target}`", "",
+                f"Data `{Path(d0['data']).name}` ({d0['split']}), {d0['windows']} windows, horizons {d0['horizons']}; "
+                f"from {', '.join(f'`{n}`' for n, _ in docs)}. Errors are pooled over the test runs' windows "
+                "(the benchmark's definition), so no seed interval is given. Best per row in **bold**.", ""]  # fmt: skip
+        head = "| horizon | metric | " + " | ".join(m.upper() if m != "propagation" else "propagation (ours)" for m in models)
+        paper = target == "rv_rate"
+        out += [head + (" | paper: CONST / VAR / DCRNN / ours |" if paper else " |"),
+                "|---|---|" + "---|" * len(models) + ("---|" if paper else "")]  # fmt: skip
+        for h in d0["horizons"]:
+            for metric in ("mae", "rmse", "mape"):
+                vals = [results[m].get(str(h), {}).get(metric) for m in models]
+                best = min((v for v in vals if v is not None), default=None)
+                cells = [("–" if v is None else (f"**{v:.4f}**" if v == best else f"{v:.4f}")) for v in vals]
+                row = f"| {h} | {metric.upper()} | " + " | ".join(cells) + " |"
+                if paper and (h, metric) in PAPER_FORECAST:
+                    row += " " + " / ".join(f"{x:.3f}" for x in PAPER_FORECAST[(h, metric)]) + " |"
+                out.append(row)
+        fit = {m: d.get("fit_s", {}).get(m) for _, d in docs for m in d.get("fit_s", {})}
+        out += ["", "Fit seconds: " + ", ".join(f"{m} {fit[m]:.1f}" for m in models if fit.get(m) is not None), ""]
+    out.append("Commands: " + "; ".join(f"`{d['command'] if d['command'] != 'forecast' else 'mtjax-bench forecast'} --data {d['data']} "
+                                       f"--models {','.join(d['models'])} --target {d['target']}`" for docs in meta.values() for _, d in docs))  # fmt: skip
+    return out
+
+
+# ---------------------------------------------------------- route selection
+def route_section(rows, fig_dir: Path, rel: str) -> list[str]:
+    from experiments.figures import as_array, grouped_bars, shortage_histogram, shortage_map
+    from sumo_shell.network import load_network
+
+    if not rows:
+        return ["No route-selection jobs are in the store yet."]
+    cells: dict[tuple, dict[int, dict]] = defaultdict(dict)
+    for r in rows:
+        j = r.result["job"]
+        cells[(j["net"], j["scenario"], j["target"], j["method"])][j["seed"]] = r.result
+    nets = sorted({k[0] for k in cells})
+    out = []
+    for net_path in nets:
+        name = _net_name(net_path)
+        keys = sorted({(k[1], k[2]) for k in cells if k[0] == net_path}, key=lambda x: (("morning", "evening", "night").index(x[0]), x[1]))
+        methods = [m for m in ("baseline", "paper", "ours", "floor") if any((net_path, s, t, m) in cells for s, t in keys)]
+        seeds = sorted({sd for k, v in cells.items() if k[0] == net_path for sd in v})
+        out += [f"### {name}: average shortage index ({len(seeds)} seeds per cell)", "",
+                "Primary definition: per segment, the time-mean of `max(0, P_target - P_e)` over the steps it holds vehicles, "
+                "averaged over the segments that held vehicles (`segment_time_mean`). *Reduction* is `1 - SI_ours / SI_baseline` "
+                "paired per seed; *common-segment reduction* averages only over segments that held vehicles in both runs.", ""]  # fmt: skip
+        out += ["| scenario | target | " + " | ".join(f"S.I. {m}" for m in methods) + " | reduction | common-segment reduction | reroutes |",
+                "|---|---|" + "---|" * len(methods) + "---|---|---|"]  # fmt: skip
+        bars: dict[str, tuple[list, list]] = {m: ([], []) for m in methods}
+        groups = []
+        for scen, target in keys:
+            by = {m: cells.get((net_path, scen, target, m), {}) for m in methods}
+            row = [scen, f"{target:.0%}"]
+            for m in methods:
+                mu, h, _ = mean_ci([v["shortage"]["segment_time_mean"] for v in by[m].values()])
+                row.append(fmt(mu, h))
+                bars[m][0].append(mu)
+                bars[m][1].append(h)
+            groups.append(f"{scen} {target:.0%}")
+            red, common, rer = [], [], []
+            for sd, base in by.get("baseline", {}).items():
+                ours = by.get("ours", {}).get(sd)
+                if ours is None:
+                    continue
+                b, o = base["shortage"]["segment_time_mean"], ours["shortage"]["segment_time_mean"]
+                red.append(1 - o / b if b > 0 else np.nan)
+                bv, ov = as_array(base["per_segment_si"]), as_array(ours["per_segment_si"])
+                both = np.isfinite(bv) & np.isfinite(ov)
+                common.append(1 - ov[both].mean() / bv[both].mean() if both.any() and bv[both].mean() > 0 else np.nan)
+                rer.append(ours["controller"].get("reroutes", 0))
+            row += [fmt(*mean_ci(red)[:2], digits=1, pct=True), fmt(*mean_ci(common)[:2], digits=1, pct=True),
+                    fmt(*mean_ci(rer)[:2], digits=0)]  # fmt: skip
+            out.append("| " + " | ".join(row) + " |")
+        figs = []
+        p = grouped_bars(groups, bars, fig_dir / f"rs_avg_si_{name}.png", ylabel="average shortage index",
+                         title=f"{name}: average shortage index, mean ± 95 % CI over seeds")  # fmt: skip
+        figs.append(("Average shortage index per scenario and target (the paper's Fig. shortplot)", p))
+        net = load_network(net_path)
+        scen, target = next(((s, t) for s, t in keys if s == "evening"), keys[0])
+        first = min(cells.get((net_path, scen, target, "baseline"), {0: None}))
+        shown = {m: as_array(cells[(net_path, scen, target, m)][first]["per_segment_si"])
+                 for m in ("baseline", "ours") if first in cells.get((net_path, scen, target, m), {})}  # fmt: skip
+        if shown:
+            p = shortage_map(net.shapes, shown, target, fig_dir / f"rs_map_{name}.png", title=f"{name}, {scen}, target {target}, seed {first}")
+            figs.append((f"Shortage-index map, {scen}, target {target:.0%}, seed {first} (the paper's Fig. edge_shortage_illustration)", p))
+        pooled = {m: np.concatenate([as_array(v["per_segment_si"]) for v in cells.get((net_path, scen, target, m), {}).values()])
+                  for m in ("baseline", "ours") if cells.get((net_path, scen, target, m))}  # fmt: skip
+        if pooled:
+            p = shortage_histogram(pooled, fig_dir / f"rs_hist_{name}.png", f"{name}, {scen}, target {target}, all seeds pooled")
+            figs.append((f"Per-segment shortage-index histogram, {scen}, target {target:.0%}, all seeds (the paper's Fig. edge_hist)", p))
+        out.append("")
+        for caption, p in figs:
+            out += [f"![{caption}]({rel}/{Path(p).name})", f"*{caption}.*", ""]
+    out += ["Paper: the average shortage index falls with our method, by up to 69.4 % (scenario 3, 50 % RV rate).", ""]
+    return out
+
+
+# ------------------------------------------------------------- coordination
+def coordination_section(rows, fig_dir: Path, rel: str) -> list[str]:
+    from experiments.coordination import METHODS, bar_chart, summarize
+
+    if not rows:
+        return ["No coordination jobs are in the store yet."]
+    out = []
+    by_net = defaultdict(list)
+    for r in rows:
+        by_net[r.result["job"]["net"]].append(r.result)
+    for net_path, results in sorted(by_net.items()):
+        name = _net_name(net_path)
+        summary = summarize(results, {})
+        groups = defaultdict(list)
+        for run in summary["runs"]:
+            groups[(run["scenario"], run["method"], run["rv_rate"])].append(run)
+        tl = {s: mean_ci([x["avg_waiting_s"] for x in groups.get((s, "tl", 0.0), [])])[0] for s in {k[0] for k in groups}}
+        wang = {(k[0], k[2]): np.mean([x["avg_waiting_s"] for x in v]) for k, v in groups.items() if k[1] == "wang"}
+        out += [f"### {name}: average waiting time of all vehicles over {results[0]['metrics']['steps']} steps", "",
+                "| scenario | method | RV rate | seeds | avg waiting s | vs TL | vs Wang | arrived | collisions | in RV-controlled junctions | teleports |",
+                "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        order = sorted(groups, key=lambda k: (("morning", "evening", "night").index(k[0]), k[2], METHODS.index(k[1])))
+        for scen, method, rate in order:
+            runs = groups[(scen, method, rate)]
+            mu, h, n = mean_ci([x["avg_waiting_s"] for x in runs])
+            vs_tl = f"{mu / tl[scen] - 1:+.1%}" if np.isfinite(tl.get(scen, np.nan)) and method != "tl" else ""
+            vs_w = f"{mu / wang[(scen, rate)] - 1:+.1%}" if method == "ours" and (scen, rate) in wang else ""
+            arr = mean_ci([x["arrived"] for x in runs])
+            out.append(f"| {scen} | {method} | {'–' if method in ('notl', 'tl') else f'{rate:.0%}'} | {n} | {fmt(mu, h, 1)} | {vs_tl} | {vs_w} | "
+                       f"{fmt(arr[0], arr[1], 0)} | {sum(x['collisions'] for x in runs)} | {sum(x['junction_collisions'] for x in runs)} | "
+                       f"{sum(x['teleports'] for x in runs)} |")  # fmt: skip
+        p = bar_chart(summary, fig_dir / f"coordination_{name}.png")
+        cap = "Average waiting time per method, RV rate and scenario, mean ± 95 % CI (the paper's Fig. eval)"
+        out += ["", f"![{cap}]({rel}/{p.name})", f"*{cap}.*", ""]
+    out += ["Paper: ours below Wang at every RV rate, below TL from 50 % (−27 % vs Wang at 50 %, scenario 3); Wang below TL from 60 %.", ""]
+    return out
+
+
+def build_report(sweeps: list[Path], forecasts: list[Path], out: Path) -> str:
+    fig_dir = out.parent / "report_figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    rel = os.path.relpath(fig_dir, out.parent)
+    configs, rows = _sweep_rows(sweeps)
+    lines = ["# mtjax reproduction report", "",
+             f"Generated by `mtjax report {' '.join(str(s) for s in sweeps)}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} "
+             f"({platform.machine()}, {os.cpu_count()} CPUs). Every number below is read from the sweep stores; "
+             "mean ± 95 % CI over seeds unless stated.", "", "## Sweeps", ""]  # fmt: skip
+    for c in configs:
+        span = f", {c['span_s'] / 60:.0f} min from first to last job" if c["span_s"] else ""
+        lines += [f"- `{c['file']}`: {c['done']} of {c['jobs']} jobs done, {c['failed']} failed; "
+                  f"{c['job_wall_s'] / 3600:.2f} h of job time{span}. Store `{Path(c['store']).name}`."]  # fmt: skip
+    lines += ["", "## Forecasting (the paper's Table I)", ""] + forecast_section(forecasts)
+    lines += ["", "## Route selection: shortage index", ""] + route_section(rows.get("route_selection", []), fig_dir, rel)
+    lines += ["", "## Intersection coordination: NoTL / TL / Wang / ours", ""] + coordination_section(rows.get("coordination", []), fig_dir, rel)
+    lines += ["", "## Sweep configs", ""]
+    for c in configs:
+        lines += [f"`{c['file']}`:", "", "```toml", c["toml"].rstrip(), "```", ""]
+    return "\n".join(lines) + "\n"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sweeps", nargs="+", help="sweep TOML files whose stores hold the results")
+    p.add_argument("--forecast", action="append", default=None,
+                   help="`mtjax-bench forecast --json` result file (repeatable; default: experiments/results/forecast/*.json)")
+    p.add_argument("--out", default=str(DEFAULT_OUT), help="report path (default experiments/REPORT.md); figures go to report_figures/ beside it")
+
+
+def main(args: argparse.Namespace) -> int:
+    sweeps = [Path(s) for s in args.sweeps]
+    for s in sweeps:
+        if not s.exists():
+            raise CliError(f"sweep file not found: {s}")
+    forecasts = [Path(f) for f in args.forecast] if args.forecast else DEFAULT_FORECASTS
+    for f in forecasts:
+        if not f.exists():
+            raise CliError(f"forecast result file not found: {f}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    text = build_report(sweeps, forecasts, out)
+    fd, tmp = tempfile.mkstemp(prefix=out.name, suffix=".tmp", dir=out.parent)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, out)
+    print(f"wrote {out} ({len(text.splitlines())} lines)", file=sys.stderr)
+    return 0

@@ -1,0 +1,55 @@
+"""One batched call per simulation step: observe, choose, coordinate for every deciding RV."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from mtjax.intersection.coordination import coordinate
+from mtjax.intersection.dqn import N_ACTIONS, QNetwork
+from mtjax.intersection.obs import JunctionTraffic, ObsConfig, ego_direction_wait, observe_fleet
+from mtjax.intersection.reward import reward
+
+__all__ = ["make_policy"]
+
+
+def make_policy(
+    network: QNetwork, config: ObsConfig = ObsConfig(), *, lambda_l: float = 1.0, conflict_penalty: float = 1.0
+) -> Callable:
+    """Returns the jitted per-step policy.
+
+    ``policy(params, key, traffic, ego_junction, ego_dir, ego_dist_m, mask,
+    conflicts, occupied, epsilon) -> (key, obs, action, executed, conflicted, reward)``;
+    ``reward`` is ``lambda_l * r_L + p_c`` of the chosen action (``reward.reward``).
+
+    Args (of the returned function):
+      params: Q-network parameters.
+      key: PRNG key for exploration.
+      traffic: ``JunctionTraffic`` with a leading junction axis ``(n_junctions, ...)``.
+      ego_junction, ego_dir: ``(n_rv,) int32``; ego_dist_m: ``(n_rv,) float32`` metres
+        along the route to the entrance line, rows in the order the coordination
+        takes them (nearest first); mask: ``(n_rv,) bool`` real rows.
+      conflicts: ``(n_junctions, 8, 8) bool``; occupied: ``(n_junctions, 8) bool``
+        (see ``coordination.coordinate``).
+      epsilon: ``() float32`` exploration rate (0: greedy).
+
+    Returns:
+      the next PRNG key; obs ``(n_rv, obs_dim) float32``; action ``(n_rv,) int32``
+      chosen (0 Stop, 1 Go); executed ``(n_rv,) int32`` after coordination;
+      conflicted ``(n_rv,) bool``; reward ``(n_rv,) float32``.
+    """
+
+    def policy(params, key, traffic: JunctionTraffic, ego_junction, ego_dir, ego_dist_m, mask, conflicts, occupied, epsilon):
+        obs = observe_fleet(traffic, ego_junction, ego_dir, ego_dist_m, config=config)
+        greedy = jnp.argmax(network.apply(params, obs), axis=-1).astype(jnp.int32)
+        key, k_explore, k_random = jax.random.split(key, 3)
+        n = obs.shape[0]
+        explore = jax.random.uniform(k_explore, (n,)) < epsilon
+        action = jnp.where(explore, jax.random.randint(k_random, (n,), 0, N_ACTIONS), greedy)
+        executed, conflicted, _ = coordinate(conflicts, occupied, ego_junction, ego_dir, action, mask)
+        r = reward(action, ego_direction_wait(obs), conflicted, lambda_l=lambda_l, penalty=conflict_penalty)
+        return key, obs, action, executed, conflicted, r
+
+    return jax.jit(policy)

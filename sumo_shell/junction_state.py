@@ -1,0 +1,251 @@
+"""Per-step junction state for Stop/Go control, read from a Snapshot (numpy, host side).
+
+For every vehicle this module knows, from its route, the next RV-controlled
+junction it will enter, its movement there and its distance to the entrance
+line measured along the route (not only on the current segment, which can be
+a few metres long on OSM networks). Routes are read from SUMO once per
+vehicle and again only after ``SumoSession.set_routes`` changed them; per
+step, only vehicles that moved onto a new segment take a Python path.
+
+``JunctionTraffic`` arrays for the policy are built with numpy scatters
+(vehicles in the 100 m approach zone per direction, vehicles inside the
+junction with their fraction along the internal path).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from sumo_shell.junctions import JunctionLayout
+from sumo_shell.network import RoadNetwork
+from sumo_shell.session import WAITING_SPEED, Snapshot, SumoSession
+
+__all__ = ["JunctionTables", "junction_tables", "Approaches", "RouteLookahead", "InnerVehicles", "inner_vehicles", "traffic_arrays"]
+
+_FAR = np.float32(1e9)
+
+
+@dataclass(frozen=True)
+class JunctionTables:
+    """Static lookup tables of the controlled junctions (``J`` of them).
+
+    Attributes:
+      ids: junction ids, index order.
+      conflicts: ``(J, 8, 8) bool``; movement_mask: ``(J, 8) bool``.
+      pair_move: ``(from segment, to segment) -> (junction, direction)``.
+      internal: internal lane id -> ``(junction, direction, offset_m, chain_m)``.
+      crossing_m: ``(from segment, to segment) -> metres`` driven inside the junction between them.
+    """
+
+    ids: tuple[str, ...]
+    conflicts: np.ndarray
+    movement_mask: np.ndarray
+    pair_move: dict[tuple[int, int], tuple[int, int]]
+    internal: dict[str, tuple[int, int, float, float]]
+    crossing_m: dict[tuple[int, int], float]
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+
+def junction_tables(layout: JunctionLayout, network: RoadNetwork) -> JunctionTables:
+    """Tables for ``layout`` with segment ids resolved through ``network``."""
+    pair_move, internal = {}, {}
+    for k, j in enumerate(layout.controlled):
+        for (a, b), d in j.edge_movement.items():
+            if a in network.index and b in network.index:
+                pair_move[(network.index[a], network.index[b])] = (k, d)
+        for lane, (d, off, total) in j.internal_position.items():
+            internal[lane] = (k, d, off, total)
+    n = len(layout.controlled)
+    conflicts = np.stack([j.conflicts for j in layout.controlled]) if n else np.zeros((0, 8, 8), bool)
+    mask = np.stack([j.movement_mask for j in layout.controlled]) if n else np.zeros((0, 8), bool)
+    idx = network.index
+    crossing = {(idx[a], idx[b]): m for (a, b), m in layout.crossing_m.items() if a in idx and b in idx}
+    return JunctionTables(tuple(j.id for j in layout.controlled), conflicts, mask, pair_move, internal, crossing)
+
+
+class Approaches(NamedTuple):
+    """Per snapshot row: the next controlled junction on the vehicle's route.
+
+    ``junction``/``direction`` ``(V,) int32`` (-1: none within reach or not on
+    a road segment), ``dist_m`` ``(V,) float32`` to the entrance line,
+    ``wait_s`` ``(V,) float32`` seconds halted since it began approaching it.
+    """
+
+    junction: np.ndarray
+    direction: np.ndarray
+    dist_m: np.ndarray
+    wait_s: np.ndarray
+
+
+class RouteLookahead:
+    """Tracks each vehicle's position on its route and its next controlled junction.
+
+    Args:
+      tables: the junction tables; network: segment lengths.
+      reach_m: junctions farther than this along the route are ignored.
+    """
+
+    def __init__(self, tables: JunctionTables, network: RoadNetwork, *, reach_m: float = 200.0) -> None:
+        self.tables = tables
+        self.length = np.asarray(network.graph.length, np.float32)
+        self.reach_m = reach_m
+        self._routes: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]] = {}
+        self._ptr: dict[int, int] = {}
+        size = 0
+        self._seg = np.full(size, -2, np.int32)  # per vid: segment the cached values belong to
+        self._j = np.full(size, -1, np.int32)
+        self._d = np.full(size, -1, np.int32)
+        self._extra = np.full(size, _FAR, np.float32)  # metres from the segment's end to the line
+        self._key = np.full(size, -1, np.int32)  # junction * 8 + direction being approached
+        self._wait = np.zeros(size, np.float32)
+
+    def _grow(self, need: int) -> None:
+        have = self._seg.size
+        if need <= have:
+            return
+        extra = max(need, 2 * have, 256) - have
+        self._seg = np.pad(self._seg, (0, extra), constant_values=-2)
+        self._j = np.pad(self._j, (0, extra), constant_values=-1)
+        self._d = np.pad(self._d, (0, extra), constant_values=-1)
+        self._extra = np.pad(self._extra, (0, extra), constant_values=_FAR)
+        self._key = np.pad(self._key, (0, extra), constant_values=-1)
+        self._wait = np.pad(self._wait, (0, extra))
+
+    def _route_table(self, route: list[int]):
+        """Per route position: next junction, direction and metres from the position's end to its line."""
+        n = len(route)
+        nj = np.full(n, -1, np.int32)
+        nd = np.full(n, -1, np.int32)
+        extra = np.full(n, _FAR, np.float32)
+        nxt_j, nxt_d, nxt_extra = -1, -1, _FAR
+        for i in range(n - 1, -1, -1):
+            hit = self.tables.pair_move.get((route[i], route[i + 1])) if i + 1 < n else None
+            if hit is not None:
+                nxt_j, nxt_d, nxt_extra = hit[0], hit[1], np.float32(0.0)
+            elif i + 1 < n and route[i + 1] >= 0:
+                inside = self.tables.crossing_m.get((route[i], route[i + 1]), 0.0)
+                nxt_extra = np.float32(nxt_extra + self.length[route[i + 1]] + inside)
+            else:
+                nxt_j, nxt_d, nxt_extra = -1, -1, _FAR
+            if nxt_extra <= self.reach_m:
+                nj[i], nd[i], extra[i] = nxt_j, nxt_d, nxt_extra
+        return np.asarray(route, np.int32), nj, nd, extra
+
+    def _refresh(self, session: SumoSession, vid: int, seg: int) -> None:
+        version = session.route_changes.get(vid, 0)
+        cached = self._routes.get(vid)
+        if cached is None or cached[4] != version:
+            idx, route = session.current_route(vid)
+            cached = (*self._route_table(route), version)
+            self._routes[vid] = cached
+            self._ptr[vid] = max(int(idx), 0)
+        segs, nj, nd, extra, _ = cached
+        start = self._ptr.get(vid, 0)
+        hits = np.flatnonzero(segs[start:] == seg)
+        self._seg[vid] = seg
+        if hits.size == 0:
+            self._j[vid], self._d[vid], self._extra[vid] = -1, -1, _FAR
+            return
+        p = start + int(hits[0])
+        self._ptr[vid] = p
+        self._j[vid], self._d[vid], self._extra[vid] = nj[p], nd[p], extra[p]
+
+    def update(self, session: SumoSession, snap: Snapshot) -> Approaches:
+        """Advances every vehicle's route position to this snapshot; needs ``snap.lane_pos``."""
+        vid, seg = snap.vid, snap.segment
+        if vid.size:
+            self._grow(int(vid.max()) + 1)
+        on_road = seg >= 0
+        stale = on_road & (self._seg[vid] != seg)
+        for v in session.route_changes:
+            if v < self._seg.size and self._routes.get(v, (None,) * 5)[4] != session.route_changes[v]:
+                self._seg[v] = -2  # rerouted: read the route again
+        stale |= on_road & (self._seg[vid] == -2)
+        for k in np.flatnonzero(stale).tolist():
+            self._refresh(session, int(vid[k]), int(seg[k]))
+        j = np.where(on_road, self._j[vid], -1).astype(np.int32)
+        d = np.where(on_road, self._d[vid], -1).astype(np.int32)
+        seg_len = self.length[np.maximum(seg, 0)]
+        dist = np.where(j >= 0, np.maximum(seg_len - snap.lane_pos, 0.0) + self._extra[vid], _FAR).astype(np.float32)
+        # halted seconds since the vehicle began approaching this junction movement
+        key = np.where(j >= 0, j * 8 + d, -1).astype(np.int32)
+        moved_on = on_road & (self._key[vid] != key)
+        self._wait[vid[moved_on]] = 0.0
+        self._key[vid[on_road]] = key[on_road]
+        halted = (j >= 0) & (snap.speed < WAITING_SPEED)
+        self._wait[vid[halted]] += session.config.step_length_s
+        wait = np.where(j >= 0, self._wait[vid], 0.0).astype(np.float32)
+        return Approaches(j, d, dist, wait)
+
+    def forget(self, vids) -> None:
+        """Drops cached routes of vehicles that left the network."""
+        for v in vids:
+            self._routes.pop(int(v), None)
+            self._ptr.pop(int(v), None)
+
+
+class InnerVehicles(NamedTuple):
+    """Vehicles inside controlled junctions: snapshot ``row``, ``junction``, ``direction``, ``frac`` along the path."""
+
+    row: np.ndarray
+    junction: np.ndarray
+    direction: np.ndarray
+    frac: np.ndarray
+
+
+def inner_vehicles(session: SumoSession, snap: Snapshot, tables: JunctionTables) -> InnerVehicles:
+    """Reads the lane of each vehicle on an internal lane (one getter each) and places it."""
+    rows = np.flatnonzero(snap.segment < 0)
+    lane_of = session.traci.vehicle.getLaneID
+    keep, jn, dr, fr = [], [], [], []
+    for r in rows.tolist():
+        hit = tables.internal.get(lane_of(session.sumo_id(int(snap.vid[r]))))
+        if hit is None:
+            continue
+        k, d, off, total = hit
+        keep.append(r)
+        jn.append(k)
+        dr.append(d)
+        fr.append(min(max((off + float(snap.lane_pos[r])) / max(total, 1e-6), 0.0), 1.0))
+    return InnerVehicles(
+        np.asarray(keep, np.int64), np.asarray(jn, np.int32), np.asarray(dr, np.int32), np.asarray(fr, np.float32)
+    )
+
+
+def _bucket(n: int, minimum: int) -> int:
+    size = minimum
+    while size < n:
+        size *= 2
+    return size
+
+
+def _scatter(junction: np.ndarray, n_junctions: int, columns: list[np.ndarray], minimum: int):
+    """Rows grouped by junction into ``(J, width)`` arrays plus a mask (width a power-of-two bucket)."""
+    counts = np.bincount(junction, minlength=n_junctions) if junction.size else np.zeros(n_junctions, np.int64)
+    width = _bucket(int(counts.max()) if counts.size else 0, minimum)
+    order = np.argsort(junction, kind="stable")
+    js = junction[order]
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]]) if n_junctions else np.zeros(0, np.int64)
+    rank = np.arange(js.size) - first[js] if js.size else np.zeros(0, np.int64)
+    mask = np.zeros((n_junctions, width), bool)
+    mask[js, rank] = True
+    outs = []
+    for col in columns:
+        out = np.zeros((n_junctions, width), col.dtype)
+        out[js, rank] = col[order]
+        outs.append(out)
+    return outs, mask
+
+
+def traffic_arrays(tables: JunctionTables, appr: Approaches, inner: InnerVehicles, *, queue_zone_m: float):
+    """Numpy fields of a batched ``mtjax.intersection.JunctionTraffic`` (leading axis ``J``)."""
+    q = np.flatnonzero((appr.junction >= 0) & (appr.dist_m <= queue_zone_m))
+    (q_dir, q_wait), q_mask = _scatter(appr.junction[q], tables.n, [appr.direction[q], appr.wait_s[q]], 32)
+    (i_dir, i_frac), i_mask = _scatter(inner.junction, tables.n, [inner.direction, inner.frac], 16)
+    return q_dir, q_wait, q_mask, i_dir, i_frac, i_mask, tables.movement_mask

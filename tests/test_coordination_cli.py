@@ -1,0 +1,57 @@
+"""``mtjax experiment coordination`` end to end on the embedded city (short runs)."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from experiments.cli import main as cli
+from mtjax.intersection import checkpoint as ckpt
+from mtjax.intersection.dqn import DQNConfig, make_dqn
+from mtjax.intersection.obs import ObsConfig, obs_dim
+
+
+@pytest.fixture(scope="module")
+def go_checkpoint(tmp_path_factory):
+    cfg = DQNConfig(hidden=(8,))
+    p = make_dqn(obs_dim(), cfg).init(jax.random.PRNGKey(0)).params
+    last = sorted(p["params"])[-1]
+    p["params"][last]["kernel"] = jnp.zeros_like(p["params"][last]["kernel"])
+    p["params"][last]["bias"] = jnp.array([0.0, 1.0])
+    stem = tmp_path_factory.mktemp("cp") / "always_go"
+    ckpt.save(stem, p, cfg, ObsConfig(), {"note": "always Go"})
+    return stem
+
+
+@pytest.mark.slow
+def test_coordination__summary_layout_and_resume(tmp_path, go_checkpoint, capsys):
+    args = ["experiment", "coordination", "--scenario", "night", "--rates", "0.6", "--seeds", "1", "--steps", "80",
+            "--checkpoint", str(go_checkpoint), "--workers", "2", "--out", str(tmp_path)]  # fmt: skip
+    assert cli(args) == 0
+    doc = json.loads((tmp_path / "summary.json").read_text())
+    assert doc["config"]["methods"] == ["notl", "tl", "wang", "ours"] and doc["config"]["steps"] == 80
+    assert len(doc["config"]["controlled_junctions"]) == 14 and len(doc["config"]["uncontrolled_junctions"]) == 4
+    runs = doc["runs"]
+    assert sorted(r["method"] for r in runs) == ["notl", "ours", "tl", "wang"]
+    for r in runs:
+        assert set(r) >= {"method", "rv_rate", "scenario", "seed", "avg_waiting_s", "arrived", "collisions", "teleports"}
+        assert r["rv_rate"] == (0.6 if r["method"] in ("wang", "ours") else 0.0)
+        assert r["avg_waiting_s"] >= 0 and r["collisions"] == 0
+    assert (tmp_path / "summary.csv").read_text().startswith("method,rv_rate,scenario,seed,avg_waiting_s")
+    assert (tmp_path / "waiting_bar.png").stat().st_size > 1000
+    capsys.readouterr()
+    assert cli(args) == 0  # resumes: nothing to run again
+    assert "4 of 4 jobs already done" in capsys.readouterr().err
+
+
+def test_coordination__bad_input_is_one_line(tmp_path, capsys):
+    base = ["experiment", "coordination", "--out", str(tmp_path)]
+    assert cli([*base, "--methods", "tl,magic"]) == 2
+    assert "unknown method 'magic'" in capsys.readouterr().err
+    assert cli([*base, "--checkpoint", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("mtjax: error: checkpoint file") and "\n" not in err
+    assert cli([*base, "--rates", "0.5,abc"]) == 2
