@@ -11,8 +11,12 @@ Methods (the paper's Fig. "eval"):
 
 Each job is one SUMO process, stored atomically in ``OUT/jobs/`` (resumable);
 ``OUT/summary.json``, ``OUT/summary.csv`` and ``OUT/waiting_bar.png`` gather them.
-For ``notl``/``tl`` the RV rate does not apply (no RVs): one job per scenario
-and seed, its row carries ``rv_rate: 0``.
+
+Same demand for all four methods at one RV rate: the demand of the RL methods
+(spawns at ``rate + 0.05``, the network's low-RV spawns at 20 %) decides which
+spawns are the busy ones and so the inflow per spawn; ``notl``/``tl`` replay
+exactly these departures and destinations (same seed, same draws) with every
+vehicle human-driven. Their rows carry the ``rv_rate`` of the demand they share.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +45,7 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "stopgo_c
 
 @dataclass(frozen=True)
 class CoordinationJob:
-    """One simulation of the coordination comparison (``rv_rate`` 0 for notl / tl)."""
+    """One simulation of the coordination comparison (for notl / tl, ``rv_rate`` names the shared demand; no RVs)."""
 
     net: str
     scenario: str
@@ -58,12 +62,15 @@ class CoordinationJob:
 
 
 def _scenario(net, job: CoordinationJob):
-    from sumo_shell.scenarios import scenario_config
+    """The demand at ``job.rv_rate``; without RVs for notl / tl (same departures, all HVs)."""
+    from sumo_shell.scenarios import choose_low_rv_spawns, scenario_config
 
+    # as the route-selection experiment: spawns at rate + 0.05, the low-RV spawns at 0.2
+    cfg = scenario_config(job.scenario, spawn_rv_rate=round(min(1.0, job.rv_rate + 0.05), 4), seed=job.seed)
     if job.method in RV_METHODS:
-        # as the route-selection experiment: spawns at rate + 0.05, the low-RV spawns at 0.2
-        return scenario_config(job.scenario, spawn_rv_rate=round(min(1.0, job.rv_rate + 0.05), 4), seed=job.seed)
-    return scenario_config(job.scenario, spawn_rv_rate=0.0, low_rv_rate=0.0, seed=job.seed)
+        return cfg
+    busy = choose_low_rv_spawns(net, spawn_rv_rate=cfg.spawn_rv_rate, low_rv_rate=cfg.low_rv_rate)
+    return replace(cfg, spawn_rv_rate=0.0, low_rv_rate=0.0, low_rv_spawns=busy)
 
 
 def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
@@ -191,8 +198,9 @@ def bar_chart(summary: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     cells = summary["cells"]
-    scenarios = sorted({c["scenario"] for c in cells})
-    rates = sorted({c["rv_rate"] for c in cells if c["method"] in RV_METHODS})
+    order = ("morning", "evening", "night")
+    scenarios = sorted({c["scenario"] for c in cells}, key=lambda x: (order.index(x) if x in order else 9, x))
+    rates = sorted({c["rv_rate"] for c in cells})
     fig, axes = plt.subplots(1, len(scenarios), figsize=(4.6 * len(scenarios), 3.6), squeeze=False)
     colours = {"notl": "0.55", "tl": "0.3", "wang": "tab:orange", "ours": "tab:blue"}
     for ax, scen in zip(axes[0], scenarios):
@@ -202,14 +210,14 @@ def bar_chart(summary: dict, path: Path) -> Path:
         for k, m in enumerate(METHODS):
             xs, ys, es = [], [], []
             for g, r in enumerate(groups):
-                c = by.get((m, r if m in RV_METHODS else 0.0))
+                c = by.get((m, r))
                 if c is None:
                     continue
                 xs.append(g + (k - 1.5) * width)
                 ys.append(c["avg_waiting_s"])
                 es.append(c["ci95_s"] or 0.0)
             if xs:
-                ax.bar(xs, ys, width=width, yerr=es, capsize=2, color=colours[m], label=m.upper() if m != "ours" else "ours")
+                ax.bar(xs, ys, width=width, yerr=es, capsize=2, color=colours[m], label={"notl": "NoTL", "tl": "TL", "wang": "Wang", "ours": "ours"}[m])
         ax.set_xticks(range(len(groups)))
         ax.set_xticklabels([f"{r:.0%}" for r in groups])
         ax.set_xlabel("RV rate")
@@ -226,24 +234,25 @@ def bar_chart(summary: dict, path: Path) -> Path:
 def build_jobs(
     net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None
 ) -> list[CoordinationJob]:
-    """The grid: notl / tl once per scenario and seed, wang / ours per RV rate too."""
+    """The grid: every method at every scenario, RV rate (its demand) and seed."""
     jobs = []
     for s in scenarios:
         for seed in seeds_list if seeds_list is not None else range(seeds):
-            for m in methods:
-                if m in RV_METHODS:
-                    for r in rates:
+            for r in rates:
+                for m in methods:
+                    if m in RV_METHODS:
                         fc = forecaster if m == "ours" else None
                         jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, checkpoint, fc))
-                else:
-                    jobs.append(CoordinationJob(net_path, s, m, 0.0, seed, steps))
+                    else:
+                        jobs.append(CoordinationJob(net_path, s, m, r, seed, steps))
     return jobs
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
     p.add_argument("--scenario", default="all", help="comma list of morning, evening, night, or 'all' (default)")
-    p.add_argument("--rates", default="0.5,0.6,0.8", help="comma list of RV rates for wang / ours (default 0.5,0.6,0.8)")
+    p.add_argument("--rates", default="0.5,0.6,0.8",
+                   help="comma list of RV rates (default 0.5,0.6,0.8); notl / tl replay each rate's demand without RVs")
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {', '.join(METHODS)} (default all)")
     p.add_argument("--seeds", type=int, default=3, help="runs seeds 0..N-1 (default 3)")
     p.add_argument("--steps", type=int, default=1000, help="steps of 1 s per run (default 1000)")
@@ -268,7 +277,7 @@ def main(args: argparse.Namespace) -> int:
         if m not in METHODS:
             raise CliError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
     rates = _floats(args.rates, "rates")
-    if any(not 0 < r <= 1 for r in rates) or (not rates and any(m in RV_METHODS for m in methods)):
+    if not rates or any(not 0 < r <= 1 for r in rates):
         raise CliError(f"--rates values must be in (0, 1], got {args.rates!r}")
     if args.seeds < 1 or args.steps < 1:
         raise CliError("--seeds and --steps must be >= 1")

@@ -81,7 +81,16 @@ def _sweep_rows(paths: list[Path]):
                         "span_s": _span(done), "store": str(cfg.store)})  # fmt: skip
         for r in done:
             rows[r.kind].append(r)
+            ORIGIN[r.key] = Path(p).name
     return configs, rows
+
+
+ORIGIN: dict[str, str] = {}  # job key -> the sweep file it came from (for figure captions)
+
+
+def _made_by(rows, kind: str) -> str:
+    files = sorted({ORIGIN.get(r.key, "?") for r in rows})
+    return f"made by `mtjax report` from the `[{kind}]` table of {', '.join(f'`{f}`' for f in files)}"
 
 
 def _span(rows) -> float | None:
@@ -152,6 +161,7 @@ def route_section(rows, fig_dir: Path, rel: str) -> list[str]:
     out = []
     for net_path in nets:
         name = _net_name(net_path)
+        made_by = _made_by([r for r in rows if r.result["job"]["net"] == net_path], "route_selection")
         keys = sorted({(k[1], k[2]) for k in cells if k[0] == net_path}, key=lambda x: (("morning", "evening", "night").index(x[0]), x[1]))
         methods = [m for m in ("baseline", "paper", "ours", "floor") if any((net_path, s, t, m) in cells for s, t in keys)]
         seeds = sorted({sd for k, v in cells.items() if k[0] == net_path for sd in v})
@@ -205,7 +215,7 @@ def route_section(rows, fig_dir: Path, rel: str) -> list[str]:
             figs.append((f"Per-segment shortage-index histogram, {scen}, target {target:.0%}, all seeds (the paper's Fig. edge_hist)", p))
         out.append("")
         for caption, p in figs:
-            out += [f"![{caption}]({rel}/{Path(p).name})", f"*{caption}.*", ""]
+            out += [f"![{caption}]({rel}/{Path(p).name})", f"*{caption}; {made_by}.*", ""]
     out += ["Paper: the average shortage index falls with our method, by up to 69.4 % (scenario 3, 50 % RV rate).", ""]
     return out
 
@@ -222,33 +232,41 @@ def coordination_section(rows, fig_dir: Path, rel: str) -> list[str]:
         by_net[r.result["job"]["net"]].append(r.result)
     for net_path, results in sorted(by_net.items()):
         name = _net_name(net_path)
+        made_by = _made_by([r for r in rows if r.result["job"]["net"] == net_path], "coordination")
         summary = summarize(results, {})
+        entered = {(x["scenario"], x["method"], x["rv_rate"], x["seed"]): x["metrics"]["vehicles"] for x in results}
         groups = defaultdict(list)
         for run in summary["runs"]:
             groups[(run["scenario"], run["method"], run["rv_rate"])].append(run)
-        tl = {s: mean_ci([x["avg_waiting_s"] for x in groups.get((s, "tl", 0.0), [])])[0] for s in {k[0] for k in groups}}
+        tl = {(k[0], k[2]): np.mean([x["avg_waiting_s"] for x in v]) for k, v in groups.items() if k[1] == "tl"}
         wang = {(k[0], k[2]): np.mean([x["avg_waiting_s"] for x in v]) for k, v in groups.items() if k[1] == "wang"}
         out += [f"### {name}: average waiting time of all vehicles over {results[0]['metrics']['steps']} steps", "",
-                "| scenario | method | RV rate | seeds | avg waiting s | vs TL | vs Wang | arrived | collisions | in RV-controlled junctions | teleports |",
-                "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                "Average waiting: over every vehicle that entered the network (SUMO's waiting definition, "
+                "vehicles still driving included). *Entered* and *arrived* show throughput: a vehicle SUMO could "
+                "not insert yet (its spawn lane full) waits outside the network and is not counted in the average. "
+                "At each RV rate the four methods share one demand: NoTL and TL replay the RL runs' departures "
+                "and destinations with every vehicle human-driven.", "",
+                "| scenario | method | RV rate | seeds | avg waiting s | vs TL | vs Wang | entered | arrived | collisions | in RV-controlled junctions | teleports |",
+                "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         order = sorted(groups, key=lambda k: (("morning", "evening", "night").index(k[0]), k[2], METHODS.index(k[1])))
         for scen, method, rate in order:
             runs = groups[(scen, method, rate)]
             mu, h, n = mean_ci([x["avg_waiting_s"] for x in runs])
-            vs_tl = f"{mu / tl[scen] - 1:+.1%}" if np.isfinite(tl.get(scen, np.nan)) and method != "tl" else ""
+            vs_tl = f"{mu / tl[(scen, rate)] - 1:+.1%}" if (scen, rate) in tl and method != "tl" else ""
             vs_w = f"{mu / wang[(scen, rate)] - 1:+.1%}" if method == "ours" and (scen, rate) in wang else ""
             arr = mean_ci([x["arrived"] for x in runs])
-            out.append(f"| {scen} | {method} | {'–' if method in ('notl', 'tl') else f'{rate:.0%}'} | {n} | {fmt(mu, h, 1)} | {vs_tl} | {vs_w} | "
-                       f"{fmt(arr[0], arr[1], 0)} | {sum(x['collisions'] for x in runs)} | {sum(x['junction_collisions'] for x in runs)} | "
+            ent = mean_ci([entered[(scen, method, rate, x["seed"])] for x in runs])
+            out.append(f"| {scen} | {method} | {rate:.0%} | {n} | {fmt(mu, h, 1)} | {vs_tl} | {vs_w} | "
+                       f"{fmt(ent[0], ent[1], 0)} | {fmt(arr[0], arr[1], 0)} | {sum(x['collisions'] for x in runs)} | {sum(x['junction_collisions'] for x in runs)} | "
                        f"{sum(x['teleports'] for x in runs)} |")  # fmt: skip
         p = bar_chart(summary, fig_dir / f"coordination_{name}.png")
         cap = "Average waiting time per method, RV rate and scenario, mean ± 95 % CI (the paper's Fig. eval)"
-        out += ["", f"![{cap}]({rel}/{p.name})", f"*{cap}.*", ""]
+        out += ["", f"![{cap}]({rel}/{p.name})", f"*{cap}; {made_by}.*", ""]
     out += ["Paper: ours below Wang at every RV rate, below TL from 50 % (−27 % vs Wang at 50 %, scenario 3); Wang below TL from 60 %.", ""]
     return out
 
 
-def build_report(sweeps: list[Path], forecasts: list[Path], out: Path) -> str:
+def build_report(sweeps: list[Path], forecasts: list[Path], out: Path, findings: Path | None = None) -> str:
     fig_dir = out.parent / "report_figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     rel = os.path.relpath(fig_dir, out.parent)
@@ -256,7 +274,11 @@ def build_report(sweeps: list[Path], forecasts: list[Path], out: Path) -> str:
     lines = ["# mtjax reproduction report", "",
              f"Generated by `mtjax report {' '.join(str(s) for s in sweeps)}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} "
              f"({platform.machine()}, {os.cpu_count()} CPUs). Every number below is read from the sweep stores; "
-             "mean ± 95 % CI over seeds unless stated.", "", "## Sweeps", ""]  # fmt: skip
+             "mean ± 95 % CI over seeds unless stated.", ""]  # fmt: skip
+    if findings is not None:
+        lines += ["## Findings", "", f"*(hand-written, from `{findings.name}`; the tables below are generated)*", "",
+                  findings.read_text().strip(), ""]  # fmt: skip
+    lines += ["## Sweeps", ""]
     for c in configs:
         span = f", {c['span_s'] / 60:.0f} min from first to last job" if c["span_s"] else ""
         lines += [f"- `{c['file']}`: {c['done']} of {c['jobs']} jobs done, {c['failed']} failed; "
@@ -274,6 +296,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("sweeps", nargs="+", help="sweep TOML files whose stores hold the results")
     p.add_argument("--forecast", action="append", default=None,
                    help="`mtjax-bench forecast --json` result file (repeatable; default: experiments/results/forecast/*.json)")
+    p.add_argument("--findings", default=None, help="a Markdown file of hand-written findings to put first")
     p.add_argument("--out", default=str(DEFAULT_OUT), help="report path (default experiments/REPORT.md); figures go to report_figures/ beside it")
 
 
@@ -286,9 +309,12 @@ def main(args: argparse.Namespace) -> int:
     for f in forecasts:
         if not f.exists():
             raise CliError(f"forecast result file not found: {f}")
+    findings = Path(args.findings) if args.findings else None
+    if findings is not None and not findings.exists():
+        raise CliError(f"findings file not found: {findings}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    text = build_report(sweeps, forecasts, out)
+    text = build_report(sweeps, forecasts, out, findings)
     fd, tmp = tempfile.mkstemp(prefix=out.name, suffix=".tmp", dir=out.parent)
     with os.fdopen(fd, "w") as fh:
         fh.write(text)

@@ -38,7 +38,7 @@ def test_coordination__summary_layout_and_resume(tmp_path, go_checkpoint, capsys
     assert sorted(r["method"] for r in runs) == ["notl", "ours", "tl", "wang"]
     for r in runs:
         assert set(r) >= {"method", "rv_rate", "scenario", "seed", "avg_waiting_s", "arrived", "collisions", "teleports"}
-        assert r["rv_rate"] == (0.6 if r["method"] in ("wang", "ours") else 0.0)
+        assert r["rv_rate"] == 0.6  # notl / tl: the shared demand's rate, without RVs
         assert r["avg_waiting_s"] >= 0 and r["collisions"] == 0
     assert (tmp_path / "summary.csv").read_text().startswith("method,rv_rate,scenario,seed,avg_waiting_s")
     assert (tmp_path / "waiting_bar.png").stat().st_size > 1000
@@ -55,3 +55,24 @@ def test_coordination__bad_input_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("mtjax: error: checkpoint file") and "\n" not in err
     assert cli([*base, "--rates", "0.5,abc"]) == 2
+
+
+def test_coordination__notl_and_tl_replay_the_rl_demand_without_rvs(tmp_path):
+    import re
+
+    from experiments.coordination import CoordinationJob, _scenario
+    from sumo_shell.default_net import default_network
+    from sumo_shell.network import load_network
+    from sumo_shell.scenarios import build_scenario
+
+    net = load_network(default_network())
+    trips = {}
+    for method in ("notl", "wang"):
+        job = CoordinationJob(str(net.path), "evening", method, 0.6, 4)
+        built = build_scenario(net, _scenario(net, job), tmp_path / method, end_s=200)
+        text = built.routes_file.read_text()
+        trips[method] = re.findall(r'<vehicle id="(v\d+)" type="(\w+)" route="(\w+)" depart="([\d.]+)"', text)
+    assert len(trips["notl"]) == len(trips["wang"]) > 100
+    assert [(v, r, d) for v, _, r, d in trips["notl"]] == [(v, r, d) for v, _, r, d in trips["wang"]]
+    types = {m: {t for _, t, _, _ in trips[m]} for m in trips}
+    assert types["notl"] == {"hv"} and types["wang"] == {"hv", "rv"}
