@@ -227,12 +227,17 @@ def coordination_section(rows, fig_dir: Path, rel: str) -> list[str]:
     if not rows:
         return ["No coordination jobs are in the store yet."]
     out = []
-    by_net = defaultdict(list)
-    for r in rows:
-        by_net[r.result["job"]["net"]].append(r.result)
-    for net_path, results in sorted(by_net.items()):
+    by_net = defaultdict(list)  # (network, Stop/Go checkpoint) -> results; NoTL / TL rows join every checkpoint's table
+    for net_path in sorted({r.result["job"]["net"] for r in rows}):
+        here = [r for r in rows if r.result["job"]["net"] == net_path]
+        plain = [r for r in here if not r.result["job"].get("checkpoint")]
+        for ck in sorted({r.result["job"]["checkpoint"] for r in here if r.result["job"].get("checkpoint")}) or [None]:
+            by_net[(net_path, ck)] = plain + [r for r in here if ck and r.result["job"].get("checkpoint") == ck]
+    for (net_path, ck), group_rows in by_net.items():
+        results = [r.result for r in group_rows]
         name = _net_name(net_path)
-        made_by = _made_by([r for r in rows if r.result["job"]["net"] == net_path], "coordination")
+        policy = Path(ck).name if ck else None
+        made_by = _made_by(group_rows, "coordination")
         summary = summarize(results, {})
         entered = {(x["scenario"], x["method"], x["rv_rate"], x["seed"]): x["metrics"]["vehicles"] for x in results}
         groups = defaultdict(list)
@@ -240,7 +245,8 @@ def coordination_section(rows, fig_dir: Path, rel: str) -> list[str]:
             groups[(run["scenario"], run["method"], run["rv_rate"])].append(run)
         tl = {(k[0], k[2]): np.mean([x["avg_waiting_s"] for x in v]) for k, v in groups.items() if k[1] == "tl"}
         wang = {(k[0], k[2]): np.mean([x["avg_waiting_s"] for x in v]) for k, v in groups.items() if k[1] == "wang"}
-        out += [f"### {name}: average waiting time of all vehicles over {results[0]['metrics']['steps']} steps", "",
+        out += [f"### {name}: average waiting time of all vehicles over {results[0]['metrics']['steps']} steps"
+                + (f", Stop/Go policy `{policy}`" if policy else ""), "",
                 "Average waiting: over every vehicle that entered the network (SUMO's waiting definition, "
                 "vehicles still driving included). *Entered* and *arrived* show throughput: a vehicle SUMO could "
                 "not insert yet (its spawn lane full) waits outside the network and is not counted in the average. "
@@ -259,7 +265,7 @@ def coordination_section(rows, fig_dir: Path, rel: str) -> list[str]:
             out.append(f"| {scen} | {method} | {rate:.0%} | {n} | {fmt(mu, h, 1)} | {vs_tl} | {vs_w} | "
                        f"{fmt(ent[0], ent[1], 0)} | {fmt(arr[0], arr[1], 0)} | {sum(x['collisions'] for x in runs)} | {sum(x['junction_collisions'] for x in runs)} | "
                        f"{sum(x['teleports'] for x in runs)} |")  # fmt: skip
-        p = bar_chart(summary, fig_dir / f"coordination_{name}.png")
+        p = bar_chart(summary, fig_dir / (f"coordination_{name}" + (f"_{policy}" if policy else "") + ".png"))
         cap = "Average waiting time per method, RV rate and scenario, mean ± 95 % CI (the paper's Fig. eval)"
         out += ["", f"![{cap}]({rel}/{p.name})", f"*{cap}; {made_by}.*", ""]
     out += ["Paper: ours below Wang at every RV rate, below TL from 50 % (−27 % vs Wang at 50 %, scenario 3); Wang below TL from 60 %.", ""]

@@ -44,6 +44,8 @@ class TrainConfig:
       buffer: replay capacity (transitions).
       warmup: transitions in the buffer before training starts.
       hidden, learning_rate, gamma, batch_size, target_period: the ``DQNConfig``.
+      reward: ``paper`` (the paper's ``r_L = +-w``) or ``pressure`` (Go pays ``w - w_c``,
+        ``w_c`` the longest wait of a conflicting direction; ``mtjax.intersection.reward``).
     """
 
     rv_rate: float = 0.6
@@ -61,6 +63,7 @@ class TrainConfig:
     batch_size: int = 128
     target_period: int = 200
     scenarios: tuple[str, ...] = field(default=SCENARIO_CYCLE)
+    reward: str = "paper"
 
     def epsilon(self, step: int) -> float:
         frac = min(1.0, step / max(1.0, self.eps_fraction * self.steps))
@@ -92,7 +95,7 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
     from mtjax.intersection.obs import ObsConfig, obs_dim
     from sumo_shell.scenarios import build_scenario, scenario_config
     from sumo_shell.session import SessionConfig, SumoSession
-    from sumo_shell.stopgo import StopGoController
+    from sumo_shell.stopgo import StopGoConfig, StopGoController
     from sumo_shell.unsignalize import unsignalized
 
     _compilation_cache()
@@ -124,7 +127,7 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
                 unet, scenario_config(scen, spawn_rv_rate=config.rv_rate, seed=ep_seed), Path(tmp) / f"ep{episode}", end_s=steps + 1
             )
             ctrl = StopGoController(
-                unet, layout, state.params, dqn.network, obs_config=obs_cfg,
+                unet, layout, state.params, dqn.network, obs_config=obs_cfg, config=StopGoConfig(reward=config.reward),
                 epsilon=config.epsilon(done_steps), seed=ep_seed, learn=True,
             )  # fmt: skip
             losses, rewards, added = [], [], 0
@@ -213,6 +216,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=30000, help="simulation steps in all (default 30000)")
     p.add_argument("--seed", type=int, default=0, help="seed of init, exploration, demand and SUMO (default 0)")
     p.add_argument("--episode-steps", type=int, default=600, help="steps per SUMO episode (default 600)")
+    p.add_argument("--reward", choices=("paper", "pressure"), default="paper",
+                   help="paper: r_L = +w (Go) / -w (Stop), the paper's; pressure: Go pays w - w_c, w_c the longest "
+                        "wait of a conflicting direction (default paper)")
     p.add_argument("--out", default="results/stopgo", help="checkpoint path stem: writes OUT.msgpack, OUT.json, OUT.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -223,12 +229,12 @@ def main(args: argparse.Namespace) -> int:
     from mtjax.intersection import checkpoint
 
     net = resolve_network(args.net)
-    config = TrainConfig(rv_rate=args.rv_rate, steps=args.steps, seed=args.seed, episode_steps=args.episode_steps)
+    config = TrainConfig(rv_rate=args.rv_rate, steps=args.steps, seed=args.seed, episode_steps=args.episode_steps, reward=args.reward)
     result = train(net, config, progress=not args.quiet)
     out = Path(args.out)
     command = "mtjax train intersection " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 3 else ""
     meta = {
-        "command": command or f"mtjax train intersection --net {args.net} --rv-rate {args.rv_rate} --steps {args.steps} --seed {args.seed}",
+        "command": command or f"mtjax train intersection --net {args.net} --rv-rate {args.rv_rate} --steps {args.steps} --seed {args.seed} --reward {args.reward}",
         "train_config": asdict(config),
         "net": str(net.path),
         "net_sha256": net.sha256,

@@ -51,6 +51,8 @@ class StopGoConfig:
         by SUMO's rules, and counting it blocked most Gos at the large OSM junctions.
       lambda_l: weight of the local reward ``r_L``.
       conflict_penalty: ``-p_c`` for an overridden Go.
+      reward: ``paper`` (``r_L = +-w``) or ``pressure`` (``mtjax.intersection.reward.pressure_reward``);
+        only used when learning.
     """
 
     control_zone_m: float = 30.0
@@ -62,6 +64,7 @@ class StopGoConfig:
     halted_inside_blocks: bool = False
     lambda_l: float = 1.0
     conflict_penalty: float = 1.0
+    reward: str = "paper"
 
 
 class StopGoController:
@@ -104,7 +107,7 @@ class StopGoController:
         self.epsilon = float(epsilon)
         self.learn = learn
         self._policy = make_policy(
-            q_network, obs_config, lambda_l=config.lambda_l, conflict_penalty=config.conflict_penalty
+            q_network, obs_config, lambda_l=config.lambda_l, penalty=config.conflict_penalty, reward_kind=config.reward
         )
         self._key = jax.random.PRNGKey(seed)
         self._conflicts = jnp.asarray(self.tables.conflicts)

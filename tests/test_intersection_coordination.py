@@ -94,3 +94,28 @@ def test_policy__greedy_and_exploring_batch_in_one_call():
     _, _, explored, _, _, _ = policy(params, key, *args, 1.0)
     assert 0 < int(np.asarray(explored).sum()) < n  # epsilon 1: uniform random actions
     np.testing.assert_allclose(np.asarray(reward), 0.0)  # no queue: w = 0
+
+
+def test_conflicting_wait_and_pressure_reward_match_a_plain_reference():
+    from mtjax.intersection.obs import conflicting_wait
+    from mtjax.intersection.reward import pressure_reward
+
+    rng = np.random.default_rng(3)
+    n = 16
+    obs = rng.random((n, obs_dim())).astype(np.float32)
+    row = rng.random((n, 8)) < 0.4
+    ego = rng.integers(0, 8, n).astype(np.int32)
+    got = np.asarray(conflicting_wait(jnp.asarray(obs), jnp.asarray(row), jnp.asarray(ego)))
+    for i in range(n):
+        # slot k of the observation holds direction (ego + k) % 8; its wait is obs[2k + 1]
+        want = max([obs[i, 2 * k + 1] for k in range(8) if row[i, (ego[i] + k) % 8]], default=0.0)
+        assert got[i] == pytest.approx(want)
+    action = rng.integers(0, 2, n)
+    r = np.asarray(pressure_reward(action, obs[:, 1], got))
+    np.testing.assert_allclose(r, np.where(action == GO, 1, -1) * (obs[:, 1] - got), rtol=1e-6)
+
+
+def test_policy__unknown_reward_is_refused():
+    dqn = make_dqn(obs_dim(), DQNConfig(hidden=(4,)))
+    with pytest.raises(ValueError, match="unknown reward 'magic'"):
+        make_policy(dqn.network, ObsConfig(), reward_kind="magic")

@@ -127,3 +127,15 @@ def test_stopgo__needs_lane_positions(cross):
             s.step()
         with pytest.raises(ValueError, match="lane_positions=True"):
             ctrl.on_step(s, s.snapshot())
+
+
+def test_stopgo__pressure_reward_pays_a_stop_for_a_longer_waiting_conflict(cross):
+    from sumo_shell.stopgo import StopGoConfig
+
+    _, unet, layout, built = cross
+    p, network = _fixed_policy(0)
+    ctrl, _, _ = _run(built, unet, layout, p, network, steps=250, learn=True, config=StopGoConfig(reward="pressure"))
+    tr = ctrl.drain_transitions()
+    stop = tr.action == 0
+    gain = tr.reward[stop] + tr.obs[stop, 1]  # = w_c, the longest conflicting wait, >= 0
+    assert (gain >= -1e-6).all() and (gain > 0.01).any()

@@ -112,7 +112,7 @@ def test_sweep_cli__tiny_example_end_to_end(tmp_path, capsys):
     text = report.read_text()
     assert "12 of 12 jobs done" in text and "### city_s7_j70: average shortage index (2 seeds per cell)" in text
     assert "| night | notl | 60% | 1 |" in text and "| evening | 50% |" in text
-    for fig in ("rs_avg_si_city_s7_j70.png", "rs_map_city_s7_j70.png", "rs_hist_city_s7_j70.png", "coordination_city_s7_j70.png"):
+    for fig in ("rs_avg_si_city_s7_j70.png", "rs_map_city_s7_j70.png", "rs_hist_city_s7_j70.png", "coordination_city_s7_j70_stopgo_colorado.png"):
         assert (tmp_path / "report_figures" / fig).stat().st_size > 1000 and fig in text
 
 

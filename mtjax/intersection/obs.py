@@ -36,6 +36,7 @@ __all__ = [
     "observe",
     "observe_fleet",
     "ego_direction_wait",
+    "conflicting_wait",
 ]
 
 N_DIRECTIONS = 8
@@ -156,3 +157,20 @@ def observe_fleet(
 def ego_direction_wait(obs: jax.Array) -> jax.Array:
     """The normalised average wait ``w`` of the ego's own direction, read from observations ``(..., obs_dim)``."""
     return obs[..., 1]
+
+
+def conflicting_wait(obs: jax.Array, conflict_row: jax.Array, ego_dir: jax.Array) -> jax.Array:
+    """The longest normalised wait among directions conflicting with the ego's.
+
+    Args:
+      obs: ``(n, obs_dim)`` observations (slot ``k`` = direction ``(ego_dir + k) mod 8``).
+      conflict_row: ``(n, 8) bool`` conflicts of each ego's direction, junction order.
+      ego_dir: ``(n,) int32``.
+
+    Returns:
+      ``(n,) float32`` in [0, 1]; 0 where nothing conflicts.
+    """
+    order = (jnp.asarray(ego_dir, jnp.int32)[:, None] + jnp.arange(N_DIRECTIONS, dtype=jnp.int32)[None, :]) % N_DIRECTIONS
+    rotated = jnp.take_along_axis(jnp.asarray(conflict_row, bool), order, axis=1)
+    waits = obs[:, 1 : 2 * N_DIRECTIONS : 2]
+    return jnp.max(jnp.where(rotated, waits, 0.0), axis=1)

@@ -9,20 +9,22 @@ import jax.numpy as jnp
 
 from mtjax.intersection.coordination import coordinate
 from mtjax.intersection.dqn import N_ACTIONS, QNetwork
-from mtjax.intersection.obs import JunctionTraffic, ObsConfig, ego_direction_wait, observe_fleet
-from mtjax.intersection.reward import reward
+from mtjax.intersection.obs import JunctionTraffic, ObsConfig, conflicting_wait, ego_direction_wait, observe_fleet
+from mtjax.intersection.reward import REWARDS, conflict_penalty, pressure_reward, reward
 
 __all__ = ["make_policy"]
 
 
 def make_policy(
-    network: QNetwork, config: ObsConfig = ObsConfig(), *, lambda_l: float = 1.0, conflict_penalty: float = 1.0
+    network: QNetwork, config: ObsConfig = ObsConfig(), *, lambda_l: float = 1.0, penalty: float = 1.0,
+    reward_kind: str = "paper",
 ) -> Callable:
     """Returns the jitted per-step policy.
 
     ``policy(params, key, traffic, ego_junction, ego_dir, ego_dist_m, mask,
     conflicts, occupied, epsilon) -> (key, obs, action, executed, conflicted, reward)``;
-    ``reward`` is ``lambda_l * r_L + p_c`` of the chosen action (``reward.reward``).
+    ``reward`` is ``lambda_l * r_L + p_c`` of the chosen action: ``r_L`` the paper's
+    (``reward_kind="paper"``, ``reward.reward``) or ``reward.pressure_reward`` (``"pressure"``).
 
     Args (of the returned function):
       params: Q-network parameters.
@@ -41,6 +43,9 @@ def make_policy(
       conflicted ``(n_rv,) bool``; reward ``(n_rv,) float32``.
     """
 
+    if reward_kind not in REWARDS:
+        raise ValueError(f"unknown reward {reward_kind!r}; choose from {', '.join(REWARDS)}")
+
     def policy(params, key, traffic: JunctionTraffic, ego_junction, ego_dir, ego_dist_m, mask, conflicts, occupied, epsilon):
         obs = observe_fleet(traffic, ego_junction, ego_dir, ego_dist_m, config=config)
         greedy = jnp.argmax(network.apply(params, obs), axis=-1).astype(jnp.int32)
@@ -49,7 +54,12 @@ def make_policy(
         explore = jax.random.uniform(k_explore, (n,)) < epsilon
         action = jnp.where(explore, jax.random.randint(k_random, (n,), 0, N_ACTIONS), greedy)
         executed, conflicted, _ = coordinate(conflicts, occupied, ego_junction, ego_dir, action, mask)
-        r = reward(action, ego_direction_wait(obs), conflicted, lambda_l=lambda_l, penalty=conflict_penalty)
+        w = ego_direction_wait(obs)
+        if reward_kind == "paper":
+            r = reward(action, w, conflicted, lambda_l=lambda_l, penalty=penalty)
+        else:
+            w_c = conflicting_wait(obs, conflicts[ego_junction, ego_dir], ego_dir)
+            r = lambda_l * pressure_reward(action, w, w_c) + conflict_penalty(action, conflicted, penalty=penalty)
         return key, obs, action, executed, conflicted, r
 
     return jax.jit(policy)

@@ -12,7 +12,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["STOP", "GO", "local_reward", "conflict_penalty", "reward"]
+__all__ = ["STOP", "GO", "REWARDS", "local_reward", "pressure_reward", "conflict_penalty", "reward"]
+
+REWARDS = ("paper", "pressure")
 
 STOP, GO = 0, 1  # action indices
 
@@ -21,6 +23,17 @@ def local_reward(action, wait_norm) -> jax.Array:
     """``r_L``: ``+w`` for Go, ``-w`` for Stop. ``action`` int (0 Stop, 1 Go), ``wait_norm`` in [0, 1]."""
     w = jnp.asarray(wait_norm, jnp.float32)
     return jnp.where(jnp.asarray(action) == GO, w, -w)
+
+
+def pressure_reward(action, wait_norm, conflict_wait_norm) -> jax.Array:
+    """An alternative ``r_L`` (not the paper's): ``+(w - w_c)`` for Go, ``-(w - w_c)`` for Stop.
+
+    ``w_c`` is the longest normalised wait among the directions that conflict
+    with the ego's, so a Stop pays off when a conflicting direction has waited
+    longer (the RV yields to it) and a Go when the ego's own direction has.
+    """
+    d = jnp.asarray(wait_norm, jnp.float32) - jnp.asarray(conflict_wait_norm, jnp.float32)
+    return jnp.where(jnp.asarray(action) == GO, d, -d)
 
 
 def conflict_penalty(action, conflicted, *, penalty=1.0) -> jax.Array:
