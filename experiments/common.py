@@ -49,6 +49,35 @@ def rate(text: str) -> float:
     return v
 
 
+def scenario_list(text: str) -> list[str]:
+    """``--scenario`` value: a comma list of times of day, or ``all``; an unknown name is a CliError."""
+    from sumo_shell.scenarios import TIMES_OF_DAY
+
+    names = list(TIMES_OF_DAY) if text == "all" else [s.strip() for s in text.split(",") if s.strip()]
+    for s in names:
+        if s not in TIMES_OF_DAY:
+            raise CliError(f"unknown scenario {s!r}; choose from {', '.join(TIMES_OF_DAY)} or 'all'")
+    return names
+
+
+def float_list(text: str, what: str) -> list[float]:
+    """A comma list of numbers for flag ``--what``; anything else is a CliError."""
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise CliError(f"--{what} must be a comma list of numbers, got {text!r}") from None
+
+
+def compilation_cache() -> None:
+    """Jobs run in fresh processes: share compiled kernels through JAX's persistent cache."""
+    import jax
+
+    from sumo_shell.default_net import cache_dir
+
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir() / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
 def run_cli(fn, args: argparse.Namespace) -> int:
     """Runs a subcommand, turning known input errors into one line + exit 2."""
     try:

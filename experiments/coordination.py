@@ -34,9 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, resolve_network
-from experiments.parallel import run_parallel
+from experiments.common import CliError, compilation_cache, float_list, resolve_network, scenario_list
+from experiments.parallel import run_stored_jobs
 from experiments.results import write_json_atomic
+from experiments.stats import mean_ci
 
 METHODS = ("notl", "tl", "wang", "ours")
 RV_METHODS = ("wang", "ours")
@@ -76,9 +77,7 @@ def _scenario(net, job: CoordinationJob):
 def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
     """Runs one job in this process and returns its result dict."""
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    from experiments.route_selection import _compilation_cache
-
-    _compilation_cache()
+    compilation_cache()
     from experiments.forecast_cmds import prior_path
     from mtjax.forecast import propagation
     from mtjax.intersection import checkpoint as ckpt
@@ -157,7 +156,7 @@ RUN_FIELDS = ("method", "rv_rate", "scenario", "seed", "avg_waiting_s", "arrived
 
 
 def summarize(results: list[dict], config: dict) -> dict:
-    """``{"config", "runs": [...], "cells": [...]}``; cells hold mean and 95 % CI over seeds."""
+    """``{"config", "runs": [...], "cells": [...]}``; cells hold the mean and 95 % Student-t CI over seeds."""
     runs = [{**{k: r[k] for k in RUN_FIELDS}, "junction_collisions": r["junction_collisions"]} for r in results]
     runs.sort(key=lambda r: (r["scenario"], METHODS.index(r["method"]), r["rv_rate"], r["seed"]))
     cells = []
@@ -165,11 +164,10 @@ def summarize(results: list[dict], config: dict) -> dict:
     for r in runs:
         groups.setdefault((r["scenario"], r["method"], r["rv_rate"]), []).append(r)
     for (scen, method, rate_), rows in groups.items():
-        w = np.array([r["avg_waiting_s"] for r in rows], float)
-        ci = 1.96 * w.std(ddof=1) / np.sqrt(len(w)) if len(w) > 1 else float("nan")
+        mean, ci, _ = mean_ci([r["avg_waiting_s"] for r in rows])
         cells.append({
             "scenario": scen, "method": method, "rv_rate": rate_, "seeds": len(rows),
-            "avg_waiting_s": round(float(w.mean()), 3), "ci95_s": None if not np.isfinite(ci) else round(float(ci), 3),
+            "avg_waiting_s": round(mean, 3), "ci95_s": None if not np.isfinite(ci) else round(float(ci), 3),
             "arrived": round(float(np.mean([r["arrived"] for r in rows])), 1),
             "collisions": int(sum(r["collisions"] for r in rows)),
             "junction_collisions": int(sum(r["junction_collisions"] for r in rows)),
@@ -264,19 +262,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from experiments.route_selection import _floats
     from mtjax.intersection import checkpoint as ckpt
-    from sumo_shell.scenarios import TIMES_OF_DAY
 
-    scenarios = list(TIMES_OF_DAY) if args.scenario == "all" else [s.strip() for s in args.scenario.split(",") if s.strip()]
-    for s in scenarios:
-        if s not in TIMES_OF_DAY:
-            raise CliError(f"unknown scenario {s!r}; choose from {', '.join(TIMES_OF_DAY)} or 'all'")
+    scenarios = scenario_list(args.scenario)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
         if m not in METHODS:
             raise CliError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
-    rates = _floats(args.rates, "rates")
+    rates = float_list(args.rates, "rates")
     if not rates or any(not 0 < r <= 1 for r in rates):
         raise CliError(f"--rates values must be in (0, 1], got {args.rates!r}")
     if args.seeds < 1 or args.steps < 1:
@@ -306,13 +299,8 @@ def main(args: argparse.Namespace) -> int:
     jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, args.steps, checkpoint, fc)
     out = Path(args.out)
     jobs_dir = out / "jobs"
-    jobs_dir.mkdir(parents=True, exist_ok=True)
-    todo = [j for j in jobs if not (jobs_dir / f"{j.key()}.json").exists()]
-    if len(todo) < len(jobs):
-        print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} jobs already done", file=sys.stderr)
     t0 = time.perf_counter()
-    tasks = [(j.key(), _run_and_store, (j, str(jobs_dir / f"{j.key()}.json"))) for j in todo]
-    failed = run_parallel(tasks, args.workers, label="coordination", already_done=len(jobs) - len(todo))
+    failed = run_stored_jobs(jobs, jobs_dir, _run_and_store, args.workers, label="coordination")
     results = [json.loads((jobs_dir / f"{j.key()}.json").read_text()) for j in jobs if (jobs_dir / f"{j.key()}.json").exists()]
     config = {
         "command": "mtjax experiment coordination " + " ".join(sys.argv[3:]),

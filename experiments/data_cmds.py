@@ -9,11 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, rate, resolve_network
+from experiments.common import CliError, rate, resolve_network, scenario_list
 from experiments.parallel import run_parallel
 from mtjax.forecast.dataset import ForecastDataset, save_dataset
 from sumo_shell.collect import RUN_ARRAYS, RunSpec, collect_run
-from sumo_shell.scenarios import TIMES_OF_DAY
 
 
 def add_collect_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,10 +35,7 @@ def _run_one(spec: RunSpec, path: str) -> str:
 
 
 def collect(args: argparse.Namespace) -> int:
-    names = list(TIMES_OF_DAY) if args.scenario == "all" else [s.strip() for s in args.scenario.split(",") if s.strip()]
-    for s in names:
-        if s not in TIMES_OF_DAY:
-            raise CliError(f"unknown scenario {s!r}; choose from {', '.join(TIMES_OF_DAY)} or 'all'")
+    names = scenario_list(args.scenario)
     if args.runs < 1 or args.steps < 1 or args.workers < 1:
         raise CliError("--runs, --steps and --workers must be >= 1")
     net = resolve_network(args.net)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from experiments.progress import Progress
@@ -43,3 +45,17 @@ def run_parallel(
 
         run_pool(list(tasks), max(1, workers), _call, lambda t: (t[1], t[2]), on_result, env=worker_env())
     return failed
+
+
+def run_stored_jobs(jobs: Sequence, jobs_dir: Path, store: Callable[[Any, str], str], workers: int, *, label: str) -> list[str]:
+    """Runs ``store(job, path)`` for every job without ``jobs_dir/<job.key()>.json`` yet (resumable).
+
+    ``store`` runs the job and writes its JSON atomically; it must be a
+    module-level function (workers are spawned). Returns the failed jobs' lines.
+    """
+    jobs_dir.mkdir(parents=True, exist_ok=True)
+    todo = [j for j in jobs if not (jobs_dir / f"{j.key()}.json").exists()]
+    if len(todo) < len(jobs):
+        print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} jobs already done", file=sys.stderr)
+    tasks = [(j.key(), store, (j, str(jobs_dir / f"{j.key()}.json"))) for j in todo]
+    return run_parallel(tasks, workers, label=label, already_done=len(jobs) - len(todo))

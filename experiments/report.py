@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.common import CliError
+from experiments.stats import mean_ci
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = REPO / "experiments" / "REPORT.md"
@@ -36,19 +37,6 @@ PAPER_FORECAST = {  # the paper's Table "forecasting_comparison" (RV rate), CONS
 MODEL_ORDER = ("const", "var", "dcrnn", "propagation")
 
 
-def mean_ci(values) -> tuple[float, float, int]:
-    """``(mean, 95 % CI half-width, n)``; the half-width is NaN for fewer than 2 values."""
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], float)
-    if v.size == 0:
-        return float("nan"), float("nan"), 0
-    if v.size < 2:
-        return float(v.mean()), float("nan"), 1
-    from scipy import stats
-
-    half = stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
-    return float(v.mean()), float(half), int(v.size)
-
-
 def fmt(m: float, h: float, digits: int = 3, pct: bool = False) -> str:
     if not np.isfinite(m):
         return "–"
@@ -58,12 +46,12 @@ def fmt(m: float, h: float, digits: int = 3, pct: bool = False) -> str:
 
 
 def _sweep_rows(paths: list[Path]):
-    """``(configs, rows by kind)`` for the jobs of the given sweep files."""
+    """``(configs, rows by kind, origin)`` for the jobs of the given sweep files; ``origin``: job key -> sweep file name."""
     from experiments.sweep.config import SweepConfigError, load_sweep
     from experiments.sweep.jobs import expand
     from experiments.sweep.store import SweepStore
 
-    configs, rows = [], defaultdict(list)
+    configs, rows, origin = [], defaultdict(list), {}
     for p in paths:
         try:
             cfg = load_sweep(p)
@@ -81,15 +69,13 @@ def _sweep_rows(paths: list[Path]):
                         "span_s": _span(done), "store": str(cfg.store)})  # fmt: skip
         for r in done:
             rows[r.kind].append(r)
-            ORIGIN[r.key] = Path(p).name
-    return configs, rows
+            origin[r.key] = Path(p).name
+    return configs, rows, origin
 
 
-ORIGIN: dict[str, str] = {}  # job key -> the sweep file it came from (for figure captions)
-
-
-def _made_by(rows, kind: str) -> str:
-    files = sorted({ORIGIN.get(r.key, "?") for r in rows})
+def _made_by(rows, kind: str, origin: dict[str, str]) -> str:
+    """Caption suffix naming the sweep files and table the rows came from."""
+    files = sorted({origin.get(r.key, "?") for r in rows})
     return f"made by `mtjax report` from the `[{kind}]` table of {', '.join(f'`{f}`' for f in files)}"
 
 
@@ -147,7 +133,7 @@ def forecast_section(files: list[Path]) -> list[str]:
 
 
 # ---------------------------------------------------------- route selection
-def route_section(rows, fig_dir: Path, rel: str) -> list[str]:
+def route_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) -> list[str]:
     from experiments.figures import as_array, grouped_bars, shortage_histogram, shortage_map
     from sumo_shell.network import load_network
 
@@ -161,7 +147,7 @@ def route_section(rows, fig_dir: Path, rel: str) -> list[str]:
     out = []
     for net_path in nets:
         name = _net_name(net_path)
-        made_by = _made_by([r for r in rows if r.result["job"]["net"] == net_path], "route_selection")
+        made_by = _made_by([r for r in rows if r.result["job"]["net"] == net_path], "route_selection", origin)
         keys = sorted({(k[1], k[2]) for k in cells if k[0] == net_path}, key=lambda x: (("morning", "evening", "night").index(x[0]), x[1]))
         methods = [m for m in ("baseline", "paper", "ours", "floor") if any((net_path, s, t, m) in cells for s, t in keys)]
         seeds = sorted({sd for k, v in cells.items() if k[0] == net_path for sd in v})
@@ -221,7 +207,7 @@ def route_section(rows, fig_dir: Path, rel: str) -> list[str]:
 
 
 # ------------------------------------------------------------- coordination
-def coordination_section(rows, fig_dir: Path, rel: str) -> list[str]:
+def coordination_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) -> list[str]:
     from experiments.coordination import METHODS, bar_chart, summarize
 
     if not rows:
@@ -237,7 +223,7 @@ def coordination_section(rows, fig_dir: Path, rel: str) -> list[str]:
         results = [r.result for r in group_rows]
         name = _net_name(net_path)
         policy = Path(ck).name if ck else None
-        made_by = _made_by(group_rows, "coordination")
+        made_by = _made_by(group_rows, "coordination", origin)
         summary = summarize(results, {})
         entered = {(x["scenario"], x["method"], x["rv_rate"], x["seed"]): x["metrics"]["vehicles"] for x in results}
         groups = defaultdict(list)
@@ -276,7 +262,7 @@ def build_report(sweeps: list[Path], forecasts: list[Path], out: Path, findings:
     fig_dir = out.parent / "report_figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     rel = os.path.relpath(fig_dir, out.parent)
-    configs, rows = _sweep_rows(sweeps)
+    configs, rows, origin = _sweep_rows(sweeps)
     lines = ["# mtjax reproduction report", "",
              f"Generated by `mtjax report {' '.join(str(s) for s in sweeps)}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} "
              f"({platform.machine()}, {os.cpu_count()} CPUs). Every number below is read from the sweep stores; "
@@ -290,8 +276,8 @@ def build_report(sweeps: list[Path], forecasts: list[Path], out: Path, findings:
         lines += [f"- `{c['file']}`: {c['done']} of {c['jobs']} jobs done, {c['failed']} failed; "
                   f"{c['job_wall_s'] / 3600:.2f} h of job time{span}. Store `{Path(c['store']).name}`."]  # fmt: skip
     lines += ["", "## Forecasting (the paper's Table I)", ""] + forecast_section(forecasts)
-    lines += ["", "## Route selection: shortage index", ""] + route_section(rows.get("route_selection", []), fig_dir, rel)
-    lines += ["", "## Intersection coordination: NoTL / TL / Wang / ours", ""] + coordination_section(rows.get("coordination", []), fig_dir, rel)
+    lines += ["", "## Route selection: shortage index", ""] + route_section(rows.get("route_selection", []), fig_dir, rel, origin)
+    lines += ["", "## Intersection coordination: NoTL / TL / Wang / ours", ""] + coordination_section(rows.get("coordination", []), fig_dir, rel, origin)
     lines += ["", "## Sweep configs", ""]
     for c in configs:
         lines += [f"`{c['file']}`:", "", "```toml", c["toml"].rstrip(), "```", ""]

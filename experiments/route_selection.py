@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, resolve_network
+from experiments.common import CliError, compilation_cache, float_list, resolve_network, scenario_list
 from experiments.forecast_cmds import prior_path
-from experiments.parallel import run_parallel
+from experiments.parallel import run_stored_jobs
 from experiments.results import write_json_atomic
 
 METHODS = ("baseline", "paper", "ours", "floor")
@@ -57,16 +57,6 @@ class RouteJob:
         ) + "_" + hashlib.sha256(blob.encode()).hexdigest()[:8]
 
 
-def _compilation_cache() -> None:
-    """Jobs run in fresh processes: share compiled kernels through JAX's persistent cache."""
-    import jax
-
-    from sumo_shell.default_net import cache_dir
-
-    jax.config.update("jax_compilation_cache_dir", str(cache_dir() / "jax"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-
-
 def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
     """Runs one job in this process and returns its result dict.
 
@@ -74,7 +64,7 @@ def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
     they add output files and change nothing simulated, so they are not part of the job key.
     """
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    _compilation_cache()
+    compilation_cache()
     from mtjax.forecast import propagation
     from sumo_shell.framework import FrameworkController, method_by_name
     from sumo_shell.loop import ShortestRouteBaseline, run_loop
@@ -134,13 +124,7 @@ def _run_and_store(job: RouteJob, path: str) -> str:
 
 def run_jobs(jobs: list[RouteJob], jobs_dir: Path, workers: int, *, label: str = "jobs") -> list[str]:
     """Runs the jobs not yet stored; returns error lines of failed jobs."""
-    jobs_dir.mkdir(parents=True, exist_ok=True)
-    todo = [j for j in jobs if not (jobs_dir / f"{j.key()}.json").exists()]
-    if len(todo) < len(jobs):
-        print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} jobs already done", file=sys.stderr)
-    tasks = [(j.key(), _run_and_store, (j, str(jobs_dir / f"{j.key()}.json"))) for j in todo]
-    failed = run_parallel(tasks, workers, label=label, already_done=len(jobs) - len(todo))
-    return failed
+    return run_stored_jobs(jobs, jobs_dir, _run_and_store, workers, label=label)
 
 
 def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
@@ -234,22 +218,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (jobs/, summary.json, figures)")
 
 
-def _floats(text: str, what: str) -> list[float]:
-    try:
-        vals = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise CliError(f"--{what} must be a comma list of numbers, got {text!r}") from None
-    return vals
-
-
 def main(args: argparse.Namespace) -> int:
-    from sumo_shell.scenarios import TIMES_OF_DAY
-
-    scenarios = list(TIMES_OF_DAY) if args.scenario == "all" else [s.strip() for s in args.scenario.split(",") if s.strip()]
-    for s in scenarios:
-        if s not in TIMES_OF_DAY:
-            raise CliError(f"unknown scenario {s!r}; choose from {', '.join(TIMES_OF_DAY)} or 'all'")
-    targets = _floats(args.target, "target")
+    scenarios = scenario_list(args.scenario)
+    targets = float_list(args.target, "target")
     if not targets or any(not 0 < t < 1 for t in targets):
         raise CliError(f"--target values must be in (0, 1), got {args.target!r}")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -260,7 +231,7 @@ def main(args: argparse.Namespace) -> int:
         raise CliError("--seeds and --steps must be >= 1")
     if args.forecaster and not Path(args.forecaster).exists():
         raise CliError(f"forecaster file not found: {args.forecaster}")
-    eps = _floats(args.ldp_eps, "ldp-eps")
+    eps = float_list(args.ldp_eps, "ldp-eps")
     if any(e <= 0 for e in eps):
         raise CliError("--ldp-eps values must be > 0")
     net = resolve_network(args.net)

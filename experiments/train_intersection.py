@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, rate, resolve_network
+from experiments.common import CliError, compilation_cache, rate, resolve_network
 from experiments.progress import Progress
 
 SCENARIO_CYCLE = ("morning", "evening", "night")
@@ -90,15 +90,15 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from experiments.route_selection import _compilation_cache
     from mtjax.intersection.dqn import DQNConfig, make_dqn, replay_add, replay_init
     from mtjax.intersection.obs import ObsConfig, obs_dim
+    from sumo_shell.metrics import RunMetrics
     from sumo_shell.scenarios import build_scenario, scenario_config
     from sumo_shell.session import SessionConfig, SumoSession
     from sumo_shell.stopgo import StopGoConfig, StopGoController
     from sumo_shell.unsignalize import unsignalized
 
-    _compilation_cache()
+    compilation_cache()
     unet, layout = unsignalized(net)
     if not layout.controlled:
         raise CliError(f"{Path(net.path).name}: no junction can be RV-controlled ({layout.uncontrolled})")
@@ -133,8 +133,6 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
             losses, rewards, added = [], [], 0
             waiting = 0.0
             with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=ep_seed, lane_positions=True), unet) as session:
-                from sumo_shell.metrics import RunMetrics
-
                 metrics = RunMetrics()
                 for k in range(steps):
                     counts = session.step()

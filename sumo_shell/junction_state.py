@@ -97,6 +97,7 @@ class RouteLookahead:
         self.reach_m = reach_m
         self._routes: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]] = {}
         self._ptr: dict[int, int] = {}
+        self._rerouted_seen = 0  # entries of SumoSession.rerouted already handled
         size = 0
         self._seg = np.full(size, -2, np.int32)  # per vid: segment the cached values belong to
         self._j = np.full(size, -1, np.int32)
@@ -162,11 +163,11 @@ class RouteLookahead:
         if vid.size:
             self._grow(int(vid.max()) + 1)
         on_road = seg >= 0
+        for v in session.rerouted[self._rerouted_seen :]:
+            if v < self._seg.size:
+                self._seg[v] = -2  # rerouted since the last step: read the route again
+        self._rerouted_seen = len(session.rerouted)
         stale = on_road & (self._seg[vid] != seg)
-        for v in session.route_changes:
-            if v < self._seg.size and self._routes.get(v, (None,) * 5)[4] != session.route_changes[v]:
-                self._seg[v] = -2  # rerouted: read the route again
-        stale |= on_road & (self._seg[vid] == -2)
         for k in np.flatnonzero(stale).tolist():
             self._refresh(session, int(vid[k]), int(seg[k]))
         j = np.where(on_road, self._j[vid], -1).astype(np.int32)
@@ -183,11 +184,11 @@ class RouteLookahead:
         wait = np.where(j >= 0, self._wait[vid], 0.0).astype(np.float32)
         return Approaches(j, d, dist, wait)
 
-    def forget(self, vids) -> None:
-        """Drops cached routes of vehicles that left the network."""
-        for v in vids:
-            self._routes.pop(int(v), None)
-            self._ptr.pop(int(v), None)
+    def forget_absent(self, present: set[int]) -> None:
+        """Drops cached routes of vehicles not in ``present`` (they left the network)."""
+        for v in [v for v in self._routes if v not in present]:
+            del self._routes[v]
+            self._ptr.pop(v, None)
 
 
 class InnerVehicles(NamedTuple):

@@ -137,6 +137,7 @@ class SumoSession:
         self._rv_arr = np.zeros(0, bool)
         self._wait = np.zeros(0, np.float64)
         self.route_changes: dict[int, int] = {}  # vid -> routes applied by set_routes (route caches check it)
+        self.rerouted: list[int] = []  # vid of every applied set_routes, in order (caches read the new tail)
 
     # lifecycle -----------------------------------------------------------
     def start(self) -> "SumoSession":
@@ -301,6 +302,7 @@ class SumoSession:
                 veh.setRoute(name, [ids[int(i)] for i in route])
                 applied += 1
                 self.route_changes[int(vid)] = self.route_changes.get(int(vid), 0) + 1
+                self.rerouted.append(int(vid))
             except self.traci.TraCIException:
                 failed += 1
         return applied, failed

@@ -23,7 +23,7 @@ import numpy as np
 
 from mtjax.intersection import reward as rw
 from mtjax.intersection.dqn import QNetwork, Transitions
-from mtjax.intersection.obs import JunctionTraffic, ObsConfig, obs_dim
+from mtjax.intersection.obs import JunctionTraffic, ObsConfig
 from mtjax.intersection.policy import make_policy
 from sumo_shell.junction_state import RouteLookahead, inner_vehicles, junction_tables, traffic_arrays
 from sumo_shell.junctions import JunctionLayout
@@ -115,7 +115,6 @@ class StopGoController:
         self._held: set[int] = set()  # vids under a Stop speed command
         self._pending: dict[int, tuple[np.ndarray, int, float]] = {}  # vid -> (obs, action, reward)
         self._out: list[Transitions] = []
-        self._obs_dim = obs_dim(obs_config)
         self.counts = {"decisions": 0, "go": 0, "stop": 0, "overridden": 0, "granted": 0, "junction_collisions": 0}
         self.decide_s = 0.0
 
@@ -149,7 +148,7 @@ class StopGoController:
                 self._emit(obs, a, r, obs, True)
         for v in [v for v in self._held if v not in decided_vids]:
             self._release(session, v, present)
-        self.lookahead.forget(v for v in list(self.lookahead._routes) if v not in present)
+        self.lookahead.forget_absent(present)
         self.decide_s += time.perf_counter() - t0
 
     def _decide(self, session, snap, appr, inner, occupied, rows) -> set[int]:
@@ -179,7 +178,6 @@ class StopGoController:
         c["overridden"] += int(conflicted.sum())
         c["granted"] += int((executed == rw.GO).sum())
         veh = session.traci.vehicle
-        present = None
         decided = set()
         for k, row in enumerate(rows.tolist()):
             vid = int(snap.vid[row])
@@ -194,7 +192,7 @@ class StopGoController:
                 if self.learn:
                     self._emit(obs[k], int(action[k]), float(reward[k]), obs[k], True)
                 if vid in self._held:
-                    self._release(session, vid, present)
+                    self._release(session, vid)
                 decided.discard(vid)
                 continue
             if self.learn:
@@ -212,7 +210,8 @@ class StopGoController:
         room = max(dist_m - self.config.stop_margin_m, 0.0)
         return 0.0 if room < 0.1 else min(math.sqrt(2.0 * self.config.comfort_decel * room), room / dt)
 
-    def _release(self, session: SumoSession, vid: int, present) -> None:
+    def _release(self, session: SumoSession, vid: int, present: set[int] | None = None) -> None:
+        """Hands a held RV back to SUMO's driving (``present``: vehicles in the network, if known)."""
         self._held.discard(vid)
         if present is None or vid in present:
             try:

@@ -18,6 +18,7 @@ import os
 import tempfile
 from pathlib import Path
 from typing import Iterable
+from xml.sax.saxutils import quoteattr
 
 from sumo_shell.default_net import cache_dir
 from sumo_shell.junctions import JunctionLayout, load_junctions
@@ -45,7 +46,7 @@ def unsignalized_net_path(net_path: str | Path, junction_ids: Iterable[str], *, 
         return target
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
         patch = Path(tmp) / "priority.nod.xml"
-        rows = "".join(f'  <node id="{_xml_attr(i)}" type="priority"/>\n' for i in ids)
+        rows = "".join(f'  <node id={quoteattr(i)} type="priority"/>\n' for i in ids)
         patch.write_text(f"<nodes>\n{rows}</nodes>\n")
         out = Path(tmp) / "out.net.xml"
         run_tool("netconvert", ["-s", str(src), "-n", str(patch), "-o", str(out), "--no-warnings", "true"])
@@ -54,10 +55,6 @@ def unsignalized_net_path(net_path: str | Path, junction_ids: Iterable[str], *, 
         os.replace(out, part)
         os.replace(part, target)
     return target
-
-
-def _xml_attr(text: str) -> str:
-    return text.replace("&", "&amp;").replace('"', "&quot;").replace("<", "&lt;")
 
 
 def unsignalized(net: RoadNetwork, *, cache: Path | None = None) -> tuple[RoadNetwork, JunctionLayout]:

@@ -139,3 +139,24 @@ def test_stopgo__pressure_reward_pays_a_stop_for_a_longer_waiting_conflict(cross
     stop = tr.action == 0
     gain = tr.reward[stop] + tr.obs[stop, 1]  # = w_c, the longest conflicting wait, >= 0
     assert (gain >= -1e-6).all() and (gain > 0.01).any()
+
+
+def test_lookahead__reads_the_route_again_after_set_routes(cross):
+    _, unet, layout, built = cross
+    tables = junction_tables(layout, unet)
+    look = RouteLookahead(tables, unet)
+    idx = unet.index
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=3, lane_positions=True), unet) as s:
+        for _ in range(200):
+            s.step()
+            snap = s.snapshot()
+            appr = look.update(s, snap)
+            on_w = np.flatnonzero((snap.segment == idx["W2C"]) & (appr.junction >= 0))
+            if on_w.size:
+                break
+        k = int(on_w[0])
+        _, route = s.current_route(int(snap.vid[k]))
+        new_to = "C2N" if unet.segment_ids[route[1]] != "C2N" else "C2E"  # a left turn or straight on
+        assert s.set_routes([int(snap.vid[k])], [[idx["W2C"], idx[new_to]]]) == (1, 0)
+        appr = look.update(s, snap)  # same snapshot: only the new route differs
+        assert (appr.junction[k], appr.direction[k]) == tables.pair_move[(idx["W2C"], idx[new_to])]

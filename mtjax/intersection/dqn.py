@@ -29,6 +29,7 @@ __all__ = [
     "replay_init",
     "replay_add",
     "replay_sample",
+    "epsilon_greedy",
     "make_dqn",
 ]
 
@@ -124,6 +125,13 @@ def replay_sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Tran
     return jax.tree_util.tree_map(lambda x: x[idx], buffer.data)
 
 
+def epsilon_greedy(k_explore: jax.Array, k_random: jax.Array, greedy: jax.Array, epsilon) -> jax.Array:
+    """``(n,) int32`` actions: a uniform random action with probability ``epsilon``, else ``greedy``."""
+    n = greedy.shape[0]
+    explore = jax.random.uniform(k_explore, (n,)) < epsilon
+    return jnp.where(explore, jax.random.randint(k_random, (n,), 0, N_ACTIONS), greedy).astype(jnp.int32)
+
+
 class DQNState(NamedTuple):
     params: dict
     target_params: dict
@@ -161,10 +169,7 @@ def make_dqn(obs_dim: int, config: DQNConfig = DQNConfig()) -> DQN:
 
     def act(params, key, obs, epsilon):
         k_explore, k_random = jax.random.split(key)
-        n = obs.shape[0]
-        explore = jax.random.uniform(k_explore, (n,)) < epsilon
-        random_a = jax.random.randint(k_random, (n,), 0, N_ACTIONS)
-        return jnp.where(explore, random_a, greedy(params, obs))
+        return epsilon_greedy(k_explore, k_random, greedy(params, obs), epsilon)
 
     def loss_fn(params, target_params, batch: Transitions):
         q = net.apply(params, batch.obs)

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from mtjax.intersection.coordination import coordinate
-from mtjax.intersection.dqn import N_ACTIONS, QNetwork
+from mtjax.intersection.dqn import QNetwork, epsilon_greedy
 from mtjax.intersection.obs import JunctionTraffic, ObsConfig, conflicting_wait, ego_direction_wait, observe_fleet
 from mtjax.intersection.reward import REWARDS, conflict_penalty, pressure_reward, reward
 
@@ -50,9 +50,7 @@ def make_policy(
         obs = observe_fleet(traffic, ego_junction, ego_dir, ego_dist_m, config=config)
         greedy = jnp.argmax(network.apply(params, obs), axis=-1).astype(jnp.int32)
         key, k_explore, k_random = jax.random.split(key, 3)
-        n = obs.shape[0]
-        explore = jax.random.uniform(k_explore, (n,)) < epsilon
-        action = jnp.where(explore, jax.random.randint(k_random, (n,), 0, N_ACTIONS), greedy)
+        action = epsilon_greedy(k_explore, k_random, greedy, epsilon)
         executed, conflicted, _ = coordinate(conflicts, occupied, ego_junction, ego_dir, action, mask)
         w = ego_direction_wait(obs)
         if reward_kind == "paper":
