@@ -39,8 +39,14 @@ from experiments.parallel import run_stored_jobs
 from experiments.results import write_json_atomic
 from experiments.stats import mean_ci
 
-METHODS = ("notl", "tl", "wang", "ours")
-RV_METHODS = ("wang", "ours")
+METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go")
+RV_METHODS = ("rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go")  # demand with RVs
+STOPGO_METHODS = ("wang", "ours")  # the paper's RL Stop/Go; need a checkpoint
+RESERVATION_METHODS = ("phase", "hybrid", "resv_go")  # Go through the reservation (sumo_shell.phase_control)
+CONTROLLED_METHODS = STOPGO_METHODS + RESERVATION_METHODS
+LIT_METHODS = ("tl", "tl_rv")  # every junction keeps its lights
+HYBRID_METHODS = ("hybrid_rv", "hybrid")  # lights kept where the calibration chose them
+DEFAULT_METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid")  # resv_go: a diagnostic
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "stopgo_colorado"
 
 
@@ -56,9 +62,13 @@ class CoordinationJob:
     steps: int = 1000
     checkpoint: str | None = None
     forecaster: str | None = None
+    physics: str = "priority"
 
     def key(self) -> str:
-        blob = json.dumps(asdict(self), sort_keys=True)
+        spec = asdict(self)
+        if self.physics == "priority":
+            spec.pop("physics")  # keys of runs from before the physics choice stay valid
+        blob = json.dumps(spec, sort_keys=True)
         return f"{self.scenario}_{self.method}_r{self.rv_rate}_s{self.seed}_" + hashlib.sha256(blob.encode()).hexdigest()[:8]
 
 
@@ -74,8 +84,32 @@ def _scenario(net, job: CoordinationJob):
     return replace(cfg, spawn_rv_rate=0.0, low_rv_rate=0.0, low_rv_spawns=busy)
 
 
-def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
-    """Runs one job in this process and returns its result dict."""
+def _networks(base, job: CoordinationJob, keep_lights: tuple[str, ...]):
+    """``(network to run, RV-controlled layout or None, programs to force green)`` for the job's method and physics."""
+    from sumo_shell.junctions import load_junctions
+    from sumo_shell.physics import Physics
+    from sumo_shell.unsignalize import unsignalized
+
+    physics = Physics(job.physics)
+    if job.method in LIT_METHODS:
+        return base, None, ()
+    keep = keep_lights if job.method in HYBRID_METHODS else ()
+    if physics.unsignalizes:
+        net, layout = unsignalized(base, keep_lights=keep)
+        return net, layout, ()
+    original = load_junctions(base.path)
+    controlled = tuple(j for j in original.controlled if j.id not in set(keep))
+    from sumo_shell.junctions import JunctionLayout
+
+    layout = JunctionLayout(original.path, controlled, original.uncontrolled, original.crossing_m)
+    return base, layout, tuple(sorted({t for j in controlled for t in j.tl_ids}))
+
+
+def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_delay: bool = False) -> dict:
+    """Runs one job in this process and returns its result dict.
+
+    ``probe_delay`` adds the per-junction delay observer (``stats``'s ``junction_delay_s``).
+    """
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     compilation_cache()
     from experiments.forecast_cmds import prior_path
@@ -83,48 +117,82 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
     from mtjax.intersection import checkpoint as ckpt
     from mtjax.intersection.dqn import QNetwork
     from sumo_shell.framework import OURS, FrameworkController
+    from sumo_shell.junction_delay import JunctionDelay
+    from sumo_shell.junctions import load_junctions
     from sumo_shell.loop import run_loop
+    from sumo_shell.metrics import CollisionLog
     from sumo_shell.network import load_network
+    from sumo_shell.phase_control import PhaseControlConfig, PhaseController
+    from sumo_shell.physics import Physics
     from sumo_shell.scenarios import build_scenario
     from sumo_shell.session import SessionConfig, SumoSession
     from sumo_shell.stopgo import StopGoController
-    from sumo_shell.unsignalize import unsignalized
 
+    physics = Physics(job.physics)
     base = load_network(job.net)
-    net, layout = (base, None) if job.method == "tl" else unsignalized(base)
+    keep: tuple[str, ...] = ()
+    selection = None
+    if job.method in HYBRID_METHODS:
+        from experiments.hybrid import hybrid_selection
+
+        selection = hybrid_selection(job)
+        keep = tuple(selection["keep_lights"])
+    net, layout, green = _networks(base, job, keep)
     controllers = []
     if job.method == "ours":
         params = propagation.load(job.forecaster, net.graph) if job.forecaster else None
         prior_file = prior_path(job.forecaster) if job.forecaster else None
         prior = np.load(prior_file) if prior_file is not None and prior_file.exists() else None
         controllers.append(FrameworkController(net, OURS, job.rv_rate, params, prior=prior, seed=job.seed))
-    if job.method in RV_METHODS:
+    if job.method in STOPGO_METHODS:
         if job.checkpoint is None:
             raise CliError(f"method {job.method} needs a Stop/Go checkpoint")
         cp = ckpt.load(job.checkpoint)
         controllers.append(
             StopGoController(net, layout, cp.params, QNetwork(hidden=cp.dqn.hidden), obs_config=cp.obs, seed=job.seed)
         )
+    if job.method in RESERVATION_METHODS and layout is not None and layout.controlled:
+        controllers.append(PhaseController(net, layout, config=PhaseControlConfig(always_go=job.method == "resv_go")))
+    # the junctions whose collisions count as "inside": every candidate, so all methods are split alike
+    candidates = tuple(j.id for j in load_junctions(base.path).controlled)
+    if probe_delay:
+        probe_layout = layout if layout is not None else load_junctions(base.path)
+        controllers.append(JunctionDelay(net, probe_layout))
+    log = CollisionLog(candidates)
     with tempfile.TemporaryDirectory(prefix="mtjax_coord_") as tmp:
         built = build_scenario(net, _scenario(net, job), Path(tmp), end_s=job.steps + 1)
-        cfg = SessionConfig(sumocfg=built.sumocfg, seed=job.seed, lane_positions=bool(controllers), extra_args=tuple(sumo_args))
+        cfg = SessionConfig(
+            sumocfg=built.sumocfg, seed=job.seed, lane_positions=bool(controllers),
+            extra_args=physics.sumo_args() + tuple(sumo_args),
+        )  # fmt: skip
         with SumoSession(cfg, net) as session:
-            res = run_loop(session, job.steps, _Chain(controllers), stop_when_empty=False)
+            if green:
+                session.force_green(green)
+            res = run_loop(session, job.steps, _Chain(controllers), stop_when_empty=False, collisions=log)
     m = res.metrics
+    pairs = m["collision_pairs"]
+    rv_controlled = [j.id for j in layout.controlled] if layout is not None and job.method in CONTROLLED_METHODS else []
+    pairs["inside_rv_controlled"] = log.inside_of(rv_controlled)
     return {
         "job": asdict(job),
         "method": job.method,
+        "physics": job.physics,
         "rv_rate": job.rv_rate,
         "scenario": job.scenario,
         "seed": job.seed,
         "avg_waiting_s": m["avg_waiting_s"],
+        "vehicles": m["vehicles"],
         "arrived": m["arrived"],
-        "collisions": m["collisions"],
+        "collisions": pairs["pairs"],
+        "collision_pairs": pairs,
         "teleports": m["teleports"],
-        "junction_collisions": res.controller.get("junction_collisions", 0),
+        "junction_collisions": pairs["inside"],
         "metrics": m,
         "controller": res.controller,
         "controlled_junctions": len(layout.controlled) if layout is not None else 0,
+        "rv_controlled": rv_controlled,
+        "forced_green": list(green),
+        "hybrid_selection": selection,
         "wall_s": round(res.wall_s, 2),
     }
 
@@ -152,32 +220,54 @@ def _run_and_store(job: CoordinationJob, path: str) -> str:
     return path
 
 
-RUN_FIELDS = ("method", "rv_rate", "scenario", "seed", "avg_waiting_s", "arrived", "collisions", "teleports")
+RUN_FIELDS = ("method", "physics", "rv_rate", "scenario", "seed", "avg_waiting_s", "vehicles", "arrived", "collisions", "teleports")
+COLLISION_FIELDS = ("inside", "outside", "inside_rv_rv", "inside_rv_hv", "inside_hv_hv", "outside_rv_rv", "outside_rv_hv", "outside_hv_hv")
+
+
+def _run_row(r: dict) -> dict:
+    pairs = r.get("collision_pairs") or {}
+    row = {k: r.get(k, "priority" if k == "physics" else None) for k in RUN_FIELDS}
+    row["junction_collisions"] = r["junction_collisions"]
+    row["rv_controlled_collisions"] = (pairs.get("inside_rv_controlled") or {}).get("total", 0)
+    for k in COLLISION_FIELDS:
+        row[f"coll_{k}"] = pairs.get(k, 0)
+    return row
 
 
 def summarize(results: list[dict], config: dict) -> dict:
-    """``{"config", "runs": [...], "cells": [...]}``; cells hold the mean and 95 % Student-t CI over seeds."""
-    runs = [{**{k: r[k] for k in RUN_FIELDS}, "junction_collisions": r["junction_collisions"]} for r in results]
-    runs.sort(key=lambda r: (r["scenario"], METHODS.index(r["method"]), r["rv_rate"], r["seed"]))
+    """``{"config", "runs": [...], "cells": [...]}``; cells hold the mean and 95 % Student-t CI over seeds.
+
+    Collisions are distinct vehicle pairs (SUMO's junction check on): ``coll_inside_*`` inside the
+    candidate (formerly signalized 3-/4-way) junctions, ``rv_controlled_collisions`` inside the
+    junctions the run's RVs controlled.
+    """
+    runs = [_run_row(r) for r in results]
+    order = {m: k for k, m in enumerate(METHODS)}
+    runs.sort(key=lambda r: (r["physics"], r["scenario"], order.get(r["method"], 99), r["rv_rate"], r["seed"]))
     cells = []
     groups: dict[tuple, list[dict]] = {}
     for r in runs:
-        groups.setdefault((r["scenario"], r["method"], r["rv_rate"]), []).append(r)
-    for (scen, method, rate_), rows in groups.items():
+        groups.setdefault((r["physics"], r["scenario"], r["method"], r["rv_rate"]), []).append(r)
+    for (phys, scen, method, rate_), rows in groups.items():
         mean, ci, _ = mean_ci([r["avg_waiting_s"] for r in rows])
-        cells.append({
-            "scenario": scen, "method": method, "rv_rate": rate_, "seeds": len(rows),
+        cell = {
+            "physics": phys, "scenario": scen, "method": method, "rv_rate": rate_, "seeds": len(rows),
             "avg_waiting_s": round(mean, 3), "ci95_s": None if not np.isfinite(ci) else round(float(ci), 3),
+            "vehicles": round(float(np.mean([r["vehicles"] or 0 for r in rows])), 1),
             "arrived": round(float(np.mean([r["arrived"] for r in rows])), 1),
             "collisions": int(sum(r["collisions"] for r in rows)),
             "junction_collisions": int(sum(r["junction_collisions"] for r in rows)),
+            "rv_controlled_collisions": int(sum(r["rv_controlled_collisions"] for r in rows)),
             "teleports": int(sum(r["teleports"] for r in rows)),
-        })  # fmt: skip
+        }  # fmt: skip
+        for k in COLLISION_FIELDS:
+            cell[f"coll_{k}"] = int(sum(r[f"coll_{k}"] for r in rows))
+        cells.append(cell)
     return {"config": config, "runs": runs, "cells": cells}
 
 
 def write_csv(summary: dict, path: Path) -> Path:
-    fields = [*RUN_FIELDS, "junction_collisions"]
+    fields = [*RUN_FIELDS, "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
     fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
     with os.fdopen(fd, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=fields)
@@ -200,22 +290,24 @@ def bar_chart(summary: dict, path: Path) -> Path:
     scenarios = sorted({c["scenario"] for c in cells}, key=lambda x: (order.index(x) if x in order else 9, x))
     rates = sorted({c["rv_rate"] for c in cells})
     fig, axes = plt.subplots(1, len(scenarios), figsize=(4.6 * len(scenarios), 3.6), squeeze=False)
-    colours = {"notl": "0.55", "tl": "0.3", "wang": "tab:orange", "ours": "tab:blue"}
+    colours = {"notl": "0.55", "tl": "0.3", "rv": "0.75", "tl_rv": "0.15", "hybrid_rv": "tab:brown", "wang": "tab:orange",
+               "ours": "tab:blue", "phase": "tab:green", "hybrid": "tab:red", "resv_go": "tab:olive"}
+    present = [m for m in METHODS if any(c["method"] == m for c in cells)]
     for ax, scen in zip(axes[0], scenarios):
         by = {(c["method"], c["rv_rate"]): c for c in cells if c["scenario"] == scen}
         groups = rates or [0.0]
-        width = 0.2
-        for k, m in enumerate(METHODS):
+        width = 0.8 / max(len(present), 1)
+        for k, m in enumerate(present):
             xs, ys, es = [], [], []
             for g, r in enumerate(groups):
                 c = by.get((m, r))
                 if c is None:
                     continue
-                xs.append(g + (k - 1.5) * width)
+                xs.append(g + (k - (len(present) - 1) / 2) * width)
                 ys.append(c["avg_waiting_s"])
                 es.append(c["ci95_s"] or 0.0)
             if xs:
-                ax.bar(xs, ys, width=width, yerr=es, capsize=2, color=colours[m], label={"notl": "NoTL", "tl": "TL", "wang": "Wang", "ours": "ours"}[m])
+                ax.bar(xs, ys, width=width, yerr=es, capsize=2, color=colours[m], label={"notl": "NoTL", "tl": "TL", "wang": "Wang"}.get(m, m))
         ax.set_xticks(range(len(groups)))
         ax.set_xticklabels([f"{r:.0%}" for r in groups])
         ax.set_xlabel("RV rate")
@@ -230,7 +322,8 @@ def bar_chart(summary: dict, path: Path) -> Path:
 
 
 def build_jobs(
-    net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None
+    net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None,
+    physics: str = "priority",
 ) -> list[CoordinationJob]:
     """The grid: every method at every scenario, RV rate (its demand) and seed."""
     jobs = []
@@ -238,12 +331,23 @@ def build_jobs(
         for seed in seeds_list if seeds_list is not None else range(seeds):
             for r in rates:
                 for m in methods:
-                    if m in RV_METHODS:
-                        fc = forecaster if m == "ours" else None
-                        jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, checkpoint, fc))
-                    else:
-                        jobs.append(CoordinationJob(net_path, s, m, r, seed, steps))
+                    cp = checkpoint if m in STOPGO_METHODS else None
+                    fc = forecaster if m == "ours" else None
+                    jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics))
     return jobs
+
+
+def checkpoint_physics(cp) -> str:
+    """The physics a Stop/Go checkpoint was trained under (checkpoints from before the choice: ``priority``)."""
+    return str(cp.meta.get("physics", "priority"))
+
+
+def check_checkpoint_physics(cp, physics: str, path: str) -> None:
+    """A checkpoint trained under another physics than the run's is a ``CliError``."""
+    trained = checkpoint_physics(cp)
+    if trained != physics:
+        raise CliError(f"checkpoint {Path(path).name} was trained under --physics {trained}, not {physics}; "
+                       f"train one with `mtjax train intersection --physics {physics}`")  # fmt: skip
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -251,7 +355,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="all", help="comma list of morning, evening, night, or 'all' (default)")
     p.add_argument("--rates", default="0.5,0.6,0.8",
                    help="comma list of RV rates (default 0.5,0.6,0.8); notl / tl replay each rate's demand without RVs")
-    p.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {', '.join(METHODS)} (default all)")
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                   help=f"comma list of {', '.join(METHODS)} (default all but resv_go); see docs/intersection.md")
+    p.add_argument("--physics", default="priority",
+                   help="junction physics: priority (default; the controlled junctions unsignalized, HVs yield by "
+                        "SUMO's rules) or allgreen (the paper's reference code: lights forced to all-green G); "
+                        "junction collision checks are on in both")
     p.add_argument("--seeds", type=int, default=3, help="runs seeds 0..N-1 (default 3)")
     p.add_argument("--steps", type=int, default=1000, help="steps of 1 s per run (default 1000)")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
@@ -269,17 +378,22 @@ def main(args: argparse.Namespace) -> int:
     for m in methods:
         if m not in METHODS:
             raise CliError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    from sumo_shell.physics import PHYSICS
+
+    if args.physics not in PHYSICS:
+        raise CliError(f"unknown --physics {args.physics!r}; choose from {', '.join(PHYSICS)}")
     rates = float_list(args.rates, "rates")
     if not rates or any(not 0 < r <= 1 for r in rates):
         raise CliError(f"--rates values must be in (0, 1], got {args.rates!r}")
     if args.seeds < 1 or args.steps < 1:
         raise CliError("--seeds and --steps must be >= 1")
     checkpoint = None
-    if any(m in RV_METHODS for m in methods):
+    if any(m in STOPGO_METHODS for m in methods):
         try:
             cp = ckpt.load(args.checkpoint)
         except ckpt.CheckpointError as exc:
             raise CliError(str(exc)) from None
+        check_checkpoint_physics(cp, args.physics, args.checkpoint)
         checkpoint = str(Path(args.checkpoint).resolve())
     if args.forecaster and not Path(args.forecaster).exists():
         raise CliError(f"forecaster file not found: {args.forecaster}")
@@ -296,7 +410,11 @@ def main(args: argparse.Namespace) -> int:
         for jid, why in sorted(layout.uncontrolled.items()):
             print(f"  {jid}: {why}", file=sys.stderr)
     fc = str(Path(args.forecaster).resolve()) if args.forecaster else None
-    jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, args.steps, checkpoint, fc)
+    from experiments.hybrid import CALIBRATION_SEED
+
+    if any(m in HYBRID_METHODS for m in methods) and args.seeds > CALIBRATION_SEED:
+        raise CliError(f"--seeds must stay below {CALIBRATION_SEED}, the hybrid calibration seed")
+    jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, args.steps, checkpoint, fc, physics=args.physics)
     out = Path(args.out)
     jobs_dir = out / "jobs"
     t0 = time.perf_counter()
@@ -305,7 +423,7 @@ def main(args: argparse.Namespace) -> int:
     config = {
         "command": "mtjax experiment coordination " + " ".join(sys.argv[3:]),
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "rates": rates,
-        "methods": methods, "seeds": args.seeds, "steps": args.steps, "checkpoint": checkpoint, "forecaster": fc,
+        "methods": methods, "physics": args.physics, "seeds": args.seeds, "steps": args.steps, "checkpoint": checkpoint, "forecaster": fc,
         "controlled_junctions": [j.id for j in layout.controlled] if layout else [],
         "uncontrolled_junctions": dict(layout.uncontrolled) if layout else {},
     }  # fmt: skip
@@ -315,11 +433,13 @@ def main(args: argparse.Namespace) -> int:
     write_json_atomic(out / "summary.json", summary)
     write_csv(summary, out / "summary.csv")
     png = bar_chart(summary, out / "waiting_bar.png") if summary["cells"] else None
-    print(f"{'scenario':8} {'method':5} {'rate':>5} {'seeds':>5} {'wait s':>8} {'ci95':>6} {'arrived':>8} {'coll':>5} {'jcoll':>5} {'telep':>5}")
+    print(f"{'physics':8} {'scenario':8} {'method':9} {'rate':>5} {'seeds':>5} {'wait s':>8} {'ci95':>6} {'entered':>8} "
+          f"{'arrived':>8} {'coll':>5} {'in-jn':>5} {'in-RV':>5} {'telep':>5}")  # fmt: skip
     for c in summary["cells"]:
         ci = "" if c["ci95_s"] is None else f"{c['ci95_s']:.2f}"
-        print(f"{c['scenario']:8} {c['method']:5} {c['rv_rate']:5.2f} {c['seeds']:5d} {c['avg_waiting_s']:8.2f} {ci:>6} "
-              f"{c['arrived']:8.1f} {c['collisions']:5d} {c['junction_collisions']:5d} {c['teleports']:5d}")  # fmt: skip
+        print(f"{c['physics']:8} {c['scenario']:8} {c['method']:9} {c['rv_rate']:5.2f} {c['seeds']:5d} {c['avg_waiting_s']:8.2f} "
+              f"{ci:>6} {c['vehicles']:8.1f} {c['arrived']:8.1f} {c['collisions']:5d} {c['junction_collisions']:5d} "
+              f"{c['rv_controlled_collisions']:5d} {c['teleports']:5d}")  # fmt: skip
     print(f"wrote {out / 'summary.json'}, {out / 'summary.csv'}" + (f", {png}" if png else ""))
     if failed:
         print(f"{len(failed)} job(s) failed; first: {failed[0]}", file=sys.stderr)

@@ -23,7 +23,7 @@ from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.session import WAITING_SPEED, Snapshot, SumoSession
 
-__all__ = ["JunctionTables", "junction_tables", "Approaches", "RouteLookahead", "InnerVehicles", "inner_vehicles", "traffic_arrays"]
+__all__ = ["JunctionTables", "junction_tables", "link_tables", "lane_leaders", "leader_rows", "Approaches", "RouteLookahead", "InnerVehicles", "inner_vehicles", "traffic_arrays"]
 
 _FAR = np.float32(1e9)
 
@@ -69,6 +69,52 @@ def junction_tables(layout: JunctionLayout, network: RoadNetwork) -> JunctionTab
     return JunctionTables(tuple(j.id for j in layout.controlled), conflicts, mask, pair_move, internal, crossing)
 
 
+def link_tables(layout: JunctionLayout, network: RoadNetwork) -> JunctionTables:
+    """Tables over every link group (``ControlledJunction.links``), right turns included.
+
+    ``pair_move`` and ``internal`` map to ``(junction, group)`` instead of
+    ``(junction, movement)``, so a ``RouteLookahead`` over these tables reports
+    each vehicle's link group in ``Approaches.direction``.
+    """
+    base = junction_tables(layout, network)
+    pair_move, internal = {}, {}
+    for k, j in enumerate(layout.controlled):
+        for g, (a, b) in enumerate(j.links.pairs):
+            if a in network.index and b in network.index:
+                pair_move[(network.index[a], network.index[b])] = (k, g)
+        for lane, (g, off, total) in j.links.internal.items():
+            internal[lane] = (k, g, off, total)
+    return JunctionTables(base.ids, base.conflicts, base.movement_mask, pair_move, internal, base.crossing_m)
+
+
+_VEHICLE_M = 5.0  # a leader whose gap plus this is short of the line is still before it
+
+
+def lane_leaders(session: SumoSession, snap: Snapshot, dist_m: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Mask over ``rows``: no other vehicle between the vehicle and its entrance line (one getter each)."""
+    veh = session.traci.vehicle
+    keep = np.ones(rows.size, bool)
+    for i, r in enumerate(rows.tolist()):
+        dist = float(dist_m[r])
+        leader = veh.getLeader(session.sumo_id(int(snap.vid[r])), dist)
+        if leader and leader[0] and leader[1] + _VEHICLE_M < dist:
+            keep[i] = False
+    return keep
+
+
+def leader_rows(session: SumoSession, snap: Snapshot, dist_m: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Per entry of ``rows``: the snapshot row of the vehicle ahead on its lane before its entrance line, or -1."""
+    veh = session.traci.vehicle
+    row_of = dict(zip(map(session.sumo_id, snap.vid.tolist()), range(snap.vid.size)))
+    out = np.full(rows.size, -1, np.int64)
+    for i, r in enumerate(rows.tolist()):
+        dist = float(dist_m[r])
+        leader = veh.getLeader(session.sumo_id(int(snap.vid[r])), dist)
+        if leader and leader[0] and leader[1] + _VEHICLE_M < dist:
+            out[i] = row_of.get(leader[0], -1)
+    return out
+
+
 class Approaches(NamedTuple):
     """Per snapshot row: the next controlled junction on the vehicle's route.
 
@@ -89,12 +135,18 @@ class RouteLookahead:
     Args:
       tables: the junction tables; network: segment lengths.
       reach_m: junctions farther than this along the route are ignored.
+      through_internal: a vehicle on an internal lane (of a junction not in the
+        tables) keeps the junction it was approaching, its distance dead-reckoned
+        from its speed; otherwise it reports none until it is on a segment again.
     """
 
-    def __init__(self, tables: JunctionTables, network: RoadNetwork, *, reach_m: float = 200.0) -> None:
+    def __init__(
+        self, tables: JunctionTables, network: RoadNetwork, *, reach_m: float = 200.0, through_internal: bool = False
+    ) -> None:
         self.tables = tables
         self.length = np.asarray(network.graph.length, np.float32)
         self.reach_m = reach_m
+        self.through_internal = through_internal
         self._routes: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]] = {}
         self._ptr: dict[int, int] = {}
         self._rerouted_seen = 0  # entries of SumoSession.rerouted already handled
@@ -105,6 +157,7 @@ class RouteLookahead:
         self._extra = np.full(size, _FAR, np.float32)  # metres from the segment's end to the line
         self._key = np.full(size, -1, np.int32)  # junction * 8 + direction being approached
         self._wait = np.zeros(size, np.float32)
+        self._dist = np.full(size, _FAR, np.float32)  # last distance to the line
 
     def _grow(self, need: int) -> None:
         have = self._seg.size
@@ -117,6 +170,7 @@ class RouteLookahead:
         self._extra = np.pad(self._extra, (0, extra), constant_values=_FAR)
         self._key = np.pad(self._key, (0, extra), constant_values=-1)
         self._wait = np.pad(self._wait, (0, extra))
+        self._dist = np.pad(self._dist, (0, extra), constant_values=_FAR)
 
     def _route_table(self, route: list[int]):
         """Per route position: next junction, direction and metres from the position's end to its line."""
@@ -170,10 +224,16 @@ class RouteLookahead:
         stale = on_road & (self._seg[vid] != seg)
         for k in np.flatnonzero(stale).tolist():
             self._refresh(session, int(vid[k]), int(seg[k]))
-        j = np.where(on_road, self._j[vid], -1).astype(np.int32)
-        d = np.where(on_road, self._d[vid], -1).astype(np.int32)
+        # on an internal lane: no junction, or (through_internal) the one ahead, dead-reckoned
+        carried = ~on_road & self.through_internal & (self._dist[vid] < _FAR)
+        j = np.where(on_road | carried, self._j[vid], -1).astype(np.int32)
+        d = np.where(on_road | carried, self._d[vid], -1).astype(np.int32)
         seg_len = self.length[np.maximum(seg, 0)]
         dist = np.where(j >= 0, np.maximum(seg_len - snap.lane_pos, 0.0) + self._extra[vid], _FAR).astype(np.float32)
+        if self.through_internal:
+            reckoned = np.maximum(self._dist[vid] - snap.speed * session.config.step_length_s, 0.0)
+            dist = np.where(carried & (j >= 0), reckoned, dist).astype(np.float32)
+            self._dist[vid] = np.where(j >= 0, dist, _FAR)
         # halted seconds since the vehicle began approaching this junction movement
         key = np.where(j >= 0, j * 8 + d, -1).astype(np.int32)
         moved_on = on_road & (self._key[vid] != key)

@@ -40,6 +40,7 @@ __all__ = [
     "SIGNALIZED_TYPES",
     "PRIORITY_TYPES",
     "Movement",
+    "LinkGroups",
     "ControlledJunction",
     "JunctionLayout",
     "load_junctions",
@@ -83,6 +84,42 @@ class Movement:
     length_m: float
 
 
+@dataclass(frozen=True)
+class LinkGroups:
+    """Every passenger connection through a junction, grouped by (from edge, to edge): ``G`` groups.
+
+    Right turns and U-turns are groups too (they share conflict areas with the
+    controlled movements); the reservation of ``mtjax.intersection.reservation``
+    works on these groups.
+
+    Attributes:
+      pairs: ``(G,)`` ``(from edge, to edge)``.
+      movement: ``(G,) int32`` the controlled movement (``2 * slot + turn``) or -1 (right / U-turn).
+      length_m: ``(G,) float32`` longest internal chain, metres.
+      foe: ``(G, G) bool`` symmetric: some lane connection of one is a SUMO foe of one of the other.
+      yields: ``(G, G) bool``: ``yields[a, b]`` some connection of ``a`` must yield to one of ``b``
+        (SUMO's ``<request response=..>``).
+      internal: internal lane id -> ``(group, offset of the lane along its chain m, chain length m)``.
+      span_from, span_to: ``(G, G) float32``: ``[span_from[a, b], span_to[a, b]]`` metres along
+        group ``a``'s internal path where it shares a conflict area with group ``b`` (from the
+        internal lanes' shapes: centre lines within ``CONFLICT_GAP_M``; the whole path where
+        SUMO lists a foe the shapes do not show).
+    """
+
+    pairs: tuple[tuple[str, str], ...]
+    movement: np.ndarray
+    length_m: np.ndarray
+    foe: np.ndarray
+    yields: np.ndarray
+    internal: dict[str, tuple[int, float, float]]
+    span_from: np.ndarray | None = None
+    span_to: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        return len(self.pairs)
+
+
 @dataclass(frozen=True, eq=False)
 class ControlledJunction:
     """A 3- or 4-way junction with its movements and conflict matrix.
@@ -106,6 +143,8 @@ class ControlledJunction:
         start along its chain in metres, chain length in metres).
       asymmetric_foes: movement pairs SUMO lists as foes one way only (the
         matrix is the OR of both ways).
+      links: every passenger connection grouped by (from edge, to edge) (``LinkGroups``).
+      tl_ids: the traffic-light programs controlling its connections (empty when unsignalized).
     """
 
     id: str
@@ -122,6 +161,8 @@ class ControlledJunction:
     edge_movement: dict[tuple[str, str], int]
     internal_position: dict[str, tuple[int, float, float]]
     asymmetric_foes: int = 0
+    links: LinkGroups | None = None
+    tl_ids: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -146,6 +187,7 @@ class _Conn:
     via: str | None
     direction: str
     link_index: int | None
+    tl: str | None = None
 
 
 def _shape_points(shape: str | None) -> np.ndarray:
@@ -239,6 +281,7 @@ def _parse(path: Path):
     edges: dict[str, dict] = {}
     edge_to: dict[str, str] = {}  # every normal edge, passenger or not -> its end junction
     internal_len: dict[str, float] = {}
+    internal_shape: dict[str, str] = {}
     junctions: dict[str, dict] = {}
     conns: list[_Conn] = []
     internal_next: dict[str, str] = {}  # internal lane -> the next internal lane of its chain
@@ -249,6 +292,7 @@ def _parse(path: Path):
             if el.get("function") == "internal":
                 for ln in lanes:
                     internal_len[ln.get("id")] = float(ln.get("length", 0.0))
+                    internal_shape[ln.get("id")] = ln.get("shape", "")
             elif el.get("function") in (None, "normal"):
                 edge_to[el.get("id")] = el.get("to")
                 good = [ln for ln in lanes if lane_allows_passenger(ln.get("allow"), ln.get("disallow"))]
@@ -261,13 +305,16 @@ def _parse(path: Path):
                     }
         elif tag == "junction":
             if el.get("type") != "internal":
-                requests = {int(r.get("index")): r.get("foes", "") for r in el.findall("request")}
+                reqs = el.findall("request")
+                requests = {int(r.get("index")): r.get("foes", "") for r in reqs}
+                responses = {int(r.get("index")): r.get("response", "") for r in reqs}
                 junctions[el.get("id")] = {
                     "type": el.get("type", "unknown"),
                     "x": float(el.get("x", 0.0)),
                     "y": float(el.get("y", 0.0)),
                     "incLanes": (el.get("incLanes") or "").split(),
                     "foes": requests,
+                    "response": responses,
                 }
         else:  # connection
             frm = el.get("from")
@@ -285,9 +332,10 @@ def _parse(path: Path):
                         el.get("via"),
                         el.get("dir", ""),
                         None if li is None else int(li),
+                        el.get("tl"),
                     )
                 )
-    return edges, edge_to, internal_len, junctions, conns, internal_next
+    return edges, edge_to, internal_len, junctions, conns, internal_next, internal_shape
 
 
 def _request_indices(incoming: list[_Conn], inc_lanes: list[str]) -> dict[int, int]:
@@ -330,7 +378,7 @@ def load_junctions(
       NetworkError: file missing, malformed, or not a SUMO network.
     """
     path = Path(path)
-    edges, edge_to, internal_len, junctions, conns, internal_next = _parse(path)
+    edges, edge_to, internal_len, junctions, conns, internal_next, internal_shape = _parse(path)
     types = SIGNALIZED_TYPES | (PRIORITY_TYPES if include_priority else frozenset())
 
     touching: dict[str, list[str]] = {}
@@ -351,7 +399,7 @@ def load_junctions(
         if (j["type"] not in types) if wanted is None else (jid not in wanted):
             continue
         near = {e: edges[e] for e in touching.get(jid, [])}
-        result = _layout(jid, j, near, internal_len, conns_into.get(jid, []), internal_next)
+        result = _layout(jid, j, near, internal_len, conns_into.get(jid, []), internal_next, internal_shape)
         if isinstance(result, str):
             uncontrolled[jid] = result
         else:
@@ -375,7 +423,7 @@ def _crossing_lengths(conns, internal_len, internal_next) -> dict[tuple[str, str
     return out
 
 
-def _layout(jid, j, edges, internal_len, incoming, internal_next) -> ControlledJunction | str:
+def _layout(jid, j, edges, internal_len, incoming, internal_next, internal_shape=None) -> ControlledJunction | str:
     """One junction's layout, or the reason it is not controlled.
 
     ``edges`` holds the passenger segments touching the junction, ``incoming``
@@ -466,6 +514,7 @@ def _layout(jid, j, edges, internal_len, incoming, internal_next) -> ControlledJ
             raw[a, b] = any(_is_foe(j["foes"], la, lb) for la in movements[a].link_indices for lb in movements[b].link_indices)
     conflicts = raw | raw.T
     asym = int(np.triu(raw != raw.T).sum())
+    links = _link_groups(j, edges, incoming, rows, internal_len, internal_next, edge_movement, internal_shape or {})
     approaches: list[tuple[str, ...]] = [()] * 4
     bearing_out = [float("nan")] * 4
     for k, s in slot_of_arm.items():
@@ -486,4 +535,104 @@ def _layout(jid, j, edges, internal_len, incoming, internal_next) -> ControlledJ
         edge_movement=edge_movement,
         internal_position=internal_position,
         asymmetric_foes=asym,
+        links=links,
+        tl_ids=tuple(sorted({c.tl for c in incoming if c.tl})),
     )
+
+
+def _chain(via: str | None, internal_next: dict[str, str]) -> list[str]:
+    chain, lane = [], via
+    while lane is not None and lane not in chain:
+        chain.append(lane)
+        lane = internal_next.get(lane)
+    return chain
+
+
+CONFLICT_GAP_M = 2.5  # two internal paths closer than this (centre lines) share a conflict area
+
+
+def _chain_points(chain: list[str], internal_shape: dict[str, str], internal_len: dict[str, float]) -> np.ndarray:
+    """``(K, 3)`` points along an internal chain, about every metre: x, y, metres from the chain's start."""
+    out, base = [], 0.0
+    for ln in chain:
+        pts = _shape_points(internal_shape.get(ln))
+        if len(pts) < 2:
+            base += internal_len.get(ln, 0.0)
+            continue
+        seg = np.hypot(*np.diff(pts, axis=0).T)
+        total = float(seg.sum())
+        scale = internal_len.get(ln, total) / total if total > 0 else 1.0
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        s = np.linspace(0.0, total, max(int(total) + 2, 2))
+        out.append(np.column_stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1]), base + s * scale]))
+        base += internal_len.get(ln, total)
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def _conflict_span(pa: np.ndarray, pb: np.ndarray, gap_m: float) -> tuple[float, float, float, float] | None:
+    """Where two paths come within ``gap_m``: ``(a0, a1, b0, b1)`` metres along each, or None."""
+    if len(pa) == 0 or len(pb) == 0:
+        return None
+    d = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])
+    close = d < gap_m
+    if not close.any():
+        return None
+    ia, ib = np.nonzero(close)
+    return float(pa[ia, 2].min()), float(pa[ia, 2].max()), float(pb[ib, 2].min()), float(pb[ib, 2].max())
+
+
+def _link_groups(j, edges, incoming, rows, internal_len, internal_next, edge_movement, internal_shape) -> LinkGroups:
+    """All passenger connections of one junction grouped by (from edge, to edge), with SUMO's foes and responses."""
+    members: dict[tuple[str, str], list[int]] = {}
+    for i, c in enumerate(incoming):
+        if c.frm not in edges or c.to not in edges:
+            continue
+        if f"{c.frm}_{c.from_lane}" not in edges[c.frm]["lanes"] or f"{c.to}_{c.to_lane}" not in edges[c.to]["lanes"]:
+            continue
+        members.setdefault((c.frm, c.to), []).append(i)
+    pairs = tuple(sorted(members))
+    g = len(pairs)
+    foe = np.zeros((g, g), bool)
+    yields = np.zeros((g, g), bool)
+    group_rows = [[rows[i] for i in members[p]] for p in pairs]
+    for a in range(g):
+        for b in range(g):
+            if a == b:
+                continue
+            foe[a, b] = any(_is_foe(j["foes"], la, lb) for la in group_rows[a] for lb in group_rows[b])
+            yields[a, b] = any(_is_foe(j["response"], la, lb) for la in group_rows[a] for lb in group_rows[b])
+    foe = foe | foe.T
+    internal: dict[str, tuple[int, float, float]] = {}
+    length = np.zeros(g, np.float32)
+    for k, p in enumerate(pairs):
+        for i in members[p]:
+            chain = _chain(incoming[i].via, internal_next)
+            total = sum(internal_len.get(ln, 0.0) for ln in chain)
+            length[k] = max(length[k], total)
+            off = 0.0
+            for ln in chain:
+                internal.setdefault(ln, (k, off, total))
+                off += internal_len.get(ln, 0.0)
+    movement = np.asarray([edge_movement.get(p, -1) for p in pairs], np.int32)
+    # conflict areas: where SUMO's foes' internal paths meet (whole paths where the geometry shows none)
+    span_from = np.zeros((g, g), np.float32)
+    span_to = np.repeat(length[:, None], g, axis=1).astype(np.float32)
+    paths = {k: [(incoming[i].frm, incoming[i].from_lane, _chain_points(_chain(incoming[i].via, internal_next), internal_shape, internal_len))
+                 for i in members[p]] for k, p in enumerate(pairs)}  # fmt: skip
+    for a in range(g):
+        for b in range(a + 1, g):
+            if not foe[a, b]:
+                continue
+            spans = []
+            for fa, la, pa in paths[a]:
+                for fb, lb, pb in paths[b]:
+                    if (fa, la) == (fb, lb):
+                        continue  # the same incoming lane: car-following, not a crossing
+                    hit = _conflict_span(pa, pb, CONFLICT_GAP_M)
+                    if hit is not None:
+                        spans.append(hit)
+            if spans:
+                sp = np.asarray(spans)
+                span_from[a, b], span_to[a, b] = sp[:, 0].min(), sp[:, 1].max()
+                span_from[b, a], span_to[b, a] = sp[:, 2].min(), sp[:, 3].max()
+    return LinkGroups(pairs, movement, length, foe, yields, internal, span_from, span_to)

@@ -11,7 +11,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Protocol
 
-from sumo_shell.metrics import RunMetrics
+from sumo_shell.metrics import CollisionLog, RunMetrics
 from sumo_shell.session import Snapshot, StepCounts, SumoSession
 
 __all__ = ["Controller", "ShortestRouteBaseline", "LoopResult", "run_loop"]
@@ -54,8 +54,12 @@ def run_loop(
     *,
     on_progress: Callable[[int, StepCounts, Snapshot], None] | None = None,
     stop_when_empty: bool = True,
+    collisions: CollisionLog | None = None,
 ) -> LoopResult:
-    """Runs ``steps`` steps (or until no vehicle is left) on a started session."""
+    """Runs ``steps`` steps (or until no vehicle is left) on a started session.
+
+    With ``collisions``, every step's collisions are logged there (``metrics["collision_pairs"]``).
+    """
     controller = controller or ShortestRouteBaseline()
     metrics = RunMetrics(step_length_s=session.config.step_length_s)
     t0 = time.perf_counter()
@@ -64,6 +68,8 @@ def run_loop(
         counts = session.step()
         snap = session.snapshot()
         metrics.update(counts, snap)
+        if collisions is not None and counts.collided:
+            collisions.add(session.collisions())
         t1 = time.perf_counter()
         controller.on_step(session, snap)
         ctrl_s += time.perf_counter() - t1
@@ -71,4 +77,7 @@ def run_loop(
             on_progress(k + 1, counts, snap)
         if stop_when_empty and session.vehicles_remaining() == 0:
             break
-    return LoopResult(metrics.summary(), controller.stats(), time.perf_counter() - t0, ctrl_s)
+    summary = metrics.summary()
+    if collisions is not None:
+        summary["collision_pairs"] = collisions.summary()
+    return LoopResult(summary, controller.stats(), time.perf_counter() - t0, ctrl_s)

@@ -8,7 +8,7 @@ import numpy as np
 
 from sumo_shell.session import Snapshot, StepCounts
 
-__all__ = ["RunMetrics"]
+__all__ = ["RunMetrics", "CollisionLog"]
 
 
 @dataclass
@@ -75,3 +75,54 @@ class RunMetrics:
             "rv_share": round(self.rv_share, 4),
             "vehicle_km": round(self.vehicle_m / 1000.0, 3),
         }
+
+
+class CollisionLog:
+    """Distinct colliding vehicle pairs of a run, split by who and where (no SUMO calls).
+
+    A pair counts once, at its first report (SUMO reports a lasting overlap every
+    step). ``kind`` is ``rv_rv``, ``rv_hv`` or ``hv_hv``; ``inside`` means the
+    first report lay on an internal lane of an RV-controlled junction
+    (``controlled`` ids; internal lanes are named ``:<junction>_<link>_<lane>``).
+    """
+
+    def __init__(self, controlled: tuple[str, ...] | list[str] = ()) -> None:
+        self.controlled = frozenset(controlled)
+        self.pairs: dict[tuple[str, str], tuple[str, bool, str]] = {}
+
+    def junction_of(self, lane: str) -> str | None:
+        if not lane.startswith(":"):
+            return None
+        parts = lane[1:].rsplit("_", 2)
+        return parts[0] if len(parts) == 3 else None
+
+    def add(self, events) -> None:
+        """``events``: ``(collider, victim, collider_rv, victim_rv, lane)`` tuples (``SumoSession.collisions``)."""
+        for a, b, a_rv, b_rv, lane in events:
+            key = (a, b) if a <= b else (b, a)
+            if key in self.pairs:
+                continue
+            kind = "rv_rv" if a_rv and b_rv else ("rv_hv" if a_rv or b_rv else "hv_hv")
+            self.pairs[key] = (kind, self.junction_of(lane) in self.controlled, lane)
+
+    def inside_of(self, ids) -> dict:
+        """Pairs first seen inside the given junctions: ``{"total", "rv_rv", "rv_hv", "hv_hv"}``."""
+        ids = frozenset(ids)
+        out = {"total": 0, "rv_rv": 0, "rv_hv": 0, "hv_hv": 0}
+        for kind, _, lane in self.pairs.values():
+            if self.junction_of(lane) in ids:
+                out["total"] += 1
+                out[kind] += 1
+        return out
+
+    def summary(self) -> dict:
+        """``{"pairs", "inside", "outside", "inside_rv_rv", ..., "outside_hv_hv"}`` counts."""
+        out = {"pairs": len(self.pairs), "inside": 0, "outside": 0}
+        for where in ("inside", "outside"):
+            for kind in ("rv_rv", "rv_hv", "hv_hv"):
+                out[f"{where}_{kind}"] = 0
+        for kind, inside, _ in self.pairs.values():
+            where = "inside" if inside else "outside"
+            out[where] += 1
+            out[f"{where}_{kind}"] += 1
+        return out

@@ -307,6 +307,41 @@ class SumoSession:
                 failed += 1
         return applied, failed
 
+    def set_speeds(self, vids: Sequence[int], speeds: Sequence[float]) -> None:
+        """Speed commands (m/s; -1 hands the vehicle back to SUMO's driving); absent vehicles are skipped."""
+        veh = self.traci.vehicle
+        for vid, v in zip(vids, speeds):
+            try:
+                veh.setSpeed(self._names[int(vid)], float(v))
+            except self.traci.TraCIException:
+                pass
+
+    def set_speed_modes(self, vids: Sequence[int], mode: int) -> None:
+        """SUMO speed mode bits for vehicles (31 default; 7 ignores approaching foes' right-of-way)."""
+        veh = self.traci.vehicle
+        for vid in vids:
+            try:
+                veh.setSpeedMode(self._names[int(vid)], int(mode))
+            except self.traci.TraCIException:
+                pass
+
+    def force_green(self, tls_ids) -> int:
+        """Sets every signal of the given programs to ``G`` for the rest of the run; returns links changed."""
+        tls = self.traci.trafficlight
+        n = 0
+        for t in tls_ids:
+            state = tls.getRedYellowGreenState(t)
+            tls.setRedYellowGreenState(t, "G" * len(state))
+            n += len(state)
+        return n
+
+    def collisions(self) -> list[tuple[str, str, bool, bool, str]]:
+        """Collisions of the last step: ``(collider, victim, collider is RV, victim is RV, lane)``."""
+        out = []
+        for c in self.traci.simulation.getCollisions():
+            out.append((c.collider, c.victim, c.colliderType == self.rv_type, c.victimType == self.rv_type, c.lane))
+        return out
+
     def current_route(self, vid: int) -> tuple[int, list[int]]:
         """``(route_index, segment indices of the route)`` of a vehicle (RV side only)."""
         veh = self.traci.vehicle

@@ -25,14 +25,12 @@ from mtjax.intersection import reward as rw
 from mtjax.intersection.dqn import QNetwork, Transitions
 from mtjax.intersection.obs import JunctionTraffic, ObsConfig
 from mtjax.intersection.policy import make_policy
-from sumo_shell.junction_state import RouteLookahead, inner_vehicles, junction_tables, traffic_arrays
+from sumo_shell.junction_state import RouteLookahead, inner_vehicles, junction_tables, lane_leaders, traffic_arrays
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.session import WAITING_SPEED, Snapshot, SumoSession
 
 __all__ = ["StopGoConfig", "StopGoController"]
-
-_VEHICLE_M = 5.0  # a leader whose gap plus this is short of the line is still before it
 
 
 @dataclass(frozen=True)
@@ -137,7 +135,7 @@ class StopGoController:
         occupied[appr.junction[near], appr.direction[near]] = True
 
         zone = np.flatnonzero(snap.is_rv & (appr.junction >= 0) & (appr.dist_m <= self.config.control_zone_m) & ~committed)
-        deciding = zone[self._lane_leaders(session, snap, appr, zone)]
+        deciding = zone[lane_leaders(session, snap, appr.dist_m, zone)]
         deciding = deciding[np.argsort(appr.dist_m[deciding], kind="stable")]
         decided_vids: set[int] = set()
         if deciding.size:
@@ -232,17 +230,6 @@ class StopGoController:
                 del self._committed[vid]  # crossed: heading for another junction now
             elif snap.segment[k] >= 0 and snap.time_s - since > self.config.commit_timeout_s:
                 del self._committed[vid]  # still before the line: decide again
-
-    def _lane_leaders(self, session, snap, appr, rows) -> np.ndarray:
-        """Mask over ``rows``: no other vehicle between the RV and the entrance line on its lane."""
-        veh = session.traci.vehicle
-        keep = np.ones(rows.size, bool)
-        for i, r in enumerate(rows.tolist()):
-            dist = float(appr.dist_m[r])
-            leader = veh.getLeader(session.sumo_id(int(snap.vid[r])), dist)
-            if leader and leader[0] and leader[1] + _VEHICLE_M < dist:
-                keep[i] = False
-        return keep
 
     def _count_collisions(self, session: SumoSession) -> None:
         for col in session.traci.simulation.getCollisions():

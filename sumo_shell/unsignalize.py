@@ -25,7 +25,7 @@ from sumo_shell.junctions import JunctionLayout, load_junctions
 from sumo_shell.network import RoadNetwork, load_network
 from sumo_shell.tools import run_tool
 
-__all__ = ["unsignalized_net_path", "unsignalized"]
+__all__ = ["unsignalized_net_path", "unsignalized", "UnknownJunctionError"]
 
 
 def unsignalized_net_path(net_path: str | Path, junction_ids: Iterable[str], *, cache: Path | None = None) -> Path:
@@ -57,21 +57,37 @@ def unsignalized_net_path(net_path: str | Path, junction_ids: Iterable[str], *, 
     return target
 
 
-def unsignalized(net: RoadNetwork, *, cache: Path | None = None) -> tuple[RoadNetwork, JunctionLayout]:
+class UnknownJunctionError(ValueError):
+    """A junction id given to keep its lights is not an RV-controllable junction of the network."""
+
+
+def unsignalized(
+    net: RoadNetwork, *, cache: Path | None = None, keep_lights: Iterable[str] = ()
+) -> tuple[RoadNetwork, JunctionLayout]:
     """The unsignalized network and the layout of its RV-controlled junctions.
 
     The candidates are the 3-/4-way signalized junctions of ``net``
     (``load_junctions``); on the converted network they are priority junctions
     with SUMO's priority right-of-way. The layout's ``uncontrolled`` keeps the
     reasons for the signalized junctions left out (they keep their lights).
+    ``keep_lights`` names candidates that keep their signals (the hybrid
+    selection); an id that is not a candidate raises ``UnknownJunctionError``.
     """
     original = load_junctions(net.path)
-    ids = [j.id for j in original.controlled]
+    keep = set(keep_lights)
+    candidates = {j.id for j in original.controlled}
+    unknown = sorted(keep - candidates)
+    if unknown:
+        raise UnknownJunctionError(
+            f"{net.path.name}: {len(unknown)} junction(s) to keep lit are not RV-controllable junctions: {', '.join(unknown[:3])}"
+        )
+    ids = [j.id for j in original.controlled if j.id not in keep]
+    kept = {i: "keeps its lights (hybrid selection)" for i in sorted(keep)}
     if not ids:
-        return net, original
+        return net, JunctionLayout(original.path, (), {**original.uncontrolled, **kept}, original.crossing_m)
     path = unsignalized_net_path(net.path, ids, cache=cache)
     layout = load_junctions(path, only=ids)
     merged = JunctionLayout(
-        layout.path, layout.controlled, {**original.uncontrolled, **layout.uncontrolled}, layout.crossing_m
+        layout.path, layout.controlled, {**original.uncontrolled, **layout.uncontrolled, **kept}, layout.crossing_m
     )
     return load_network(path), merged

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import pytest
 
 from experiments.cli import main as cli
+from experiments.coordination import DEFAULT_METHODS
 from mtjax.intersection import checkpoint as ckpt
 from mtjax.intersection.dqn import DQNConfig, make_dqn
 from mtjax.intersection.obs import ObsConfig, obs_dim
@@ -32,19 +33,22 @@ def test_coordination__summary_layout_and_resume(tmp_path, go_checkpoint, capsys
             "--checkpoint", str(go_checkpoint), "--workers", "2", "--out", str(tmp_path)]  # fmt: skip
     assert cli(args) == 0
     doc = json.loads((tmp_path / "summary.json").read_text())
-    assert doc["config"]["methods"] == ["notl", "tl", "wang", "ours"] and doc["config"]["steps"] == 80
+    assert doc["config"]["methods"] == list(DEFAULT_METHODS) and doc["config"]["steps"] == 80
+    assert doc["config"]["physics"] == "priority"
     assert len(doc["config"]["controlled_junctions"]) == 14 and len(doc["config"]["uncontrolled_junctions"]) == 4
     runs = doc["runs"]
-    assert sorted(r["method"] for r in runs) == ["notl", "ours", "tl", "wang"]
+    assert sorted(r["method"] for r in runs) == sorted(DEFAULT_METHODS)
     for r in runs:
-        assert set(r) >= {"method", "rv_rate", "scenario", "seed", "avg_waiting_s", "arrived", "collisions", "teleports"}
+        assert set(r) >= {"method", "physics", "rv_rate", "scenario", "seed", "avg_waiting_s", "vehicles", "arrived",
+                          "collisions", "teleports", "coll_inside_rv_hv", "rv_controlled_collisions"}  # fmt: skip
         assert r["rv_rate"] == 0.6  # notl / tl: the shared demand's rate, without RVs
         assert r["avg_waiting_s"] >= 0 and r["collisions"] == 0
-    assert (tmp_path / "summary.csv").read_text().startswith("method,rv_rate,scenario,seed,avg_waiting_s")
+    assert (tmp_path / "summary.csv").read_text().startswith("method,physics,rv_rate,scenario,seed,avg_waiting_s")
     assert (tmp_path / "waiting_bar.png").stat().st_size > 1000
     capsys.readouterr()
     assert cli(args) == 0  # resumes: nothing to run again
-    assert "4 of 4 jobs already done" in capsys.readouterr().err
+    n = len(DEFAULT_METHODS)
+    assert f"{n} of {n} jobs already done" in capsys.readouterr().err
 
 
 def test_coordination__bad_input_is_one_line(tmp_path, capsys):

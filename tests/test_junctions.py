@@ -87,7 +87,7 @@ def test_junctions__t_junction_masks(small_layout):
 
 def test_junctions__request_order_matches_link_index(small_nets):
     """Without ``linkIndex`` (priority junctions) rows follow incLanes order; check it on a TL net."""
-    edges, edge_to, internal_len, junctions, conns, internal_next = jn._parse(small_nets["tl"])
+    edges, edge_to, internal_len, junctions, conns, internal_next, _ = jn._parse(small_nets["tl"])
     for jid in ("C", "T"):
         incoming = [c for c in conns if edge_to.get(c.frm) == jid]
         with_tl = jn._request_indices(incoming, junctions[jid]["incLanes"])

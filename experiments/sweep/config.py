@@ -112,6 +112,7 @@ class CoordinationGrid:
       steps: simulated seconds per job.
       checkpoint: Stop/Go checkpoint stem; empty: the shipped Colorado Springs one.
       forecaster: propagation parameters (.npz) for ours' coordinator, or None.
+      physics: junction physics (``sumo_shell.physics.PHYSICS``), recorded in every job.
     """
 
     networks: tuple[str, ...] = ("default",)
@@ -122,9 +123,14 @@ class CoordinationGrid:
     steps: int = 1000
     checkpoint: str = ""
     forecaster: str | None = None
+    physics: str = "priority"
 
     def validate(self) -> None:
         from experiments.coordination import METHODS
+        from sumo_shell.physics import PHYSICS
+
+        if self.physics not in PHYSICS:
+            raise SweepConfigError(f"coordination.physics must be one of {', '.join(PHYSICS)}, got {self.physics!r}")
 
         _check_scenarios(self.scenarios, "coordination")
         _check_members(self.methods, METHODS, "coordination.methods")
@@ -135,10 +141,18 @@ class CoordinationGrid:
             raise SweepConfigError(f"coordination.forecaster not found: {self.forecaster}")
         from mtjax.intersection import checkpoint as ckpt
 
+        from experiments.coordination import STOPGO_METHODS, checkpoint_physics
+
+        if not any(m in STOPGO_METHODS for m in self.methods):
+            return
         try:
-            ckpt.load(self.checkpoint_path)
+            cp = ckpt.load(self.checkpoint_path)
         except ckpt.CheckpointError as exc:
             raise SweepConfigError(f"coordination.checkpoint: {exc}") from None
+        if checkpoint_physics(cp) != self.physics:
+            raise SweepConfigError(
+                f"coordination.checkpoint was trained under physics {checkpoint_physics(cp)}, not {self.physics}"
+            )
 
     @property
     def checkpoint_path(self) -> str:

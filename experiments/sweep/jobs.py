@@ -193,7 +193,7 @@ def expand(config: SweepConfig) -> list[Job]:
             path, sha = _network(label)
             specs = build_jobs(
                 path, co.scenarios, co.rates, co.methods, len(co.seeds), co.steps, co.checkpoint_path, co.forecaster,
-                seeds_list=co.seeds,
+                seeds_list=co.seeds, physics=co.physics,
             )  # fmt: skip
             jobs.extend(CoordinationSweepJob(label, sha, spec, config.sumo_outputs) for spec in specs)
     return jobs

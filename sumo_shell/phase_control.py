@@ -1,0 +1,359 @@
+"""The ``phase`` controller: RVs hold or cross by a max-pressure phase, each Go through a reservation.
+
+Per step (``on_step``), host side:
+
+1. route look-ahead over every link group of the RV-controlled junctions
+   (right turns included) and the vehicles inside them;
+2. the phase of each junction (``mtjax.intersection.phases.select_phase``,
+   jitted) from the movement pressures of the queued vehicles;
+3. candidates: RVs in the control zone that lead their lane and hold no
+   reservation, served movements first, nearest first; one jitted
+   ``mtjax.intersection.reservation.grant`` decides every Go;
+4. actions: a granted RV gets speed mode 7 (it ignores approaching foes'
+   right-of-way, still brakes for vehicles inside the junction) and drives;
+   a refused RV that can still stop is held with a braking speed command; one
+   that cannot is handed back to SUMO's rules. A granted RV's reservation
+   ends when it is on a segment past the junction (speed mode back to 31).
+
+The control zone of an approach is sized to its speed limit: ``v^2 / (2 b) +
+v * 1 s + 5 m`` with comfortable deceleration ``b``, at least ``min_zone_m``.
+HVs are never commanded. With ``always_go`` every zone RV asks for a Go (no
+phase); that is the reservation without a rule.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mtjax.intersection import phases as ph
+from mtjax.intersection import reservation as rs
+from sumo_shell.junction_state import RouteLookahead, inner_vehicles, link_tables
+from sumo_shell.junctions import JunctionLayout
+from sumo_shell.network import RoadNetwork
+from sumo_shell.session import WAITING_SPEED, Snapshot, SumoSession
+
+__all__ = ["PhaseControlConfig", "PhaseController", "zone_length_m", "euler_stop_m"]
+
+SPEED_MODE_DEFAULT = 31
+SPEED_MODE_RIGHT_OF_WAY = 7  # safe speed, accel and decel bounds kept; approaching foes and signals ignored
+
+
+@dataclass(frozen=True)
+class PhaseControlConfig:
+    """Controller settings.
+
+    Attributes:
+      comfort_decel: m/s^2, sizes the control zone and plans Stops.
+      hold_decel: m/s^2, an RV that needs more than this to stop at the line is not held (or revoked).
+      max_decel: m/s^2, an RV already held keeps being held while it can stop with this (its vType's decel).
+      stop_slack_m: metres added to the stopping distance (the line itself is ``stop_margin_m`` away).
+      min_zone_m: the smallest control zone, metres.
+      queue_zone_m: vehicles this close to the line add to their movement's pressure.
+      speed_factor_cap: vehicles are assumed to drive at most this times the approach's limit.
+      stop_margin_m: a held RV halts this far before the line.
+      commit_timeout_s: a granted RV that has not crossed after this long asks again.
+      always_go: every zone RV asks for a Go (no phase rule).
+      phase: timing of the phase rule; reservation: kinematic bounds and margins.
+    """
+
+    comfort_decel: float = 2.5
+    hold_decel: float = 3.5
+    max_decel: float = 4.5
+    stop_slack_m: float = 0.5
+    min_zone_m: float = 30.0
+    queue_zone_m: float = 100.0
+    speed_factor_cap: float = 1.25
+    stop_margin_m: float = 1.0
+    commit_timeout_s: float = 30.0
+    always_go: bool = False
+    phase: ph.PhaseParams = field(default_factory=ph.PhaseParams)
+    reservation: rs.ReservationParams = field(default_factory=rs.ReservationParams)
+
+
+def zone_length_m(speed_limit, comfort_decel: float, min_zone_m: float):
+    """Control zone per approach: stopping distance at the limit plus 1 s reaction and 5 m, at least ``min_zone_m``."""
+    v = np.asarray(speed_limit, np.float32)
+    return np.maximum(v * v / (2.0 * comfort_decel) + v + 5.0, min_zone_m).astype(np.float32)
+
+
+def euler_stop_m(speed, decel, dt: float):
+    """Metres to a halt braking at ``decel`` with SUMO's Euler update (``x += v_next * dt``); any shape.
+
+    With ``n = floor(v / (decel dt))`` whole braking steps: ``n v dt - decel dt^2 n (n + 1) / 2``.
+    """
+    v = np.asarray(speed, np.float64)
+    b = np.asarray(decel, np.float64)
+    n = np.floor(v / (b * dt))
+    return (n * v * dt - b * dt * dt * n * (n + 1) / 2.0).astype(np.float32)
+
+
+def _bucket(n: int, minimum: int = 64) -> int:
+    size = minimum
+    while size < n:
+        size *= 2
+    return size
+
+
+class PhaseController:
+    """A ``sumo_shell.loop.Controller`` running the phase rule with reservations at ``layout``'s junctions."""
+
+    name = "phase"
+
+    def __init__(self, network: RoadNetwork, layout: JunctionLayout, *, config: PhaseControlConfig = PhaseControlConfig()) -> None:
+        if not layout.controlled:
+            raise ValueError(f"{layout.path.name}: no RV-controllable junction ({len(layout.uncontrolled)} left uncontrolled)")
+        self.network = network
+        self.config = config
+        self.tables = link_tables(layout, network)
+        speed = np.asarray(network.graph.speed, np.float32)
+        self.zone_m = zone_length_m(speed, config.comfort_decel, config.min_zone_m)  # per segment
+        foe_reach = config.reservation.foe_reach_m(float(speed.max()) * config.speed_factor_cap)
+        self.lookahead = RouteLookahead(
+            self.tables, network, reach_m=float(max(self.zone_m.max(), config.queue_zone_m, foe_reach)) + 20.0,
+            through_internal=True,
+        )
+        n_j = len(layout.controlled)
+        g = max(j.links.n for j in layout.controlled)
+        length = np.zeros((n_j, g), np.float32)
+        foe = np.zeros((n_j, g, g), bool)
+        yields = np.zeros((n_j, g, g), bool)
+        span_from = np.zeros((n_j, g, g), np.float32)
+        span_to = np.zeros((n_j, g, g), np.float32)
+        movement = np.full((n_j, g), -1, np.int32)
+        self.exit_segment = np.full((n_j, g), -1, np.int32)
+        vmax = np.zeros((n_j, g), np.float32)
+        for k, j in enumerate(layout.controlled):
+            L = j.links
+            length[k, : L.n] = L.length_m
+            foe[k, : L.n, : L.n] = L.foe
+            yields[k, : L.n, : L.n] = L.yields
+            span_from[k, : L.n, : L.n] = L.span_from
+            span_to[k, : L.n, : L.n] = L.span_to
+            movement[k, : L.n] = L.movement
+            for q, (a, b) in enumerate(L.pairs):
+                sa, sb = network.index.get(a, -1), network.index.get(b, -1)
+                self.exit_segment[k, q] = sb
+                vmax[k, q] = max(speed[sa] if sa >= 0 else 0.0, speed[sb] if sb >= 0 else 0.0)
+        self.movement = movement
+        self.group_zone = zone_length_m(vmax, config.comfort_decel, config.min_zone_m)  # (J, G) by the faster side
+        self.vmax = np.maximum(vmax * config.speed_factor_cap, 5.0).astype(np.float32)
+        self.links = rs.LinkTables(*(jnp.asarray(a) for a in (length, foe, yields, span_from, span_to)))
+        sets, set_mask = ph.stack_phase_sets([ph.phase_sets(j.conflicts, j.movement_mask) for j in layout.controlled])
+        self.sets, self.set_mask = jnp.asarray(sets), jnp.asarray(set_mask)
+        self._sets_np = sets
+        self.phase_state = ph.init_state(n_j)
+        params_r, params_p = config.reservation, config.phase
+        self._grant = jax.jit(lambda t, v, c, m, e: rs.grant(t, v, c, m, e, params_r))
+        self._select = jax.jit(lambda s, p, st, sm, dt: ph.select_phase(s, p, st, sm, dt, params_p))
+        self._pressure = jax.jit(
+            lambda j, d, w, m: ph.movement_pressure(j, d, w, m, n_j, wait_scale_s=params_p.wait_scale_s)
+        )
+        self._granted: dict[int, tuple[int, int, float]] = {}  # vid -> (junction, group, time granted)
+        self._held: set[int] = set()
+        self.counts = {"decisions": 0, "granted": 0, "refused": 0, "held": 0, "released_unstoppable": 0,
+                       "permissive": 0, "revoked": 0, "phase_switches": 0}  # fmt: skip
+        self.decide_s = 0.0
+
+    # ------------------------------------------------------------------
+    def on_step(self, session: SumoSession, snap: Snapshot) -> None:
+        t0 = time.perf_counter()
+        if snap.vid.size and np.isnan(snap.lane_pos).all():
+            raise ValueError("PhaseController needs lane positions: run the session with SessionConfig(lane_positions=True)")
+        appr = self.lookahead.update(session, snap)
+        inner = inner_vehicles(session, snap, self.tables)
+        present = set(snap.vid.tolist())
+        self._end_passed(session, snap, appr, inner, present)
+
+        # every vehicle near or inside a controlled junction
+        in_junction = np.zeros(snap.vid.size, bool)
+        in_junction[inner.row] = True
+        near = np.flatnonzero((appr.junction >= 0) & ~in_junction)
+        rows = np.concatenate([near, inner.row]).astype(np.int64)
+        jn = np.concatenate([appr.junction[near], inner.junction]).astype(np.int32)
+        grp = np.concatenate([appr.direction[near], inner.direction]).astype(np.int32)
+        length = np.asarray(self.links.length_m)[jn, grp] if jn.size else np.zeros(0, np.float32)
+        inside_m = np.clip(inner.frac, 0.0, 1.0) * length[near.size :] if inner.row.size else np.zeros(0, np.float32)
+        dist = np.concatenate([appr.dist_m[near], -np.maximum(inside_m, 0.01)]).astype(np.float32)
+        speed = snap.speed[rows].astype(np.float32)
+        vids = snap.vid[rows]
+        granted = np.fromiter((int(v) in self._granted for v in vids), bool, count=vids.size)
+        move = self.movement[jn, grp] if jn.size else np.zeros(0, np.int32)
+
+        # the phase of each junction from the queued vehicles' pressure
+        n_rows = rows.size
+        size = _bucket(n_rows)
+        pad = size - n_rows
+        queued = (dist >= 0.0) & (dist <= self.config.queue_zone_m) & (move >= 0)
+        wait = np.zeros(n_rows, np.float32)
+        wait[: near.size] = appr.wait_s[near]
+        pressure = self._pressure(_pad(jn, pad, -1), _pad(move, pad, -1), _pad(wait, pad, 0.0), _pad(queued, pad, False))
+        old = np.asarray(self.phase_state.phase)
+        self.phase_state = self._select(self.phase_state, pressure, self.sets, self.set_mask, np.float32(session.config.step_length_s))
+        phase = np.asarray(self.phase_state.phase)
+        self.counts["phase_switches"] += int((phase != old).sum())
+        served_set = self._sets_np[np.arange(phase.size), phase]  # (J, 8)
+        served = (move >= 0) & served_set[jn, np.maximum(move, 0)] if n_rows else np.zeros(0, bool)
+        if self.config.always_go:
+            served = move >= 0
+
+        # candidates: every zone RV before its line; reservations held (not yet inside) are checked again first
+        approaching = np.arange(n_rows) < near.size
+        seg = snap.segment[rows]
+        zone = np.maximum(np.where(seg >= 0, self.zone_m[np.maximum(seg, 0)], 0.0), self.group_zone[jn, grp] if n_rows else 0.0)
+        is_rv = snap.is_rv[rows]
+        cand = np.flatnonzero(approaching & is_rv & (dist <= zone))
+        served = served | (move < 0)  # right and U-turns: never held by the phase, still reserved
+        # can it still stop at the line? a held RV may brake up to its vType's decel, a new hold only up to hold_decel
+        held_now = np.fromiter((int(v) in self._held for v in vids), bool, count=vids.size)
+        decel = np.where(held_now, self.config.max_decel, self.config.hold_decel)
+        stop_m = euler_stop_m(speed, decel, session.config.step_length_s) + self.config.stop_slack_m
+        # any RV that can still stop is held at its line unless granted (beyond the zone: once it enters)
+        holdable = approaching & is_rv & ~granted & (dist >= stop_m) & ~served
+        order = np.lexsort((dist[cand], ~served[cand], ~granted[cand])) if cand.size else np.zeros(0, np.int64)
+        cand = cand[order]
+        exit_free = self._exit_free(snap, jn, grp)
+        veh = rs.Vehicles(
+            _pad(jn, pad, -1), _pad(grp, pad, -1), _pad(dist, pad, 1e6), _pad(speed, pad, 0.0),
+            _pad(self.vmax[jn, grp] if n_rows else np.zeros(0, np.float32), pad, 0.0),
+            _pad(granted, pad, False), _pad(holdable, pad, False), _pad(np.ones(n_rows, bool), pad, False),
+        )  # fmt: skip
+        ok = np.zeros(0, bool)
+        if cand.size:
+            c_size = _bucket(cand.size, 16)
+            c_row = _pad(cand.astype(np.int32), c_size - cand.size, 0)
+            c_mask = np.arange(c_size) < cand.size
+            ok_all, blocker = self._grant(self.links, veh, c_row, c_mask, _pad(exit_free, pad, False))
+            ok = np.asarray(ok_all)[: cand.size]
+            self._tally_refusals(ok, np.asarray(blocker)[: cand.size], cand, exit_free, dist, speed, granted, is_rv, served)
+        self._act(session, snap, rows, jn, grp, dist, served, granted, cand, ok, stop_m, present)
+        self.lookahead.forget_absent(present)
+        self.decide_s += time.perf_counter() - t0
+
+    def _act(self, session, snap, rows, jn, grp, dist, served, granted, cand, ok, stop_m, present) -> None:
+        c = self.counts
+        go_vids, hold_vids, hold_speeds, free_vids, revoked = [], [], [], [], []
+        for k, r in enumerate(cand.tolist()):
+            vid = int(snap.vid[rows[r]])
+            if granted[r]:  # a reservation checked again: kept, or revoked while the RV can still stop
+                if ok[k] or dist[r] < stop_m[r]:
+                    continue
+                del self._granted[vid]
+                revoked.append(vid)
+                c["revoked"] += 1
+            else:
+                c["decisions"] += 1
+                if ok[k]:
+                    self._granted[vid] = (int(jn[r]), int(grp[r]), snap.time_s)
+                    go_vids.append(vid)
+                    c["granted"] += 1
+                    c["permissive"] += int(not served[r])
+                    self._held.discard(vid)
+                    continue
+                c["refused"] += 1
+            if dist[r] >= stop_m[r]:
+                hold_vids.append(vid)
+                hold_speeds.append(self._stop_speed(float(dist[r]), float(snap.speed[rows[r]]), session.config.step_length_s))
+                self._held.add(vid)
+                c["held"] += 1
+            elif vid in self._held:
+                free_vids.append(vid)
+                self._held.discard(vid)
+                c["released_unstoppable"] += 1
+        if revoked:
+            session.set_speed_modes(revoked, SPEED_MODE_DEFAULT)
+        decided = {int(snap.vid[rows[r]]) for r in cand.tolist()}
+        for v in [v for v in self._held if v not in decided]:  # left the zone
+            self._held.discard(v)
+            if v in present:
+                free_vids.append(v)
+        if go_vids:
+            session.set_speed_modes(go_vids, SPEED_MODE_RIGHT_OF_WAY)
+            session.set_speeds(go_vids, [-1.0] * len(go_vids))
+        if hold_vids:
+            session.set_speeds(hold_vids, hold_speeds)
+        if free_vids:
+            session.set_speeds(free_vids, [-1.0] * len(free_vids))
+
+    def _tally_refusals(self, ok, blocker, cand, exit_free, dist, speed, granted, is_rv, served) -> None:
+        """Why Gos were refused: ``refused_by`` counts per reason (for diagnostics and the report)."""
+        tally = self.counts.setdefault("refused_by", {})
+        for k in np.flatnonzero(~ok).tolist():
+            c, b = int(cand[k]), int(blocker[k])
+            if not exit_free[c]:
+                why = "exit_full"
+            elif b < 0:
+                why = "other"
+            elif dist[b] <= 0.0:
+                why = "inside_halted" if speed[b] < 0.5 else "inside_moving"
+            elif granted[b]:
+                why = "granted_foe"
+            else:
+                why = ("rv" if is_rv[b] else "hv") + ("_served" if served[b] else "") + "_approaching"
+            why = ("served:" if served[c] else "unserved:") + why
+            tally[why] = tally.get(why, 0) + 1
+
+    def _stop_speed(self, dist_m: float, speed: float, dt: float) -> float:
+        """Speed for the next step that halts ``stop_margin_m`` before the line.
+
+        On the comfortable braking curve ``sqrt(2 b room)`` (capped at ``room / dt``: SUMO moves
+        ``v * dt`` per step); above it, the constant deceleration that still stops in ``room``.
+        """
+        room = max(dist_m - self.config.stop_margin_m, 0.0)
+        if room < 0.1:
+            return 0.0
+        needed = speed * speed / (2.0 * room)
+        if needed <= self.config.comfort_decel:
+            return min(math.sqrt(2.0 * self.config.comfort_decel * room), room / dt)
+        return max(speed - needed * dt, 0.0)
+
+    def _exit_free(self, snap: Snapshot, jn: np.ndarray, grp: np.ndarray) -> np.ndarray:
+        """Per row: the exit segment's last vehicle leaves room for one more (or is moving)."""
+        if jn.size == 0:
+            return np.zeros(0, bool)
+        n_seg = self.network.graph.length.shape[0]
+        on = snap.segment >= 0
+        last = np.full(n_seg, np.inf, np.float32)
+        np.minimum.at(last, snap.segment[on], snap.lane_pos[on])
+        slow = np.zeros(n_seg, bool)
+        crawl = on & (snap.speed < 2.0) & (snap.lane_pos < self.config.reservation.vehicle_m + 5.0)
+        slow[snap.segment[crawl]] = True
+        ex = self.exit_segment[jn, grp]
+        room = last[np.maximum(ex, 0)] >= self.config.reservation.vehicle_m + 2.0
+        return (ex >= 0) & (room | ~slow[np.maximum(ex, 0)])
+
+    def _end_passed(self, session, snap, appr, inner, present) -> None:
+        """Ends the reservations of granted RVs that crossed (or left, or timed out)."""
+        if not self._granted:
+            return
+        row_of = {int(v): k for k, v in enumerate(snap.vid.tolist())}
+        inside = {int(snap.vid[r]): (int(j), int(g)) for r, j, g in zip(inner.row.tolist(), inner.junction, inner.direction)}
+        done = []
+        for vid, (j, g, since) in self._granted.items():
+            k = row_of.get(vid)
+            if k is None:
+                done.append(vid)
+                continue
+            if vid in inside:
+                continue
+            crossed = snap.segment[k] >= 0 and (appr.junction[k] != j or appr.direction[k] != g)
+            if crossed or snap.time_s - since > self.config.commit_timeout_s:
+                done.append(vid)
+        for vid in done:
+            del self._granted[vid]
+        back = [v for v in done if v in present]
+        if back:
+            session.set_speed_modes(back, SPEED_MODE_DEFAULT)
+
+    def stats(self) -> dict:
+        return {**self.counts, "controlled_junctions": self.tables.n, "decide_s": round(self.decide_s, 3)}
+
+
+def _pad(a: np.ndarray, pad: int, value) -> np.ndarray:
+    a = np.asarray(a)
+    return np.concatenate([a, np.full(pad, value, a.dtype)]) if pad else a

@@ -1,0 +1,251 @@
+"""The reservation kernel (``mtjax.intersection.reservation``) against a plain-Python reference."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mtjax.intersection import reservation as rs
+
+P = rs.ReservationParams()
+
+
+# --- plain-Python reference -------------------------------------------------------------
+def _cover(dist, v0, vcap, accel):
+    dist = max(dist, 0.0)
+    vcap = max(vcap, v0)
+    t1 = (vcap - v0) / accel
+    d1 = v0 * t1 + 0.5 * accel * t1 * t1
+    if dist <= d1:
+        return (math.sqrt(v0 * v0 + 2 * accel * dist) - v0) / accel
+    return t1 + (dist - d1) / max(vcap, 1e-3)
+
+
+def _arrive(dist, v, vmax):
+    return 0.0 if dist <= 0 else _cover(dist, v, vmax, P.accel)
+
+
+def _clear(dist, v, length, vmax, ego):
+    remaining = dist + length + P.vehicle_m
+    floor, accel = (P.ego_v_floor, P.ego_accel) if ego else (P.v_floor, P.accel_slow)
+    vcap = max(min(vmax, max(floor, v)), v)
+    t = _cover(remaining, v, vcap, accel)
+    if dist <= 0 and v < 0.5:
+        t = 1e9
+    return 0.0 if remaining <= 0 else t
+
+
+def reference_grant(t, veh, cand, cmask, exit_free):
+    n = len(veh["junction"])
+    granted = [bool(veh["granted"][i] and veh["mask"][i] and veh["junction"][i] >= 0) for i in range(n)]
+    out = []
+    for e, m in zip(cand, cmask):
+        if not m:
+            out.append(False)
+            continue
+        je, ge = veh["junction"][e], veh["group"][e]
+        whole = _clear(veh["dist"][e], veh["speed"][e], t["length"][je][ge], veh["vmax"][e], True)
+        ok = bool(veh["mask"][e] and je >= 0 and exit_free[e] and whole <= P.horizon_s)
+        for f in range(n):
+            if not ok:
+                break
+            if f == e or not veh["mask"][f] or veh["junction"][f] != je or veh["group"][f] < 0:
+                continue
+            gf = veh["group"][f]
+            if not t["foe"][je][ge][gf]:
+                continue
+            fa, fb = t["from"][je][gf][ge], t["to"][je][gf][ge]
+            if veh["dist"][f] + fb + P.vehicle_m <= 0:
+                continue  # past the shared area
+            can_stop = veh["dist"][f] + fa >= veh["speed"][f] ** 2 / (2 * P.decel) + veh["speed"][f] * P.reaction_s
+            will_not_yield = not veh["holdable"][f] and not (t["yields"][je][gf][ge] and can_stop)
+            if not (granted[f] or will_not_yield):
+                continue
+            ea, eb = t["from"][je][ge][gf], t["to"][je][ge][gf]
+            e_in = _arrive(veh["dist"][e] + ea, veh["speed"][e], veh["vmax"][e])
+            e_out = _clear(veh["dist"][e] + ea, veh["speed"][e], eb - ea, veh["vmax"][e], True)
+            f_in = _arrive(veh["dist"][f] + fa, veh["speed"][f], veh["vmax"][f])
+            f_out = _clear(veh["dist"][f] + fa, veh["speed"][f], fb - fa, veh["vmax"][f], granted[f])
+            if not (e_out + P.margin_s <= f_in or f_out + P.margin_s <= e_in):
+                ok = False
+        granted[e] = granted[e] or ok
+        out.append(ok)
+    return out
+
+
+# --- helpers -------------------------------------------------------------------------------
+def tables(length, foe, yields, span_from=None, span_to=None):
+    length = np.asarray(length, np.float32)
+    g = length.shape[-1]
+    span_from = np.zeros((1, g, g), np.float32) if span_from is None else np.asarray(span_from, np.float32)
+    span_to = np.broadcast_to(length[:, :, None], (1, g, g)).copy() if span_to is None else np.asarray(span_to, np.float32)
+    return rs.LinkTables(jnp.asarray(length), jnp.asarray(foe), jnp.asarray(yields), jnp.asarray(span_from), jnp.asarray(span_to))
+
+
+def vehicles(**cols):
+    n = len(cols["dist"])
+    base = dict(junction=np.zeros(n, np.int32), vmax=np.full(n, 15.0, np.float32), granted=np.zeros(n, bool),
+                holdable=np.zeros(n, bool), mask=np.ones(n, bool))  # fmt: skip
+    base.update({k: np.asarray(v) for k, v in cols.items()})
+    return rs.Vehicles(
+        jnp.asarray(base["junction"], jnp.int32), jnp.asarray(base["group"], jnp.int32),
+        jnp.asarray(base["dist"], jnp.float32), jnp.asarray(base["speed"], jnp.float32),
+        jnp.asarray(base["vmax"], jnp.float32), jnp.asarray(base["granted"], bool),
+        jnp.asarray(base["holdable"], bool), jnp.asarray(base["mask"], bool),
+    )  # fmt: skip
+
+
+CROSS = dict(length=[[20.0, 20.0]], foe=[[[False, True], [True, False]]], yields=[[[False, False], [True, False]]])
+# group 1 (minor) must yield to group 0 (major)
+
+
+def _grant(t, v, cand, exit_free=None):
+    n = v.junction.shape[0]
+    exit_free = np.ones(n, bool) if exit_free is None else exit_free
+    ok, blocker = rs.grant(t, v, jnp.asarray(cand, jnp.int32), jnp.ones(len(cand), bool), jnp.asarray(exit_free), P)
+    return np.asarray(ok).tolist(), np.asarray(blocker).tolist()
+
+
+# --- hand-made cases -----------------------------------------------------------------------
+def test_reservation__a_priority_foe_arriving_in_the_window_blocks_the_go():
+    t = tables(**CROSS)
+    # ego: minor road at the line, halted; foe: major road, 40 m out at 15 m/s (arrives in ~2.7 s)
+    v = vehicles(group=[1, 0], dist=[1.0, 40.0], speed=[0.0, 15.0])
+    ok, blocker = _grant(t, v, [0])
+    assert ok == [False] and blocker == [1]
+
+
+def test_reservation__a_distant_priority_foe_leaves_room_for_the_go():
+    t = tables(**CROSS)
+    v = vehicles(group=[1, 0], dist=[1.0, 250.0], speed=[0.0, 15.0])
+    assert _grant(t, v, [0])[0] == [True]
+
+
+def test_reservation__a_yielding_foe_that_can_stop_is_skipped_one_that_cannot_is_not():
+    t = tables(**CROSS)
+    # ego on the major road (group 0): the minor-road foe yields to it by SUMO's rules
+    can = vehicles(group=[0, 1], dist=[5.0, 30.0], speed=[10.0, 8.0])
+    assert _grant(t, can, [0])[0] == [True]
+    cannot = vehicles(group=[0, 1], dist=[5.0, 6.0], speed=[10.0, 14.0])  # 14 m/s, 6 m from its line
+    assert _grant(t, cannot, [0])[0] == [False]
+
+
+def test_reservation__a_holdable_rv_is_skipped():
+    t = tables(**CROSS)
+    v = vehicles(group=[1, 0], dist=[1.0, 40.0], speed=[0.0, 15.0], holdable=[False, True])
+    assert _grant(t, v, [0])[0] == [True]
+
+
+def test_reservation__a_vehicle_halted_inside_blocks_until_past_its_conflict_area():
+    span_from = [[[0.0, 8.0], [5.0, 0.0]]]  # group 0 meets group 1 at 8-12 m, group 1 meets group 0 at 5-10 m
+    span_to = [[[0.0, 12.0], [10.0, 0.0]]]
+    t = tables(**CROSS, span_from=span_from, span_to=span_to)
+    # ego on the minor road; the major-road foe halted 4 m inside, before its area: it may go any moment
+    before = vehicles(group=[1, 0], dist=[3.0, -4.0], speed=[5.0, 0.0])
+    assert _grant(t, before, [0])[0] == [False]
+    past = vehicles(group=[1, 0], dist=[3.0, -25.0], speed=[5.0, 0.0])  # 25 m in: area and own length behind it
+    assert _grant(t, past, [0])[0] == [True]
+    # a minor-road foe waiting inside before its area yields to a major-road ego by SUMO's rules
+    waiting = vehicles(group=[0, 1], dist=[3.0, -2.0], speed=[5.0, 0.0])
+    assert _grant(t, waiting, [0])[0] == [True]
+
+
+def test_reservation__grants_in_one_call_enter_the_next_ones_reservation():
+    t = tables(**CROSS)
+    v = vehicles(group=[0, 1], dist=[2.0, 2.0], speed=[5.0, 5.0], holdable=[True, True])
+    ok, _ = _grant(t, v, [0, 1])
+    assert ok == [True, False]  # the second conflicts with the first's fresh grant
+
+
+def test_reservation__exit_room_and_horizon_refuse_without_a_blocker():
+    t = tables(**CROSS)
+    v = vehicles(group=[0, 1], dist=[2.0, 300.0], speed=[5.0, 5.0])
+    assert _grant(t, v, [0], exit_free=np.array([False, True])) == ([False], [-1])
+    far = vehicles(group=[0, 1], dist=[200.0, 300.0], speed=[3.0, 5.0])  # clears far beyond horizon_s
+    assert _grant(t, far, [0]) == ([False], [-1])
+
+
+def test_reservation__other_junctions_and_padding_never_interact():
+    t = rs.LinkTables(*(jnp.concatenate([a, a]) for a in tables(**CROSS)))
+    v = vehicles(junction=[0, 1, 0], group=[1, 0, 0], dist=[1.0, 40.0, 40.0], speed=[0.0, 15.0, 15.0],
+                 mask=[True, True, False])  # fmt: skip
+    assert _grant(t, v, [0])[0] == [True]
+
+
+# --- random parity -------------------------------------------------------------------------
+def _random_case(rng, n_j=2, g=4, n=12):
+    foe = rng.random((n_j, g, g)) < 0.5
+    foe = foe | foe.transpose(0, 2, 1)
+    foe[:, np.arange(g), np.arange(g)] = False
+    yields = foe & (rng.random((n_j, g, g)) < 0.5)
+    length = rng.uniform(8, 45, (n_j, g)).astype(np.float32)
+    a = rng.uniform(0, 1, (n_j, g, g)) * length[:, :, None] * 0.6
+    b = np.minimum(a + rng.uniform(2, 15, (n_j, g, g)), length[:, :, None])
+    veh = dict(
+        junction=rng.integers(0, n_j, n), group=rng.integers(0, g, n), dist=rng.uniform(-30, 150, n),
+        speed=rng.uniform(0, 20, n) * (rng.random(n) < 0.8), vmax=rng.uniform(10, 30, n),
+        granted=rng.random(n) < 0.2, holdable=rng.random(n) < 0.3, mask=rng.random(n) < 0.9,
+    )  # fmt: skip
+    t = dict(length=length, foe=foe, yields=yields, **{"from": a.astype(np.float32), "to": b.astype(np.float32)})
+    cand = rng.permutation(n)[: n // 2]
+    exit_free = rng.random(n) < 0.9
+    return t, veh, cand, exit_free
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_reservation__matches_the_python_reference_on_random_cases(seed):
+    rng = np.random.default_rng(seed)
+    t, veh, cand, exit_free = _random_case(rng)
+    jt = rs.LinkTables(*(jnp.asarray(t[k]) for k in ("length", "foe", "yields", "from", "to")))
+    jv = vehicles(**{k: veh[k] for k in ("junction", "group", "speed", "vmax", "granted", "holdable", "mask")}, dist=veh["dist"])
+    ok, _ = rs.grant(jt, jv, jnp.asarray(cand, jnp.int32), jnp.ones(cand.size, bool), jnp.asarray(exit_free), P)
+    ref = reference_grant(
+        {"length": t["length"].tolist(), "foe": t["foe"].tolist(), "yields": t["yields"].tolist(),
+         "from": t["from"].tolist(), "to": t["to"].tolist()},
+        {k: (np.asarray(veh[k], np.float32).tolist() if k in ("dist", "speed", "vmax") else veh[k].tolist()) for k in veh},
+        cand.tolist(), [True] * cand.size, exit_free.tolist(),
+    )  # fmt: skip
+    assert np.asarray(ok).tolist() == ref
+
+
+def test_reservation__vmaps_over_seeds_and_traces_once_per_shape():
+    rng = np.random.default_rng(3)
+    cases = [_random_case(rng) for _ in range(3)]
+    traces = []
+
+    def one(t, v, c, e):
+        traces.append(1)
+        return rs.grant(t, v, c, jnp.ones(c.shape[0], bool), e, P)[0]
+
+    stack = lambda xs: jnp.stack([jnp.asarray(x) for x in xs])  # noqa: E731
+    t = rs.LinkTables(*(stack([c[0][k] for c in cases]) for k in ("length", "foe", "yields", "from", "to")))
+    v = rs.Vehicles(*(stack([np.asarray(c[1][k], dt) for c in cases]) for k, dt in (
+        ("junction", np.int32), ("group", np.int32), ("dist", np.float32), ("speed", np.float32),
+        ("vmax", np.float32), ("granted", bool), ("holdable", bool), ("mask", bool))))  # fmt: skip
+    c = stack([np.asarray(cs[2], np.int32) for cs in cases])
+    e = stack([cs[3] for cs in cases])
+    f = jax.jit(jax.vmap(one))
+    batched = np.asarray(f(t, v, c, e))
+    f(t, v, c, e)
+    assert len(traces) == 1
+    for k in range(3):
+        single = rs.grant(
+            jax.tree.map(lambda x: x[k], t), jax.tree.map(lambda x: x[k], v), c[k], jnp.ones(c.shape[1], bool), e[k], P
+        )[0]
+        assert np.array_equal(batched[k], np.asarray(single))
+
+
+def test_reservation__kinematic_bounds():
+    assert float(rs.arrival_time_min(0.0, 5.0, 10.0)) == 0.0
+    # from rest with 2.6 m/s^2: 13 m in sqrt(2 * 13 / 2.6) = sqrt(10) s
+    assert float(rs.arrival_time_min(13.0, 0.0, 30.0)) == pytest.approx(math.sqrt(10.0), rel=1e-5)
+    # cruising at the cap
+    assert float(rs.arrival_time_min(100.0, 10.0, 10.0)) == pytest.approx(10.0, rel=1e-5)
+    # a vehicle halted inside never clears; one past its area has cleared
+    assert float(rs.clear_time_max(-5.0, 0.0, 20.0, 15.0)) >= 1e8
+    assert float(rs.clear_time_max(-40.0, 0.0, 20.0, 15.0)) == 0.0
+    assert float(rs.stop_distance(9.0)) == pytest.approx(81 / 9 + 4.5)
