@@ -84,8 +84,11 @@ def _scenario(net, job: CoordinationJob):
     return replace(cfg, spawn_rv_rate=0.0, low_rv_rate=0.0, low_rv_spawns=busy)
 
 
-def _networks(base, job: CoordinationJob, keep_lights: tuple[str, ...]):
-    """``(network to run, RV-controlled layout or None, programs to force green)`` for the job's method and physics."""
+def _networks(base, job: CoordinationJob, keep_lights: tuple[str, ...], rv_controlled: tuple[str, ...] | None = None):
+    """``(network to run, RV-controlled layout or None, programs to force green)`` for the job's method and physics.
+
+    ``rv_controlled`` (hybrid): the unsignalized junctions that RVs control; the rest run without control.
+    """
     from sumo_shell.junctions import load_junctions
     from sumo_shell.physics import Physics
     from sumo_shell.unsignalize import unsignalized
@@ -96,13 +99,25 @@ def _networks(base, job: CoordinationJob, keep_lights: tuple[str, ...]):
     keep = keep_lights if job.method in HYBRID_METHODS else ()
     if physics.unsignalizes:
         net, layout = unsignalized(base, keep_lights=keep)
+        if rv_controlled is not None and job.method in HYBRID_METHODS:
+            layout = _only(layout, rv_controlled)
         return net, layout, ()
     original = load_junctions(base.path)
-    controlled = tuple(j for j in original.controlled if j.id not in set(keep))
+    layout = _only(original, [j.id for j in original.controlled if j.id not in set(keep)])
+    if rv_controlled is not None and job.method in HYBRID_METHODS:
+        layout = _only(layout, rv_controlled)
+    return base, layout, tuple(sorted({t for j in layout.controlled for t in j.tl_ids}))
+
+
+def _only(layout, ids):
+    """``layout`` with only the junctions ``ids`` controlled (the others listed as left uncontrolled)."""
     from sumo_shell.junctions import JunctionLayout
 
-    layout = JunctionLayout(original.path, controlled, original.uncontrolled, original.crossing_m)
-    return base, layout, tuple(sorted({t for j in controlled for t in j.tl_ids}))
+    keep = set(ids)
+    rest = {j.id: "not RV-controlled (hybrid selection)" for j in layout.controlled if j.id not in keep}
+    return JunctionLayout(
+        layout.path, tuple(j for j in layout.controlled if j.id in keep), {**layout.uncontrolled, **rest}, layout.crossing_m
+    )
 
 
 def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_delay: bool = False) -> dict:
@@ -137,7 +152,7 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
 
         selection = hybrid_selection(job)
         keep = tuple(selection["keep_lights"])
-    net, layout, green = _networks(base, job, keep)
+    net, layout, green = _networks(base, job, keep, tuple(selection["rv_controlled"]) if selection else None)
     controllers = []
     if job.method == "ours":
         params = propagation.load(job.forecaster, net.graph) if job.forecaster else None

@@ -1,13 +1,16 @@
 """Selective unsignalization (``hybrid``): which junctions keep their lights, from a calibration run.
 
-For one network, time of day and RV rate, two calibration runs on a seed that
-no evaluation uses (``CALIBRATION_SEED``): ``tl_rv`` (every junction lit, RVs
-driving) and ``phase`` (every candidate RV-controlled), each with the
-per-junction delay observer (``sumo_shell.junction_delay``). A junction keeps
-its lights where its delay under the lights was lower than under RV control
-(by ``MARGIN``). The choice is cached on disk, keyed by everything that
-changes it (network content, scenario, rate, steps, seed, physics, code
-version), and recorded in every hybrid run's result.
+For one network, time of day and RV rate, three calibration runs on a seed
+that no evaluation uses (``CALIBRATION_SEED``): ``tl_rv`` (every junction lit,
+RVs driving), ``rv`` (every candidate unsignalized, RVs uncontrolled) and
+``phase`` (every candidate RV-controlled), each with the per-junction delay
+observer (``sumo_shell.junction_delay``). Each junction takes the option with
+the least delay there (``choose``): it keeps its lights, runs RV control, or
+runs unsignalized without control (ties go to the lights, then to no control).
+The choice is cached on disk, keyed by everything that changes it (network
+content, scenario, rate, steps, seed, physics, controller settings, code
+version), and recorded in every hybrid run's result. ``hybrid_rv`` keeps the
+same lights and controls nothing.
 """
 
 from __future__ import annotations
@@ -17,16 +20,31 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-__all__ = ["CALIBRATION_SEED", "MARGIN", "hybrid_selection", "choose_lights"]
+__all__ = ["CALIBRATION_SEED", "MARGIN", "hybrid_selection", "choose"]
 
 CALIBRATION_SEED = 1000
-MARGIN = 1.0  # keep the lights unless RV control measured strictly lower delay
-_VERSION = 2  # bump when the calibration's controller or delay probe changes behaviour
+MARGIN = 1.0  # an option must measure strictly less delay than the lights to replace them
+_VERSION = 3  # bump when the calibration's controller or delay probe changes behaviour
 
 
-def choose_lights(delay_lit: dict[str, float], delay_rv: dict[str, float], *, margin: float = MARGIN) -> list[str]:
-    """Junction ids whose delay with lights is at most ``margin`` times their delay under RV control."""
-    return sorted(j for j in delay_rv if j in delay_lit and delay_lit[j] <= margin * delay_rv[j])
+def choose(
+    delay_lit: dict[str, float], delay_free: dict[str, float], delay_control: dict[str, float], *, margin: float = MARGIN
+) -> dict[str, list[str]]:
+    """Per junction the option of least delay (vehicle-seconds): ``{"keep_lights", "rv_controlled", "uncontrolled"}``.
+
+    Lights win ties and anything within ``margin`` (a factor); then no control beats RV control on ties.
+    A junction missing from any of the three measurements keeps its lights.
+    """
+    out: dict[str, list[str]] = {"keep_lights": [], "rv_controlled": [], "uncontrolled": []}
+    for j in sorted(delay_lit):
+        lit, free, ctrl = delay_lit[j], delay_free.get(j), delay_control.get(j)
+        if free is None or ctrl is None or lit <= margin * min(free, ctrl):
+            out["keep_lights"].append(j)
+        elif free <= ctrl:
+            out["uncontrolled"].append(j)
+        else:
+            out["rv_controlled"].append(j)
+    return out
 
 
 def _cache_file(job) -> Path:
@@ -43,30 +61,37 @@ def _cache_file(job) -> Path:
 
 
 def hybrid_selection(job) -> dict:
-    """``{"keep_lights": [...], "delay_lit_s": {...}, "delay_rv_s": {...}, "seed", ...}`` for ``job``'s cell (cached)."""
+    """``{"keep_lights", "rv_controlled", "uncontrolled", "delay_*_s", "seed", ...}`` for ``job``'s cell (cached)."""
+    if job.seed == CALIBRATION_SEED:
+        raise ValueError(f"seed {CALIBRATION_SEED} is the hybrid calibration seed; evaluate on other seeds")
+    import fcntl
+
+    path = _cache_file(job)
+    with open(path.with_suffix(".lock"), "w") as lock:  # parallel workers of one sweep calibrate once
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.exists():
+            return json.loads(path.read_text())
+        return _calibrate(job, path)
+
+
+def _calibrate(job, path: Path) -> dict:
     from experiments.coordination import run_job
     from experiments.results import write_json_atomic
 
-    if job.seed == CALIBRATION_SEED:
-        raise ValueError(f"seed {CALIBRATION_SEED} is the hybrid calibration seed; evaluate on other seeds")
-    path = _cache_file(job)
-    if path.exists():
-        return json.loads(path.read_text())
     base = replace(job, seed=CALIBRATION_SEED, checkpoint=None, forecaster=None)
-    lit = run_job(replace(base, method="tl_rv"), probe_delay=True)
-    rv = run_job(replace(base, method="phase"), probe_delay=True)
-    d_lit = lit["controller"]["junction_delay_s"]
-    d_rv = rv["controller"]["junction_delay_s"]
+    runs = {m: run_job(replace(base, method=m), probe_delay=True) for m in ("tl_rv", "rv", "phase")}
+    d = {m: r["controller"]["junction_delay_s"] for m, r in runs.items()}
     out = {
-        "keep_lights": choose_lights(d_lit, d_rv),
-        "delay_lit_s": d_lit,
-        "delay_rv_s": d_rv,
+        **choose(d["tl_rv"], d["rv"], d["phase"]),
+        "delay_lit_s": d["tl_rv"],
+        "delay_uncontrolled_s": d["rv"],
+        "delay_rv_controlled_s": d["phase"],
         "seed": CALIBRATION_SEED,
         "scenario": job.scenario,
         "rv_rate": job.rv_rate,
         "steps": job.steps,
         "physics": job.physics,
-        "calibration_waiting_s": {"tl_rv": lit["avg_waiting_s"], "phase": rv["avg_waiting_s"]},
+        "calibration_waiting_s": {m: r["avg_waiting_s"] for m, r in runs.items()},
     }
     write_json_atomic(path, out)
     return out
