@@ -63,11 +63,14 @@ class CoordinationJob:
     checkpoint: str | None = None
     forecaster: str | None = None
     physics: str = "priority"
+    keep_lights: tuple[str, ...] | None = None  # hybrid methods: the user's choice instead of the calibration
 
     def key(self) -> str:
         spec = asdict(self)
         if self.physics == "priority":
             spec.pop("physics")  # keys of runs from before the physics choice stay valid
+        if self.keep_lights is None:
+            spec.pop("keep_lights")
         blob = json.dumps(spec, sort_keys=True)
         return f"{self.scenario}_{self.method}_r{self.rv_rate}_s{self.seed}_" + hashlib.sha256(blob.encode()).hexdigest()[:8]
 
@@ -147,7 +150,11 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
     base = load_network(job.net)
     keep: tuple[str, ...] = ()
     selection = None
-    if job.method in HYBRID_METHODS:
+    if job.method in HYBRID_METHODS and job.keep_lights is not None:
+        selection = {"keep_lights": sorted(job.keep_lights), "source": "--keep-lights",
+                     "rv_controlled": [j.id for j in load_junctions(base.path).controlled if j.id not in set(job.keep_lights)],
+                     "uncontrolled": []}  # fmt: skip
+    elif job.method in HYBRID_METHODS:
         from experiments.hybrid import hybrid_selection
 
         selection = hybrid_selection(job)
@@ -338,7 +345,7 @@ def bar_chart(summary: dict, path: Path) -> Path:
 
 def build_jobs(
     net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None,
-    physics: str = "priority",
+    physics: str = "priority", keep_lights: tuple[str, ...] | None = None,
 ) -> list[CoordinationJob]:
     """The grid: every method at every scenario, RV rate (its demand) and seed."""
     jobs = []
@@ -348,7 +355,8 @@ def build_jobs(
                 for m in methods:
                     cp = checkpoint if m in STOPGO_METHODS else None
                     fc = forecaster if m == "ours" else None
-                    jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics))
+                    kl = keep_lights if m in HYBRID_METHODS else None
+                    jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl))
     return jobs
 
 
@@ -376,6 +384,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="junction physics: priority (default; the controlled junctions unsignalized, HVs yield by "
                         "SUMO's rules) or allgreen (the paper's reference code: lights forced to all-green G); "
                         "junction collision checks are on in both")
+    p.add_argument("--keep-lights", default=None,
+                   help="hybrid / hybrid_rv: comma list of candidate junction ids that keep their lights (the rest "
+                        "RV-controlled), instead of the calibration's choice")
     p.add_argument("--seeds", type=int, default=3, help="runs seeds 0..N-1 (default 3)")
     p.add_argument("--steps", type=int, default=1000, help="steps of 1 s per run (default 1000)")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
@@ -413,6 +424,15 @@ def main(args: argparse.Namespace) -> int:
     if args.forecaster and not Path(args.forecaster).exists():
         raise CliError(f"forecaster file not found: {args.forecaster}")
     net = resolve_network(args.net)
+    keep = None
+    if args.keep_lights is not None:
+        from sumo_shell.unsignalize import UnknownJunctionError, unsignalized
+
+        keep = tuple(sorted({k.strip() for k in args.keep_lights.split(",") if k.strip()}))
+        try:
+            unsignalized(net, keep_lights=keep)
+        except UnknownJunctionError as exc:
+            raise CliError(str(exc)) from None
     if checkpoint and cp.meta.get("net_sha256") not in (None, net.sha256):
         print(f"note: checkpoint trained on {Path(cp.meta.get('net', '?')).name}; applying the shared policy to "
               f"{net.path.name}", file=sys.stderr)  # fmt: skip
@@ -429,7 +449,8 @@ def main(args: argparse.Namespace) -> int:
 
     if any(m in HYBRID_METHODS for m in methods) and args.seeds > CALIBRATION_SEED:
         raise CliError(f"--seeds must stay below {CALIBRATION_SEED}, the hybrid calibration seed")
-    jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, args.steps, checkpoint, fc, physics=args.physics)
+    jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, args.steps, checkpoint, fc,
+                      physics=args.physics, keep_lights=keep)  # fmt: skip
     out = Path(args.out)
     jobs_dir = out / "jobs"
     t0 = time.perf_counter()
@@ -438,7 +459,7 @@ def main(args: argparse.Namespace) -> int:
     config = {
         "command": "mtjax experiment coordination " + " ".join(sys.argv[3:]),
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "rates": rates,
-        "methods": methods, "physics": args.physics, "seeds": args.seeds, "steps": args.steps, "checkpoint": checkpoint, "forecaster": fc,
+        "methods": methods, "physics": args.physics, "keep_lights": list(keep) if keep is not None else None, "seeds": args.seeds, "steps": args.steps, "checkpoint": checkpoint, "forecaster": fc,
         "controlled_junctions": [j.id for j in layout.controlled] if layout else [],
         "uncontrolled_junctions": dict(layout.uncontrolled) if layout else {},
     }  # fmt: skip

@@ -213,6 +213,16 @@ def coordination_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) 
     if not rows:
         return ["No coordination jobs are in the store yet."]
     out = []
+    physics_rows = [r for r in rows if "physics" in r.result]  # runs with an explicit junction physics ([1/6])
+    rows = [r for r in rows if "physics" not in r.result]
+    if physics_rows:
+        from experiments.report_coordination import physics_section
+
+        for net_path in sorted({r.result["job"]["net"] for r in physics_rows}):
+            here = [r for r in physics_rows if r.result["job"]["net"] == net_path]
+            out += physics_section([r.result for r in here], _net_name(net_path), _made_by(here, "coordination", origin), fig_dir, rel)
+    if not rows:
+        return out
     by_net = defaultdict(list)  # (network, Stop/Go checkpoint) -> results; NoTL / TL rows join every checkpoint's table
     for net_path in sorted({r.result["job"]["net"] for r in rows}):
         here = [r for r in rows if r.result["job"]["net"] == net_path]
@@ -277,7 +287,7 @@ def build_report(sweeps: list[Path], forecasts: list[Path], out: Path, findings:
                   f"{c['job_wall_s'] / 3600:.2f} h of job time{span}. Store `{Path(c['store']).name}`."]  # fmt: skip
     lines += ["", "## Forecasting (the paper's Table I)", ""] + forecast_section(forecasts)
     lines += ["", "## Route selection: shortage index", ""] + route_section(rows.get("route_selection", []), fig_dir, rel, origin)
-    lines += ["", "## Intersection coordination: NoTL / TL / Wang / ours", ""] + coordination_section(rows.get("coordination", []), fig_dir, rel, origin)
+    lines += ["", "## Intersection coordination", ""] + coordination_section(rows.get("coordination", []), fig_dir, rel, origin)
     lines += ["", "## Sweep configs", ""]
     for c in configs:
         lines += [f"`{c['file']}`:", "", "```toml", c["toml"].rstrip(), "```", ""]

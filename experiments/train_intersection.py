@@ -64,6 +64,7 @@ class TrainConfig:
     target_period: int = 200
     scenarios: tuple[str, ...] = field(default=SCENARIO_CYCLE)
     reward: str = "paper"
+    physics: str = "priority"  # sumo_shell.physics.PHYSICS; recorded in the checkpoint, checked when it is used
 
     def epsilon(self, step: int) -> float:
         frac = min(1.0, step / max(1.0, self.eps_fraction * self.steps))
@@ -98,8 +99,17 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
     from sumo_shell.stopgo import StopGoConfig, StopGoController
     from sumo_shell.unsignalize import unsignalized
 
+    from sumo_shell.junctions import load_junctions
+    from sumo_shell.physics import Physics
+
     compilation_cache()
-    unet, layout = unsignalized(net)
+    physics = Physics(config.physics)
+    green: tuple[str, ...] = ()
+    if physics.unsignalizes:
+        unet, layout = unsignalized(net)
+    else:  # allgreen: the network keeps its lights, forced to G at the controlled junctions
+        unet, layout = net, load_junctions(net.path)
+        green = tuple(sorted({t for j in layout.controlled for t in j.tl_ids}))
     if not layout.controlled:
         raise CliError(f"{Path(net.path).name}: no junction can be RV-controlled ({layout.uncontrolled})")
     dqn_cfg = DQNConfig(
@@ -132,7 +142,10 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
             )  # fmt: skip
             losses, rewards, added = [], [], 0
             waiting = 0.0
-            with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=ep_seed, lane_positions=True), unet) as session:
+            session_cfg = SessionConfig(sumocfg=built.sumocfg, seed=ep_seed, lane_positions=True, extra_args=physics.sumo_args())
+            with SumoSession(session_cfg, unet) as session:
+                if green:
+                    session.force_green(green)
                 metrics = RunMetrics()
                 for k in range(steps):
                     counts = session.step()
@@ -217,6 +230,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reward", choices=("paper", "pressure"), default="paper",
                    help="paper: r_L = +w (Go) / -w (Stop), the paper's; pressure: Go pays w - w_c, w_c the longest "
                         "wait of a conflicting direction (default paper)")
+    p.add_argument("--physics", default="priority",
+                   help="junction physics of training: priority (default) or allgreen (the paper's reference code); "
+                        "recorded in the checkpoint, and runs under another physics refuse it")
     p.add_argument("--out", default="results/stopgo", help="checkpoint path stem: writes OUT.msgpack, OUT.json, OUT.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -227,13 +243,19 @@ def main(args: argparse.Namespace) -> int:
     from mtjax.intersection import checkpoint
 
     net = resolve_network(args.net)
-    config = TrainConfig(rv_rate=args.rv_rate, steps=args.steps, seed=args.seed, episode_steps=args.episode_steps, reward=args.reward)
+    from sumo_shell.physics import PHYSICS
+
+    if args.physics not in PHYSICS:
+        raise CliError(f"unknown --physics {args.physics!r}; choose from {', '.join(PHYSICS)}")
+    config = TrainConfig(rv_rate=args.rv_rate, steps=args.steps, seed=args.seed, episode_steps=args.episode_steps,
+                         reward=args.reward, physics=args.physics)  # fmt: skip
     result = train(net, config, progress=not args.quiet)
     out = Path(args.out)
     command = "mtjax train intersection " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 3 else ""
     meta = {
         "command": command or f"mtjax train intersection --net {args.net} --rv-rate {args.rv_rate} --steps {args.steps} --seed {args.seed} --reward {args.reward}",
         "train_config": asdict(config),
+        "physics": config.physics,
         "net": str(net.path),
         "net_sha256": net.sha256,
         "unsignalized_net": Path(result["unsignalized_net"]).name,

@@ -1,0 +1,137 @@
+"""Junction physics, collision pairs, the hybrid selection and the phase controller ([1/6])."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments.cli import main as cli
+from experiments.hybrid import choose
+from mtjax.intersection import checkpoint as ckpt
+from mtjax.intersection.dqn import DQNConfig, make_dqn
+from mtjax.intersection.obs import ObsConfig, obs_dim
+from sumo_shell.metrics import CollisionLog
+from sumo_shell.phase_control import euler_stop_m, zone_length_m
+from sumo_shell.physics import Physics, PhysicsError
+
+
+# --- pure pieces ----------------------------------------------------------------------------
+def test_physics__modes_are_explicit_and_always_check_junction_collisions():
+    assert Physics().mode == "priority" and Physics().unsignalizes
+    assert not Physics("allgreen").unsignalizes
+    for mode in ("priority", "allgreen"):
+        assert Physics(mode).sumo_args() == ("--collision.check-junctions", "true")
+    with pytest.raises(PhysicsError, match="unknown physics 'magic'"):
+        Physics("magic")
+
+
+def test_collision_log__counts_distinct_pairs_by_who_and_where():
+    log = CollisionLog(["J1", "cluster_a_b"])
+    log.add([("v1", "v2", True, False, ":J1_3_0"), ("v2", "v1", False, True, ":J1_3_0")])  # one pair, twice
+    log.add([("v3", "v4", True, True, ":cluster_a_b_12_1")])
+    log.add([("v5", "v6", False, False, "edge7_0"), ("v7", "v8", False, False, ":J9_0_0")])
+    s = log.summary()
+    assert s["pairs"] == 4 and s["inside"] == 2 and s["outside"] == 2
+    assert s["inside_rv_hv"] == 1 and s["inside_rv_rv"] == 1 and s["outside_hv_hv"] == 2
+    assert log.inside_of(["J1"]) == {"total": 1, "rv_rv": 0, "rv_hv": 1, "hv_hv": 0}
+    assert log.inside_of([]) == {"total": 0, "rv_rv": 0, "rv_hv": 0, "hv_hv": 0}
+
+
+def test_hybrid_choose__takes_the_least_delay_and_lets_the_lights_win_ties():
+    lit = {"a": 100.0, "b": 100.0, "c": 100.0, "d": 100.0, "e": 5.0}
+    free = {"a": 300.0, "b": 20.0, "c": 50.0, "d": 100.0}  # e missing: keeps its lights
+    ctrl = {"a": 200.0, "b": 50.0, "c": 20.0, "d": 100.0, "e": 1.0}
+    out = choose(lit, free, ctrl)
+    assert out == {"keep_lights": ["a", "d", "e"], "rv_controlled": ["c"], "uncontrolled": ["b"]}
+
+
+def test_zone__covers_the_stopping_distance_at_the_limit():
+    z = zone_length_m(np.array([5.0, 13.9, 27.8]), 2.5, 30.0)
+    assert z[0] == 30.0  # never below the minimum
+    assert z[2] == pytest.approx(27.8**2 / 5.0 + 27.8 + 5.0, rel=1e-5)  # 100 km/h: about 187 m
+    assert np.all(np.diff(z) > 0)
+
+
+def test_euler_stop__matches_a_step_by_step_brake():
+    for v in (0.0, 3.0, 7.9, 13.1, 24.9):
+        x, speed = 0.0, v
+        while speed > 0:
+            speed = max(speed - 4.5, 0.0)
+            x += speed
+        assert float(euler_stop_m(v, 4.5, 1.0)) == pytest.approx(x, abs=1e-4)
+
+
+# --- the command line ----------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def allgreen_checkpoint(tmp_path_factory):
+    cfg = DQNConfig(hidden=(8,))
+    p = make_dqn(obs_dim(), cfg).init(jax.random.PRNGKey(0)).params
+    stem = tmp_path_factory.mktemp("cp") / "allgreen"
+    ckpt.save(stem, p, cfg, ObsConfig(), {"physics": "allgreen"})
+    return stem
+
+
+def test_coordination__bad_physics_junction_and_checkpoint_are_one_line(tmp_path, capsys, allgreen_checkpoint):
+    base = ["experiment", "coordination", "--out", str(tmp_path / "o"), "--seeds", "1", "--steps", "5"]
+    assert cli([*base, "--physics", "sideways"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "unknown --physics 'sideways'" in err and "\n" not in err
+    assert cli([*base, "--methods", "hybrid", "--keep-lights", "no_such_junction"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "not RV-controllable junctions: no_such_junction" in err and "\n" not in err
+    assert cli([*base, "--methods", "wang", "--checkpoint", str(allgreen_checkpoint)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "trained under --physics allgreen, not priority" in err and "\n" not in err
+    assert not (tmp_path / "o").exists()  # nothing written
+
+
+def test_sweep__physics_is_validated_and_recorded(tmp_path):
+    from experiments.sweep.config import SweepConfigError, load_sweep
+
+    body = '[sweep]\nname = "p"\nstore = "s.sqlite"\n[coordination]\nmethods = ["tl", "phase"]\nphysics = "{}"\n'
+    good = tmp_path / "good.toml"
+    good.write_text(body.format("allgreen"))
+    assert load_sweep(good).coordination.physics == "allgreen"
+    bad = tmp_path / "bad.toml"
+    bad.write_text(body.format("wobbly"))
+    with pytest.raises(SweepConfigError, match="coordination.physics must be one of priority, allgreen"):
+        load_sweep(bad)
+
+
+# --- link groups and the controller on real SUMO -------------------------------------------
+@pytest.mark.parametrize("which", ["default", "colorado"])
+def test_link_groups__cover_every_connection_with_sumo_foes_and_conflict_spans(which, request):
+    from sumo_shell.default_net import default_network
+    from sumo_shell.network import load_network
+    from sumo_shell.unsignalize import unsignalized
+
+    path = default_network() if which == "default" else request.getfixturevalue("colorado_net_path")
+    net, layout = unsignalized(load_network(path))
+    assert layout.controlled
+    for j in layout.controlled:
+        L = j.links
+        assert L.n >= int(j.movement_mask.sum())
+        assert np.array_equal(L.foe, L.foe.T) and not L.foe.diagonal().any()
+        assert not (L.yields & ~L.foe).any()  # only foes yield
+        s, e = L.span_from[L.foe], L.span_to[L.foe]
+        assert np.all(s >= 0) and np.all(e >= s) and np.all(e <= np.repeat(L.length_m[:, None], L.n, 1)[L.foe] + 1e-3)
+        moves = {int(m) for m in L.movement if m >= 0}
+        assert moves == set(np.flatnonzero(j.movement_mask).tolist())
+        for lane, (g, off, total) in L.internal.items():
+            assert lane.startswith(":") and 0 <= g < L.n and 0 <= off <= total + 1e-6
+
+
+@pytest.mark.slow
+def test_phase_controller__holds_and_grants_on_the_embedded_city_without_collisions_inside():
+    from experiments.coordination import CoordinationJob, run_job
+    from sumo_shell.default_net import default_network
+
+    r = run_job(CoordinationJob(str(default_network()), "evening", "phase", 0.8, 0, 300))
+    c = r["controller"]
+    assert c["granted"] > 0 and c["held"] > 0 and c["decisions"] >= c["granted"]
+    assert r["collision_pairs"]["inside_rv_controlled"]["total"] == 0
+    assert r["rv_controlled"] and r["physics"] == "priority"
+    again = run_job(CoordinationJob(str(default_network()), "evening", "phase", 0.8, 0, 300))
+    assert again["avg_waiting_s"] == r["avg_waiting_s"] and again["controller"]["granted"] == c["granted"]
