@@ -34,9 +34,11 @@ COMMANDS: tuple[tuple[str | None, str, str, str, Callable, Callable], ...] = (
      "Runs the shortest-route baseline, the paper's route selection, ours and the noise floor with "
      "identical demand and seeds; writes OUT/summary.json and figures.",
      route_selection.add_arguments, route_selection.main),
-    ("experiment", "coordination", "average waiting: NoTL / TL / Wang (RL Stop/Go) / ours (RL + routing)",
-     "Runs no lights, the network's signals, RL Stop/Go on shortest routes (Wang et al.) and RL Stop/Go with our "
-     "route selection at several RV rates; writes OUT/summary.json, OUT/summary.csv and OUT/waiting_bar.png.",
+    ("experiment", "coordination", "average waiting and collisions: no-control baselines vs RV intersection control",
+     "Runs, at several RV rates and under an explicit junction physics (--physics, SUMO's junction collision check "
+     "always on): no lights, the network's signals, RVs without control (rv, tl_rv, hybrid_rv), the paper's RL "
+     "Stop/Go (wang; ours adds route selection) and the reservation-based controllers (phase, hybrid); writes "
+     "OUT/jobs/, OUT/summary.json, OUT/summary.csv and OUT/waiting_bar.png. Resumable.",
      coordination.add_arguments, coordination.main),
     ("train", "intersection", "train the shared Stop/Go RV policy (double DQN) on SUMO episodes",
      "Train one Stop/Go policy for every RV-controlled junction (the network's 3-/4-way signalized junctions, run "

@@ -301,7 +301,10 @@ def write_csv(summary: dict, path: Path) -> Path:
 
 
 def bar_chart(summary: dict, path: Path) -> Path:
-    """The paper's Fig. "eval": average waiting per method, grouped by RV rate, one panel per scenario."""
+    """The paper's Fig. "eval": average waiting per method, grouped by RV rate, one panel per scenario.
+
+    A red number over a bar is the count of distinct collision pairs inside candidate junctions, all seeds.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -320,7 +323,7 @@ def bar_chart(summary: dict, path: Path) -> Path:
         groups = rates or [0.0]
         width = 0.8 / max(len(present), 1)
         for k, m in enumerate(present):
-            xs, ys, es = [], [], []
+            xs, ys, es, coll = [], [], [], []
             for g, r in enumerate(groups):
                 c = by.get((m, r))
                 if c is None:
@@ -328,15 +331,19 @@ def bar_chart(summary: dict, path: Path) -> Path:
                 xs.append(g + (k - (len(present) - 1) / 2) * width)
                 ys.append(c["avg_waiting_s"])
                 es.append(c["ci95_s"] or 0.0)
+                coll.append(c.get("junction_collisions", 0))
             if xs:
                 ax.bar(xs, ys, width=width, yerr=es, capsize=2, color=colours[m], label={"notl": "NoTL", "tl": "TL", "wang": "Wang"}.get(m, m))
+                for x, y, e, n in zip(xs, ys, es, coll):  # collision pairs inside junctions, all seeds
+                    if n:
+                        ax.annotate(str(n), (x, y + e), ha="center", va="bottom", fontsize=6, color="crimson")
         ax.set_xticks(range(len(groups)))
         ax.set_xticklabels([f"{r:.0%}" for r in groups])
         ax.set_xlabel("RV rate")
         ax.set_ylabel("average waiting time (s)")
         ax.set_title(scen)
         ax.grid(axis="y", alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+    axes[0][0].legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -65,7 +65,9 @@ def targets(cells: dict, scenario: str, rate: float) -> dict | None:
         "best_baseline": bm, "baseline_s": _mean(b["wait"]), "best_control": cm, "control_s": _mean(c["wait"]),
         "vs_baseline": _mean(c["wait"]) / _mean(b["wait"]), "vs_tl": _mean(c["wait"]) / tl, "vs_notl": _mean(c["wait"]) / notl,
         "throughput_ok": _mean(c["entered"]) >= _mean(b["entered"]) and _mean(c["arrived"]) >= _mean(b["arrived"]),
-        "in_rv_collisions": int(sum(sum(ctrl[m]["in_rv"]) for m in ctrl)),
+        "entered": (_mean(c["entered"]), _mean(b["entered"])), "arrived": (_mean(c["arrived"]), _mean(b["arrived"])),
+        "in_rv_collisions": int(sum(c["in_rv"])),
+        "in_rv_collisions_all": {m: int(sum(ctrl[m]["in_rv"])) for m in ctrl},
     }  # fmt: skip
 
 
@@ -122,8 +124,8 @@ def physics_section(results: list[dict], name: str, made_by: str, fig_dir: Path,
                 "(`notl`, `tl`, `rv`, `tl_rv`, `hybrid_rv`) and TL, with at least as many vehicles entered and "
                 "arrived as that baseline.", "",
                 "| scenario | RV rate | best no-control | s | best RV-controlled | s | vs baseline | vs TL | vs NoTL | "
-                "throughput ≥ baseline | collisions in RV-ctrl | goal | met |",
-                "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                "throughput ≥ baseline | its collisions in RV-ctrl | every controller's | goal | met |",
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for scen in [s for s in SCENARIOS if any(k[0] == s for k in cells)]:
             for rate in sorted({k[2] for k in cells if k[0] == scen}):
                 t = targets(cells, scen, rate)
@@ -134,7 +136,8 @@ def physics_section(results: list[dict], name: str, made_by: str, fig_dir: Path,
                 out.append(
                     f"| {scen} | {rate:.0%} | {t['best_baseline']} | {t['baseline_s']:.1f} | {t['best_control']} | "
                     f"{t['control_s']:.1f} | {t['vs_baseline']:.2f}x | {t['vs_tl']:.2f}x | {t['vs_notl']:.2f}x | "
-                    f"{'yes' if t['throughput_ok'] else 'no'} | {t['in_rv_collisions']} | {goal} | {'yes' if met else 'no'} |"
+                    f"{'yes' if t['throughput_ok'] else 'no'} | {t['in_rv_collisions']} | "
+                    f"{', '.join(f'{m} {n}' for m, n in t['in_rv_collisions_all'].items())} | {goal} | {'yes' if met else 'no'} |"
                 )  # fmt: skip
         sel = [(k, c["selection"][0]) for k, c in sorted(cells.items()) if c["selection"] and k[1] == "hybrid"]
         if sel:

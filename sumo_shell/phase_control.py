@@ -36,7 +36,7 @@ from mtjax.intersection import reservation as rs
 from sumo_shell.junction_state import RouteLookahead, inner_vehicles, link_tables
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
-from sumo_shell.session import WAITING_SPEED, Snapshot, SumoSession
+from sumo_shell.session import Snapshot, SumoSession
 
 __all__ = ["PhaseControlConfig", "PhaseController", "zone_length_m", "euler_stop_m"]
 

@@ -145,6 +145,12 @@ class CoordinationSweepJob(_SpecJob):
         # the checkpoint's content, not its path, identifies it
         return {"checkpoint": _file_sha(cfg["checkpoint"] + ".msgpack")} if cfg.get("checkpoint") else {}
 
+    def config(self) -> dict:
+        cfg = super().config()
+        if cfg.get("keep_lights", 0) is None:
+            del cfg["keep_lights"]  # the calibration's choice: keys of jobs from before the option stay valid
+        return cfg
+
     def run(self, folder: Path) -> tuple[dict, list[str]]:
         from experiments.coordination import run_job
 
