@@ -66,11 +66,13 @@ class CoordinationJob:
     keep_lights: tuple[str, ...] | None = None  # hybrid methods: the user's choice instead of the calibration
 
     def key(self) -> str:
-        spec = asdict(self)
-        if self.physics == "priority":
-            spec.pop("physics")  # keys of runs from before the physics choice stay valid
+        spec = asdict(self)  # physics always: runs from before it lacked the junction collision check
         if self.keep_lights is None:
             spec.pop("keep_lights")
+        if self.method in HYBRID_METHODS:
+            from experiments.hybrid import selection_version
+
+            spec["hybrid_selection"] = selection_version()
         blob = json.dumps(spec, sort_keys=True)
         return f"{self.scenario}_{self.method}_r{self.rv_rate}_s{self.seed}_" + hashlib.sha256(blob.encode()).hexdigest()[:8]
 
@@ -107,9 +109,10 @@ def _networks(base, job: CoordinationJob, keep_lights: tuple[str, ...], rv_contr
         return net, layout, ()
     original = load_junctions(base.path)
     layout = _only(original, [j.id for j in original.controlled if j.id not in set(keep)])
+    green = tuple(sorted({t for j in layout.controlled for t in j.tl_ids}))  # every junction that loses its lights
     if rv_controlled is not None and job.method in HYBRID_METHODS:
         layout = _only(layout, rv_controlled)
-    return base, layout, tuple(sorted({t for j in layout.controlled for t in j.tl_ids}))
+    return base, layout, green
 
 
 def _only(layout, ids):
@@ -151,7 +154,8 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
     keep: tuple[str, ...] = ()
     selection = None
     if job.method in HYBRID_METHODS and job.keep_lights is not None:
-        selection = {"keep_lights": sorted(job.keep_lights), "source": "--keep-lights",
+        keep = tuple(sorted(job.keep_lights))
+        selection = {"keep_lights": list(keep), "source": "--keep-lights",
                      "rv_controlled": [j.id for j in load_junctions(base.path).controlled if j.id not in set(job.keep_lights)],
                      "uncontrolled": []}  # fmt: skip
     elif job.method in HYBRID_METHODS:
@@ -174,7 +178,9 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
             StopGoController(net, layout, cp.params, QNetwork(hidden=cp.dqn.hidden), obs_config=cp.obs, seed=job.seed)
         )
     if job.method in RESERVATION_METHODS and layout is not None and layout.controlled:
-        controllers.append(PhaseController(net, layout, config=PhaseControlConfig(always_go=job.method == "resv_go")))
+        controllers.append(PhaseController(
+            net, layout, config=PhaseControlConfig(always_go=job.method == "resv_go"), yields_by_rules=physics.unsignalizes
+        ))  # fmt: skip
     # the junctions whose collisions count as "inside": every candidate, so all methods are split alike
     candidates = tuple(j.id for j in load_junctions(base.path).controlled)
     if probe_delay:

@@ -20,11 +20,18 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-__all__ = ["CALIBRATION_SEED", "MARGIN", "hybrid_selection", "choose"]
+__all__ = ["CALIBRATION_SEED", "MARGIN", "hybrid_selection", "choose", "selection_version"]
 
 CALIBRATION_SEED = 1000
 MARGIN = 1.0  # an option must measure strictly less delay than the lights to replace them
-_VERSION = 3  # bump when the calibration's controller or delay probe changes behaviour
+_VERSION = 4  # bump when the calibration's controller or delay probe changes behaviour
+
+
+def selection_version() -> str:
+    """What changes a hybrid choice beyond the job's own fields (goes into hybrid jobs' keys)."""
+    from sumo_shell.phase_control import PhaseControlConfig
+
+    return f"v{_VERSION}-m{MARGIN}-s{CALIBRATION_SEED}-" + hashlib.sha256(repr(PhaseControlConfig()).encode()).hexdigest()[:8]
 
 
 def choose(

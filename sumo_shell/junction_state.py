@@ -235,7 +235,7 @@ class RouteLookahead:
             dist = np.where(carried & (j >= 0), reckoned, dist).astype(np.float32)
             self._dist[vid] = np.where(j >= 0, dist, _FAR)
         # halted seconds since the vehicle began approaching this junction movement
-        key = np.where(j >= 0, j * 8 + d, -1).astype(np.int32)
+        key = np.where(j >= 0, j * 1024 + d, -1).astype(np.int32)  # d: a movement (< 8) or a link group
         moved_on = on_road & (self._key[vid] != key)
         self._wait[vid[moved_on]] = 0.0
         self._key[vid[on_road]] = key[on_road]
@@ -252,19 +252,21 @@ class RouteLookahead:
 
 
 class InnerVehicles(NamedTuple):
-    """Vehicles inside controlled junctions: snapshot ``row``, ``junction``, ``direction``, ``frac`` along the path."""
+    """Vehicles inside controlled junctions: snapshot ``row``, ``junction``, ``direction``, ``frac`` along the path,
+    ``progress_m`` metres driven along it."""
 
     row: np.ndarray
     junction: np.ndarray
     direction: np.ndarray
     frac: np.ndarray
+    progress_m: np.ndarray
 
 
 def inner_vehicles(session: SumoSession, snap: Snapshot, tables: JunctionTables) -> InnerVehicles:
     """Reads the lane of each vehicle on an internal lane (one getter each) and places it."""
     rows = np.flatnonzero(snap.segment < 0)
     lane_of = session.traci.vehicle.getLaneID
-    keep, jn, dr, fr = [], [], [], []
+    keep, jn, dr, fr, pm = [], [], [], [], []
     for r in rows.tolist():
         hit = tables.internal.get(lane_of(session.sumo_id(int(snap.vid[r]))))
         if hit is None:
@@ -274,8 +276,10 @@ def inner_vehicles(session: SumoSession, snap: Snapshot, tables: JunctionTables)
         jn.append(k)
         dr.append(d)
         fr.append(min(max((off + float(snap.lane_pos[r])) / max(total, 1e-6), 0.0), 1.0))
+        pm.append(max(off + float(snap.lane_pos[r]), 0.0))
     return InnerVehicles(
-        np.asarray(keep, np.int64), np.asarray(jn, np.int32), np.asarray(dr, np.int32), np.asarray(fr, np.float32)
+        np.asarray(keep, np.int64), np.asarray(jn, np.int32), np.asarray(dr, np.int32), np.asarray(fr, np.float32),
+        np.asarray(pm, np.float32),
     )
 
 

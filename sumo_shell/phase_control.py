@@ -105,7 +105,12 @@ class PhaseController:
 
     name = "phase"
 
-    def __init__(self, network: RoadNetwork, layout: JunctionLayout, *, config: PhaseControlConfig = PhaseControlConfig()) -> None:
+    def __init__(
+        self, network: RoadNetwork, layout: JunctionLayout, *, config: PhaseControlConfig = PhaseControlConfig(),
+        yields_by_rules: bool = True,
+    ) -> None:
+        """``yields_by_rules=False`` (allgreen physics): no driver yields at these junctions, whatever SUMO's
+        right-of-way table says, so the reservation never counts on it."""
         if not layout.controlled:
             raise ValueError(f"{layout.path.name}: no RV-controllable junction ({len(layout.uncontrolled)} left uncontrolled)")
         self.network = network
@@ -140,6 +145,8 @@ class PhaseController:
                 sa, sb = network.index.get(a, -1), network.index.get(b, -1)
                 self.exit_segment[k, q] = sb
                 vmax[k, q] = max(speed[sa] if sa >= 0 else 0.0, speed[sb] if sb >= 0 else 0.0)
+        if not yields_by_rules:
+            yields[:] = False
         self.movement = movement
         self.group_zone = zone_length_m(vmax, config.comfort_decel, config.min_zone_m)  # (J, G) by the faster side
         self.vmax = np.maximum(vmax * config.speed_factor_cap, 5.0).astype(np.float32)
@@ -177,9 +184,7 @@ class PhaseController:
         rows = np.concatenate([near, inner.row]).astype(np.int64)
         jn = np.concatenate([appr.junction[near], inner.junction]).astype(np.int32)
         grp = np.concatenate([appr.direction[near], inner.direction]).astype(np.int32)
-        length = np.asarray(self.links.length_m)[jn, grp] if jn.size else np.zeros(0, np.float32)
-        inside_m = np.clip(inner.frac, 0.0, 1.0) * length[near.size :] if inner.row.size else np.zeros(0, np.float32)
-        dist = np.concatenate([appr.dist_m[near], -np.maximum(inside_m, 0.01)]).astype(np.float32)
+        dist = np.concatenate([appr.dist_m[near], -np.maximum(inner.progress_m, 0.01)]).astype(np.float32)
         speed = snap.speed[rows].astype(np.float32)
         vids = snap.vid[rows]
         granted = np.fromiter((int(v) in self._granted for v in vids), bool, count=vids.size)

@@ -134,3 +134,35 @@ def test_phase_controller__holds_and_grants_on_the_embedded_city_without_collisi
     assert r["rv_controlled"] and r["physics"] == "priority"
     again = run_job(CoordinationJob(str(default_network()), "evening", "phase", 0.8, 0, 300))
     assert again["avg_waiting_s"] == r["avg_waiting_s"] and again["controller"]["granted"] == c["granted"]
+
+
+def test_networks__hybrid_keeps_the_chosen_lights_and_allgreen_forces_the_rest_green():
+    from experiments.coordination import CoordinationJob, _networks
+    from sumo_shell.default_net import default_network
+    from sumo_shell.junctions import load_junctions
+    from sumo_shell.network import load_network
+
+    base = load_network(default_network())
+    cands = [j.id for j in load_junctions(base.path).controlled]
+    keep = (cands[0],)
+    job = CoordinationJob(str(base.path), "evening", "hybrid", 0.8, 0, 10, keep_lights=keep)
+    net, layout, green = _networks(base, job, keep, tuple(cands[1:3]))
+    lit = {j.id for j in load_junctions(net.path).controlled}  # signalized junctions of the network that runs
+    assert keep[0] in lit and not (set(cands[1:]) & lit) and green == ()
+    assert [j.id for j in layout.controlled] == cands[1:3]
+    ag = CoordinationJob(str(base.path), "evening", "hybrid", 0.8, 0, 10, physics="allgreen", keep_lights=keep)
+    net2, layout2, green2 = _networks(base, ag, keep, tuple(cands[1:3]))
+    assert net2.path == base.path and [j.id for j in layout2.controlled] == cands[1:3]
+    expected = {t for j in load_junctions(base.path).controlled if j.id != keep[0] for t in j.tl_ids}
+    assert set(green2) == expected  # every candidate but the kept one loses its program, controlled or not
+
+
+def test_phase_controller__under_allgreen_counts_on_no_yielding():
+    from sumo_shell.default_net import default_network
+    from sumo_shell.network import load_network
+    from sumo_shell.phase_control import PhaseController
+    from sumo_shell.unsignalize import unsignalized
+
+    net, layout = unsignalized(load_network(default_network()))
+    assert np.asarray(PhaseController(net, layout).links.yields).any()
+    assert not np.asarray(PhaseController(net, layout, yields_by_rules=False).links.yields).any()

@@ -67,8 +67,7 @@ def _reference_select(phase, since, pressure, sets, set_mask, dt, p: ph.PhasePar
         best_other = int(np.argmax(others))
         held = s >= p.min_hold_s
         better = score[best] > cur * (1 + p.hysteresis) + 1e-6
-        gap_out = cur <= 0 and score[best] > 0
-        if held and (better or gap_out) and best != phase[j]:
+        if held and better and best != phase[j]:
             new = best
         elif s >= p.max_hold_s and others[best_other] > 0:
             new = best_other

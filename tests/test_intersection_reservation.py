@@ -47,6 +47,9 @@ def reference_grant(t, veh, cand, cmask, exit_free):
         if not m:
             out.append(False)
             continue
+        if veh["group"][e] < 0 or veh["junction"][e] < 0:
+            out.append(False)
+            continue
         je, ge = veh["junction"][e], veh["group"][e]
         whole = _clear(veh["dist"][e], veh["speed"][e], t["length"][je][ge], veh["vmax"][e], True)
         ok = bool(veh["mask"][e] and je >= 0 and exit_free[e] and whole <= P.horizon_s)
@@ -61,7 +64,11 @@ def reference_grant(t, veh, cand, cmask, exit_free):
             fa, fb = t["from"][je][gf][ge], t["to"][je][gf][ge]
             if veh["dist"][f] + fb + P.vehicle_m <= 0:
                 continue  # past the shared area
-            can_stop = veh["dist"][f] + fa >= veh["speed"][f] ** 2 / (2 * P.decel) + veh["speed"][f] * P.reaction_s
+            d, v = veh["dist"][f], veh["speed"][f]
+            if d > 0:  # yields at its line, if it can still stop there
+                can_stop = d >= v * v / (2 * P.decel) + v * P.reaction_s
+            else:  # inside: only a vehicle waiting halted before the shared area
+                can_stop = v < 0.5 and d + fa > 0
             will_not_yield = not veh["holdable"][f] and not (t["yields"][je][gf][ge] and can_stop)
             if not (granted[f] or will_not_yield):
                 continue
@@ -69,7 +76,7 @@ def reference_grant(t, veh, cand, cmask, exit_free):
             e_in = _arrive(veh["dist"][e] + ea, veh["speed"][e], veh["vmax"][e])
             e_out = _clear(veh["dist"][e] + ea, veh["speed"][e], eb - ea, veh["vmax"][e], True)
             f_in = _arrive(veh["dist"][f] + fa, veh["speed"][f], veh["vmax"][f])
-            f_out = _clear(veh["dist"][f] + fa, veh["speed"][f], fb - fa, veh["vmax"][f], granted[f])
+            f_out = _clear(veh["dist"][f] + fa, veh["speed"][f], fb - fa, veh["vmax"][f], granted[f] and veh["dist"][f] > 0)
             if not (e_out + P.margin_s <= f_in or f_out + P.margin_s <= e_in):
                 ok = False
         granted[e] = granted[e] or ok
@@ -132,6 +139,14 @@ def test_reservation__a_yielding_foe_that_can_stop_is_skipped_one_that_cannot_is
     assert _grant(t, can, [0])[0] == [True]
     cannot = vehicles(group=[0, 1], dist=[5.0, 6.0], speed=[10.0, 14.0])  # 14 m/s, 6 m from its line
     assert _grant(t, cannot, [0])[0] == [False]
+    # even with its conflict area far inside: it yields at the line or not at all
+    span_from = [[[0.0, 2.0], [15.0, 0.0]]]
+    span_to = [[[0.0, 8.0], [20.0, 0.0]]]
+    far_area = tables(**CROSS, span_from=span_from, span_to=span_to)
+    assert _grant(far_area, vehicles(group=[0, 1], dist=[2.0, 3.0], speed=[6.0, 8.0]), [0])[0] == [False]
+    # moving inside: committed, whatever it would owe the ego
+    moving = vehicles(group=[0, 1], dist=[2.0, -3.0], speed=[6.0, 6.0])
+    assert _grant(far_area, moving, [0])[0] == [False]
 
 
 def test_reservation__a_holdable_rv_is_skipped():
@@ -186,30 +201,38 @@ def _random_case(rng, n_j=2, g=4, n=12):
     a = rng.uniform(0, 1, (n_j, g, g)) * length[:, :, None] * 0.6
     b = np.minimum(a + rng.uniform(2, 15, (n_j, g, g)), length[:, :, None])
     veh = dict(
-        junction=rng.integers(0, n_j, n), group=rng.integers(0, g, n), dist=rng.uniform(-30, 150, n),
+        junction=np.where(rng.random(n) < 0.1, -1, rng.integers(0, n_j, n)),
+        group=np.where(rng.random(n) < 0.1, -1, rng.integers(0, g, n)), dist=rng.uniform(-30, 150, n),
         speed=rng.uniform(0, 20, n) * (rng.random(n) < 0.8), vmax=rng.uniform(10, 30, n),
         granted=rng.random(n) < 0.2, holdable=rng.random(n) < 0.3, mask=rng.random(n) < 0.9,
     )  # fmt: skip
     t = dict(length=length, foe=foe, yields=yields, **{"from": a.astype(np.float32), "to": b.astype(np.float32)})
     cand = rng.permutation(n)[: n // 2]
     exit_free = rng.random(n) < 0.9
-    return t, veh, cand, exit_free
+    cmask = rng.random(cand.size) < 0.85
+    return t, veh, cand, exit_free, cmask
 
 
 @pytest.mark.parametrize("seed", range(12))
 def test_reservation__matches_the_python_reference_on_random_cases(seed):
     rng = np.random.default_rng(seed)
-    t, veh, cand, exit_free = _random_case(rng)
+    t, veh, cand, exit_free, cmask = _random_case(rng)
     jt = rs.LinkTables(*(jnp.asarray(t[k]) for k in ("length", "foe", "yields", "from", "to")))
     jv = vehicles(**{k: veh[k] for k in ("junction", "group", "speed", "vmax", "granted", "holdable", "mask")}, dist=veh["dist"])
-    ok, _ = rs.grant(jt, jv, jnp.asarray(cand, jnp.int32), jnp.ones(cand.size, bool), jnp.asarray(exit_free), P)
+    ok, blocker = rs.grant(jt, jv, jnp.asarray(cand, jnp.int32), jnp.asarray(cmask), jnp.asarray(exit_free), P)
     ref = reference_grant(
         {"length": t["length"].tolist(), "foe": t["foe"].tolist(), "yields": t["yields"].tolist(),
          "from": t["from"].tolist(), "to": t["to"].tolist()},
         {k: (np.asarray(veh[k], np.float32).tolist() if k in ("dist", "speed", "vmax") else veh[k].tolist()) for k in veh},
-        cand.tolist(), [True] * cand.size, exit_free.tolist(),
+        cand.tolist(), cmask.tolist(), exit_free.tolist(),
     )  # fmt: skip
     assert np.asarray(ok).tolist() == ref
+    blocker = np.asarray(blocker)
+    assert np.all(blocker[np.asarray(ok)] == -1) and np.all(blocker[~cmask] == -1)
+    for k in np.flatnonzero(blocker >= 0):  # a named blocker is a real foe at the ego's junction
+        e, b = cand[k], blocker[k]
+        assert b != e and veh["mask"][b] and veh["junction"][b] == veh["junction"][e]
+        assert t["foe"][veh["junction"][e], veh["group"][e], veh["group"][b]]
 
 
 def test_reservation__vmaps_over_seeds_and_traces_once_per_shape():

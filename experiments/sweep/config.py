@@ -131,6 +131,11 @@ class CoordinationGrid:
 
         if self.physics not in PHYSICS:
             raise SweepConfigError(f"coordination.physics must be one of {', '.join(PHYSICS)}, got {self.physics!r}")
+        from experiments.coordination import HYBRID_METHODS
+        from experiments.hybrid import CALIBRATION_SEED
+
+        if any(m in HYBRID_METHODS for m in self.methods) and CALIBRATION_SEED in self.seeds:
+            raise SweepConfigError(f"coordination.seeds must not hold {CALIBRATION_SEED}, the hybrid calibration seed")
 
         _check_scenarios(self.scenarios, "coordination")
         _check_members(self.methods, METHODS, "coordination.methods")

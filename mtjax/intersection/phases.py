@@ -9,8 +9,8 @@ movement).
 
 Per step (``select_phase``) every junction keeps its phase for at least
 ``min_hold_s``; after that it switches to the phase of highest pressure when
-that beats the served one's by ``hysteresis``, or when the served phase has
-no demand left (gap-out); after ``max_hold_s`` it switches to the best other
+that beats the served one's by ``hysteresis`` (so at once when the served
+phase has no demand left: gap-out); after ``max_hold_s`` it switches to the best other
 phase with demand. Pressure of a movement is the sum over its vehicles in the
 queue zone of ``1 + wait_s / wait_scale_s``.
 
@@ -125,9 +125,8 @@ def select_phase(state: PhaseState, pressure, sets, set_mask, dt_s, params: Phas
     best_other = jnp.argmax(others, axis=1).astype(jnp.int32)
     best_other_score = others[rows, best_other]
     held = since >= params.min_hold_s
-    better = score[rows, best] > current * (1.0 + params.hysteresis) + 1e-6
-    gap_out = (current <= 0.0) & (score[rows, best] > 0.0)
-    switch_best = held & (better | gap_out) & (best != state.phase)
+    better = score[rows, best] > current * (1.0 + params.hysteresis) + 1e-6  # current = 0: gap-out
+    switch_best = held & better & (best != state.phase)
     switch_max = (since >= params.max_hold_s) & (best_other_score > 0.0) & ~switch_best
     phase = jnp.where(switch_best, best, jnp.where(switch_max, best_other, state.phase)).astype(jnp.int32)
     switched = phase != state.phase

@@ -22,7 +22,10 @@ A foe of the ego counts when it holds a reservation (granted earlier, or in
 this call), is inside the junction, or is approaching and will not yield: an
 ungranted RV that the controller can still hold is skipped (``holdable``), and
 so is a vehicle whose link must yield to the ego's by SUMO's rules while it
-can still stop (``stop distance = v^2 / (2 decel) + v * reaction``).
+can still stop at its line (``stop distance = v^2 / (2 decel) + v * reaction``)
+or, inside the junction, waits halted before the shared area. A granted RV
+still before its line is bounded as it drives (``ego_*``); once inside, as a
+foe (it may be slowed there).
 A counted foe blocks the Go unless one window ends ``margin_s`` before the
 other begins, and an ego is granted only once it clears within ``horizon_s``
 (the host tracks foes over ``foe_reach_m``). Candidates are taken in the order given (``lax.scan``), each
@@ -212,8 +215,13 @@ def grant(tables: LinkTables, veh: Vehicles, cand_row, cand_mask, exit_free, par
         f_from, f_to = tables.span_from[ej, g, eg], tables.span_to[ej, g, eg]
         f_in, f_out_foe = _area_window(veh.dist_m, veh.speed, veh.vmax, f_from, f_to, params, False)
         _, f_out_ego = _area_window(veh.dist_m, veh.speed, veh.vmax, f_from, f_to, params, True)
-        f_out = jnp.where(granted_now, f_out_ego, f_out_foe)
-        can_stop = veh.dist_m + f_from >= stop_distance(veh.speed, params)
+        # a granted RV still before its line drives as planned; once inside it may be slowed: a foe's bound
+        f_out = jnp.where(granted_now & (veh.dist_m > 0.0), f_out_ego, f_out_foe)
+        # yielding by SUMO's rules happens at the line (approaching) or halted before the area (inside)
+        approaching = veh.dist_m > 0.0
+        can_stop = jnp.where(
+            approaching, veh.dist_m >= stop_distance(veh.speed, params), (veh.speed < 0.5) & (veh.dist_m + f_from > 0.0)
+        )
         yields_to_ego = tables.yields[ej, g, eg]
         will_not_yield = ~veh.holdable & ~(yields_to_ego & can_stop)
         passed = veh.dist_m + f_to + params.vehicle_m <= 0.0  # its tail has left the shared area
