@@ -24,7 +24,7 @@ __all__ = ["CALIBRATION_SEED", "MARGIN", "hybrid_selection", "choose", "selectio
 
 CALIBRATION_SEED = 1000
 MARGIN = 1.0  # an option must measure strictly less delay than the lights to replace them
-_VERSION = 4  # bump when the calibration's controller or delay probe changes behaviour
+_VERSION = 5  # bump when the calibration's controller or delay probe changes behaviour
 
 
 def selection_version() -> str:

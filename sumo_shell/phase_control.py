@@ -16,7 +16,8 @@ Per step (``on_step``), host side:
    ends when it is on a segment past the junction (speed mode back to 31).
 
 The control zone of an approach is sized to its speed limit: ``v^2 / (2 b) +
-v * 1 s + 5 m`` with comfortable deceleration ``b``, at least ``min_zone_m``.
+v * 1 s + 5 m`` with comfortable deceleration ``b``, at least ``min_zone_m``
+(and for a vehicle driving faster than that, the same from its own speed).
 HVs are never commanded. With ``always_go`` every zone RV asks for a Go (no
 phase); that is the reservation without a rule.
 """
@@ -211,6 +212,8 @@ class PhaseController:
         approaching = np.arange(n_rows) < near.size
         seg = snap.segment[rows]
         zone = np.maximum(np.where(seg >= 0, self.zone_m[np.maximum(seg, 0)], 0.0), self.group_zone[jn, grp] if n_rows else 0.0)
+        # a vehicle faster than the approach's limit (a faster segment upstream) decides from its own stopping distance
+        zone = np.maximum(zone, zone_length_m(speed, self.config.comfort_decel, self.config.min_zone_m))
         is_rv = snap.is_rv[rows]
         cand = np.flatnonzero(approaching & is_rv & (dist <= zone))
         served = served | (move < 0)  # right and U-turns: never held by the phase, still reserved
@@ -218,7 +221,8 @@ class PhaseController:
         held_now = np.fromiter((int(v) in self._held for v in vids), bool, count=vids.size)
         decel = np.where(held_now, self.config.max_decel, self.config.hold_decel)
         stop_m = euler_stop_m(speed, decel, session.config.step_length_s) + self.config.stop_slack_m
-        # any RV that can still stop is held at its line unless granted (beyond the zone: once it enters)
+        # an ungranted RV that can still stop is held at its line; beyond its zone the hold is only the braking
+        # curve's speed cap (it binds only for a vehicle faster than the zone assumes), so it can stop once there
         holdable = approaching & is_rv & ~granted & (dist >= stop_m) & ~served
         order = np.lexsort((dist[cand], ~served[cand], ~granted[cand])) if cand.size else np.zeros(0, np.int64)
         cand = cand[order]
@@ -236,11 +240,12 @@ class PhaseController:
             ok_all, blocker = self._grant(self.links, veh, c_row, c_mask, _pad(exit_free, pad, False))
             ok = np.asarray(ok_all)[: cand.size]
             self._tally_refusals(ok, np.asarray(blocker)[: cand.size], cand, exit_free, dist, speed, granted, is_rv, served)
-        self._act(session, snap, rows, jn, grp, dist, served, granted, cand, ok, stop_m, present)
+        beyond = np.setdiff1d(np.flatnonzero(holdable), cand)
+        self._act(session, snap, rows, jn, grp, dist, served, granted, cand, ok, stop_m, present, beyond)
         self.lookahead.forget_absent(present)
         self.decide_s += time.perf_counter() - t0
 
-    def _act(self, session, snap, rows, jn, grp, dist, served, granted, cand, ok, stop_m, present) -> None:
+    def _act(self, session, snap, rows, jn, grp, dist, served, granted, cand, ok, stop_m, present, beyond) -> None:
         c = self.counts
         go_vids, hold_vids, hold_speeds, free_vids, revoked = [], [], [], [], []
         for k, r in enumerate(cand.tolist()):
@@ -272,7 +277,13 @@ class PhaseController:
                 c["released_unstoppable"] += 1
         if revoked:
             session.set_speed_modes(revoked, SPEED_MODE_DEFAULT)
-        decided = {int(snap.vid[rows[r]]) for r in cand.tolist()}
+        dt = session.config.step_length_s
+        for r in beyond.tolist():  # holdable RVs before their zone: the braking curve as a speed cap
+            vid = int(snap.vid[rows[r]])
+            hold_vids.append(vid)
+            hold_speeds.append(self._stop_speed(float(dist[r]), float(snap.speed[rows[r]]), dt))
+            self._held.add(vid)
+        decided = {int(snap.vid[rows[r]]) for r in np.concatenate([cand, beyond]).tolist()}
         for v in [v for v in self._held if v not in decided]:  # left the zone
             self._held.discard(v)
             if v in present:

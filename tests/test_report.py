@@ -33,3 +33,29 @@ def test_report__bad_input_is_one_line(tmp_path, capsys):
     capsys.readouterr()
     assert main(["report", str(toml), "--forecast", str(tmp_path / "nope.json")]) == 2
     assert "forecast result file not found" in capsys.readouterr().err
+
+
+def _result(method, rate, seed, wait, entered=100, arrived=80, inside_rv=0, physics="priority", scenario="morning"):
+    return {"method": method, "rv_rate": rate, "scenario": scenario, "seed": seed, "physics": physics,
+            "avg_waiting_s": wait, "arrived": arrived, "vehicles": entered, "teleports": 0, "collisions": inside_rv,
+            "junction_collisions": inside_rv, "metrics": {"steps": 100, "vehicles": entered},
+            "collision_pairs": {"pairs": inside_rv, "inside": inside_rv, "outside": 0, "inside_rv_rv": inside_rv,
+                                "inside_rv_hv": 0, "inside_hv_hv": 0, "inside_rv_controlled": {"total": inside_rv}}}  # fmt: skip
+
+
+def test_physics_section__targets_compare_the_best_controller_with_the_best_baseline(tmp_path):
+    from experiments.report_coordination import physics_section
+
+    rows = []
+    for seed in (0, 1):
+        rows += [_result("tl", 0.8, seed, 50.0), _result("notl", 0.8, seed, 100.0), _result("hybrid_rv", 0.8, seed, 45.0),
+                 _result("phase", 0.8, seed, 30.0, arrived=85), _result("hybrid", 0.8, seed, 40.0, inside_rv=1),
+                 _result("tl", 0.95, seed, 50.0), _result("phase", 0.95, seed, 20.0, entered=90)]  # fmt: skip
+    text = "\n".join(physics_section(rows, "city", "made by test", tmp_path, "."))
+    # 80 %: phase (30 s) against hybrid_rv (45 s): 0.67x baseline, 0.60x TL, throughput kept, no collision -> met
+    assert "| morning | 80% | hybrid_rv | 45.0 | phase | 30.0 | 0.67x | 0.60x | 0.30x | 100 / 85 vs 100 / 80 (ok) | 0 | phase 0, hybrid 2 |" in text
+    assert text.count("| yes |\n") + text.endswith("| yes |") >= 1
+    # 95 %: phase wins on waiting but entered fewer vehicles than TL: not met
+    assert "| morning | 95% | tl | 50.0 | phase | 20.0 | 0.40x | 0.40x |" in text
+    assert "90 / 80 vs 100 / 80 (fewer) | 0 | phase 0 | ≤ 0.6x TL | no |" in text
+    assert (tmp_path / "coordination_city_priority.png").stat().st_size > 1000
