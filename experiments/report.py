@@ -138,7 +138,7 @@ def route_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) -> list
     from sumo_shell.network import load_network
 
     if not rows:
-        return ["No route-selection jobs are in the store yet."]
+        return ["No route-selection jobs in the given sweeps (their stores, if any, hold none of these jobs)."]
     cells: dict[tuple, dict[int, dict]] = defaultdict(dict)
     for r in rows:
         j = r.result["job"]
@@ -211,7 +211,7 @@ def coordination_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) 
     from experiments.coordination import METHODS, bar_chart, summarize
 
     if not rows:
-        return ["No coordination jobs are in the store yet."]
+        return ["No coordination jobs in the given sweeps (their stores, if any, hold none of these jobs)."]
     out = []
     physics_rows = [r for r in rows if "physics" in r.result]  # runs with an explicit junction physics ([1/6])
     rows = [r for r in rows if "physics" not in r.result]
