@@ -23,7 +23,7 @@ from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.session import WAITING_SPEED, Snapshot, SumoSession
 
-__all__ = ["JunctionTables", "junction_tables", "link_tables", "lane_leaders", "leader_rows", "Approaches", "RouteLookahead", "InnerVehicles", "inner_vehicles", "traffic_arrays"]
+__all__ = ["JunctionTables", "junction_tables", "link_tables", "lane_leaders", "bucket_size", "Approaches", "RouteLookahead", "InnerVehicles", "inner_vehicles", "traffic_arrays"]
 
 _FAR = np.float32(1e9)
 
@@ -100,19 +100,6 @@ def lane_leaders(session: SumoSession, snap: Snapshot, dist_m: np.ndarray, rows:
         if leader and leader[0] and leader[1] + _VEHICLE_M < dist:
             keep[i] = False
     return keep
-
-
-def leader_rows(session: SumoSession, snap: Snapshot, dist_m: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Per entry of ``rows``: the snapshot row of the vehicle ahead on its lane before its entrance line, or -1."""
-    veh = session.traci.vehicle
-    row_of = dict(zip(map(session.sumo_id, snap.vid.tolist()), range(snap.vid.size)))
-    out = np.full(rows.size, -1, np.int64)
-    for i, r in enumerate(rows.tolist()):
-        dist = float(dist_m[r])
-        leader = veh.getLeader(session.sumo_id(int(snap.vid[r])), dist)
-        if leader and leader[0] and leader[1] + _VEHICLE_M < dist:
-            out[i] = row_of.get(leader[0], -1)
-    return out
 
 
 class Approaches(NamedTuple):
@@ -283,7 +270,8 @@ def inner_vehicles(session: SumoSession, snap: Snapshot, tables: JunctionTables)
     )
 
 
-def _bucket(n: int, minimum: int) -> int:
+def bucket_size(n: int, minimum: int) -> int:
+    """The smallest ``minimum * 2**k`` that holds ``n`` rows (padding size classes, so kernels compile once per class)."""
     size = minimum
     while size < n:
         size *= 2
@@ -293,7 +281,7 @@ def _bucket(n: int, minimum: int) -> int:
 def _scatter(junction: np.ndarray, n_junctions: int, columns: list[np.ndarray], minimum: int):
     """Rows grouped by junction into ``(J, width)`` arrays plus a mask (width a power-of-two bucket)."""
     counts = np.bincount(junction, minlength=n_junctions) if junction.size else np.zeros(n_junctions, np.int64)
-    width = _bucket(int(counts.max()) if counts.size else 0, minimum)
+    width = bucket_size(int(counts.max()) if counts.size else 0, minimum)
     order = np.argsort(junction, kind="stable")
     js = junction[order]
     first = np.concatenate([[0], np.cumsum(counts)[:-1]]) if n_junctions else np.zeros(0, np.int64)

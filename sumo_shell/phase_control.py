@@ -34,7 +34,7 @@ import numpy as np
 
 from mtjax.intersection import phases as ph
 from mtjax.intersection import reservation as rs
-from sumo_shell.junction_state import RouteLookahead, inner_vehicles, link_tables
+from sumo_shell.junction_state import RouteLookahead, bucket_size, inner_vehicles, link_tables
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.session import Snapshot, SumoSession
@@ -92,13 +92,6 @@ def euler_stop_m(speed, decel, dt: float):
     b = np.asarray(decel, np.float64)
     n = np.floor(v / (b * dt))
     return (n * v * dt - b * dt * dt * n * (n + 1) / 2.0).astype(np.float32)
-
-
-def _bucket(n: int, minimum: int = 64) -> int:
-    size = minimum
-    while size < n:
-        size *= 2
-    return size
 
 
 class PhaseController:
@@ -193,7 +186,7 @@ class PhaseController:
 
         # the phase of each junction from the queued vehicles' pressure
         n_rows = rows.size
-        size = _bucket(n_rows)
+        size = bucket_size(n_rows, 64)
         pad = size - n_rows
         queued = (dist >= 0.0) & (dist <= self.config.queue_zone_m) & (move >= 0)
         wait = np.zeros(n_rows, np.float32)
@@ -234,7 +227,7 @@ class PhaseController:
         )  # fmt: skip
         ok = np.zeros(0, bool)
         if cand.size:
-            c_size = _bucket(cand.size, 16)
+            c_size = bucket_size(cand.size, 16)
             c_row = _pad(cand.astype(np.int32), c_size - cand.size, 0)
             c_mask = np.arange(c_size) < cand.size
             ok_all, blocker = self._grant(self.links, veh, c_row, c_mask, _pad(exit_free, pad, False))

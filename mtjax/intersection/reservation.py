@@ -42,7 +42,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["ReservationParams", "LinkTables", "Vehicles", "arrival_time_min", "clear_time_max", "stop_distance", "windows", "grant"]
+__all__ = ["ReservationParams", "LinkTables", "Vehicles", "arrival_time_min", "clear_time_max", "stop_distance", "grant"]
 
 INF = jnp.float32(1e9)
 
@@ -156,18 +156,6 @@ def clear_time_max(
     if halted_inside_never:
         t = jnp.where((dist_m <= 0.0) & (speed < 0.5), INF, t)  # halted at or past the area's start
     return jnp.where(remaining <= 0.0, 0.0, t)
-
-
-def windows(tables: LinkTables, veh: Vehicles, params: ReservationParams = ReservationParams()):
-    """``(t_in, t_out, can_stop)``, each ``(N,)``: every vehicle's window over its whole junction and whether
-    it can still stop before the line (a granted RV's ``t_out`` with the ego bounds)."""
-    j = jnp.clip(veh.junction, 0)
-    g = jnp.clip(veh.group, 0)
-    length = tables.length_m[j, g]
-    t_in = arrival_time_min(veh.dist_m, veh.speed, veh.vmax, params)
-    t_foe = clear_time_max(veh.dist_m, veh.speed, length, veh.vmax, params)
-    t_ego = clear_time_max(veh.dist_m, veh.speed, length, veh.vmax, params, ego=True)
-    return t_in, jnp.where(veh.granted, t_ego, t_foe), veh.dist_m >= stop_distance(veh.speed, params)
 
 
 def stop_distance(speed, params: ReservationParams = ReservationParams()):
