@@ -17,9 +17,10 @@ __all__ = ["build_parser", "main"]
 def build_parser() -> argparse.ArgumentParser:
     """The ``mtjax-bench`` parser with all subcommands."""
     from benchmarks import forecast
+    from experiments.validate import OneLineParser
 
-    parser = argparse.ArgumentParser(prog="mtjax-bench", description="mtjax benchmarks")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    parser = OneLineParser(prog="mtjax-bench", description="mtjax benchmarks")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=OneLineParser)
     fp = sub.add_parser(
         "forecast",
         help="forecasting benchmark (CONST, VAR, DCRNN, graph propagation)",
@@ -33,7 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mtjax-bench`` console script; returns the exit code."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a bad flag (2, one line already on stderr)
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
     return int(args.func(args))
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import io
 import json
 import math
 import sys
@@ -31,7 +32,9 @@ from typing import Any, Callable, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.validate import COUNT, SEED, STEPS, number_list
 from mtjax import metrics
+from mtjax.files import write_text_atomic
 from mtjax.forecast import dataset as fds
 from mtjax.forecast import models as fmodels
 from mtjax.forecast.base import FittedForecaster
@@ -338,18 +341,19 @@ def write_outputs(report: dict[str, Any], out_dir: str | Path) -> tuple[Path, Pa
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     jpath, cpath = out / "forecast.json", out / "forecast.csv"
-    jpath.write_text(json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n")
-    with cpath.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["model", "horizon", "mae", "rmse", "mape", "n_points", "fit_s", "predict_s", "status"])
-        for m in report["models"]:
-            if m in report["results"]:
-                for h in report["horizons"]:
-                    r = report["results"][m][str(h)]
-                    w.writerow([m, h, r["mae"], r["rmse"], r["mape"], r["n"], report["fit_s"][m],
-                                report["predict_s"][m], "ok"])
-            else:
-                w.writerow([m, "", "", "", "", "", "", "", "failed: " + report["errors"].get(m, "")])
+    write_text_atomic(jpath, json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n")
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(["model", "horizon", "mae", "rmse", "mape", "n_points", "fit_s", "predict_s", "status"])
+    for m in report["models"]:
+        if m in report["results"]:
+            for h in report["horizons"]:
+                r = report["results"][m][str(h)]
+                w.writerow([m, h, r["mae"], r["rmse"], r["mape"], r["n"], report["fit_s"][m],
+                            report["predict_s"][m], "ok"])
+        else:
+            w.writerow([m, "", "", "", "", "", "", "", "failed: " + report["errors"].get(m, "")])
+    write_text_atomic(cpath, buf.getvalue())
     return jpath, cpath
 
 
@@ -357,13 +361,7 @@ def write_outputs(report: dict[str, Any], out_dir: str | Path) -> tuple[Path, Pa
 
 
 def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        vals = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if not vals or min(vals) < 1:
-        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
-    return vals
+    return tuple(number_list(STEPS)(text))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -373,21 +371,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma-separated models, in table order (default: %(default)s; see --list)")
     p.add_argument("--horizons", type=_int_list, default=(10, 50, 100),
                    help="comma-separated horizons in steps (default: 10,50,100)")
-    p.add_argument("--history", type=int, default=1, help="input steps K per forecast (default 1, as in the paper)")
-    p.add_argument("--stride", type=int, default=10, help="steps between test window starts (default 10)")
+    p.add_argument("--history", type=COUNT, default=1, help="input steps K per forecast (default 1, as in the paper)")
+    p.add_argument("--stride", type=COUNT, default=10, help="steps between test window starts (default 10)")
     p.add_argument("--target", choices=("rv_rate", "count"), default="rv_rate",
                    help="what is forecast: RV penetration rate (default) or vehicle count")
     p.add_argument("--truth", choices=("est", "true"), default="est",
                    help="series trained on and scored against: crowdsensed estimate (default) or simulator truth")
-    p.add_argument("--seed", type=int, default=0, help="model seed (default 0)")
-    p.add_argument("--max-windows", type=int, default=None, help="cap on test windows (evenly spaced)")
+    p.add_argument("--seed", type=SEED, default=0, help="model seed (default 0)")
+    p.add_argument("--max-windows", type=COUNT, default=None, help="cap on test windows (evenly spaced)")
     p.add_argument("--quick", action="store_true", help="smoke test: tiny DCRNN, at most 8 windows")
     p.add_argument("--expect-sha256", default=None, help="refuse data built on another network")
     p.add_argument("--out", default=None, help="write DIR/forecast.json and DIR/forecast.csv")
     p.add_argument("--save-models", action="store_true", help="also save fitted models to OUT/models/")
-    p.add_argument("--dcrnn-epochs", type=int, default=None, help="DCRNN maximum epochs")
-    p.add_argument("--dcrnn-units", type=int, default=None, help="DCRNN hidden units per layer")
-    p.add_argument("--dcrnn-batches", type=int, default=None, help="DCRNN batches per epoch")
+    p.add_argument("--dcrnn-epochs", type=COUNT, default=None, help="DCRNN maximum epochs")
+    p.add_argument("--dcrnn-units", type=COUNT, default=None, help="DCRNN hidden units per layer")
+    p.add_argument("--dcrnn-batches", type=COUNT, default=None, help="DCRNN batches per epoch")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object on the last line")
     p.add_argument("--list", action="store_true", help="list the models and exit")
 

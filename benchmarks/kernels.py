@@ -11,7 +11,6 @@ The last stdout line is one JSON object.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import statistics
@@ -456,7 +455,9 @@ def bench_sensing(graph: RoadGraph, shapes, n_vehicles: int, repeats: int):
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from experiments.validate import OneLineParser
+
+    parser = OneLineParser(prog="python -m benchmarks.kernels", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print the JSON summary as the last line")
     parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller grid, short data")
     parser.add_argument(

@@ -15,7 +15,6 @@ time (the CPU ratio is the robust one on a shared machine); the last line with
 
 from __future__ import annotations
 
-import argparse
 import json
 import resource
 import statistics
@@ -58,11 +57,13 @@ def _libsumo(cfg: SessionConfig, net, steps: int, *, read: bool) -> tuple[float,
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.shell_overhead", description=__doc__.split("\n\n")[0])
+    from experiments.validate import COUNT, STEPS, OneLineParser
+
+    p = OneLineParser(prog="python -m benchmarks.shell_overhead", description=__doc__.split("\n\n")[0])
     p.add_argument("--net", default=str(COLORADO / "colorado_springs.net.xml.gz"), help="network (default Colorado Springs)")
     p.add_argument("--routes", default=str(COLORADO / "colorado_springs_1000s.rou.xml.gz"), help="route file")
-    p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--steps", type=STEPS, default=1000, help="steps per run (default 1000)")
+    p.add_argument("--repeats", type=COUNT, default=5, help="interleaved repeats (default 5)")
     p.add_argument("--json", action="store_true", help="end with one JSON line")
     args = p.parse_args(argv)
     for f in (args.net, args.routes):

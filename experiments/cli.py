@@ -95,7 +95,10 @@ def build_parser() -> OneLineParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a bad flag (2, one line already on stderr)
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
     return run_cli(args.fn, args)
 
 

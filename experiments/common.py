@@ -6,23 +6,20 @@ import argparse
 import sys
 from pathlib import Path
 
+
+from experiments.validate import OneLineParser, name_list
 from sumo_shell.network import NetworkError, RoadNetwork, load_network
 from sumo_shell.scenarios import ScenarioError
 from sumo_shell.tools import SumoToolError
+
+__all__ = ["CliError", "OneLineParser", "USER_ERRORS", "resolve_network", "scenario_list", "scenarios_arg",
+           "add_overwrite", "compilation_cache", "run_cli"]  # fmt: skip
 
 USER_ERRORS = (NetworkError, ScenarioError, SumoToolError, FileNotFoundError, KeyError)
 
 
 class CliError(Exception):
     """A bad command line or input; printed as one line, exit code 2."""
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse that reports errors as a single ``mtjax: error: ...`` line."""
-
-    def error(self, message: str) -> None:  # noqa: D401 - argparse API
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(2)
 
 
 def resolve_network(net: str | None) -> RoadNetwork:
@@ -38,34 +35,27 @@ def resolve_network(net: str | None) -> RoadNetwork:
     return load_network(Path(net))
 
 
-def rate(text: str) -> float:
-    """argparse type for a rate in [0, 1]."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (0.0 <= v <= 1.0):
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {v}")
-    return v
-
-
 def scenario_list(text: str) -> list[str]:
     """``--scenario`` value: a comma list of times of day, or ``all``; an unknown name is a CliError."""
     from sumo_shell.scenarios import TIMES_OF_DAY
 
-    names = list(TIMES_OF_DAY) if text == "all" else [s.strip() for s in text.split(",") if s.strip()]
-    for s in names:
-        if s not in TIMES_OF_DAY:
-            raise CliError(f"unknown scenario {s!r}; choose from {', '.join(TIMES_OF_DAY)} or 'all'")
-    return names
-
-
-def float_list(text: str, what: str) -> list[float]:
-    """A comma list of numbers for flag ``--what``; anything else is a CliError."""
     try:
-        return [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise CliError(f"--{what} must be a comma list of numbers, got {text!r}") from None
+        return name_list(tuple(TIMES_OF_DAY), what="scenario")(text)
+    except argparse.ArgumentTypeError as exc:
+        raise CliError(f"--scenario: {exc}") from None
+
+
+def scenarios_arg(text: str) -> list[str]:
+    """argparse type of ``--scenario`` lists (times of day, or ``all``)."""
+    from sumo_shell.scenarios import TIMES_OF_DAY
+
+    return name_list(tuple(TIMES_OF_DAY), what="scenario")(text)
+
+
+def add_overwrite(p: argparse.ArgumentParser) -> None:
+    """The ``--overwrite`` flag of every command that writes (see ``experiments.outdir``)."""
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing output that is not this configuration's (only mtjax's own files are removed)")  # fmt: skip
 
 
 def compilation_cache() -> None:

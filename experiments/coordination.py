@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import csv
 import hashlib
+import io
 import json
 import os
 import sys
@@ -34,9 +35,14 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, compilation_cache, float_list, resolve_network, scenario_list
+from experiments.common import CliError, add_overwrite, compilation_cache, resolve_network, scenarios_arg
+from experiments.inputs import check_checkpoint, check_forecaster, forecaster_identity
+from experiments.figures import savefig_atomic
+from experiments.outdir import claim_folder, config_of
+from experiments.validate import COUNT, DEMAND_SCALE, RV_RATE, STEPS, WORKERS, name_list, number_list
 from experiments.parallel import run_stored_jobs
-from experiments.results import write_json_atomic
+from experiments.results import spec_fields, write_json_atomic
+from mtjax.files import file_sha256, write_text_atomic
 from experiments.stats import mean_ci
 
 METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go")
@@ -64,9 +70,10 @@ class CoordinationJob:
     forecaster: str | None = None
     physics: str = "priority"
     keep_lights: tuple[str, ...] | None = None  # hybrid methods: the user's choice instead of the calibration
+    demand_scale: float = 1.0  # multiplies every inflow (the hybrid's calibration stays at nominal demand)
 
     def key(self) -> str:
-        spec = asdict(self)  # physics always: runs from before it lacked the junction collision check
+        spec = spec_fields(self)  # physics always: runs from before it lacked the junction collision check
         if self.keep_lights is None:
             spec.pop("keep_lights")
         if self.method in HYBRID_METHODS:
@@ -82,7 +89,8 @@ def _scenario(net, job: CoordinationJob):
     from sumo_shell.scenarios import choose_low_rv_spawns, scenario_config
 
     # as the route-selection experiment: spawns at rate + 0.05, the low-RV spawns at 0.2
-    cfg = scenario_config(job.scenario, spawn_rv_rate=round(min(1.0, job.rv_rate + 0.05), 4), seed=job.seed)
+    cfg = scenario_config(job.scenario, spawn_rv_rate=round(min(1.0, job.rv_rate + 0.05), 4), seed=job.seed,
+                          demand_scale=job.demand_scale)  # fmt: skip
     if job.method in RV_METHODS:
         return cfg
     busy = choose_low_rv_spawns(net, spawn_rv_rate=cfg.spawn_rv_rate, low_rv_rate=cfg.low_rv_rate)
@@ -296,14 +304,12 @@ def summarize(results: list[dict], config: dict) -> dict:
 
 def write_csv(summary: dict, path: Path) -> Path:
     fields = [*RUN_FIELDS, "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
-    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=fields)
-        w.writeheader()
-        for r in summary["runs"]:
-            w.writerow({k: r[k] for k in fields})
-    os.replace(tmp, path)
-    return path
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=fields)
+    w.writeheader()
+    for r in summary["runs"]:
+        w.writerow({k: r[k] for k in fields})
+    return write_text_atomic(path, buf.getvalue())
 
 
 def bar_chart(summary: dict, path: Path) -> Path:
@@ -351,14 +357,14 @@ def bar_chart(summary: dict, path: Path) -> Path:
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    savefig_atomic(fig, path, dpi=120)
     plt.close(fig)
     return path
 
 
 def build_jobs(
     net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None,
-    physics: str = "priority", keep_lights: tuple[str, ...] | None = None,
+    physics: str = "priority", keep_lights: tuple[str, ...] | None = None, demand_scale: float = 1.0,
 ) -> list[CoordinationJob]:
     """The grid: every method at every scenario, RV rate (its demand) and seed."""
     jobs = []
@@ -369,7 +375,7 @@ def build_jobs(
                     cp = checkpoint if m in STOPGO_METHODS else None
                     fc = forecaster if m == "ours" else None
                     kl = keep_lights if m in HYBRID_METHODS else None
-                    jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl))
+                    jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl, demand_scale))
     return jobs
 
 
@@ -387,56 +393,41 @@ def check_checkpoint_physics(cp, physics: str, path: str) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from sumo_shell.physics import PHYSICS
+
     p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
-    p.add_argument("--scenario", default="all", help="comma list of morning, evening, night, or 'all' (default)")
-    p.add_argument("--rates", default="0.5,0.6,0.8",
-                   help="comma list of RV rates (default 0.5,0.6,0.8); notl / tl replay each rate's demand without RVs")
-    p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+    p.add_argument("--scenario", type=scenarios_arg, default="all", help="comma list of morning, evening, night, or 'all' (default)")
+    p.add_argument("--rates", type=number_list(RV_RATE), default="0.5,0.6,0.8",
+                   help="comma list of RV rates in (0, 1] (default 0.5,0.6,0.8); notl / tl replay each rate's demand without RVs")
+    p.add_argument("--methods", type=name_list(METHODS, what="method", everything=None), default=",".join(DEFAULT_METHODS),
                    help=f"comma list of {', '.join(METHODS)} (default all but resv_go); see docs/intersection.md")
-    p.add_argument("--physics", default="priority",
+    p.add_argument("--physics", default="priority", choices=PHYSICS,
                    help="junction physics: priority (default; the controlled junctions unsignalized, HVs yield by "
                         "SUMO's rules) or allgreen (the paper's reference code: lights forced to all-green G); "
                         "junction collision checks are on in both")
     p.add_argument("--keep-lights", default=None,
                    help="hybrid / hybrid_rv: comma list of candidate junction ids that keep their lights (the rest "
                         "RV-controlled), instead of the calibration's choice")
-    p.add_argument("--seeds", type=int, default=3, help="runs seeds 0..N-1 (default 3)")
-    p.add_argument("--steps", type=int, default=1000, help="steps of 1 s per run (default 1000)")
+    p.add_argument("--seeds", type=COUNT, default=3, help="runs seeds 0..N-1 (default 3)")
+    p.add_argument("--steps", type=STEPS, default=1000, help="steps of 1 s per run (default 1000)")
+    p.add_argument("--demand-scale", type=DEMAND_SCALE, default=1.0, help="multiplies every inflow (default 1; 3: near gridlock)")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
                    help="Stop/Go checkpoint stem from `mtjax train intersection` (default: the shipped Colorado Springs one)")
     p.add_argument("--forecaster", default=None, help="propagation parameters (.npz) for ours' coordinator (optional)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
+    p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
     p.add_argument("--out", required=True, help="output folder (jobs/, summary.json, summary.csv, waiting_bar.png)")
+    add_overwrite(p)
 
 
 def main(args: argparse.Namespace) -> int:
-    from mtjax.intersection import checkpoint as ckpt
-
-    scenarios = scenario_list(args.scenario)
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    for m in methods:
-        if m not in METHODS:
-            raise CliError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
-    from sumo_shell.physics import PHYSICS
-
-    if args.physics not in PHYSICS:
-        raise CliError(f"unknown --physics {args.physics!r}; choose from {', '.join(PHYSICS)}")
-    rates = float_list(args.rates, "rates")
-    if not rates or any(not 0 < r <= 1 for r in rates):
-        raise CliError(f"--rates values must be in (0, 1], got {args.rates!r}")
-    if args.seeds < 1 or args.steps < 1:
-        raise CliError("--seeds and --steps must be >= 1")
+    scenarios, methods, rates = args.scenario, args.methods, args.rates
     checkpoint = None
     if any(m in STOPGO_METHODS for m in methods):
-        try:
-            cp = ckpt.load(args.checkpoint)
-        except ckpt.CheckpointError as exc:
-            raise CliError(str(exc)) from None
+        cp = check_checkpoint(args.checkpoint)
         check_checkpoint_physics(cp, args.physics, args.checkpoint)
         checkpoint = str(Path(args.checkpoint).resolve())
-    if args.forecaster and not Path(args.forecaster).exists():
-        raise CliError(f"forecaster file not found: {args.forecaster}")
     net = resolve_network(args.net)
+    fc = check_forecaster(args.forecaster, net) if "ours" in methods else None
     keep = None
     if args.keep_lights is not None:
         from sumo_shell.unsignalize import UnknownJunctionError, unsignalized
@@ -457,14 +448,22 @@ def main(args: argparse.Namespace) -> int:
         print(f"RV-controlled junctions: {len(layout.controlled)}; left uncontrolled: {len(layout.uncontrolled)}", file=sys.stderr)
         for jid, why in sorted(layout.uncontrolled.items()):
             print(f"  {jid}: {why}", file=sys.stderr)
-    fc = str(Path(args.forecaster).resolve()) if args.forecaster else None
     from experiments.hybrid import CALIBRATION_SEED
 
     if any(m in HYBRID_METHODS for m in methods) and args.seeds > CALIBRATION_SEED:
         raise CliError(f"--seeds must stay below {CALIBRATION_SEED}, the hybrid calibration seed")
     jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, args.steps, checkpoint, fc,
-                      physics=args.physics, keep_lights=keep)  # fmt: skip
-    out = Path(args.out)
+                      physics=args.physics, keep_lights=keep, demand_scale=args.demand_scale)  # fmt: skip
+    cp_identity = {"checkpoint_sha256": file_sha256(checkpoint + ".msgpack")} if checkpoint else {}
+    identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc), **cp_identity)
+    with claim_folder(args.out, "mtjax experiment coordination", identity, overwrite=args.overwrite) as folder:
+        for name in ("jobs", "summary.json", "summary.csv", "waiting_bar.png"):
+            folder.own(name)
+        return _run(args, jobs, net, layout, keep, checkpoint, fc, folder.path)
+
+
+def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc, out: Path) -> int:
+    scenarios, methods, rates = args.scenario, args.methods, args.rates
     jobs_dir = out / "jobs"
     t0 = time.perf_counter()
     failed = run_stored_jobs(jobs, jobs_dir, _run_and_store, args.workers, label="coordination")
@@ -472,7 +471,8 @@ def main(args: argparse.Namespace) -> int:
     config = {
         "command": "mtjax experiment coordination " + " ".join(sys.argv[3:]),
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "rates": rates,
-        "methods": methods, "physics": args.physics, "keep_lights": list(keep) if keep is not None else None, "seeds": args.seeds, "steps": args.steps, "checkpoint": checkpoint, "forecaster": fc,
+        "methods": methods, "physics": args.physics, "keep_lights": list(keep) if keep is not None else None,
+        "seeds": args.seeds, "steps": args.steps, "demand_scale": args.demand_scale, "checkpoint": checkpoint, "forecaster": fc,
         "controlled_junctions": [j.id for j in layout.controlled] if layout else [],
         "uncontrolled_junctions": dict(layout.uncontrolled) if layout else {},
     }  # fmt: skip

@@ -3,29 +3,39 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, rate, resolve_network, scenario_list
+from experiments.common import CliError, add_overwrite, resolve_network, scenarios_arg
+from experiments.outdir import claim_folder, config_of
 from experiments.parallel import run_parallel
-from mtjax.forecast.dataset import ForecastDataset, save_dataset
+from experiments.validate import COUNT, RADIUS_M, RATE, SEED, STEPS, WORKERS
+from mtjax.files import remove_stale_parts, write_json_atomic
+from mtjax.forecast.dataset import DATA_FILE, META_FILE, ForecastDataset, save_dataset
 from sumo_shell.collect import RUN_ARRAYS, RunSpec, collect_run
+
+CACHE_COMMAND = "mtjax data collect (run cache)"
 
 
 def add_collect_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
-    p.add_argument("--scenario", default="evening",
+    p.add_argument("--scenario", type=scenarios_arg, default="evening",
                    help="time of day, or a comma list / 'all': run r uses scenario r mod len(list)")  # fmt: skip
-    p.add_argument("--runs", type=int, default=20, help="number of runs (default 20, as the paper)")
-    p.add_argument("--steps", type=int, default=2000, help="steps per run (default 2000, as the paper)")
-    p.add_argument("--seed", type=int, default=0, help="run r uses seed + r (default 0)")
-    p.add_argument("--spawn-rv-rate", type=rate, default=0.55, help="RV probability at spawn (default 0.55)")
-    p.add_argument("--radius", type=float, default=30.0, help="sensing radius, m (default 30)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
-    p.add_argument("--out", required=True, help="dataset folder (finished runs are kept in OUT.runs/ for resuming)")
+    p.add_argument("--runs", type=COUNT, default=20, help="number of runs (default 20, as the paper)")
+    p.add_argument("--steps", type=STEPS, default=2000, help="steps per run (default 2000, as the paper)")
+    p.add_argument("--seed", type=SEED, default=0, help="run r uses seed + r (default 0)")
+    p.add_argument("--spawn-rv-rate", type=RATE, default=0.55, help="RV probability at spawn (default 0.55)")
+    p.add_argument("--radius", type=RADIUS_M, default=30.0, help="sensing radius, m, in (0, 10000] (default 30)")
+    p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
+    p.add_argument("--out", required=True,
+                   help="dataset folder; finished runs are cached in OUT.runs/, keyed by every setting that changes them")  # fmt: skip
+    p.add_argument("--resume", action="store_true",
+                   help="insist on resuming: refuse (naming the setting) when OUT.runs/ holds these runs under other settings")  # fmt: skip
+    add_overwrite(p)
 
 
 def _run_one(spec: RunSpec, path: str) -> str:
@@ -34,42 +44,93 @@ def _run_one(spec: RunSpec, path: str) -> str:
     return path
 
 
+def _cached_identities(runs_dir: Path) -> dict[str, dict]:
+    """File name -> identity of every run recorded in the cache's index."""
+    index = runs_dir / "index.json"
+    if not index.exists():
+        return {}
+    try:
+        data = json.loads(index.read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def _check_resume(specs: list[RunSpec], sha: str, runs_dir: Path) -> None:
+    """``--resume``: every missing run must not exist under other settings (else one line naming the field)."""
+    cached = _cached_identities(runs_dir)
+    for s in specs:
+        if (runs_dir / s.filename(sha)).exists():
+            continue
+        want = s.identity(sha)
+        for name, have in cached.items():
+            if have.get("scenario") == s.scenario and have.get("seed") == s.seed and (runs_dir / name).exists():
+                diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+                k = diff[0] if diff else "?"
+                raise CliError(f"--resume: {runs_dir / name} was collected with {k}={have.get(k)!r}, this run asks "
+                               f"{k}={want.get(k)!r}; drop --resume to collect it again")  # fmt: skip
+
+
+def _collect_runs(specs: list[RunSpec], sha: str, cache, workers: int) -> None:
+    """Runs the specs not cached yet into the cache folder, recording each finished one in its index."""
+    runs_dir = cache.path
+    remove_stale_parts(runs_dir)  # half-written runs of killed workers
+    todo = [s for s in specs if not (runs_dir / s.filename(sha)).exists()]
+    if len(todo) < len(specs):
+        print(f"resuming: {len(specs) - len(todo)} of {len(specs)} runs already collected", file=sys.stderr)
+    for s in todo:
+        cache.own(s.filename(sha))
+    tasks = [(s.filename(sha), _run_one, (s, str(runs_dir / s.filename(sha)))) for s in todo]
+    try:
+        failed = run_parallel(tasks, workers, label="runs", already_done=len(specs) - len(todo))
+    finally:
+        remove_stale_parts(runs_dir)
+        index = _cached_identities(runs_dir)
+        index.update({s.filename(sha): s.identity(sha) for s in specs if (runs_dir / s.filename(sha)).exists()})
+        if index:
+            cache.own("index.json")
+            write_json_atomic(runs_dir / "index.json", index)
+    if failed:
+        raise CliError(f"{len(failed)} run(s) failed, dataset not assembled; first: {failed[0]}")
+
+
 def collect(args: argparse.Namespace) -> int:
-    names = scenario_list(args.scenario)
-    if args.runs < 1 or args.steps < 1 or args.workers < 1:
-        raise CliError("--runs, --steps and --workers must be >= 1")
+    names = args.scenario
     net = resolve_network(args.net)
     out = Path(args.out)
-    runs_dir = out.with_name(out.name + ".runs")  # per-run cache beside the dataset (save replaces OUT whole)
-    runs_dir.mkdir(parents=True, exist_ok=True)
+    runs_dir = out.with_name(out.name + ".runs")
     specs = [
         RunSpec(str(net.path), names[r % len(names)], args.seed + r, args.steps, args.spawn_rv_rate, args.radius)
         for r in range(args.runs)
     ]
-    todo = [s for s in specs if not (runs_dir / s.filename()).exists()]
-    if len(todo) < len(specs):
-        print(f"resuming: {len(specs) - len(todo)} of {len(specs)} runs already collected", file=sys.stderr)
-    tasks = [(s.filename(), _run_one, (s, str(runs_dir / s.filename()))) for s in todo]
-    failed = run_parallel(tasks, args.workers, label="runs", already_done=len(specs) - len(todo))
-    if failed:
-        raise CliError(f"{len(failed)} run(s) failed, dataset not assembled; first: {failed[0]}")
-    arrays = {k: [] for k in RUN_ARRAYS}
-    for s in specs:
-        with np.load(runs_dir / s.filename()) as z:
-            for k in RUN_ARRAYS:
-                arrays[k].append(z[k])
-    g = net.graph
-    ds = ForecastDataset(
-        **{k: np.stack(v) for k, v in arrays.items()},
-        senders=np.asarray(g.senders),
-        receivers=np.asarray(g.receivers),
-        length=np.asarray(g.length),
-        network=str(net.path),
-        network_sha256=net.sha256,
-        scenario=",".join(names),
-        seeds=tuple(s.seed for s in specs),
-        created_by="mtjax data collect " + " ".join(sys.argv[3:] if len(sys.argv) > 3 else []),
-    )
-    path = save_dataset(ds, out)
+    sha = net.sha256
+    if args.resume:
+        _check_resume(specs, sha, runs_dir)
+    config = config_of(args, net_sha256=sha)
+    with claim_folder(out, "mtjax data collect", config, overwrite=args.overwrite) as folder:
+        cache = claim_folder(runs_dir, CACHE_COMMAND, {"cache": "runs", "output_format": config["output_format"]},
+                             overwrite=args.overwrite, flag="the run cache")  # fmt: skip
+        with cache:
+            _collect_runs(specs, sha, cache, args.workers)
+        arrays = {k: [] for k in RUN_ARRAYS}
+        for s in specs:
+            with np.load(runs_dir / s.filename(sha)) as z:
+                for k in RUN_ARRAYS:
+                    arrays[k].append(z[k])
+        g = net.graph
+        ds = ForecastDataset(
+            **{k: np.stack(v) for k, v in arrays.items()},
+            senders=np.asarray(g.senders),
+            receivers=np.asarray(g.receivers),
+            length=np.asarray(g.length),
+            network=str(net.path),
+            network_sha256=sha,
+            scenario=",".join(names),
+            seeds=tuple(s.seed for s in specs),
+            created_by="mtjax data collect " + " ".join(sys.argv[3:] if len(sys.argv) > 3 else []),
+        )
+        folder.own(DATA_FILE)
+        folder.own(META_FILE)
+        path = save_dataset(ds, folder.path)
     print(f"wrote {path}: {ds.n_runs} runs x {ds.n_steps} steps x {ds.n_segments} segments ({', '.join(names)})")
     return 0

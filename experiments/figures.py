@@ -16,6 +16,13 @@ def _plt():
     return plt
 
 
+def savefig_atomic(fig, path: str | Path, *, dpi: int) -> Path:
+    """Saves a matplotlib figure as PNG through ``mtjax.files.atomic_write`` (no half-written image)."""
+    from mtjax.files import atomic_write
+
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"), suffix=".png")
+
+
 def as_array(values) -> np.ndarray:
     """A JSON list with ``None`` for missing values -> float array with NaN."""
     return np.array([np.nan if v is None else v for v in values], float)
@@ -36,7 +43,7 @@ def shortage_histogram(si_by_method: dict[str, np.ndarray], path: Path, title: s
     ax.set_title(title, fontsize=9)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    savefig_atomic(fig, path, dpi=120)
     plt.close(fig)
     return path
 
@@ -68,7 +75,7 @@ def shortage_map(shapes, si_by_method: dict[str, np.ndarray], target: float, pat
         fig.colorbar(lc, ax=list(axes), shrink=0.7, label="shortage index")
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.savefig(path, dpi=120)
+    savefig_atomic(fig, path, dpi=120)
     plt.close(fig)
     return path
 
@@ -90,6 +97,6 @@ def grouped_bars(groups: list[str], series: dict[str, tuple[list[float], list[fl
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    savefig_atomic(fig, path, dpi=120)
     plt.close(fig)
     return path

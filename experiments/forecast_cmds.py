@@ -11,7 +11,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.common import CliError
+from experiments.common import CliError, add_overwrite
+from experiments.outdir import claim_file, json_written_by
+from experiments.validate import RIDGE
+from mtjax.files import atomic_write, write_text_atomic
 from mtjax.forecast import propagation
 from mtjax.forecast.dataset import DatasetError, load_dataset, split_by_run, target_series
 
@@ -26,10 +29,15 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder from `mtjax data collect`")
     p.add_argument("--out", required=True, help="parameter file to write (.npz)")
     p.add_argument("--no-self-term", action="store_true", help="the paper's formula literally (no a_e X_t[e] term)")
-    p.add_argument("--ridge", type=float, default=1e-5, help="relative ridge for rank-deficient segments")
+    p.add_argument("--ridge", type=RIDGE, default=1e-5, help="relative ridge for rank-deficient segments (>= 0)")
+    add_overwrite(p)
 
 
 def fit(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    ours = json_written_by("mtjax forecast fit")
+    for p in (out, prior_path(out), out.with_suffix(".json")):
+        claim_file(p, overwrite=args.overwrite, ours=lambda _p: ours(out.with_suffix(".json")))
     try:
         ds = load_dataset(args.data)
         split = split_by_run(ds)
@@ -47,18 +55,16 @@ def fit(args: argparse.Namespace) -> int:
     m = test.mask[:, 1:]
     mae = float(np.abs(pred - test.targets[:, 1:])[m].mean()) if m.any() else float("nan")
     const = float(np.abs(test.inputs[:, :-1] - test.targets[:, 1:])[m].mean()) if m.any() else float("nan")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     propagation.save(out, params)
-    meta = {"data": str(args.data), "network_sha256": ds.network_sha256, "split": split.description,
+    meta = {"written_by": "mtjax forecast fit", "data": str(args.data), "network_sha256": ds.network_sha256, "split": split.description,
             "self_term": not args.no_self_term, "fit_s": round(fit_s, 3), "test_one_step_mae": mae,
             "const_one_step_mae": const}  # fmt: skip
     blind = split.train.true_mask & ~split.train.est_mask  # held vehicles, sent no report
     unseen = ~split.train.est_mask
     prior = np.where(unseen.sum((0, 1)) > 0, (split.train.true_count * unseen).sum((0, 1)) / np.maximum(unseen.sum((0, 1)), 1), 0.0)
-    np.save(prior_path(out), prior.astype(np.float32))
+    atomic_write(prior_path(out), lambda tmp: np.save(tmp, prior.astype(np.float32)), suffix=".npy")
     meta["blind_share_of_occupied"] = float(blind.sum() / max(split.train.true_mask.sum(), 1))
-    out.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
+    write_text_atomic(out.with_suffix(".json"), json.dumps(meta, indent=1) + "\n")
     print(f"fitted on {split.description} in {fit_s:.2f} s; one-step test MAE {mae:.4f} (CONST {const:.4f})")
     print(f"wrote {out} and {prior_path(out)} (mean vehicles per segment at steps without RV reports)")
     return 0

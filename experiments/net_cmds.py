@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import resolve_network
+from experiments.common import CliError, add_overwrite, resolve_network
+from experiments.outdir import claim_file
 from sumo_shell.network import load_network
 from sumo_shell.osm import KEPT_HIGHWAY_TYPES, import_osm
 
@@ -41,12 +42,18 @@ def add_import_arguments(p: argparse.ArgumentParser) -> None:
         default=",".join(KEPT_HIGHWAY_TYPES),
         help="comma-separated OSM highway types to keep (default: motorway..tertiary and their links)",
     )
+    add_overwrite(p)
 
 
 def import_cmd(args: argparse.Namespace) -> int:
     osm = Path(args.osm)
     out = Path(args.out) if args.out else osm.with_name(osm.name.split(".")[0] + ".net.xml")
     keep = tuple(t.strip() for t in args.keep.split(",") if t.strip())
+    if not keep:
+        raise CliError("--keep names no highway type")
+    if not osm.is_file():
+        raise CliError(f"OpenStreetMap file not found: {osm}")
+    claim_file(out, overwrite=args.overwrite)
     import_osm(osm, out, keep=keep)
     s = load_network(out).summary()
     print(f"wrote {out}: {s['segments']} segments, {s['arcs']} arcs, {s['road_km']:.1f} km, {s['border_segments']} border segments")

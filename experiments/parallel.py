@@ -9,6 +9,7 @@ from typing import Any, Callable, Sequence
 from experiments.progress import Progress
 from experiments.sweep.pool import run_pool
 from experiments.sweep.runner import worker_env
+from mtjax.files import remove_stale_parts
 
 
 def _call(fn: Callable, args: tuple) -> Any:
@@ -54,8 +55,12 @@ def run_stored_jobs(jobs: Sequence, jobs_dir: Path, store: Callable[[Any, str], 
     module-level function (workers are spawned). Returns the failed jobs' lines.
     """
     jobs_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_parts(jobs_dir)  # half-written results of killed workers
     todo = [j for j in jobs if not (jobs_dir / f"{j.key()}.json").exists()]
     if len(todo) < len(jobs):
         print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} jobs already done", file=sys.stderr)
     tasks = [(j.key(), store, (j, str(jobs_dir / f"{j.key()}.json"))) for j in todo]
-    return run_parallel(tasks, workers, label=label, already_done=len(jobs) - len(todo))
+    try:
+        return run_parallel(tasks, workers, label=label, already_done=len(jobs) - len(todo))
+    finally:
+        remove_stale_parts(jobs_dir)

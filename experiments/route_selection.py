@@ -19,10 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, compilation_cache, float_list, resolve_network, scenario_list
+from experiments.common import add_overwrite, compilation_cache, resolve_network, scenarios_arg
+from experiments.inputs import check_forecaster, forecaster_identity
+from experiments.outdir import claim_folder, config_of
+from experiments.validate import COUNT, DEMAND_SCALE, EPSILON, OPEN_RATE, PERIOD_STEPS, STEPS, WORKERS, name_list, number_list
+from mtjax.files import write_text_atomic
 from experiments.forecast_cmds import prior_path
 from experiments.parallel import run_stored_jobs
-from experiments.results import write_json_atomic
+from experiments.results import spec_fields, write_json_atomic
 
 METHODS = ("baseline", "paper", "ours", "floor")
 
@@ -45,13 +49,14 @@ class RouteJob:
     forecaster: str | None = None
     ldp_epsilon: float | None = None
     period_steps: int = 10
+    demand_scale: float = 1.0
 
     @property
     def spawn_rate(self) -> float:
         return round(min(1.0, self.target + 0.05), 4)
 
     def key(self) -> str:
-        blob = json.dumps(asdict(self), sort_keys=True)
+        blob = json.dumps(spec_fields(self), sort_keys=True)
         return f"{self.scenario}_t{self.target}_s{self.seed}_{self.method}" + (
             f"_eps{self.ldp_epsilon}" if self.ldp_epsilon is not None else ""
         ) + "_" + hashlib.sha256(blob.encode()).hexdigest()[:8]
@@ -75,7 +80,7 @@ def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
     from sumo_shell.shortage_tracker import ShortageTracker
 
     net = load_network(job.net)
-    cfg = scenario_config(job.scenario, spawn_rv_rate=job.spawn_rate, seed=job.seed)
+    cfg = scenario_config(job.scenario, spawn_rv_rate=job.spawn_rate, seed=job.seed, demand_scale=job.demand_scale)
     with tempfile.TemporaryDirectory(prefix="mtjax_rs_") as tmp:
         built = build_scenario(net, cfg, Path(tmp) / "base", end_s=job.steps + 1)
         if job.method == "floor":
@@ -205,60 +210,61 @@ def _figures(summary: dict, jobs: list[RouteJob], jobs_dir: Path, out: Path, net
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
-    p.add_argument("--scenario", default="evening", help="comma list of morning, evening, night, or 'all'")
-    p.add_argument("--target", default="0.5", help="comma list of target RV rates (spawn rate = target + 0.05)")
-    p.add_argument("--seeds", type=int, default=3, help="runs seeds 0..N-1 (default 3)")
-    p.add_argument("--steps", type=int, default=900, help="steps per run (default 900, as the paper)")
-    p.add_argument("--methods", default="baseline,paper,ours,floor", help=f"comma list of {', '.join(METHODS)}")
+    p.add_argument("--scenario", type=scenarios_arg, default="evening", help="comma list of morning, evening, night, or 'all'")
+    p.add_argument("--target", type=number_list(OPEN_RATE), default="0.5",
+                   help="comma list of target RV rates in (0, 1) (spawn rate = target + 0.05)")  # fmt: skip
+    p.add_argument("--seeds", type=COUNT, default=3, help="runs seeds 0..N-1 (default 3)")
+    p.add_argument("--steps", type=STEPS, default=900, help="steps per run (default 900, as the paper)")
+    p.add_argument("--methods", type=name_list(METHODS, what="method", everything=None), default="baseline,paper,ours,floor",
+                   help=f"comma list of {', '.join(METHODS)}")  # fmt: skip
     p.add_argument("--forecaster", default=None, help="fitted propagation parameters (.npz from `mtjax forecast fit`); "
                    "without it the coordinator detects on its current estimate")  # fmt: skip
-    p.add_argument("--ldp-eps", default="", help="comma list of epsilons: also run 'ours' with epsilon-LDP reports")
-    p.add_argument("--period", type=int, default=10, help="coordinator round every K steps (default 10)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
+    p.add_argument("--ldp-eps", type=number_list(EPSILON), default=[],
+                   help="comma list of epsilons > 0: also run 'ours' with epsilon-LDP reports")  # fmt: skip
+    p.add_argument("--period", type=PERIOD_STEPS, default=10, help="coordinator round every K steps (default 10)")
+    p.add_argument("--demand-scale", type=DEMAND_SCALE, default=1.0, help="multiplies every inflow (default 1; 3: near gridlock)")
+    p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
     p.add_argument("--out", required=True, help="output folder (jobs/, summary.json, figures)")
+    add_overwrite(p)
 
 
 def main(args: argparse.Namespace) -> int:
-    scenarios = scenario_list(args.scenario)
-    targets = float_list(args.target, "target")
-    if not targets or any(not 0 < t < 1 for t in targets):
-        raise CliError(f"--target values must be in (0, 1), got {args.target!r}")
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    for m in methods:
-        if m not in METHODS:
-            raise CliError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
-    if args.seeds < 1 or args.steps < 1:
-        raise CliError("--seeds and --steps must be >= 1")
-    if args.forecaster and not Path(args.forecaster).exists():
-        raise CliError(f"forecaster file not found: {args.forecaster}")
-    eps = float_list(args.ldp_eps, "ldp-eps")
-    if any(e <= 0 for e in eps):
-        raise CliError("--ldp-eps values must be > 0")
+    scenarios, targets, methods, eps = args.scenario, args.target, args.methods, args.ldp_eps
     net = resolve_network(args.net)
-    fc = str(Path(args.forecaster).resolve()) if args.forecaster else None
+    fc = check_forecaster(args.forecaster, net)
     jobs = [
-        RouteJob(str(net.path), s, t, seed, m, args.steps, fc if m in ("paper", "ours") else None, None, args.period)
+        RouteJob(str(net.path), s, t, seed, m, args.steps, fc if m in ("paper", "ours") else None, None, args.period,
+                 args.demand_scale)
         for s in scenarios for t in targets for seed in range(args.seeds) for m in methods
     ]  # fmt: skip
     jobs += [
-        RouteJob(str(net.path), s, t, seed, "ours", args.steps, fc, e, args.period)
+        RouteJob(str(net.path), s, t, seed, "ours", args.steps, fc, e, args.period, args.demand_scale)
         for s in scenarios for t in targets for seed in range(args.seeds) for e in eps
     ]  # fmt: skip
-    out = Path(args.out)
+    identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc))
+    with claim_folder(args.out, "mtjax experiment route-selection", identity, overwrite=args.overwrite) as folder:
+        return _run(args, jobs, net, fc, folder)
+
+
+def _run(args: argparse.Namespace, jobs: list[RouteJob], net, fc: str | None, folder) -> int:
+    scenarios, targets, methods, eps = args.scenario, args.target, args.methods, args.ldp_eps
+    out = folder.path
+    for name in ("jobs", "summary.json", "summary.md", "edge_hist.png", "edge_shortage.png"):
+        folder.own(name)
     t0 = time.perf_counter()
     failed = run_jobs(jobs, out / "jobs", args.workers, label="route-selection")
     config = {
         "command": "mtjax experiment route-selection " + " ".join(sys.argv[3:]),
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "targets": targets,
         "seeds": args.seeds, "steps": args.steps, "methods": methods, "forecaster": fc, "ldp_eps": eps,
-        "period_steps": args.period, "primary_definition": "segment_time_mean",
+        "period_steps": args.period, "demand_scale": args.demand_scale, "primary_definition": "segment_time_mean",
     }  # fmt: skip
     summary = summarize(jobs, out / "jobs", config)
     summary["wall_s"] = round(time.perf_counter() - t0, 1)
     summary["failed"] = failed
     summary["aggregate"] = aggregate(summary)
     write_json_atomic(out / "summary.json", summary)
-    (out / "summary.md").write_text(aggregate_markdown(summary))
+    write_text_atomic(out / "summary.md", aggregate_markdown(summary))
     figs = _figures(summary, jobs, out / "jobs", out, net)
     _print_table(summary)
     print(f"wrote {out / 'summary.json'}" + (f" and {', '.join(figs)}" if figs else ""))

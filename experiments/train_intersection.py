@@ -13,6 +13,7 @@ simulation step once the buffer holds a batch. Writes a checkpoint
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import sys
@@ -23,7 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, compilation_cache, rate, resolve_network
+from experiments.common import CliError, add_overwrite, compilation_cache, resolve_network
+from experiments.figures import savefig_atomic
+from experiments.outdir import claim_file
+from experiments.validate import RATE, SEED, STEPS
 from experiments.progress import Progress
 
 SCENARIO_CYCLE = ("morning", "evening", "night")
@@ -216,41 +220,48 @@ def curve_png(curve: list[dict], path: Path, title: str) -> Path:
     axes[0].legend(fontsize=8)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    savefig_atomic(fig, path, dpi=110)
     plt.close(fig)
     return path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default="default", help="SUMO network (.net.xml[.gz]); default: the embedded city")
-    p.add_argument("--rv-rate", type=rate, default=0.6, help="RV probability at spawn (default 0.6)")
-    p.add_argument("--steps", type=int, default=30000, help="simulation steps in all (default 30000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of init, exploration, demand and SUMO (default 0)")
-    p.add_argument("--episode-steps", type=int, default=600, help="steps per SUMO episode (default 600)")
+    p.add_argument("--rv-rate", type=RATE, default=0.6, help="RV probability at spawn (default 0.6)")
+    p.add_argument("--steps", type=STEPS, default=30000, help="simulation steps in all (default 30000)")
+    p.add_argument("--seed", type=SEED, default=0, help="seed of init, exploration, demand and SUMO (default 0)")
+    p.add_argument("--episode-steps", type=STEPS, default=600, help="steps per SUMO episode (default 600)")
     p.add_argument("--reward", choices=("paper", "pressure"), default="paper",
                    help="paper: r_L = +w (Go) / -w (Stop), the paper's; pressure: Go pays w - w_c, w_c the longest "
                         "wait of a conflicting direction (default paper)")
-    p.add_argument("--physics", default="priority",
+    p.add_argument("--physics", default="priority", choices=("priority", "allgreen"),
                    help="junction physics of training: priority (default) or allgreen (the paper's reference code); "
                         "recorded in the checkpoint, and runs under another physics refuse it")
     p.add_argument("--out", default="results/stopgo", help="checkpoint path stem: writes OUT.msgpack, OUT.json, OUT.png")
+    add_overwrite(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _ours(stem: Path):
+    def ours(_p: Path) -> bool:
+        try:
+            return str(json.loads(stem.with_suffix(".json").read_text()).get("command", "")).startswith("mtjax train intersection")
+        except (OSError, ValueError, AttributeError):
+            return False
+
+    return ours
+
+
 def main(args: argparse.Namespace) -> int:
-    if args.steps <= 0 or args.episode_steps <= 0:
-        raise CliError("--steps and --episode-steps must be > 0")
     from mtjax.intersection import checkpoint
 
+    out = Path(args.out)
+    for suffix in (".msgpack", ".json", ".png"):
+        claim_file(out.with_suffix(suffix), overwrite=args.overwrite, ours=_ours(out))
     net = resolve_network(args.net)
-    from sumo_shell.physics import PHYSICS
-
-    if args.physics not in PHYSICS:
-        raise CliError(f"unknown --physics {args.physics!r}; choose from {', '.join(PHYSICS)}")
     config = TrainConfig(rv_rate=args.rv_rate, steps=args.steps, seed=args.seed, episode_steps=args.episode_steps,
                          reward=args.reward, physics=args.physics)  # fmt: skip
     result = train(net, config, progress=not args.quiet)
-    out = Path(args.out)
     command = "mtjax train intersection " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 3 else ""
     meta = {
         "command": command or f"mtjax train intersection --net {args.net} --rv-rate {args.rv_rate} --steps {args.steps} --seed {args.seed} --reward {args.reward}",

@@ -9,22 +9,26 @@ resumes by skipping the files that exist.
 
 from __future__ import annotations
 
-import os
+import hashlib
+import json
+import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from mtjax import sensing
+from mtjax.files import atomic_write
 from sumo_shell.network import load_network
 from sumo_shell.observe import ground_truth, padded_vehicles
 from sumo_shell.scenarios import build_scenario, scenario_config
 from sumo_shell.session import SessionConfig, SumoSession
 
-__all__ = ["RunSpec", "collect_run", "RUN_ARRAYS", "collect_rv_rate"]
+__all__ = ["RunSpec", "collect_run", "RUN_ARRAYS", "RUN_FORMAT", "collect_rv_rate"]
 
+RUN_FORMAT = 1  # bump when a run's arrays change meaning: cached runs of another format are not reused
 RUN_ARRAYS = ("est_rv_rate", "est_count", "est_mask", "true_rv_rate", "true_count", "true_mask", "mean_speed")
 
 
@@ -48,8 +52,15 @@ class RunSpec:
     spawn_rv_rate: float = 0.55
     radius_m: float = 30.0
 
-    def filename(self) -> str:
-        return f"run_{self.scenario}_s{self.seed}.npz"
+    def identity(self, net_sha256: str) -> dict:
+        """Everything that changes this run's arrays: the spec with the network's content in place of its path."""
+        d = {k: v for k, v in asdict(self).items() if k != "net"}
+        return {**d, "net_sha256": net_sha256, "format": RUN_FORMAT}
+
+    def filename(self, net_sha256: str) -> str:
+        """Cache file name: scenario and seed to read, and a hash of :meth:`identity`."""
+        h = hashlib.sha256(json.dumps(self.identity(net_sha256), sort_keys=True).encode()).hexdigest()[:12]
+        return f"run_{self.scenario}_s{self.seed}_{h}.npz"
 
 
 def collect_run(
@@ -63,32 +74,28 @@ def collect_run(
     n = net.n_segments
     cfg = scenario_config(spec.scenario, spawn_rv_rate=spec.spawn_rv_rate, seed=spec.seed, departure_window_s=float(spec.steps))
     tmp = Path(tempfile.mkdtemp(prefix="mtjax_collect_", dir=workdir))
-    built = build_scenario(net, cfg, tmp, end_s=spec.steps + 1)
-    sense = jax.jit(lambda v: sensing.crowdsense(net.graph, v, spec.radius_m)[1])
-    out = {k: np.zeros((spec.steps, n), np.bool_ if k.endswith("mask") else np.float32) for k in RUN_ARRAYS}
-    with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=spec.seed, extra_args=tuple(extra_args)), net) as session:
-        for t in range(spec.steps):
-            session.step()
-            snap = session.snapshot()
-            est = sense(padded_vehicles(snap))
-            truth = ground_truth(snap, n)
-            out["est_rv_rate"][t] = np.asarray(est.p_e)
-            out["est_count"][t] = np.asarray(est.n_e)
-            out["est_mask"][t] = np.asarray(est.observed)
-            out["true_rv_rate"][t] = truth.rv_rate
-            out["true_count"][t] = truth.count
-            out["true_mask"][t] = truth.occupied
-            out["mean_speed"][t] = truth.mean_speed
-    for f in tmp.iterdir():
-        f.unlink()
-    tmp.rmdir()
+    try:
+        built = build_scenario(net, cfg, tmp, end_s=spec.steps + 1)
+        sense = jax.jit(lambda v: sensing.crowdsense(net.graph, v, spec.radius_m)[1])
+        out = {k: np.zeros((spec.steps, n), np.bool_ if k.endswith("mask") else np.float32) for k in RUN_ARRAYS}
+        session_cfg = SessionConfig(sumocfg=built.sumocfg, seed=spec.seed, extra_args=tuple(extra_args))
+        with SumoSession(session_cfg, net) as session:
+            for t in range(spec.steps):
+                session.step()
+                snap = session.snapshot()
+                est = sense(padded_vehicles(snap))
+                truth = ground_truth(snap, n)
+                out["est_rv_rate"][t] = np.asarray(est.p_e)
+                out["est_count"][t] = np.asarray(est.n_e)
+                out["est_mask"][t] = np.asarray(est.observed)
+                out["true_rv_rate"][t] = truth.rv_rate
+                out["true_count"][t] = truth.count
+                out["true_mask"][t] = truth.occupied
+                out["mean_speed"][t] = truth.mean_speed
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     if out_file is not None:
-        out_file = Path(out_file)
-        out_file.parent.mkdir(parents=True, exist_ok=True)
-        fd, part = tempfile.mkstemp(prefix=out_file.name, suffix=".part.npz", dir=out_file.parent)
-        os.close(fd)
-        np.savez_compressed(part, **out)
-        os.replace(part, out_file)
+        atomic_write(out_file, lambda part: np.savez_compressed(part, **out), suffix=".npz")
     return out
 
 

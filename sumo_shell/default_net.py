@@ -9,10 +9,10 @@ a cache folder (``$MTJAX_CACHE`` or ``~/.cache/mtjax``) and reused.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from mtjax.files import atomic_write
 from sumo_shell.tools import run_tool
 
 __all__ = ["DefaultNetConfig", "cache_dir", "default_network"]
@@ -80,13 +80,9 @@ def default_network(config: DefaultNetConfig = DefaultNetConfig(), *, cache: Pat
     if target.exists():
         return target
     folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=target.name, suffix=".tmp.net.xml", dir=folder)
-    os.close(fd)
-    try:
-        run_tool("netgenerate", [*config.args(), "--output-file", tmp, "--no-warnings", "true"])
-        _strip_header_comment(Path(tmp))
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return target
+
+    def generate(tmp: Path) -> None:
+        run_tool("netgenerate", [*config.args(), "--output-file", str(tmp), "--no-warnings", "true"])
+        _strip_header_comment(tmp)
+
+    return atomic_write(target, generate, suffix=".net.xml")

@@ -10,7 +10,6 @@ back to where ``a`` started) are dropped, since the paper prohibits U-turns.
 from __future__ import annotations
 
 import gzip
-import hashlib
 import xml.etree.ElementTree as ET
 from collections import Counter
 from dataclasses import dataclass, field
@@ -20,6 +19,7 @@ from typing import Iterator
 import numpy as np
 
 from mtjax import RoadGraph
+from mtjax.files import file_sha256
 
 __all__ = ["NetworkError", "Junction", "RoadNetwork", "load_network", "iter_net_elements", "lane_allows_passenger"]
 
@@ -127,14 +127,6 @@ def _open_xml(path: Path):
     with open(path, "rb") as fh:
         head = fh.read(2)
     return gzip.open(path, "rb") if head == b"\x1f\x8b" else open(path, "rb")
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _parse_shape(text: str | None) -> np.ndarray:
@@ -267,7 +259,7 @@ def load_network(path: str | Path) -> RoadNetwork:
     )
     return RoadNetwork(
         path=path,
-        sha256=_sha256(path),
+        sha256=file_sha256(path),
         segment_ids=ids,
         graph=graph,
         from_junction=tuple(edges[e]["from"] for e in ids),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mtjax.files import atomic_write
 from sumo_shell.tools import run_tool
 
 __all__ = ["KEPT_HIGHWAY_TYPES", "import_osm"]
@@ -42,5 +43,5 @@ def import_osm(osm: str | Path, out: str | Path, *, keep: tuple[str, ...] = KEPT
     if not osm.exists():
         raise FileNotFoundError(f"OSM file not found: {osm}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    run_tool("netconvert", netconvert_args(osm, out, keep=keep))
-    return out
+    suffix = ".net.xml.gz" if out.name.endswith(".gz") else ".net.xml"  # netconvert picks gzip by the name
+    return atomic_write(out, lambda tmp: run_tool("netconvert", netconvert_args(osm, tmp, keep=keep)), suffix=suffix)

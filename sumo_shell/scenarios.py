@@ -11,7 +11,6 @@ counted, so every vehicle's route is one the kernels can reason about.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import tempfile
 import xml.etree.ElementTree as ET
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mtjax.files import write_text_atomic
 from sumo_shell.network import RoadNetwork
 from sumo_shell.tools import run_tool
 
@@ -287,13 +287,6 @@ class BuiltScenario:
         return d
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-
-
 def build_scenario(net: RoadNetwork, config: ScenarioConfig, out_dir: str | Path, *, end_s: int | None = None) -> BuiltScenario:
     """Writes ``<name>.rou.xml`` and ``<name>.sumocfg`` for ``config`` into ``out_dir``.
 
@@ -345,7 +338,7 @@ def build_scenario(net: RoadNetwork, config: ScenarioConfig, out_dir: str | Path
     lines.append("</routes>\n")
     name = config.name
     routes_file = out / f"{name}.rou.xml"
-    _atomic_write(routes_file, "\n".join(lines))
+    write_text_atomic(routes_file, "\n".join(lines))
     end = int(end_s if end_s is not None else config.departure_window_s + 600)
     cfg = f"""<?xml version="1.0" encoding="UTF-8"?>
 <configuration>
@@ -373,7 +366,7 @@ def build_scenario(net: RoadNetwork, config: ScenarioConfig, out_dir: str | Path
 </configuration>
 """
     sumocfg = out / f"{name}.sumocfg"
-    _atomic_write(sumocfg, cfg)
+    write_text_atomic(sumocfg, cfg)
     n_rv = sum(1 for v in vehicles if v[3])
     w_all = _spawn_weights(net, config.time_of_day, spawns, set(busy))
     p_all = np.array([config.low_rv_rate if s in busy else config.spawn_rv_rate for s in spawns])

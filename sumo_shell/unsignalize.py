@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Iterable
 from xml.sax.saxutils import quoteattr
 
+from mtjax.files import atomic_write
 from sumo_shell.default_net import cache_dir
 from sumo_shell.junctions import JunctionLayout, load_junctions
 from sumo_shell.network import RoadNetwork, load_network
@@ -50,10 +51,7 @@ def unsignalized_net_path(net_path: str | Path, junction_ids: Iterable[str], *, 
         patch.write_text(f"<nodes>\n{rows}</nodes>\n")
         out = Path(tmp) / "out.net.xml"
         run_tool("netconvert", ["-s", str(src), "-n", str(patch), "-o", str(out), "--no-warnings", "true"])
-        fd, part = tempfile.mkstemp(prefix=target.name, suffix=".tmp", dir=folder)
-        os.close(fd)
-        os.replace(out, part)
-        os.replace(part, target)
+        atomic_write(target, lambda part: os.replace(out, part))
     return target
 
 

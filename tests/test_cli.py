@@ -48,9 +48,7 @@ def test_cli__unknown_scenario(capsys, tmp_path):
 
 @pytest.mark.parametrize("rate", ["1.5", "-0.2", "abc"])
 def test_cli__rv_rate_outside_unit_interval(capsys, tmp_path, rate):
-    with pytest.raises(SystemExit) as exc:
-        main(["scenario", "build", "--scenario", "morning", "--spawn-rv-rate", rate, "--out", str(tmp_path)])
-    assert exc.value.code == 2
+    assert main(["scenario", "build", "--scenario", "morning", "--spawn-rv-rate", rate, "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "--spawn-rv-rate" in err
 
@@ -117,6 +115,4 @@ def test_cli__run_main_job_short(tmp_path):
 def test_cli__help_for_every_command():
     for argv in (["--help"], ["run", "--help"], ["net", "info", "--help"], ["net", "import-osm", "--help"],
                  ["scenario", "build", "--help"]):  # fmt: skip
-        with pytest.raises(SystemExit) as exc:
-            main(argv)
-        assert exc.value.code == 0
+        assert main(argv) == 0

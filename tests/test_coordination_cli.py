@@ -57,7 +57,7 @@ def test_coordination__bad_input_is_one_line(tmp_path, capsys):
     assert "unknown method 'magic'" in capsys.readouterr().err
     assert cli([*base, "--checkpoint", str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("mtjax: error: checkpoint file") and "\n" not in err
+    assert err.startswith("mtjax: error: --checkpoint: checkpoint file") and "\n" not in err
     assert cli([*base, "--rates", "0.5,abc"]) == 2
 
 

@@ -61,7 +61,7 @@ def test_sweep_example__tiny_and_full_are_valid_sweeps(tmp_path, capsys):
 def test_sweep_cli__bad_input_is_one_line(tmp_path, capsys, monkeypatch):
     bad = tmp_path / "bad.toml"
     bad.write_text("[coordination]\nrates = [2.0]\n")
-    _one_line_error(capsys, ["sweep", "run", str(bad)], "coordination.rates must be numbers in (0, 1]")
+    _one_line_error(capsys, ["sweep", "run", str(bad)], "coordination.rates must be a finite number in (0, 1], got 2.0")
     _one_line_error(capsys, ["sweep", "status", str(tmp_path / "none.toml")], "sweep file not found")
     bad.write_text("[route_selection\n")
     _one_line_error(capsys, ["sweep", "status", str(bad)], "not valid TOML")
@@ -76,9 +76,7 @@ def test_sweep_cli__bad_input_is_one_line(tmp_path, capsys, monkeypatch):
 
 def test_sweep_cli__help():
     for argv in (["sweep", "--help"], ["sweep", "run", "--help"], ["sweep", "status", "--help"], ["sweep", "example", "--help"]):
-        with pytest.raises(SystemExit) as exc:
-            main(argv)
-        assert exc.value.code == 0
+        assert main(argv) == 0
 
 
 @pytest.mark.slow

@@ -65,7 +65,7 @@ def test_sweep_config__overrides(sweep_file):
 @pytest.mark.parametrize(
     "extra, needle",
     [
-        ("[coordination]\nrates = [2.0]\n", "coordination.rates must be numbers in (0, 1]"),
+        ("[coordination]\nrates = [2.0]\n", "coordination.rates must be a finite number in (0, 1], got 2.0"),
         ("[coordination]\ncheckpoint = 'nowhere'\n", "coordination.checkpoint: checkpoint file"),
         ("[elsewhere]\n", "unknown table"),
         ("", None),
@@ -83,9 +83,9 @@ def test_sweep_config__tables(sweep_file, extra, needle):
 @pytest.mark.parametrize(
     "override, needle",
     [
-        ("route_selection.steps=0", "steps must be >= 1"),
+        ("route_selection.steps=0", r"steps must be an integer in \[1, "),
         ("route_selection.steps='ten'", "must be an integer"),
-        ("route_selection.targets=[1.5]", "targets must be numbers in"),
+        ("route_selection.targets=[1.5]", r"targets must be a finite number in \(0, 1\)"),
         ("route_selection.methods=['magic']", "unknown 'magic'"),
         ("route_selection.scenarios=['noon']", "unknown 'noon'"),
         ("route_selection.colour=3", "unknown key"),

@@ -47,11 +47,10 @@ def test_train__a_few_hundred_steps_beat_random(tmp_path):
 
 
 def test_train_cli__help_and_bad_input(capsys):
-    with pytest.raises(SystemExit):
-        cli(["train", "intersection", "--help"])
+    assert cli(["train", "intersection", "--help"]) == 0
     assert "--rv-rate" in capsys.readouterr().out
     assert cli(["train", "intersection", "--steps", "0"]) == 2
-    assert "must be > 0" in capsys.readouterr().err
+    assert "--steps: must be an integer in [1, " in capsys.readouterr().err
 
 
 def test_shipped_checkpoint_loads():

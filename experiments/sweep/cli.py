@@ -8,7 +8,10 @@ import os
 import sys
 from pathlib import Path
 
-from experiments.common import CliError
+from experiments.common import CliError, add_overwrite
+from experiments.outdir import claim_file
+from experiments.validate import TIMEOUT_S, WORKERS
+from mtjax.files import write_text_atomic
 from experiments.sweep.config import SweepConfig, SweepConfigError, load_sweep
 
 TINY = """\
@@ -19,6 +22,7 @@ TINY = """\
 name = "tiny"
 store = "tiny.sqlite"        # relative to this file; artefacts go to tiny.sqlite.files/
 sumo_outputs = false         # true (or --sumo-outputs): SUMO tripinfo + per-step edgeData per job
+timeout_s = 600              # a job running longer is stopped and recorded as failed (or --job-timeout)
 
 [route_selection]
 networks = ["default"]       # "default": the embedded city; otherwise .net.xml[.gz] paths
@@ -105,7 +109,10 @@ def _load(args: argparse.Namespace) -> tuple[SweepConfig, list]:
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     _common(p)
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
+    p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
+    p.add_argument("--job-timeout", type=TIMEOUT_S, default=None, metavar="SECONDS",
+                   help="stop a job that runs longer and record it as failed (default: the file's [sweep] timeout_s, "
+                   "else none)")  # fmt: skip
     p.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run the jobs as Ray tasks on a cluster (needs the 'ray' extra); 'local' starts one here")  # fmt: skip
 
@@ -113,16 +120,17 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from experiments.sweep.runner import RayUnavailable, run_jobs, run_jobs_ray
 
-    if args.workers < 1:
-        raise CliError("--workers must be >= 1")
     config, jobs = _load(args)
+    timeout = args.job_timeout if args.job_timeout is not None else config.timeout_s
+    if args.ray and timeout is not None:
+        raise CliError("a job timeout (--job-timeout / timeout_s) is not supported with --ray; drop one of them")
     if args.ray:
         try:
             rep = run_jobs_ray(jobs, config.store, address=args.ray, workers=args.workers, label=config.name)
         except RayUnavailable as exc:
             raise CliError(str(exc)) from None
     else:
-        rep = run_jobs(jobs, config.store, workers=args.workers, label=config.name)
+        rep = run_jobs(jobs, config.store, workers=args.workers, label=config.name, timeout_s=timeout)
     rate = f", {rep.jobs_per_hour:.0f} jobs/hour" if rep.ran else ""
     print(f"{config.name}: {rep.done} done, {rep.failed} failed, {rep.pending} pending of {rep.total}; "
           f"ran {rep.ran} in {rep.wall_s:.1f} s{rate}; store {config.store}")  # fmt: skip
@@ -160,13 +168,23 @@ def status(args: argparse.Namespace) -> int:
 
 def add_example_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tiny", action="store_true", help="a few short jobs (under a minute with 2 workers)")
-    p.add_argument("--out", required=True, help="the TOML file to write")
+    p.add_argument("--out", required=True, help="the TOML file to write (an existing file: only with --overwrite, "
+                   "unless it is an unedited example)")  # fmt: skip
+    add_overwrite(p)
 
 
 def example(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.parent and not out.parent.exists():
         raise CliError(f"folder does not exist: {out.parent}")
-    out.write_text(TINY if args.tiny else FULL)
+
+    def unedited(p: Path) -> bool:
+        try:
+            return p.read_text() in (TINY, FULL)
+        except (OSError, UnicodeDecodeError):
+            return False
+
+    claim_file(out, overwrite=args.overwrite, ours=unedited)
+    write_text_atomic(out, TINY if args.tiny else FULL)
     print(f"wrote {out}; run it with: mtjax sweep run {out}")
     return 0

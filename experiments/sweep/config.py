@@ -14,6 +14,10 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
+from experiments.validate import (
+    EPSILON, OPEN_RATE, PERIOD_STEPS, RADIUS_M, RATE, RV_RATE, SEED, STEPS, TIMEOUT_S, InvalidValue, Number,
+)  # fmt: skip
+
 __all__ = [
     "SweepConfigError", "RouteSelectionGrid", "ForecastDataGrid", "CoordinationGrid", "SweepConfig", "KINDS",
     "load_sweep", "parse_override",
@@ -59,13 +63,11 @@ class RouteSelectionGrid:
 
         _check_scenarios(self.scenarios, "route_selection")
         _check_members(self.methods, METHODS, "route_selection.methods")
-        if not self.targets or any(not 0 < t < 1 for t in self.targets):
-            raise SweepConfigError(f"route_selection.targets must be numbers in (0, 1), got {list(self.targets)}")
+        _check_numbers(self.targets, OPEN_RATE, "route_selection.targets")
         _check_common(self, "route_selection")
-        if self.period_steps < 1:
-            raise SweepConfigError("route_selection.period_steps must be >= 1")
-        if self.ldp_epsilon is not None and self.ldp_epsilon <= 0:
-            raise SweepConfigError("route_selection.ldp_epsilon must be > 0")
+        _check_number(self.period_steps, PERIOD_STEPS, "route_selection.period_steps")
+        if self.ldp_epsilon is not None:
+            _check_number(self.ldp_epsilon, EPSILON, "route_selection.ldp_epsilon")
         if self.forecaster is not None and not Path(self.forecaster).exists():
             raise SweepConfigError(f"route_selection.forecaster not found: {self.forecaster}")
 
@@ -92,10 +94,8 @@ class ForecastDataGrid:
 
     def validate(self) -> None:
         _check_scenarios(self.scenarios, "forecast_data")
-        if not self.spawn_rv_rates or any(not 0 <= r <= 1 for r in self.spawn_rv_rates):
-            raise SweepConfigError(f"forecast_data.spawn_rv_rates must be in [0, 1], got {list(self.spawn_rv_rates)}")
-        if self.radius_m <= 0:
-            raise SweepConfigError("forecast_data.radius_m must be > 0")
+        _check_numbers(self.spawn_rv_rates, RATE, "forecast_data.spawn_rv_rates")
+        _check_number(self.radius_m, RADIUS_M, "forecast_data.radius_m")
         _check_common(self, "forecast_data")
 
 
@@ -139,8 +139,7 @@ class CoordinationGrid:
 
         _check_scenarios(self.scenarios, "coordination")
         _check_members(self.methods, METHODS, "coordination.methods")
-        if not self.rates or any(not 0 < r <= 1 for r in self.rates):
-            raise SweepConfigError(f"coordination.rates must be numbers in (0, 1], got {list(self.rates)}")
+        _check_numbers(self.rates, RV_RATE, "coordination.rates")
         _check_common(self, "coordination")
         if self.forecaster is not None and not Path(self.forecaster).exists():
             raise SweepConfigError(f"coordination.forecaster not found: {self.forecaster}")
@@ -174,12 +173,14 @@ class SweepConfig:
       name: a label for progress lines.
       store: the SQLite results store (artefacts go to ``<store>.files/``).
       sumo_outputs: also write SUMO's tripinfo and edgeData per simulation job.
+      timeout_s: a job running longer is stopped and recorded as failed; None: no limit.
       route_selection, forecast_data, coordination: the grids; None when the file has no such table.
     """
 
     name: str
     store: Path
     sumo_outputs: bool = False
+    timeout_s: float | None = None
     route_selection: RouteSelectionGrid | None = None
     forecast_data: ForecastDataGrid | None = None
     coordination: CoordinationGrid | None = None
@@ -202,13 +203,28 @@ def _check_members(values: tuple, allowed: tuple, where: str) -> None:
             raise SweepConfigError(f"{where}: unknown {v!r}; choose from {', '.join(allowed)}")
 
 
+def _check_number(value, rule: Number, where: str):
+    """The CLI's validator (``experiments.validate``) on a sweep value: the same rule, the same words."""
+    try:
+        return rule.check(value)
+    except InvalidValue as exc:
+        raise SweepConfigError(f"{where} {exc}") from None
+
+
+def _check_numbers(values: tuple, rule: Number, where: str) -> None:
+    if not values:
+        raise SweepConfigError(f"{where} is empty")
+    for v in values:
+        _check_number(v, rule, where)
+
+
 def _check_common(grid, where: str) -> None:
-    if not grid.networks:
-        raise SweepConfigError(f"{where}.networks is empty")
-    if not grid.seeds or any(s < 0 for s in grid.seeds):
+    if not grid.networks or any(not str(n).strip() for n in grid.networks):
+        raise SweepConfigError(f"{where}.networks is empty or names an empty path")
+    if not grid.seeds:
         raise SweepConfigError(f"{where}.seeds must be a non-empty list of integers >= 0 (or a count)")
-    if grid.steps < 1:
-        raise SweepConfigError(f"{where}.steps must be >= 1")
+    _check_numbers(grid.seeds, SEED, f"{where}.seeds")
+    _check_number(grid.steps, STEPS, f"{where}.steps")
 
 
 def _coerce(value: Any, default: Any, key: str) -> Any:
@@ -299,9 +315,12 @@ def load_sweep(path: str | Path, overrides: tuple[str, ...] | list[str] = (), *,
     if unknown:
         raise SweepConfigError(f"unknown table(s) {', '.join(unknown)}; known: sweep, {', '.join(KINDS)}")
     head = dict(data.get("sweep", {}))
-    extra = sorted(set(head) - {"name", "store", "sumo_outputs"})
+    extra = sorted(set(head) - {"name", "store", "sumo_outputs", "timeout_s"})
     if extra:
-        raise SweepConfigError(f"[sweep]: unknown key(s) {', '.join(extra)}; known: name, store, sumo_outputs")
+        raise SweepConfigError(f"[sweep]: unknown key(s) {', '.join(extra)}; known: name, store, sumo_outputs, timeout_s")
+    timeout = head.get("timeout_s")
+    if timeout is not None:
+        timeout = float(_check_number(timeout, TIMEOUT_S, "sweep.timeout_s"))
     base = path.resolve().parent
     grids = {
         "route_selection": _grid(RouteSelectionGrid, data["route_selection"], "route_selection", base)
@@ -311,10 +330,14 @@ def load_sweep(path: str | Path, overrides: tuple[str, ...] | list[str] = (), *,
     }  # fmt: skip
     if not any(grids.values()):
         raise SweepConfigError(f"{path}: no experiment table; add one of {', '.join(f'[{k}]' for k in KINDS)}")
-    store_path = Path(store) if store is not None else base / str(_coerce(head.get("store", path.stem + ".sqlite"), "", "sweep.store"))
+    store_name = str(_coerce(head.get("store", path.stem + ".sqlite"), "", "sweep.store"))
+    if not store_name.strip():
+        raise SweepConfigError("sweep.store must name a file")
+    store_path = Path(store) if store is not None else base / store_name
     return SweepConfig(
         name=_coerce(head.get("name", path.stem), "", "sweep.name"),
         store=store_path.resolve(),
         sumo_outputs=_coerce(head.get("sumo_outputs", False), False, "sweep.sumo_outputs"),
+        timeout_s=timeout,
         **grids,
     )

@@ -17,6 +17,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Protocol
 
+from experiments.results import spec_fields
 from experiments.sweep.config import SweepConfig
 
 __all__ = ["Job", "RouteSelectionJob", "ForecastDataJob", "CoordinationSweepJob", "expand", "job_key"]
@@ -86,7 +87,7 @@ class _SpecJob:
     sumo_outputs: bool = False
 
     def config(self) -> dict:
-        cfg = {**asdict(self.spec), "net": self.net_label, "net_sha256": self.net_sha256}
+        cfg = {**spec_fields(self.spec), "net": self.net_label, "net_sha256": self.net_sha256}
         cfg.update(self._identity(cfg))
         if self.sumo_outputs:  # only then: the key of a job without outputs stays as it was
             cfg["sumo_outputs"] = True

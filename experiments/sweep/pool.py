@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import time
 import traceback
 from collections import deque
 from dataclasses import dataclass, field
@@ -45,6 +46,7 @@ class _Worker:
     process: Any
     conn: Any
     item: Any = field(default=None)
+    started: float = 0.0
 
 
 def _give(w: _Worker, queue: deque, args_of: Callable) -> None:
@@ -55,11 +57,23 @@ def _give(w: _Worker, queue: deque, args_of: Callable) -> None:
         queue.appendleft(item)
         return
     w.item = item
+    w.started = time.monotonic()
+
+
+def _stop(w: _Worker) -> None:
+    """Ends a worker that overran its job's time: SIGTERM, then SIGKILL after 5 s."""
+    w.process.terminate()
+    w.process.join(timeout=5)
+    if w.process.is_alive():
+        w.process.kill()
+        w.process.join()
+    w.conn.close()
 
 
 def run_pool(
     items: Iterable, workers: int, fn: Callable, args_of: Callable[[Any], tuple],
     on_result: Callable[[Any, str, Any], Iterable], *, env: dict[str, str] | None = None, ctx=None,
+    timeout_s: float | None = None,
 ) -> None:  # fmt: skip
     """Runs ``fn(*args_of(item))`` for every item in at most ``workers`` spawned processes.
 
@@ -70,9 +84,11 @@ def run_pool(
       args_of: item -> the arguments sent to the worker.
       on_result: called in the parent as ``on_result(item, kind, value)`` with kind
         ``ok`` (``value`` = what ``fn`` returned), ``error`` (an exception's text)
-        or ``crashed`` (``value`` = the process's exit code); it returns items
-        to queue again (e.g. a crashed one to retry), usually none.
+        , ``crashed`` (``value`` = the process's exit code) or ``timeout``
+        (``value`` = the limit; the worker was stopped); it returns items to
+        queue again (e.g. a crashed one to retry), usually none.
       env: environment variables set in each worker before its first job.
+      timeout_s: seconds one item may take; None: no limit.
     """
     ctx = ctx or mp.get_context("spawn")
     queue = deque(items)
@@ -99,7 +115,18 @@ def run_pool(
             busy = [w for w in pool if w.item is not None]
             if not busy:  # only dead idle workers: drop them and start fresh ones
                 continue
-            ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy]))
+            limit = None
+            if timeout_s is not None:
+                limit = max(0.0, min(w.started + timeout_s for w in busy) - time.monotonic())
+            ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=limit))
+            if timeout_s is not None:
+                now = time.monotonic()
+                for w in [w for w in busy if w.conn not in ready and now - w.started >= timeout_s]:
+                    item, w.item = w.item, None
+                    _stop(w)
+                    pool.remove(w)
+                    busy.remove(w)
+                    queue.extend(on_result(item, "timeout", timeout_s) or ())
             for w in busy:
                 if w.conn not in ready and w.process.sentinel not in ready:
                     continue

@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import shutil
 import sys
+import tempfile
 import time
 import traceback
 from collections import Counter
@@ -29,6 +30,7 @@ from typing import Callable, Sequence
 from experiments.progress import Progress
 from experiments.sweep.pool import run_pool
 from experiments.sweep.store import SweepStore, files_dir
+from mtjax.files import part_path, remove_stale_parts
 
 __all__ = ["execute", "run_jobs", "run_jobs_ray", "SweepReport", "RayUnavailable", "worker_env"]
 
@@ -79,7 +81,10 @@ def execute(store_path: str, job) -> str:
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     key = job.key()
     root = files_dir(store_path)
-    tmp = root / f".tmp-{key}-{os.getpid()}"
+    tmp = part_path(root / key)  # a killed worker's leftover is removed by the parent (remove_stale_parts)
+    scratch = part_path(root / f"{key}.scratch")  # the job's temp files (tempfile's folder) live here too
+    scratch.mkdir(parents=True)
+    saved_tempdir, tempfile.tempdir = tempfile.tempdir, str(scratch)
     t0 = time.perf_counter()
     result, files, error = None, [], None
     try:
@@ -91,8 +96,10 @@ def execute(store_path: str, job) -> str:
         error = f"{type(exc).__name__}: {exc}\n{tail}"
         files = []
     finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        tempfile.tempdir = saved_tempdir
+        for leftover in (tmp, scratch):
+            if leftover.exists():
+                shutil.rmtree(leftover, ignore_errors=True)
     status = "failed" if error is not None else "done"
     with SweepStore(store_path) as store:
         store.record(key, job.kind, job.config(), status, result=result, error=error, files=files,
@@ -127,7 +134,7 @@ def _report(jobs: Sequence, store_path: Path, ran: int, t0: float) -> SweepRepor
 
 def run_jobs(
     jobs: Sequence, store_path: str | Path, *, workers: int, label: str = "sweep",
-    job_fn: Callable[[str, object], str] = execute, max_crashes: int = 2,
+    job_fn: Callable[[str, object], str] = execute, max_crashes: int = 2, timeout_s: float | None = None,
 ) -> SweepReport:  # fmt: skip
     """Runs the jobs without a ``done`` row in ``workers`` spawned processes, with a progress bar and ETA.
 
@@ -138,6 +145,8 @@ def run_jobs(
       job_fn: the worker function ``(store_path, job) -> status`` (tests inject one).
       max_crashes: times a job may take its worker process down (signal, segfault) and be
         retried in a fresh worker before it is recorded as failed.
+      timeout_s: a job running longer is stopped (its worker killed, its temp folder removed)
+        and recorded as failed with the reason; None: no limit.
     """
     store_path = Path(store_path)
     t0 = time.perf_counter()
@@ -164,6 +173,13 @@ def run_jobs(
                         store.record(job.key(), job.kind, job.config(), "failed",
                                      error=f"WorkerDied: its worker process died {crashes[job.key()]} times "
                                      f"(last exit code {value})")  # fmt: skip
+            elif kind == "timeout":
+                remove_stale_parts(files_dir(store_path))
+                print(f"{label}: {job.kind} {job.key()} ran past {value:g} s and was stopped", file=sys.stderr)
+                with SweepStore(store_path) as store:
+                    store.record(job.key(), job.kind, job.config(), "failed",
+                                 error=f"Timeout: ran longer than the job timeout of {value:g} s and was stopped",
+                                 wall_s=float(value))  # fmt: skip
             elif kind == "error":  # job_fn itself failed (execute records the job's own errors)
                 with SweepStore(store_path) as store:
                     store.record(job.key(), job.kind, job.config(), "failed", error=str(value))
@@ -173,7 +189,10 @@ def run_jobs(
             bar.update(tally["done"], f"({tally['failed']} failed)")
             return []
 
-        run_pool(todo, workers, job_fn, lambda j: (str(store_path), j), on_result, env=worker_env())
+        try:
+            run_pool(todo, workers, job_fn, lambda j: (str(store_path), j), on_result, env=worker_env(), timeout_s=timeout_s)
+        finally:
+            remove_stale_parts(files_dir(store_path))  # temp folders of workers that died or were stopped
     return _report(jobs, store_path, tally["ran"], t0)
 
 

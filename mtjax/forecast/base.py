@@ -16,6 +16,7 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
+from mtjax.files import atomic_write
 from mtjax.forecast.dataset import ForecastSeries
 from mtjax.graph import RoadGraph
 
@@ -100,9 +101,7 @@ def save_model_file(path: str | os.PathLike, name: str, config: Mapping[str, Any
     p.parent.mkdir(parents=True, exist_ok=True)
     header = json.dumps({"model": name, "config": dict(config)})
     payload = {f"a/{k}": np.asarray(v) for k, v in arrays.items()}
-    tmp = p.with_name(p.name + ".tmp.npz")
-    np.savez_compressed(tmp, __header__=np.array(header), **payload)
-    os.replace(tmp, p)
+    atomic_write(p, lambda tmp: np.savez_compressed(tmp, __header__=np.array(header), **payload), suffix=".npz")
 
 
 def load_model_file(path: str | os.PathLike, name: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:

@@ -29,16 +29,14 @@ This module is host-side numpy (shapes depend on data, nothing here is jitted).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Literal, NamedTuple
 
 import numpy as np
 
+from mtjax.files import atomic_write, file_sha256, write_text_atomic
 from mtjax.graph import RoadGraph
 
 __all__ = [
@@ -183,51 +181,32 @@ def _validate(ds: ForecastDataset) -> None:
         raise DatasetError(f"inconsistent shapes: {len(ds.seeds)} seeds for {shape[0]} runs")
 
 
-def file_sha256(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file (for ``network_sha256``)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def save_dataset(ds: ForecastDataset, directory: str | os.PathLike) -> Path:
-    """Writes ``ds`` to ``directory`` atomically (temp dir, then rename).
+    """Writes ``ds`` into ``directory``: its two files, each atomically, and nothing else.
 
-    An existing dataset at ``directory`` is replaced only once the new one is
-    completely written.
+    ``dataset.npz`` goes first and ``meta.json`` (which records the data file's
+    SHA-256) last, so a reader either sees the complete new dataset or a
+    mismatch it reports. Other files in ``directory`` are never touched.
 
     Returns:
       The dataset directory.
     """
     target = Path(directory)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
-    try:
-        arrays = {n: getattr(ds, n) for n in (*STEP_ARRAYS, "senders", "receivers", "length")}
-        np.savez_compressed(tmp / DATA_FILE, **arrays)
-        meta = {
-            "format": FORMAT_VERSION,
-            "network": ds.network,
-            "network_sha256": ds.network_sha256,
-            "scenario": ds.scenario,
-            "seeds": list(ds.seeds),
-            "steps": ds.n_steps,
-            "features": dict(ds.features),
-            "created_by": ds.created_by,
-        }
-        (tmp / META_FILE).write_text(json.dumps(meta, indent=1) + "\n")
-        old = None
-        if target.exists():
-            old = target.with_name(f".{target.name}.old-{os.getpid()}")
-            os.replace(target, old)
-        os.replace(tmp, target)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    target.mkdir(parents=True, exist_ok=True)
+    arrays = {n: getattr(ds, n) for n in (*STEP_ARRAYS, "senders", "receivers", "length")}
+    atomic_write(target / DATA_FILE, lambda tmp: np.savez_compressed(tmp, **arrays), suffix=".npz")
+    meta = {
+        "format": FORMAT_VERSION,
+        "network": ds.network,
+        "network_sha256": ds.network_sha256,
+        "scenario": ds.scenario,
+        "seeds": list(ds.seeds),
+        "steps": ds.n_steps,
+        "features": dict(ds.features),
+        "created_by": ds.created_by,
+        "data_sha256": file_sha256(target / DATA_FILE),
+    }
+    write_text_atomic(target / META_FILE, json.dumps(meta, indent=1) + "\n")
     return target
 
 
@@ -281,6 +260,8 @@ def load_dataset(directory: str | os.PathLike, *, expect_sha256: str | None = No
     )
     if "steps" in meta and int(meta["steps"]) != ds.n_steps:
         raise DatasetError(f"inconsistent shapes: meta.json says {meta['steps']} steps, arrays have {ds.n_steps}")
+    if meta.get("data_sha256") and file_sha256(d / DATA_FILE) != meta["data_sha256"]:
+        raise DatasetError(f"{d / DATA_FILE} does not match {META_FILE} (a write was interrupted?); collect it again")
     return ds
 
 

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mtjax.files import atomic_write
 from mtjax.graph import RoadGraph, max_degree, padded_neighbours
 
 __all__ = ["PropagationParams", "fit", "predict", "rollout", "rollout_many", "arc_weights", "save", "load"]
@@ -360,7 +361,7 @@ def rollout_many(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, h
 
 def save(path: str | Path, params: PropagationParams) -> None:
     """Writes parameters to an ``.npz`` file (host; not jittable)."""
-    np.savez(Path(path), **{k: np.asarray(v) for k, v in params._asdict().items()})
+    atomic_write(path, lambda tmp: np.savez(tmp, **{k: np.asarray(v) for k, v in params._asdict().items()}), suffix=".npz")
 
 
 def load(path: str | Path, graph: RoadGraph | None = None) -> PropagationParams:
@@ -373,14 +374,30 @@ def load(path: str | Path, graph: RoadGraph | None = None) -> PropagationParams:
     Raises:
       ValueError: missing arrays or shapes that do not match ``graph``.
     """
-    with np.load(Path(path)) as data:
-        missing = [k for k in PropagationParams._fields if k not in data]
-        if missing:
-            raise ValueError(f"{path}: not a propagation parameter file (missing {missing})")
-        params = PropagationParams(**{k: jnp.asarray(data[k]) for k in PropagationParams._fields})
+    try:
+        with np.load(Path(path), allow_pickle=False) as data:
+            missing = [k for k in PropagationParams._fields if k not in data]
+            if missing:
+                raise ValueError(f"{path}: not a propagation parameter file (missing {missing})")
+            params = PropagationParams(**{k: jnp.asarray(data[k]) for k in PropagationParams._fields})
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except (OSError, EOFError, ValueError) as exc:  # zip, pickle and format errors alike
+        if str(exc).startswith(f"{path}:"):
+            raise
+        raise ValueError(f"{path}: not a propagation parameter file (.npz from `mtjax forecast fit`)") from None
     if graph is not None:
-        if params.intercept.shape[0] != graph.n_segments:
+        if params.intercept.shape[0] != graph.n_segments or params.neighbours.shape[0] != graph.n_segments:
             raise ValueError(
                 f"{path}: parameters for {params.intercept.shape[0]} segments, graph has {graph.n_segments}"
             )
+        n = graph.n_segments
+        nb = np.asarray(params.neighbours, np.int64)
+        row = np.arange(n)[:, None]
+        arcs = np.asarray(graph.senders, np.int64) * n + np.asarray(graph.receivers, np.int64)
+        in_range = (nb >= 0) & (nb < n)
+        ok = in_range & ((nb == row) | np.isin(np.where(in_range, nb, 0) * n + row, arcs))
+        if not ok.all():
+            raise ValueError(f"{path}: parameters were fitted on another network (a coefficient names a "
+                             f"predecessor that is not one here)")
     return params

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -19,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from flax import serialization
 
+from mtjax.files import write_bytes_atomic
 from mtjax.intersection.dqn import DQNConfig, QNetwork
 from mtjax.intersection.obs import ObsConfig, obs_dim
 
@@ -42,21 +41,12 @@ def _paths(path: str | Path) -> tuple[Path, Path]:
     return stem.with_suffix(".msgpack"), stem.with_suffix(".json")
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data)
-    os.chmod(tmp, 0o644)  # mkstemp makes 0600; checkpoints are shared files
-    os.replace(tmp, path)
-
-
 def save(path: str | Path, params, dqn: DQNConfig, obs: ObsConfig, meta: dict) -> Path:
     """Writes ``path.msgpack`` and ``path.json``; returns the JSON path."""
     p_params, p_json = _paths(path)
-    _write_atomic(p_params, serialization.to_bytes(jax.device_get(params)))
+    write_bytes_atomic(p_params, serialization.to_bytes(jax.device_get(params)))
     doc = {"dqn": dataclasses.asdict(dqn), "obs": dataclasses.asdict(obs), "obs_dim": obs_dim(obs), **meta}
-    _write_atomic(p_json, (json.dumps(doc, indent=1) + "\n").encode())
+    write_bytes_atomic(p_json, (json.dumps(doc, indent=1) + "\n").encode())
     return p_json
 
 
