@@ -39,7 +39,7 @@ from experiments.common import CliError, add_overwrite, compilation_cache, resol
 from experiments.inputs import check_checkpoint, check_forecaster, forecaster_identity
 from experiments.figures import savefig_atomic
 from experiments.outdir import claim_folder, config_of
-from experiments.validate import COUNT, DEMAND_SCALE, RV_RATE, STEPS, WORKERS, name_list, number_list
+from experiments.validate import COUNT, DEMAND_SCALE, RV_RATE, STEPS, WORKERS, name_list, number_list, one_name, nonempty_text
 from experiments.parallel import run_stored_jobs
 from experiments.results import spec_fields, write_json_atomic
 from mtjax.files import file_sha256, write_text_atomic
@@ -222,6 +222,8 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
         "collisions": pairs["pairs"],
         "collision_pairs": pairs,
         "teleports": m["teleports"],
+        "backlog_max": m["backlog_max"],
+        "backlog_end": m["backlog_end"],
         "junction_collisions": pairs["inside"],
         "metrics": m,
         "controller": res.controller,
@@ -264,6 +266,7 @@ def _run_row(r: dict) -> dict:
     pairs = r.get("collision_pairs") or {}
     row = {k: r.get(k, "priority" if k == "physics" else None) for k in RUN_FIELDS}
     row["junction_collisions"] = r["junction_collisions"]
+    row["backlog_max"] = int(r.get("backlog_max") or 0)  # results from before it was measured: 0
     row["rv_controlled_collisions"] = (pairs.get("inside_rv_controlled") or {}).get("total", 0)
     for k in COLLISION_FIELDS:
         row[f"coll_{k}"] = pairs.get(k, 0)
@@ -295,6 +298,7 @@ def summarize(results: list[dict], config: dict) -> dict:
             "junction_collisions": int(sum(r["junction_collisions"] for r in rows)),
             "rv_controlled_collisions": int(sum(r["rv_controlled_collisions"] for r in rows)),
             "teleports": int(sum(r["teleports"] for r in rows)),
+            "backlog_max": int(max(r["backlog_max"] for r in rows)),
         }  # fmt: skip
         for k in COLLISION_FIELDS:
             cell[f"coll_{k}"] = int(sum(r[f"coll_{k}"] for r in rows))
@@ -303,7 +307,7 @@ def summarize(results: list[dict], config: dict) -> dict:
 
 
 def write_csv(summary: dict, path: Path) -> Path:
-    fields = [*RUN_FIELDS, "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
+    fields = [*RUN_FIELDS, "backlog_max", "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
     buf = io.StringIO(newline="")
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()
@@ -401,7 +405,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of RV rates in (0, 1] (default 0.5,0.6,0.8); notl / tl replay each rate's demand without RVs")
     p.add_argument("--methods", type=name_list(METHODS, what="method", everything=None), default=",".join(DEFAULT_METHODS),
                    help=f"comma list of {', '.join(METHODS)} (default all but resv_go); see docs/intersection.md")
-    p.add_argument("--physics", default="priority", choices=PHYSICS,
+    p.add_argument("--physics", default="priority", type=one_name(PHYSICS, what="--physics"),
                    help="junction physics: priority (default; the controlled junctions unsignalized, HVs yield by "
                         "SUMO's rules) or allgreen (the paper's reference code: lights forced to all-green G); "
                         "junction collision checks are on in both")
@@ -415,7 +419,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Stop/Go checkpoint stem from `mtjax train intersection` (default: the shipped Colorado Springs one)")
     p.add_argument("--forecaster", default=None, help="propagation parameters (.npz) for ours' coordinator (optional)")
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
-    p.add_argument("--out", required=True, help="output folder (jobs/, summary.json, summary.csv, waiting_bar.png)")
+    p.add_argument("--out", type=nonempty_text, required=True, help="output folder (jobs/, summary.json, summary.csv, waiting_bar.png)")
     add_overwrite(p)
 
 
@@ -483,12 +487,12 @@ def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc
     write_csv(summary, out / "summary.csv")
     png = bar_chart(summary, out / "waiting_bar.png") if summary["cells"] else None
     print(f"{'physics':8} {'scenario':8} {'method':9} {'rate':>5} {'seeds':>5} {'wait s':>8} {'ci95':>6} {'entered':>8} "
-          f"{'arrived':>8} {'coll':>5} {'in-jn':>5} {'in-RV':>5} {'telep':>5}")  # fmt: skip
+          f"{'arrived':>8} {'coll':>5} {'in-jn':>5} {'in-RV':>5} {'telep':>5} {'backlog':>7}")  # fmt: skip
     for c in summary["cells"]:
         ci = "" if c["ci95_s"] is None else f"{c['ci95_s']:.2f}"
         print(f"{c['physics']:8} {c['scenario']:8} {c['method']:9} {c['rv_rate']:5.2f} {c['seeds']:5d} {c['avg_waiting_s']:8.2f} "
               f"{ci:>6} {c['vehicles']:8.1f} {c['arrived']:8.1f} {c['collisions']:5d} {c['junction_collisions']:5d} "
-              f"{c['rv_controlled_collisions']:5d} {c['teleports']:5d}")  # fmt: skip
+              f"{c['rv_controlled_collisions']:5d} {c['teleports']:5d} {c['backlog_max']:7d}")  # fmt: skip
     print(f"wrote {out / 'summary.json'}, {out / 'summary.csv'}" + (f", {png}" if png else ""))
     if failed:
         print(f"{len(failed)} job(s) failed; first: {failed[0]}", file=sys.stderr)

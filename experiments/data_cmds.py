@@ -13,7 +13,7 @@ import numpy as np
 from experiments.common import CliError, add_overwrite, resolve_network, scenarios_arg
 from experiments.outdir import claim_folder, config_of
 from experiments.parallel import run_parallel
-from experiments.validate import COUNT, RADIUS_M, RATE, SEED, STEPS, WORKERS
+from experiments.validate import COUNT, RADIUS_M, RATE, SEED, STEPS, WORKERS, nonempty_text
 from mtjax.files import remove_stale_parts, write_json_atomic
 from mtjax.forecast.dataset import DATA_FILE, META_FILE, ForecastDataset, save_dataset
 from sumo_shell.collect import RUN_ARRAYS, RunSpec, collect_run
@@ -31,7 +31,7 @@ def add_collect_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spawn-rv-rate", type=RATE, default=0.55, help="RV probability at spawn (default 0.55)")
     p.add_argument("--radius", type=RADIUS_M, default=30.0, help="sensing radius, m, in (0, 10000] (default 30)")
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
-    p.add_argument("--out", required=True,
+    p.add_argument("--out", type=nonempty_text, required=True,
                    help="dataset folder; finished runs are cached in OUT.runs/, keyed by every setting that changes them")  # fmt: skip
     p.add_argument("--resume", action="store_true",
                    help="insist on resuming: refuse (naming the setting) when OUT.runs/ holds these runs under other settings")  # fmt: skip

@@ -13,7 +13,7 @@ import numpy as np
 
 from experiments.common import CliError, add_overwrite
 from experiments.outdir import claim_file, json_written_by
-from experiments.validate import RIDGE
+from experiments.validate import RIDGE, nonempty_text
 from mtjax.files import atomic_write, write_text_atomic
 from mtjax.forecast import propagation
 from mtjax.forecast.dataset import DatasetError, load_dataset, split_by_run, target_series
@@ -26,8 +26,8 @@ def prior_path(params_path: str | Path) -> Path:
 
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="dataset folder from `mtjax data collect`")
-    p.add_argument("--out", required=True, help="parameter file to write (.npz)")
+    p.add_argument("--data", type=nonempty_text, required=True, help="dataset folder from `mtjax data collect`")
+    p.add_argument("--out", type=nonempty_text, required=True, help="parameter file to write (.npz)")
     p.add_argument("--no-self-term", action="store_true", help="the paper's formula literally (no a_e X_t[e] term)")
     p.add_argument("--ridge", type=RIDGE, default=1e-5, help="relative ridge for rank-deficient segments (>= 0)")
     add_overwrite(p)

@@ -9,7 +9,7 @@ from experiments.common import add_overwrite, resolve_network
 from experiments.outdir import claim_folder, config_of
 from experiments.progress import Progress
 from experiments.results import write_json_atomic
-from experiments.validate import RATE, SEED, STEPS, one_name
+from experiments.validate import RATE, SEED, STEPS, one_name, nonempty_text
 from sumo_shell.loop import ShortestRouteBaseline, run_loop
 from sumo_shell.scenarios import TIMES_OF_DAY, build_scenario, scenario_config
 from sumo_shell.session import SessionConfig, SumoSession
@@ -22,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spawn-rv-rate", type=RATE, default=0.55, help="RV probability at spawn (default 0.55)")
     p.add_argument("--seed", type=SEED, default=0, help="seed of demand and SUMO (default 0)")
     p.add_argument("--steps", type=STEPS, default=1000, help="simulation steps of 1 s (default 1000)")
-    p.add_argument("--out", default="results/run", help="output folder (default results/run)")
+    p.add_argument("--out", type=nonempty_text, default="results/run", help="output folder (default results/run)")
     add_overwrite(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from experiments.common import CliError, add_overwrite, resolve_network
+from experiments.validate import nonempty_text
 from experiments.outdir import claim_file
 from sumo_shell.network import load_network
 from sumo_shell.osm import KEPT_HIGHWAY_TYPES, import_osm
@@ -36,7 +37,7 @@ def info(args: argparse.Namespace) -> int:
 
 def add_import_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("osm", help="OpenStreetMap extract (.osm or .osm.gz)")
-    p.add_argument("--out", help="output network (default: next to the input, .net.xml)")
+    p.add_argument("--out", type=nonempty_text, help="output network (default: next to the input, .net.xml)")
     p.add_argument(
         "--keep",
         default=",".join(KEPT_HIGHWAY_TYPES),

@@ -158,8 +158,6 @@ def claim_file(path: str | Path, *, overwrite: bool, ours: Callable[[Path], bool
         raise CliError(f"{flag} {p} is a folder, not a file")
     if p.exists() and not overwrite and not (ours is not None and ours(p)):
         raise CliError(f"{flag} {p} exists and was not written by mtjax; give another {flag}, or --overwrite to replace it")
-    if not p.parent.exists():
-        p.parent.mkdir(parents=True)
     return p
 
 

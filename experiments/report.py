@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.common import CliError, add_overwrite
+from experiments.validate import nonempty_text
 from experiments.outdir import claim_file
 from mtjax.files import write_text_atomic
 from experiments.stats import mean_ci
@@ -129,7 +130,7 @@ def forecast_section(files: list[Path]) -> list[str]:
                 out.append(row)
         fit = {m: d.get("fit_s", {}).get(m) for _, d in docs for m in d.get("fit_s", {})}
         out += ["", "Fit seconds: " + ", ".join(f"{m} {fit[m]:.1f}" for m in models if fit.get(m) is not None), ""]
-    out.append("Commands: " + "; ".join(f"`{d['command'] if d['command'] != 'forecast' else 'mtjax-bench forecast'} --data {d['data']} "
+    out.append("Commands: " + "; ".join(f"`{d['command'] if d['command'] != 'forecast' else 'mtjax-bench forecast'} --data {Path(d['data']).name} "
                                        f"--models {','.join(d['models'])} --target {d['target']}`" for docs in meta.values() for _, d in docs))  # fmt: skip
     return out
 
@@ -309,7 +310,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--forecast", action="append", default=None,
                    help="`mtjax-bench forecast --json` result file (repeatable; default: experiments/results/forecast/*.json)")
     p.add_argument("--findings", default=None, help="a Markdown file of hand-written findings to put first")
-    p.add_argument("--out", default=str(DEFAULT_OUT), help="report path (default results/REPORT.md); figures go to report_figures/ beside it; an existing file "
+    p.add_argument("--out", type=nonempty_text, default=str(DEFAULT_OUT), help="report path (default results/REPORT.md); figures go to report_figures/ beside it; an existing file "
                    "is replaced only if it is an mtjax report (or with --overwrite)")
     add_overwrite(p)
 
@@ -323,6 +324,13 @@ def main(args: argparse.Namespace) -> int:
     for f in forecasts:
         if not f.exists():
             raise CliError(f"forecast result file not found: {f}")
+        try:
+            doc = json.loads(f.read_text())
+            ok = isinstance(doc, dict) and {"target", "results", "data", "command"} <= set(doc)
+        except (OSError, UnicodeDecodeError, ValueError):
+            ok = False
+        if not ok:
+            raise CliError(f"--forecast {f}: not a result file of `mtjax-bench forecast --out` (forecast.json)")
     findings = Path(args.findings) if args.findings else None
     if findings is not None and not findings.exists():
         raise CliError(f"findings file not found: {findings}")

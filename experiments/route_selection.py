@@ -22,7 +22,7 @@ import numpy as np
 from experiments.common import add_overwrite, compilation_cache, resolve_network, scenarios_arg
 from experiments.inputs import check_forecaster, forecaster_identity
 from experiments.outdir import claim_folder, config_of
-from experiments.validate import COUNT, DEMAND_SCALE, EPSILON, OPEN_RATE, PERIOD_STEPS, STEPS, WORKERS, name_list, number_list
+from experiments.validate import COUNT, DEMAND_SCALE, EPSILON, OPEN_RATE, PERIOD_STEPS, STEPS, WORKERS, name_list, number_list, nonempty_text
 from mtjax.files import write_text_atomic
 from experiments.forecast_cmds import prior_path
 from experiments.parallel import run_stored_jobs
@@ -148,6 +148,8 @@ def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
         defs = {}
         for m, r in by.items():
             row[f"si_{m}"] = r["shortage"]["segment_time_mean"]
+            row[f"teleports_{m}"] = r["metrics"].get("teleports", 0)
+            row[f"backlog_max_{m}"] = r["metrics"].get("backlog_max", 0)  # results from before it was measured: 0
             defs[m] = {k: r["shortage"][k] for k in ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed")}
             if m in ("paper", "ours"):
                 row[f"reroutes_{m}"] = r["controller"].get("reroutes", 0)
@@ -224,7 +226,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--period", type=PERIOD_STEPS, default=10, help="coordinator round every K steps (default 10)")
     p.add_argument("--demand-scale", type=DEMAND_SCALE, default=1.0, help="multiplies every inflow (default 1; 3: near gridlock)")
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
-    p.add_argument("--out", required=True, help="output folder (jobs/, summary.json, figures)")
+    p.add_argument("--out", type=nonempty_text, required=True, help="output folder (jobs/, summary.json, figures)")
     add_overwrite(p)
 
 
@@ -326,10 +328,11 @@ def aggregate_markdown(summary: dict) -> str:
 
 def _print_table(summary: dict) -> None:
     print(f"{'scenario':8} {'target':>6} {'seed':>4} {'share':>6} {'SI base':>8} {'paper':>8} {'ours':>8} {'floor':>8} "
-          f"{'red.ours':>8} {'red.paper':>9} {'red.common':>10} {'reroutes':>8} {'+vkm':>7}")  # fmt: skip
+          f"{'red.ours':>8} {'red.paper':>9} {'red.common':>10} {'reroutes':>8} {'+vkm':>7} {'telep':>5} {'backlog':>7}")  # fmt: skip
     for r in summary["runs"]:
         f = lambda k: f"{r[k]:.4f}" if isinstance(r.get(k), float) else "-"  # noqa: E731
         print(f"{r['scenario']:8} {r['target']:6.2f} {r['seed']:4d} {r.get('overall_rv_share', float('nan')):6.3f} "
               f"{f('si_baseline'):>8} {f('si_paper'):>8} {f('si_ours'):>8} {f('si_floor'):>8} {f('reduction'):>8} "
               f"{f('reduction_paper'):>9} {f('reduction_common'):>10} {r.get('reroutes_ours', '-'):>8} "
-              f"{f('extra_vkm_ours'):>7}")  # fmt: skip
+              f"{f('extra_vkm_ours'):>7} {max(v for k, v in r.items() if k.startswith('teleports_')):5d} "
+              f"{max(v for k, v in r.items() if k.startswith('backlog_max_')):7d}")  # fmt: skip

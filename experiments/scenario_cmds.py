@@ -7,7 +7,7 @@ import argparse
 from experiments.common import add_overwrite, resolve_network
 from experiments.outdir import claim_folder, config_of
 from experiments.results import write_json_atomic
-from experiments.validate import DEMAND_SCALE, RATE, SEED, WINDOW_S, one_name
+from experiments.validate import DEMAND_SCALE, RATE, SEED, WINDOW_S, one_name, nonempty_text
 from sumo_shell.scenarios import TIMES_OF_DAY, build_scenario, scenario_config
 
 
@@ -25,7 +25,7 @@ def add_build_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--demand-scale", type=DEMAND_SCALE, default=1.0, help="multiplies all inflows (default 1)")
     p.add_argument("--window", type=WINDOW_S, default=1000.0, help="departure window, s (default 1000)")
     p.add_argument("--seed", type=SEED, default=0, help="demand seed (default 0)")
-    p.add_argument("--out", required=True, help="output folder for .rou.xml and .sumocfg")
+    p.add_argument("--out", type=nonempty_text, required=True, help="output folder for .rou.xml and .sumocfg")
     add_overwrite(p)
 
 

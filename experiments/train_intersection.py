@@ -27,7 +27,8 @@ import numpy as np
 from experiments.common import CliError, add_overwrite, compilation_cache, resolve_network
 from experiments.figures import savefig_atomic
 from experiments.outdir import claim_file
-from experiments.validate import RATE, SEED, STEPS
+from experiments.validate import RATE, SEED, STEPS, one_name, nonempty_text
+from sumo_shell.physics import PHYSICS
 from experiments.progress import Progress
 
 SCENARIO_CYCLE = ("morning", "evening", "night")
@@ -234,10 +235,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reward", choices=("paper", "pressure"), default="paper",
                    help="paper: r_L = +w (Go) / -w (Stop), the paper's; pressure: Go pays w - w_c, w_c the longest "
                         "wait of a conflicting direction (default paper)")
-    p.add_argument("--physics", default="priority", choices=("priority", "allgreen"),
+    p.add_argument("--physics", default="priority", type=one_name(PHYSICS, what="--physics"),
                    help="junction physics of training: priority (default) or allgreen (the paper's reference code); "
                         "recorded in the checkpoint, and runs under another physics refuse it")
-    p.add_argument("--out", default="results/stopgo", help="checkpoint path stem: writes OUT.msgpack, OUT.json, OUT.png")
+    p.add_argument("--out", type=nonempty_text, default="results/stopgo", help="checkpoint path stem: writes OUT.msgpack, OUT.json, OUT.png")
     add_overwrite(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

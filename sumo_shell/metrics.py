@@ -15,6 +15,8 @@ __all__ = ["RunMetrics", "CollisionLog"]
 class RunMetrics:
     """Network-wide counters of one run.
 
+    ``backlog_max`` / ``backlog_end``: the most vehicles waiting to be inserted
+    (due to depart, no room at their first lane) at any step, and at the last.
     ``avg_waiting_s`` is the mean, over every vehicle that entered the network,
     of the seconds it spent below 0.1 m/s (SUMO's waiting definition, the same
     as tripinfo's ``waitingTime``), vehicles still driving at the end included.
@@ -26,6 +28,8 @@ class RunMetrics:
     arrived: int = 0
     teleported: int = 0
     collided: int = 0
+    backlog_max: int = 0
+    backlog_end: int = 0
     vehicle_m: float = 0.0
     _waiting: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
     _seen: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
@@ -37,6 +41,8 @@ class RunMetrics:
         self.arrived += counts.arrived
         self.teleported += counts.teleported
         self.collided += counts.collided
+        self.backlog_end = counts.backlog
+        self.backlog_max = max(self.backlog_max, counts.backlog)
         self.vehicle_m += float(snap.speed.sum()) * self.step_length_s
         if snap.vid.size:
             need = int(snap.vid.max()) + 1
@@ -72,6 +78,8 @@ class RunMetrics:
             "avg_waiting_s": round(self.avg_waiting_s, 4),
             "teleports": self.teleported,
             "collisions": self.collided,
+            "backlog_max": self.backlog_max,
+            "backlog_end": self.backlog_end,
             "rv_share": round(self.rv_share, 4),
             "vehicle_km": round(self.vehicle_m / 1000.0, 3),
         }

@@ -111,6 +111,7 @@ class StepCounts(NamedTuple):
     arrived: int
     teleported: int
     collided: int
+    backlog: int = 0  # vehicles due to depart that could not be inserted yet (SUMO's pending vehicles)
 
 
 class SumoSession:
@@ -184,6 +185,7 @@ class SumoSession:
             sim.getArrivedNumber(),
             sim.getStartingTeleportNumber(),
             sim.getCollidingVehiclesNumber(),
+            len(sim.getPendingVehicles()),
         )
 
     def vehicles_remaining(self) -> int:

@@ -16,7 +16,8 @@ class FakeJob:
 
     ``behaviour``: ``ok``; ``raise`` (a ValueError while ``flag`` exists);
     ``kill_once`` (SIGKILLs its worker the first time, marked by ``flag``);
-    ``kill`` (always SIGKILLs its worker); ``files`` (writes an artefact).
+    ``kill`` (always SIGKILLs its worker); ``files`` (writes an artefact); ``sleep``
+    (writes a temp file into the job's scratch folder, then sleeps ``flag`` seconds).
     """
 
     name: str
@@ -38,6 +39,13 @@ class FakeJob:
             os.kill(os.getpid(), signal.SIGKILL)
         if self.behaviour == "kill":
             os.kill(os.getpid(), signal.SIGKILL)
+        if self.behaviour == "sleep":
+            import tempfile
+            import time
+
+            with tempfile.NamedTemporaryFile(delete=False) as fh:  # lands in the job's scratch folder
+                fh.write(b"half")
+            time.sleep(float(self.flag))
         files = []
         if self.behaviour == "files":
             folder.mkdir(parents=True, exist_ok=True)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from experiments.common import CliError, add_overwrite
 from experiments.outdir import claim_file
-from experiments.validate import TIMEOUT_S, WORKERS
+from experiments.validate import TIMEOUT_S, WORKERS, nonempty_text
 from mtjax.files import write_text_atomic
 from experiments.sweep.config import SweepConfig, SweepConfigError, load_sweep
 
@@ -168,7 +168,7 @@ def status(args: argparse.Namespace) -> int:
 
 def add_example_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tiny", action="store_true", help="a few short jobs (under a minute with 2 workers)")
-    p.add_argument("--out", required=True, help="the TOML file to write (an existing file: only with --overwrite, "
+    p.add_argument("--out", type=nonempty_text, required=True, help="the TOML file to write (an existing file: only with --overwrite, "
                    "unless it is an unedited example)")  # fmt: skip
     add_overwrite(p)
 

@@ -34,6 +34,7 @@ def _serve(conn, fn: Callable, env: dict[str, str]) -> None:
             return
         if args is None:
             return
+        conn.send(("started", None))  # the job's time (for a timeout) counts from here, not from the worker's start
         try:
             reply = ("ok", fn(*args))
         except Exception as exc:  # noqa: BLE001 - reported to the parent, the worker lives on
@@ -46,7 +47,7 @@ class _Worker:
     process: Any
     conn: Any
     item: Any = field(default=None)
-    started: float = 0.0
+    started: float | None = None  # when the worker began the item (None: not yet)
 
 
 def _give(w: _Worker, queue: deque, args_of: Callable) -> None:
@@ -57,7 +58,7 @@ def _give(w: _Worker, queue: deque, args_of: Callable) -> None:
         queue.appendleft(item)
         return
     w.item = item
-    w.started = time.monotonic()
+    w.started = None
 
 
 def _stop(w: _Worker) -> None:
@@ -116,12 +117,14 @@ def run_pool(
             if not busy:  # only dead idle workers: drop them and start fresh ones
                 continue
             limit = None
-            if timeout_s is not None:
-                limit = max(0.0, min(w.started + timeout_s for w in busy) - time.monotonic())
+            running = [w.started for w in busy if w.started is not None]
+            if timeout_s is not None and running:
+                limit = max(0.0, min(running) + timeout_s - time.monotonic())
             ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=limit))
             if timeout_s is not None:
                 now = time.monotonic()
-                for w in [w for w in busy if w.conn not in ready and now - w.started >= timeout_s]:
+                late = [w for w in busy if w.conn not in ready and w.started is not None and now - w.started >= timeout_s]
+                for w in late:
                     item, w.item = w.item, None
                     _stop(w)
                     pool.remove(w)
@@ -130,10 +133,15 @@ def run_pool(
             for w in busy:
                 if w.conn not in ready and w.process.sentinel not in ready:
                     continue
-                item, w.item = w.item, None
                 try:
                     kind, value = w.conn.recv()
+                    if kind == "started":
+                        w.started = time.monotonic()
+                        continue
                 except (EOFError, OSError):  # the process died with the job in hand
+                    kind, value = "crashed", None
+                item, w.item = w.item, None
+                if kind == "crashed":
                     w.process.join()
                     kind, value = "crashed", w.process.exitcode
                     w.conn.close()
