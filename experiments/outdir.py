@@ -125,6 +125,7 @@ def claim_folder(path: str | Path, command: str, config: dict, *, overwrite: boo
         out._save()
         return out
     remove_stale_parts(folder, recursive=True)
+    other = f"give another {flag}" if flag.startswith("--") else "move it away"
     manifest = folder / MANIFEST
     old = None
     if manifest.exists():
@@ -141,10 +142,10 @@ def claim_folder(path: str | Path, command: str, config: dict, *, overwrite: boo
         if not overwrite:
             what = (f"the output of `{old.get('command')}`" if old.get("command") != command
                     else f"an output of another configuration ({_differing(old.get('config', {}), config)})")  # fmt: skip
-            raise CliError(f"{flag} {folder} holds {what}; give another {flag}, or --overwrite to replace mtjax's files there")
+            raise CliError(f"{flag} {folder} holds {what}; {other}, or --overwrite to replace mtjax's files there")
         _remove_entries(folder, [str(e) for e in old.get("entries", [])])
     elif any(p.name != MANIFEST for p in folder.iterdir()) and not overwrite:
-        raise CliError(f"{flag} {folder} is not empty and was not written by `{command}`; give another {flag}, "
+        raise CliError(f"{flag} {folder} is not empty and was not written by `{command}`; {other}, "
                        "or --overwrite to write into it (only the files mtjax writes are replaced)")  # fmt: skip
     out = OutputFolder(folder, command, config, created=False)
     out._save()

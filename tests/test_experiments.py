@@ -20,7 +20,7 @@ def test_data_collect__writes_dataset_and_resumes(tmp_path, capsys):
     assert (ds.n_runs, ds.n_steps) == (3, 40) and ds.scenario == "morning,night" and ds.seeds == (0, 1, 2)
     assert ds.true_mask.any() and ds.est_mask.any()
     assert (ds.est_mask <= ds.true_mask).all()  # an estimate exists only where vehicles are
-    runs = sorted(p.name for p in (tmp_path / "ds.runs").iterdir())
+    runs = sorted(p.name for p in (tmp_path / "ds.runs").glob("run_*.npz"))
     stamp = {p: (tmp_path / "ds.runs" / p).stat().st_mtime_ns for p in runs}
     (tmp_path / "ds.runs" / runs[0]).unlink()  # as if interrupted before this run finished
     capsys.readouterr()
