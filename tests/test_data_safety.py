@@ -460,3 +460,34 @@ def test_json_of_a_dataset_records_its_data_hash(tmp_path):
     (d / "dataset.npz").write_bytes((other / "dataset.npz").read_bytes())  # a complete file, but not this meta's
     with pytest.raises(fds.DatasetError, match="does not match meta.json"):
         fds.load_dataset(d)
+
+
+def test_sweep_forecaster_is_checked_before_any_job(tmp_path, capsys):
+    bad = tmp_path / "prop.npz"
+    bad.write_bytes(os.urandom(512))
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "s"\n[route_selection]\nsteps = 5\nforecaster = "prop.npz"\n')
+    assert main(["sweep", "run", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert "route_selection.forecaster: " in err and "not a propagation parameter file" in err, err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "s.sqlite").exists()
+
+
+def test_sweep_keys_follow_the_forecaster_content(tmp_path):
+    from experiments.sweep.config import load_sweep
+    from experiments.sweep.jobs import expand
+    from mtjax.forecast import propagation
+    from sumo_shell.default_net import default_network
+    from sumo_shell.network import load_network
+
+    net = load_network(default_network())
+    n = net.n_segments
+    rng = np.random.default_rng(0)
+    path = tmp_path / "prop.npz"
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "s"\n[route_selection]\nsteps = 5\nmethods = ["ours"]\nforecaster = "prop.npz"\n')
+    keys = []
+    for _ in range(2):
+        propagation.save(path, propagation.fit(net.graph, rng.random((1, 20, n, 1)).astype(np.float32)))
+        keys.append(expand(load_sweep(f))[0].key())
+    assert keys[0] != keys[1]  # same path, other content: another job

@@ -104,7 +104,21 @@ def _load(args: argparse.Namespace) -> tuple[SweepConfig, list]:
         config = load_sweep(args.sweep, overrides, store=args.store)
     except SweepConfigError as exc:
         raise CliError(str(exc)) from None
+    _check_forecasters(config)
     return config, expand(config)
+
+
+def _check_forecasters(config: SweepConfig) -> None:
+    """Each grid's forecaster is loaded against each of its networks before any job starts."""
+    from experiments.common import resolve_network
+    from experiments.inputs import check_forecaster
+
+    for kind in ("route_selection", "coordination"):
+        grid = getattr(config, kind)
+        if grid is None or not grid.forecaster:
+            continue
+        for label in grid.networks:
+            check_forecaster(grid.forecaster, resolve_network(label), flag=f"{kind}.forecaster")
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:

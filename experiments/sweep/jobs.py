@@ -19,6 +19,7 @@ from typing import Protocol
 
 from experiments.results import spec_fields
 from experiments.sweep.config import SweepConfig
+from mtjax.files import file_sha256
 
 __all__ = ["Job", "RouteSelectionJob", "ForecastDataJob", "CoordinationSweepJob", "expand", "job_key"]
 
@@ -58,11 +59,7 @@ def _network(label: str) -> tuple[str, str]:
         path = Path(label)
         if not path.exists():
             raise FileNotFoundError(f"network not found: {label}")
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return str(path), h.hexdigest()
+    return str(path), file_sha256(path)
 
 
 def _sumo_args(folder: Path, on: bool) -> tuple[str, ...]:
@@ -107,6 +104,9 @@ class RouteSelectionJob(_SpecJob):
 
     kind: str = "route_selection"
 
+    def _identity(self, cfg: dict) -> dict:
+        return _forecaster_identity(cfg)
+
     def run(self, folder: Path) -> tuple[dict, list[str]]:
         from experiments.route_selection import run_job
 
@@ -143,8 +143,9 @@ class CoordinationSweepJob(_SpecJob):
     kind: str = "coordination"
 
     def _identity(self, cfg: dict) -> dict:
-        # the checkpoint's content, not its path, identifies it
-        return {"checkpoint": _file_sha(cfg["checkpoint"] + ".msgpack")} if cfg.get("checkpoint") else {}
+        # the checkpoint's and forecaster's content, not their paths, identify them
+        ident = {"checkpoint": _file_sha(cfg["checkpoint"] + ".msgpack")} if cfg.get("checkpoint") else {}
+        return {**ident, **_forecaster_identity(cfg)}
 
     def config(self) -> dict:
         cfg = super().config()
@@ -164,9 +165,18 @@ class CoordinationSweepJob(_SpecJob):
         return run_job(self.spec, sumo_args=_sumo_args(folder, self.sumo_outputs)), _artefacts(folder)
 
 
-@lru_cache(maxsize=None)
 def _file_sha(path: str) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    return file_sha256(path)[:16]
+
+
+def _forecaster_identity(cfg: dict) -> dict:
+    """A forecaster by the content of its parameters and its occupancy prior (the file the coordinator also reads)."""
+    if not cfg.get("forecaster"):
+        return {}
+    from experiments.forecast_cmds import prior_path
+
+    prior = prior_path(cfg["forecaster"])
+    return {"forecaster": _file_sha(cfg["forecaster"]), "forecaster_prior": _file_sha(str(prior)) if prior.exists() else None}
 
 
 def expand(config: SweepConfig) -> list[Job]:
