@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.common import CliError, add_overwrite, compilation_cache, resolve_network, scenarios_arg
+from experiments.demand_args import add_demand_arguments, check_against, scenario_names, user_demand, window_steps
 from experiments.inputs import check_checkpoint, check_forecaster, forecaster_identity
 from experiments.figures import savefig_atomic
 from experiments.outdir import claim_folder, config_of
@@ -44,6 +45,7 @@ from experiments.parallel import run_stored_jobs
 from experiments.results import spec_fields, write_json_atomic
 from mtjax.files import file_sha256, write_text_atomic
 from experiments.stats import mean_ci
+from sumo_shell.demand import UserDemand
 
 METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go")
 RV_METHODS = ("rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go")  # demand with RVs
@@ -70,7 +72,8 @@ class CoordinationJob:
     forecaster: str | None = None
     physics: str = "priority"
     keep_lights: tuple[str, ...] | None = None  # hybrid methods: the user's choice instead of the calibration
-    demand_scale: float = 1.0  # multiplies every inflow (the hybrid's calibration stays at nominal demand)
+    demand_scale: float = 1.0  # multiplies every inflow of a generated scenario
+    demand: UserDemand | None = None  # a user's demand instead of the generated scenario (``scenario`` is its label)
 
     def key(self) -> str:
         spec = spec_fields(self)  # physics always: runs from before it lacked the junction collision check
@@ -153,6 +156,7 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
     from sumo_shell.network import load_network
     from sumo_shell.phase_control import PhaseControlConfig, PhaseController
     from sumo_shell.physics import Physics
+    from sumo_shell.demand import user_run
     from sumo_shell.scenarios import build_scenario
     from sumo_shell.session import SessionConfig, SumoSession
     from sumo_shell.stopgo import StopGoController
@@ -196,12 +200,17 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
         controllers.append(JunctionDelay(net, probe_layout))
     log = CollisionLog(candidates)
     with tempfile.TemporaryDirectory(prefix="mtjax_coord_") as tmp:
-        built = build_scenario(net, _scenario(net, job), Path(tmp), end_s=job.steps + 1)
+        rule = None
+        if job.demand is not None:
+            sumocfg, rule = user_run(net.path, job.demand, tmp, steps=job.steps, rv_share=job.rv_rate, seed=job.seed,
+                                     rvs=job.method in RV_METHODS)  # fmt: skip
+        else:
+            sumocfg = build_scenario(net, _scenario(net, job), Path(tmp), end_s=job.steps + 1).sumocfg
         cfg = SessionConfig(
-            sumocfg=built.sumocfg, seed=job.seed, lane_positions=bool(controllers),
+            sumocfg=sumocfg, seed=job.seed, lane_positions=bool(controllers),
             extra_args=physics.sumo_args() + tuple(sumo_args),
         )  # fmt: skip
-        with SumoSession(cfg, net) as session:
+        with SumoSession(cfg, net, rv_rule=rule) as session:
             if green:
                 session.force_green(green)
             res = run_loop(session, job.steps, _Chain(controllers), stop_when_empty=False, collisions=log)
@@ -369,6 +378,7 @@ def bar_chart(summary: dict, path: Path) -> Path:
 def build_jobs(
     net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None,
     physics: str = "priority", keep_lights: tuple[str, ...] | None = None, demand_scale: float = 1.0,
+    demand: UserDemand | None = None,
 ) -> list[CoordinationJob]:
     """The grid: every method at every scenario, RV rate (its demand) and seed."""
     jobs = []
@@ -379,7 +389,7 @@ def build_jobs(
                     cp = checkpoint if m in STOPGO_METHODS else None
                     fc = forecaster if m == "ours" else None
                     kl = keep_lights if m in HYBRID_METHODS else None
-                    jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl, demand_scale))
+                    jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl, demand_scale, demand))
     return jobs
 
 
@@ -400,9 +410,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from sumo_shell.physics import PHYSICS
 
     p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
-    p.add_argument("--scenario", type=scenarios_arg, default="all", help="comma list of morning, evening, night, or 'all' (default)")
-    p.add_argument("--rates", type=number_list(RV_RATE), default="0.5,0.6,0.8",
-                   help="comma list of RV rates in (0, 1] (default 0.5,0.6,0.8); notl / tl replay each rate's demand without RVs")
+    p.add_argument("--scenario", type=scenarios_arg, default=None, help="comma list of morning, evening, night, or 'all' (default)")
+    p.add_argument("--rates", type=number_list(RV_RATE), default=None,
+                   help="comma list of RV rates in (0, 1] (default 0.5,0.6,0.8; with a user's demand: --rv-share); "
+                   "notl / tl replay each rate's demand without RVs")  # fmt: skip
     p.add_argument("--methods", type=name_list(METHODS, what="method", everything=None), default=",".join(DEFAULT_METHODS),
                    help=f"comma list of {', '.join(METHODS)} (default all but resv_go); see docs/intersection.md")
     p.add_argument("--physics", default="priority", type=one_name(PHYSICS, what="--physics"),
@@ -421,16 +432,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
     p.add_argument("--out", type=nonempty_text, required=True, help="output folder (jobs/, summary.json, summary.csv, waiting_bar.png)")
     add_overwrite(p)
+    add_demand_arguments(p)
 
 
 def main(args: argparse.Namespace) -> int:
-    scenarios, methods, rates = args.scenario, args.methods, args.rates
+    net_arg, demand = user_demand(args)
+    methods = args.methods
+    scenarios = scenario_names(args, "all") if demand is None else [demand.label()]
+    if demand is not None and args.rates is not None and args.rv_share is not None:
+        raise CliError("give --rates or --rv-share, not both")
+    rates = args.rates or ([args.rv_share] if args.rv_share is not None else [0.5, 0.6, 0.8])
+    if demand is not None and demand.rv_types and args.rv_share is None and args.rates is None:
+        rates = [0.0]  # RVs by type only: no draw
+    steps = window_steps(demand, args.steps)
     checkpoint = None
     if any(m in STOPGO_METHODS for m in methods):
         cp = check_checkpoint(args.checkpoint)
         check_checkpoint_physics(cp, args.physics, args.checkpoint)
         checkpoint = str(Path(args.checkpoint).resolve())
-    net = resolve_network(args.net)
+    net = resolve_network(net_arg)
+    check_against(demand, net)
     fc = check_forecaster(args.forecaster, net) if "ours" in methods else None
     keep = None
     if args.keep_lights is not None:
@@ -456,18 +477,20 @@ def main(args: argparse.Namespace) -> int:
 
     if any(m in HYBRID_METHODS for m in methods) and args.seeds > CALIBRATION_SEED:
         raise CliError(f"--seeds must stay below {CALIBRATION_SEED}, the hybrid calibration seed")
-    jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, args.steps, checkpoint, fc,
-                      physics=args.physics, keep_lights=keep, demand_scale=args.demand_scale)  # fmt: skip
+    jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, steps, checkpoint, fc,
+                      physics=args.physics, keep_lights=keep, demand_scale=args.demand_scale, demand=demand)  # fmt: skip
     cp_identity = {"checkpoint_sha256": file_sha256(checkpoint + ".msgpack")} if checkpoint else {}
-    identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc), **cp_identity)
+    identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc), **cp_identity,
+                         demand=demand.identity() if demand else None)  # fmt: skip
     with claim_folder(args.out, "mtjax experiment coordination", identity, overwrite=args.overwrite) as folder:
         for name in ("jobs", "summary.json", "summary.csv", "waiting_bar.png"):
             folder.own(name)
-        return _run(args, jobs, net, layout, keep, checkpoint, fc, folder.path)
+        return _run(args, jobs, net, layout, keep, checkpoint, fc, folder.path, scenarios, rates, steps, demand)
 
 
-def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc, out: Path) -> int:
-    scenarios, methods, rates = args.scenario, args.methods, args.rates
+def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc, out: Path, scenarios, rates, steps,
+         demand) -> int:  # fmt: skip
+    methods = args.methods
     jobs_dir = out / "jobs"
     t0 = time.perf_counter()
     failed = run_stored_jobs(jobs, jobs_dir, _run_and_store, args.workers, label="coordination")
@@ -476,7 +499,8 @@ def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc
         "command": "mtjax experiment coordination " + " ".join(sys.argv[3:]),
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "rates": rates,
         "methods": methods, "physics": args.physics, "keep_lights": list(keep) if keep is not None else None,
-        "seeds": args.seeds, "steps": args.steps, "demand_scale": args.demand_scale, "checkpoint": checkpoint, "forecaster": fc,
+        "seeds": args.seeds, "steps": steps, "demand_scale": args.demand_scale, "checkpoint": checkpoint, "forecaster": fc,
+        "demand": asdict(demand) if demand else None,
         "controlled_junctions": [j.id for j in layout.controlled] if layout else [],
         "uncontrolled_junctions": dict(layout.uncontrolled) if layout else {},
     }  # fmt: skip

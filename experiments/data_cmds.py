@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.common import CliError, add_overwrite, resolve_network, scenarios_arg
+from experiments.demand_args import add_demand_arguments, check_against, scenario_names, user_demand, window_steps
 from experiments.outdir import claim_folder, config_of
 from experiments.parallel import run_parallel
 from experiments.validate import COUNT, RADIUS_M, RATE, SEED, STEPS, WORKERS, nonempty_text
@@ -23,8 +24,8 @@ CACHE_COMMAND = "mtjax data collect (run cache)"
 
 def add_collect_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
-    p.add_argument("--scenario", type=scenarios_arg, default="evening",
-                   help="time of day, or a comma list / 'all': run r uses scenario r mod len(list)")  # fmt: skip
+    p.add_argument("--scenario", type=scenarios_arg, default=None,
+                   help="time of day, or a comma list / 'all': run r uses scenario r mod len(list) (default evening)")  # fmt: skip
     p.add_argument("--runs", type=COUNT, default=20, help="number of runs (default 20, as the paper)")
     p.add_argument("--steps", type=STEPS, default=2000, help="steps per run (default 2000, as the paper)")
     p.add_argument("--seed", type=SEED, default=0, help="run r uses seed + r (default 0)")
@@ -36,6 +37,7 @@ def add_collect_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="insist on resuming: refuse (naming the setting) when OUT.runs/ holds these runs under other settings")  # fmt: skip
     add_overwrite(p)
+    add_demand_arguments(p)
 
 
 def _run_one(spec: RunSpec, path: str) -> str:
@@ -95,18 +97,22 @@ def _collect_runs(specs: list[RunSpec], sha: str, cache, workers: int) -> None:
 
 
 def collect(args: argparse.Namespace) -> int:
-    names = args.scenario
-    net = resolve_network(args.net)
+    net_arg, demand = user_demand(args)
+    names = scenario_names(args, "evening") if demand is None else [demand.label()]
+    steps = window_steps(demand, args.steps)
+    share = args.rv_share if args.rv_share is not None else args.spawn_rv_rate
+    net = resolve_network(net_arg)
+    check_against(demand, net)
     out = Path(args.out)
     runs_dir = out.with_name(out.name + ".runs")
     specs = [
-        RunSpec(str(net.path), names[r % len(names)], args.seed + r, args.steps, args.spawn_rv_rate, args.radius)
+        RunSpec(str(net.path), names[r % len(names)], args.seed + r, steps, share, args.radius, demand)
         for r in range(args.runs)
     ]
     sha = net.sha256
     if args.resume:
         _check_resume(specs, sha, runs_dir)
-    config = config_of(args, net_sha256=sha)
+    config = config_of(args, net_sha256=sha, demand=demand.identity() if demand else None)
     with claim_folder(out, "mtjax data collect", config, overwrite=args.overwrite) as folder:
         cache = claim_folder(runs_dir, CACHE_COMMAND, {"cache": "runs", "output_format": config["output_format"]},
                              overwrite=args.overwrite, flag="the run cache")  # fmt: skip

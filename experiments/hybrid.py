@@ -8,8 +8,8 @@ observer (``sumo_shell.junction_delay``). Each junction takes the option with
 the least delay there (``choose``): it keeps its lights, runs RV control, or
 runs unsignalized without control (ties go to the lights, then to no control).
 The choice is cached on disk, keyed by everything that changes it (network
-content, scenario, rate, steps, seed, physics, controller settings, code
-version), and recorded in every hybrid run's result. ``hybrid_rv`` keeps the
+content, scenario or the user's demand files, demand scale, rate, steps, seed, physics,
+controller settings, code version), and recorded in every hybrid run's result. ``hybrid_rv`` keeps the
 same lights and controls nothing.
 """
 
@@ -55,12 +55,17 @@ def choose(
 
 
 def _cache_file(job) -> Path:
+    from experiments.results import spec_fields
+
     from sumo_shell.default_net import cache_dir
 
     h = hashlib.sha256(Path(job.net).read_bytes())
     from sumo_shell.phase_control import PhaseControlConfig
 
     h.update(json.dumps([job.scenario, job.rv_rate, job.steps, CALIBRATION_SEED, job.physics, MARGIN, _VERSION]).encode())
+    extra = {k: v for k, v in spec_fields(job).items() if k in ("demand_scale", "demand")}  # only where not the default
+    if extra:
+        h.update(json.dumps(extra, sort_keys=True).encode())  # a user's demand or another demand scale: its own choice
     h.update(repr(PhaseControlConfig()).encode())  # the calibration's controller settings
     folder = cache_dir() / "hybrid"
     folder.mkdir(parents=True, exist_ok=True)

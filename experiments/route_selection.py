@@ -19,11 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import add_overwrite, compilation_cache, resolve_network, scenarios_arg
+from experiments.common import CliError, add_overwrite, compilation_cache, resolve_network, scenarios_arg
+from experiments.demand_args import add_demand_arguments, check_against, scenario_names, user_demand, window_steps
 from experiments.inputs import check_forecaster, forecaster_identity
 from experiments.outdir import claim_folder, config_of
 from experiments.validate import COUNT, DEMAND_SCALE, EPSILON, OPEN_RATE, PERIOD_STEPS, STEPS, WORKERS, name_list, number_list, nonempty_text
 from mtjax.files import write_text_atomic
+from sumo_shell.demand import UserDemand
 from experiments.forecast_cmds import prior_path
 from experiments.parallel import run_stored_jobs
 from experiments.results import spec_fields, write_json_atomic
@@ -50,9 +52,13 @@ class RouteJob:
     ldp_epsilon: float | None = None
     period_steps: int = 10
     demand_scale: float = 1.0
+    demand: UserDemand | None = None  # a user's demand instead of the generated scenario (``scenario`` is its label)
 
     @property
     def spawn_rate(self) -> float:
+        """RV probability at spawn: target + 0.05 (a user's demand: its ``rv_share`` if given)."""
+        if self.demand is not None and self.demand.rv_share is not None:
+            return self.demand.rv_share
         return round(min(1.0, self.target + 0.05), 4)
 
     def key(self) -> str:
@@ -75,18 +81,18 @@ def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
     from sumo_shell.loop import ShortestRouteBaseline, run_loop
     from sumo_shell.network import load_network
     from sumo_shell.observe import ground_truth
-    from sumo_shell.scenarios import build_scenario, scenario_config
+    from sumo_shell.demand import user_run
     from sumo_shell.session import SessionConfig, SumoSession
     from sumo_shell.shortage_tracker import ShortageTracker
 
     net = load_network(job.net)
-    cfg = scenario_config(job.scenario, spawn_rv_rate=job.spawn_rate, seed=job.seed, demand_scale=job.demand_scale)
     with tempfile.TemporaryDirectory(prefix="mtjax_rs_") as tmp:
-        built = build_scenario(net, cfg, Path(tmp) / "base", end_s=job.steps + 1)
-        if job.method == "floor":
-            share = built.expected_rv_share
-            cfg = replace(built.config, spawn_rv_rate=share, low_rv_rate=share)
-            built = build_scenario(net, cfg, Path(tmp) / "floor", end_s=job.steps + 1)
+        rule, built = None, None
+        if job.demand is not None:
+            sumocfg, rule = user_run(net.path, job.demand, tmp, steps=job.steps, rv_share=job.spawn_rate, seed=job.seed)
+        else:
+            built = _generated(net, job, Path(tmp))
+            sumocfg = built.sumocfg
         tracker = ShortageTracker(net.n_segments, job.target)
         if job.method in ("baseline", "floor"):
             controller = ShortestRouteBaseline()
@@ -103,7 +109,7 @@ def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
                 on_estimate=lambda est: tracker.update_estimate(est["p_e"], est["observed"]),
             )  # fmt: skip
         n = net.n_segments
-        with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=job.seed, extra_args=tuple(sumo_args)), net) as session:
+        with SumoSession(SessionConfig(sumocfg=sumocfg, seed=job.seed, extra_args=tuple(sumo_args)), net, rv_rule=rule) as session:
             res = run_loop(
                 session, job.steps, controller,
                 on_progress=lambda k, c, s: tracker.update_truth(ground_truth(s, n)), stop_when_empty=False,
@@ -117,9 +123,22 @@ def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
             "shortage": tracker.summary(),
             "per_segment_si": [None if not np.isfinite(v) else round(float(v), 5) for v in tracker.per_segment()],
             "per_segment_rv_rate": [None if not np.isfinite(v) else round(float(v), 5) for v in tracker.cumulative_rates()],
-            "expected_rv_share": built.expected_rv_share,
-            "low_rv_spawns": list(built.low_rv_spawns),
+            "expected_rv_share": built.expected_rv_share if built else job.spawn_rate,
+            "low_rv_spawns": list(built.low_rv_spawns) if built else [],
         }
+
+
+def _generated(net, job: RouteJob, folder: Path):
+    """The generated scenario of a job (``floor``: every spawn at the overall RV share, no low-RV spawns)."""
+    from sumo_shell.scenarios import build_scenario, scenario_config
+
+    cfg = scenario_config(job.scenario, spawn_rv_rate=job.spawn_rate, seed=job.seed, demand_scale=job.demand_scale)
+    built = build_scenario(net, cfg, folder / "base", end_s=job.steps + 1)
+    if job.method == "floor":
+        share = built.expected_rv_share
+        built = build_scenario(net, replace(built.config, spawn_rv_rate=share, low_rv_rate=share), folder / "floor",
+                               end_s=job.steps + 1)  # fmt: skip
+    return built
 
 
 def _run_and_store(job: RouteJob, path: str) -> str:
@@ -212,7 +231,7 @@ def _figures(summary: dict, jobs: list[RouteJob], jobs_dir: Path, out: Path, net
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
-    p.add_argument("--scenario", type=scenarios_arg, default="evening", help="comma list of morning, evening, night, or 'all'")
+    p.add_argument("--scenario", type=scenarios_arg, default=None, help="comma list of morning, evening, night, or 'all' (default evening)")
     p.add_argument("--target", type=number_list(OPEN_RATE), default="0.5",
                    help="comma list of target RV rates in (0, 1) (spawn rate = target + 0.05)")  # fmt: skip
     p.add_argument("--seeds", type=COUNT, default=3, help="runs seeds 0..N-1 (default 3)")
@@ -228,28 +247,39 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
     p.add_argument("--out", type=nonempty_text, required=True, help="output folder (jobs/, summary.json, figures)")
     add_overwrite(p)
+    add_demand_arguments(p)
 
 
 def main(args: argparse.Namespace) -> int:
-    scenarios, targets, methods, eps = args.scenario, args.target, args.methods, args.ldp_eps
-    net = resolve_network(args.net)
+    targets, methods, eps = args.target, args.methods, args.ldp_eps
+    net_arg, demand = user_demand(args)
+    scenarios = scenario_names(args, "evening") if demand is None else [demand.label()]
+    if demand is not None and "floor" in methods:
+        raise CliError("--methods floor needs a generated scenario (a user's demand draws RVs uniformly already); drop it")
+    if demand is not None and args.rv_share is not None and len(targets) > 1:
+        raise CliError("--rv-share gives one RV share; give one --target with it")
+    steps = window_steps(demand, args.steps)
+    net = resolve_network(net_arg)
+    check_against(demand, net)
     fc = check_forecaster(args.forecaster, net)
+    if demand is not None and args.rv_share is not None:
+        demand = replace(demand, rv_share=args.rv_share)
     jobs = [
-        RouteJob(str(net.path), s, t, seed, m, args.steps, fc if m in ("paper", "ours") else None, None, args.period,
-                 args.demand_scale)
+        RouteJob(str(net.path), s, t, seed, m, steps, fc if m in ("paper", "ours") else None, None, args.period,
+                 args.demand_scale, demand)
         for s in scenarios for t in targets for seed in range(args.seeds) for m in methods
     ]  # fmt: skip
     jobs += [
-        RouteJob(str(net.path), s, t, seed, "ours", args.steps, fc, e, args.period, args.demand_scale)
+        RouteJob(str(net.path), s, t, seed, "ours", steps, fc, e, args.period, args.demand_scale, demand)
         for s in scenarios for t in targets for seed in range(args.seeds) for e in eps
     ]  # fmt: skip
-    identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc))
+    identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc), demand=demand.identity() if demand else None)
     with claim_folder(args.out, "mtjax experiment route-selection", identity, overwrite=args.overwrite) as folder:
-        return _run(args, jobs, net, fc, folder)
+        return _run(args, jobs, net, fc, folder, scenarios, steps, demand)
 
 
-def _run(args: argparse.Namespace, jobs: list[RouteJob], net, fc: str | None, folder) -> int:
-    scenarios, targets, methods, eps = args.scenario, args.target, args.methods, args.ldp_eps
+def _run(args: argparse.Namespace, jobs: list[RouteJob], net, fc: str | None, folder, scenarios, steps, demand) -> int:
+    targets, methods, eps = args.target, args.methods, args.ldp_eps
     out = folder.path
     for name in ("jobs", "summary.json", "summary.md", "edge_hist.png", "edge_shortage.png"):
         folder.own(name)
@@ -258,7 +288,7 @@ def _run(args: argparse.Namespace, jobs: list[RouteJob], net, fc: str | None, fo
     config = {
         "command": "mtjax experiment route-selection " + " ".join(sys.argv[3:]),
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "targets": targets,
-        "seeds": args.seeds, "steps": args.steps, "methods": methods, "forecaster": fc, "ldp_eps": eps,
+        "seeds": args.seeds, "steps": steps, "methods": methods, "demand": asdict(demand) if demand else None, "forecaster": fc, "ldp_eps": eps,
         "period_steps": args.period, "demand_scale": args.demand_scale, "primary_definition": "segment_time_mean",
     }  # fmt: skip
     summary = summarize(jobs, out / "jobs", config)

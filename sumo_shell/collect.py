@@ -21,6 +21,7 @@ import numpy as np
 
 from mtjax import sensing
 from mtjax.files import atomic_write
+from sumo_shell.demand import UserDemand, user_run
 from sumo_shell.network import load_network
 from sumo_shell.observe import ground_truth, padded_vehicles
 from sumo_shell.scenarios import build_scenario, scenario_config
@@ -43,6 +44,7 @@ class RunSpec:
       steps: simulated seconds recorded.
       spawn_rv_rate: RV probability at spawn.
       radius_m: sensing radius.
+      demand: a user's demand instead of the generated scenario.
     """
 
     net: str
@@ -51,10 +53,13 @@ class RunSpec:
     steps: int
     spawn_rv_rate: float = 0.55
     radius_m: float = 30.0
+    demand: UserDemand | None = None  # a user's demand (``scenario`` is its label); spawn_rv_rate is its RV share
 
     def identity(self, net_sha256: str) -> dict:
         """Everything that changes this run's arrays: the spec with the network's content in place of its path."""
-        d = {k: v for k, v in asdict(self).items() if k != "net"}
+        d = {k: v for k, v in asdict(self).items() if k not in ("net", "demand")}
+        if self.demand is not None:
+            d["demand"] = self.demand.identity()
         return {**d, "net_sha256": net_sha256, "format": RUN_FORMAT}
 
     def filename(self, net_sha256: str) -> str:
@@ -72,14 +77,20 @@ def collect_run(
     """
     net = load_network(spec.net)
     n = net.n_segments
-    cfg = scenario_config(spec.scenario, spawn_rv_rate=spec.spawn_rv_rate, seed=spec.seed, departure_window_s=float(spec.steps))
+    cfg = None if spec.demand is not None else scenario_config(
+        spec.scenario, spawn_rv_rate=spec.spawn_rv_rate, seed=spec.seed, departure_window_s=float(spec.steps)
+    )
     tmp = Path(tempfile.mkdtemp(prefix="mtjax_collect_", dir=workdir))
     try:
-        built = build_scenario(net, cfg, tmp, end_s=spec.steps + 1)
+        rule = None
+        if spec.demand is not None:
+            sumocfg, rule = user_run(net.path, spec.demand, tmp, steps=spec.steps, rv_share=spec.spawn_rv_rate, seed=spec.seed)
+        else:
+            sumocfg = build_scenario(net, cfg, tmp, end_s=spec.steps + 1).sumocfg
         sense = jax.jit(lambda v: sensing.crowdsense(net.graph, v, spec.radius_m)[1])
         out = {k: np.zeros((spec.steps, n), np.bool_ if k.endswith("mask") else np.float32) for k in RUN_ARRAYS}
-        session_cfg = SessionConfig(sumocfg=built.sumocfg, seed=spec.seed, extra_args=tuple(extra_args))
-        with SumoSession(session_cfg, net) as session:
+        session_cfg = SessionConfig(sumocfg=sumocfg, seed=spec.seed, extra_args=tuple(extra_args))
+        with SumoSession(session_cfg, net, rv_rule=rule) as session:
             for t in range(spec.steps):
                 session.step()
                 snap = session.snapshot()

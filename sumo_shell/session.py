@@ -17,6 +17,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from sumo_shell.demand import PASSENGER_CLASSES, RV_SUFFIX, RvRule
 from sumo_shell.network import RoadNetwork
 from sumo_shell.tools import sumo_home
 
@@ -120,15 +121,20 @@ class SumoSession:
     Args:
       config: the session options.
       network: the loaded network (maps SUMO edge ids to segment indices).
-      rv_type: SUMO vehicle type id of robot vehicles.
+      rv_type: SUMO vehicle type id of robot vehicles (the generated scenarios' ``rv``).
+      rv_rule: which vehicles are RVs in a user's demand (``sumo_shell.demand.RvRule``:
+        RV types, and a seeded per-vehicle draw applied as vehicles depart); default: ``rv_type``.
     """
 
     _active = False  # libsumo: one simulation per process
 
-    def __init__(self, config: SessionConfig, network: RoadNetwork, *, rv_type: str = "rv") -> None:
+    def __init__(self, config: SessionConfig, network: RoadNetwork, *, rv_type: str = "rv", rv_rule: RvRule | None = None) -> None:
         self.config = config
         self.network = network
         self.rv_type = rv_type
+        self.rv_rule = rv_rule if rv_rule is not None else RvRule(types=frozenset({rv_type}))
+        self._rv_types: set[str] = set(self.rv_rule.types)  # grows with the drawn RVs' types
+        self._draw_type: dict[str, str | None] = {}  # original type -> its RV type (None: not a passenger car)
         self._traci = None
         self._vid: dict[str, int] = {}
         self._vid_rv: list[bool] = []
@@ -180,6 +186,8 @@ class SumoSession:
         """Advances one step and returns its events."""
         sim = self.traci.simulation
         sim.step()
+        if self.rv_rule.share:
+            self._draw_rvs(sim.getDepartedIDList())
         return StepCounts(
             sim.getDepartedNumber(),
             sim.getArrivedNumber(),
@@ -187,6 +195,28 @@ class SumoSession:
             sim.getCollidingVehiclesNumber(),
             len(sim.getPendingVehicles()),
         )
+
+    def _draw_rvs(self, departed: Sequence[str]) -> None:
+        """Turns the departed passenger cars the rule draws into RVs (one ``setType`` each)."""
+        veh, vt = self.traci.vehicle, self.traci.vehicletype
+        rule = self.rv_rule
+        for v in departed:
+            orig = veh.getTypeID(v)
+            if orig in self._rv_types or not rule.drawn(v):
+                continue
+            if orig not in self._draw_type:
+                self._draw_type[orig] = None
+                if vt.getVehicleClass(orig) in PASSENGER_CLASSES:
+                    new = orig + RV_SUFFIX
+                    vt.copy(orig, new)  # the user's car-following parameters, kept
+                    if rule.params == "mtjax":
+                        vt.setImperfection(new, 0.0)  # mtjax's RV: Krauss sigma 0 (sumo_shell.scenarios.VehicleTypes)
+                        vt.setTau(new, 1.0)
+                    self._draw_type[orig] = new
+                    self._rv_types.add(new)
+            new = self._draw_type[orig]
+            if new is not None:
+                veh.setType(v, new)
 
     def vehicles_remaining(self) -> int:
         """Vehicles still to depart or in the network."""
@@ -204,7 +234,7 @@ class SumoSession:
                 i = len(self._vid_rv)
                 self._vid[v] = i
                 self._names.append(v)
-                self._vid_rv.append(veh.getTypeID(v) == self.rv_type)
+                self._vid_rv.append(veh.getTypeID(v) in self._rv_types)
                 out[k] = i
         return out
 

@@ -1,0 +1,282 @@
+"""A user's own SUMO demand: route files or a ``.sumocfg``, checked against the network, RVs drawn per vehicle.
+
+A :class:`UserDemand` names route files (``<vehicle>``, ``<trip>``, ``<flow>``,
+``<route>``, ``<vType>``; plain or gzipped) and optional additional files,
+with a time window. :func:`check_demand` reads them once and refuses, with one
+line, what SUMO would silently drop or misread: a file that is not SUMO routes
+XML, edges the network lacks (the first few ids and how many), ``--rv-types``
+the files do not define, an empty window. :func:`demand_sumocfg` writes the
+``.sumocfg`` that runs them on a (possibly unsignalized) network.
+
+Which vehicles are RVs is an :class:`RvRule`, applied by the session as
+vehicles depart: a vehicle whose type is one of ``types`` is an RV; with a
+``share``, every other passenger car is an RV when a seeded hash of its id
+falls below ``share``, the same draw for every method of a comparison (same
+ids, same seed). A drawn RV keeps its own type's car-following parameters
+(``params="keep"``: SUMO copies its type to ``<type>@rv``) or takes mtjax's RV
+type (``params="mtjax"``). Bicycles, trucks, buses and pedestrians stay as
+they are and count as HVs where they share a road with cars.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from mtjax.files import file_sha256, write_text_atomic
+
+__all__ = ["DemandError", "UserDemand", "RvRule", "DemandCheck", "check_demand", "demand_sumocfg", "read_sumocfg",
+           "parse_demand_label", "user_run", "RV_SUFFIX", "RV_PARAMS", "PASSENGER_CLASSES"]  # fmt: skip
+
+RV_SUFFIX = "@rv"
+RV_PARAMS = ("keep", "mtjax")
+PASSENGER_CLASSES = frozenset({"passenger", "private", "taxi", "evehicle"})  # classes a drawn RV may come from
+
+
+class DemandError(ValueError):
+    """A route file, sumocfg or RV choice that cannot be used (reported as one line)."""
+
+
+@dataclass(frozen=True)
+class UserDemand:
+    """A user's demand.
+
+    Attributes:
+      routes: route files (absolute paths).
+      additional: additional files (vTypes, detectors, programs) to load with them.
+      begin_s, end_s: the simulated window, s (``end_s`` None: as long as the command runs).
+      rv_types: vehicle types that are RVs as they are.
+      rv_params: ``keep`` (drawn RVs keep their type's parameters) or ``mtjax`` (they take mtjax's RV type).
+      rv_share: the share of passenger cars drawn as RVs, when the command fixes it (else its RV rate).
+    """
+
+    routes: tuple[str, ...]
+    additional: tuple[str, ...] = ()
+    begin_s: float = 0.0
+    end_s: float | None = None
+    rv_types: tuple[str, ...] = ()
+    rv_params: str = "keep"
+    rv_share: float | None = None
+
+    def label(self) -> str:
+        """A short name for tables: the first route file's stem (and how many more)."""
+        first = Path(self.routes[0]).name.split(".")[0]
+        return first + (f"+{len(self.routes) - 1}" if len(self.routes) > 1 else "")
+
+    def identity(self) -> dict:
+        """What identifies the demand in a job key: file contents, not paths."""
+        return {
+            "routes": [file_sha256(p)[:16] for p in self.routes],
+            "additional": [file_sha256(p)[:16] for p in self.additional],
+            "begin_s": self.begin_s, "end_s": self.end_s, "rv_types": list(self.rv_types), "rv_params": self.rv_params,
+            "rv_share": self.rv_share,
+        }  # fmt: skip
+
+
+@dataclass(frozen=True)
+class RvRule:
+    """Which vehicles are RVs (applied by ``SumoSession`` as they depart).
+
+    Attributes:
+      types: vehicle types that are RVs as they are.
+      share: probability that another passenger car is drawn as an RV; None: no draw.
+      seed: seed of the draw (with the vehicle id).
+      params: ``keep`` or ``mtjax`` (see the module docstring).
+    """
+
+    types: frozenset[str] = frozenset({"rv"})
+    share: float | None = None
+    seed: int = 0
+    params: str = "keep"
+
+    def drawn(self, vehicle_id: str) -> bool:
+        """The seeded per-vehicle draw: the same id and seed give the same answer in every run."""
+        if not self.share:
+            return False
+        h = hashlib.blake2b(f"{self.seed}:{vehicle_id}".encode(), digest_size=8).digest()
+        return int.from_bytes(h, "big") / 2.0**64 < self.share
+
+
+@dataclass(frozen=True)
+class DemandCheck:
+    """What :func:`check_demand` found in the files."""
+
+    vehicles: int
+    trips: int
+    flows: int
+    types: dict[str, str] = field(default_factory=dict)  # type id -> vClass ("" if unset)
+    first_depart_s: float | None = None
+    last_depart_s: float | None = None
+
+
+def _open(path: Path):
+    with open(path, "rb") as fh:
+        head = fh.read(2)
+    return gzip.open(path, "rb") if head == b"\x1f\x8b" else open(path, "rb")
+
+
+def _network_edges(net_path: Path) -> set[str]:
+    edges = set()
+    with _open(net_path) as fh:
+        for _, el in ET.iterparse(fh, events=("end",)):
+            if el.tag == "edge" and el.get("function") != "internal":
+                edges.add(el.get("id"))
+            el.clear()
+    return edges
+
+
+def _depart(text: str | None) -> float | None:
+    try:
+        return float(text) if text is not None else None
+    except ValueError:  # "triggered", "now", ...
+        return None
+
+
+def check_demand(demand: UserDemand, net_path: str | Path) -> DemandCheck:
+    """Reads the demand's files against the network; raises :class:`DemandError` with one line."""
+    if not demand.routes:
+        raise DemandError("no route file given")
+    if demand.end_s is not None and demand.end_s <= demand.begin_s:
+        raise DemandError(f"--begin {demand.begin_s:g} is not before --end {demand.end_s:g}")
+    if demand.rv_params not in RV_PARAMS:
+        raise DemandError(f"unknown RV parameters {demand.rv_params!r}; choose from {', '.join(RV_PARAMS)}")
+    edges = _network_edges(Path(net_path))
+    unknown: dict[str, None] = {}
+    types: dict[str, str] = {}
+    counts = {"vehicle": 0, "trip": 0, "flow": 0}
+    departs: list[float] = []
+    for f in (*demand.additional, *demand.routes):
+        p = Path(f)
+        if not p.is_file():
+            raise DemandError(f"route file not found: {f}")
+        try:
+            with _open(p) as fh:
+                root_tag, last = None, None
+                for event, el in ET.iterparse(fh, events=("start", "end")):
+                    if event == "start":
+                        if root_tag is None:
+                            root_tag = el.tag
+                            if root_tag not in ("routes", "additional"):
+                                raise DemandError(f"{p.name}: not a SUMO route file (root element <{root_tag}>, "
+                                                  "expected <routes> or <additional>)")  # fmt: skip
+                        continue
+                    tag = el.tag
+                    if tag == "vType":
+                        types[el.get("id")] = el.get("vClass", "")
+                    elif tag == "route":
+                        for e in (el.get("edges") or "").split():
+                            if e not in edges:
+                                unknown[e] = None
+                    elif tag in counts:
+                        counts[tag] += 1
+                        for attr in ("from", "to"):
+                            e = el.get(attr)
+                            if e is not None and e not in edges:
+                                unknown[e] = None
+                        for e in (el.get("via") or "").split():
+                            if e not in edges:
+                                unknown[e] = None
+                    if tag in counts or tag in ("person", "personFlow", "container"):
+                        d = _depart(el.get("begin") if tag.endswith("low") else el.get("depart"))
+                        if d is not None:
+                            if last is not None and d < last[0]:
+                                raise DemandError(f"{p.name}: departures are not sorted ({el.get('id')!r} at {d:g} s after "
+                                                  f"{last[1]!r} at {last[0]:g} s); SUMO would skip it: sort the file "
+                                                  "by departure time")  # fmt: skip
+                            last = (d, el.get("id"))
+                            if tag in counts:
+                                departs.append(d)
+                    if tag in ("vehicle", "trip", "flow", "vType"):
+                        el.clear()
+        except ET.ParseError as exc:
+            raise DemandError(f"{p.name}: not SUMO XML ({exc})") from None
+        except (OSError, EOFError, gzip.BadGzipFile) as exc:
+            raise DemandError(f"{p.name}: cannot be read ({exc})") from None
+    if unknown:
+        ids = list(unknown)
+        raise DemandError(f"the demand names {len(ids)} edge(s) the network {Path(net_path).name} lacks, e.g. "
+                          + ", ".join(ids[:5]))  # fmt: skip
+    missing = [t for t in demand.rv_types if t not in types and t != "DEFAULT_VEHTYPE"]
+    if missing:
+        raise DemandError(f"--rv-types {', '.join(missing)}: not defined in the demand's files "
+                          f"(types there: {', '.join(sorted(types)) or 'none, only DEFAULT_VEHTYPE'})")  # fmt: skip
+    if not any(counts.values()):
+        raise DemandError("the demand holds no <vehicle>, <trip> or <flow>")
+    return DemandCheck(counts["vehicle"], counts["trip"], counts["flow"], types,
+                       min(departs) if departs else None, max(departs) if departs else None)  # fmt: skip
+
+
+def read_sumocfg(path: str | Path) -> tuple[Path | None, UserDemand]:
+    """A user's ``.sumocfg`` -> (its network file or None, its demand); missing files are a :class:`DemandError`."""
+    cfg = Path(path)
+    if not cfg.is_file():
+        raise DemandError(f"sumocfg not found: {cfg}")
+    try:
+        root = ET.parse(cfg).getroot()
+    except ET.ParseError as exc:
+        raise DemandError(f"{cfg.name}: not SUMO XML ({exc})") from None
+
+    def value(name: str) -> str | None:
+        el = root.find(f".//{name}")
+        return el.get("value") if el is not None else None
+
+    def files(name: str) -> tuple[str, ...]:
+        out = []
+        for item in (value(name) or "").replace(" ", ",").split(","):
+            if item.strip():
+                p = (cfg.parent / item.strip()).resolve()
+                if not p.is_file():
+                    raise DemandError(f"{cfg.name}: {name} {item.strip()} not found (looked in {cfg.parent})")
+                out.append(str(p))
+        return tuple(out)
+
+    net = files("net-file")
+    routes = files("route-files")
+    if not routes:
+        raise DemandError(f"{cfg.name}: no route-files")
+    begin = _depart(value("begin")) or 0.0
+    end = _depart(value("end"))
+    return (Path(net[0]) if net else None), UserDemand(routes, files("additional-files"), begin, end)
+
+
+def demand_sumocfg(net_file: str | Path, demand: UserDemand, out_dir: str | Path, *, name: str = "user") -> Path:
+    """Writes ``out_dir/<name>.sumocfg`` that runs ``demand`` on ``net_file``; returns its path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [f'        <net-file value="{Path(net_file).resolve()}"/>',
+            f'        <route-files value="{",".join(demand.routes)}"/>']  # fmt: skip
+    if demand.additional:
+        rows.append(f'        <additional-files value="{",".join(demand.additional)}"/>')
+    time_rows = [f'        <begin value="{demand.begin_s:g}"/>']
+    if demand.end_s is not None:
+        time_rows.append(f'        <end value="{demand.end_s:g}"/>')
+    text = ("<configuration>\n    <input>\n" + "\n".join(rows) + "\n    </input>\n    <time>\n" + "\n".join(time_rows)
+            + "\n    </time>\n</configuration>\n")  # fmt: skip
+    return write_text_atomic(out / f"{name}.sumocfg", text)
+
+
+def parse_demand_label(text: str) -> UserDemand | None:
+    """``routes:A[,B]`` or ``sumocfg:C`` (a sweep's demand entry) -> UserDemand; a time of day -> None."""
+    if text.startswith("routes:"):
+        files = tuple(str(Path(p).resolve()) for p in text[len("routes:"):].split(",") if p.strip())
+        return UserDemand(files)
+    if text.startswith("sumocfg:"):
+        return read_sumocfg(text[len("sumocfg:"):])[1]
+    return None
+
+
+def user_run(net_file: str | Path, demand: UserDemand, out_dir: str | Path, *, steps: int, rv_share: float | None,
+             seed: int, rvs: bool = True) -> tuple[Path, RvRule]:
+    """The ``.sumocfg`` and the RV rule of one run of ``demand`` for ``steps`` seconds from its begin.
+
+    ``rvs=False`` (the no-RV baselines): the same vehicles, none of them an RV.
+    """
+    end = demand.begin_s + steps + 1
+    window = replace(demand, end_s=end if demand.end_s is None else min(end, demand.end_s))
+    cfg = demand_sumocfg(net_file, window, out_dir)
+    if not rvs:
+        return cfg, RvRule(types=frozenset(), share=None, seed=seed, params=demand.rv_params)
+    return cfg, RvRule(types=frozenset(demand.rv_types), share=rv_share, seed=seed, params=demand.rv_params)
