@@ -26,8 +26,10 @@ import numpy as np
 
 from experiments.common import CliError, add_overwrite, compilation_cache, resolve_network
 from experiments.figures import savefig_atomic
+from experiments.demand_args import add_demand_arguments, check_against, user_demand, window_steps
 from experiments.outdir import claim_file
 from experiments.validate import RATE, SEED, STEPS, one_name, nonempty_text
+from sumo_shell.demand import UserDemand
 from sumo_shell.physics import PHYSICS
 from experiments.progress import Progress
 
@@ -70,6 +72,7 @@ class TrainConfig:
     scenarios: tuple[str, ...] = field(default=SCENARIO_CYCLE)
     reward: str = "paper"
     physics: str = "priority"  # sumo_shell.physics.PHYSICS; recorded in the checkpoint, checked when it is used
+    demand: UserDemand | None = None  # a user's demand: every episode replays its window, RVs drawn per episode seed
 
     def epsilon(self, step: int) -> float:
         frac = min(1.0, step / max(1.0, self.eps_fraction * self.steps))
@@ -99,6 +102,7 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
     from mtjax.intersection.dqn import DQNConfig, make_dqn, replay_add, replay_init
     from mtjax.intersection.obs import ObsConfig, obs_dim
     from sumo_shell.metrics import RunMetrics
+    from sumo_shell.demand import user_run
     from sumo_shell.scenarios import build_scenario, scenario_config
     from sumo_shell.session import SessionConfig, SumoSession
     from sumo_shell.stopgo import StopGoConfig, StopGoController
@@ -138,17 +142,23 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
             steps = min(config.episode_steps, config.steps - done_steps)
             scen = config.scenarios[episode % len(config.scenarios)]
             ep_seed = config.seed * 1000 + episode
-            built = build_scenario(
-                unet, scenario_config(scen, spawn_rv_rate=config.rv_rate, seed=ep_seed), Path(tmp) / f"ep{episode}", end_s=steps + 1
-            )
+            rule = None
+            if config.demand is not None:
+                sumocfg, rule = user_run(unet.path, config.demand, Path(tmp) / f"ep{episode}", steps=steps,
+                                         rv_share=config.rv_rate, seed=ep_seed)  # fmt: skip
+            else:
+                sumocfg = build_scenario(
+                    unet, scenario_config(scen, spawn_rv_rate=config.rv_rate, seed=ep_seed), Path(tmp) / f"ep{episode}",
+                    end_s=steps + 1,
+                ).sumocfg
             ctrl = StopGoController(
                 unet, layout, state.params, dqn.network, obs_config=obs_cfg, config=StopGoConfig(reward=config.reward),
                 epsilon=config.epsilon(done_steps), seed=ep_seed, learn=True,
             )  # fmt: skip
             losses, rewards, added = [], [], 0
             waiting = 0.0
-            session_cfg = SessionConfig(sumocfg=built.sumocfg, seed=ep_seed, lane_positions=True, extra_args=physics.sumo_args())
-            with SumoSession(session_cfg, unet) as session:
+            session_cfg = SessionConfig(sumocfg=sumocfg, seed=ep_seed, lane_positions=True, extra_args=physics.sumo_args())
+            with SumoSession(session_cfg, unet, rv_rule=rule) as session:
                 if green:
                     session.force_green(green)
                 metrics = RunMetrics()
@@ -241,6 +251,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=nonempty_text, default="results/stopgo", help="checkpoint path stem: writes OUT.msgpack, OUT.json, OUT.png")
     add_overwrite(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_demand_arguments(p)
 
 
 def _ours(stem: Path):
@@ -259,14 +270,19 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     for suffix in (".msgpack", ".json", ".png"):
         claim_file(out.with_suffix(suffix), overwrite=args.overwrite, ours=_ours(out))
-    net = resolve_network(args.net)
-    config = TrainConfig(rv_rate=args.rv_rate, steps=args.steps, seed=args.seed, episode_steps=args.episode_steps,
-                         reward=args.reward, physics=args.physics)  # fmt: skip
+    args.scenario = None  # training cycles the times of day; a user's demand replaces them
+    net_arg, demand = user_demand(args)
+    net = resolve_network(net_arg)
+    check_against(demand, net)
+    rv_rate = args.rv_share if args.rv_share is not None else args.rv_rate
+    episode_steps = window_steps(demand, args.episode_steps)
+    config = TrainConfig(rv_rate=rv_rate, steps=args.steps, seed=args.seed, episode_steps=episode_steps,
+                         reward=args.reward, physics=args.physics, demand=demand)  # fmt: skip
     result = train(net, config, progress=not args.quiet)
     command = "mtjax train intersection " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 3 else ""
     meta = {
         "command": command or f"mtjax train intersection --net {args.net} --rv-rate {args.rv_rate} --steps {args.steps} --seed {args.seed} --reward {args.reward}",
-        "train_config": asdict(config),
+        "train_config": {**asdict(config), "demand": asdict(demand) if demand else None},
         "physics": config.physics,
         "net": str(net.path),
         "net_sha256": net.sha256,

@@ -104,21 +104,31 @@ def _load(args: argparse.Namespace) -> tuple[SweepConfig, list]:
         config = load_sweep(args.sweep, overrides, store=args.store)
     except SweepConfigError as exc:
         raise CliError(str(exc)) from None
-    _check_forecasters(config)
+    _check_inputs(config)
     return config, expand(config)
 
 
-def _check_forecasters(config: SweepConfig) -> None:
-    """Each grid's forecaster is loaded against each of its networks before any job starts."""
+def _check_inputs(config: SweepConfig) -> None:
+    """Each grid's forecaster and user demands are read against each of its networks before any job starts."""
     from experiments.common import resolve_network
     from experiments.inputs import check_forecaster
+    from sumo_shell.demand import DemandError, check_demand, parse_demand_label
 
-    for kind in ("route_selection", "coordination"):
-        grid = getattr(config, kind)
-        if grid is None or not grid.forecaster:
+    for kind, grid in config.grids().items():
+        demands = [(s, parse_demand_label(s)) for s in grid.scenarios]
+        demands = [(s, d) for s, d in demands if d is not None]
+        forecaster = getattr(grid, "forecaster", None)
+        if not demands and not forecaster:
             continue
         for label in grid.networks:
-            check_forecaster(grid.forecaster, resolve_network(label), flag=f"{kind}.forecaster")
+            net = resolve_network(label)
+            if forecaster:
+                check_forecaster(forecaster, net, flag=f"{kind}.forecaster")
+            for entry, demand in demands:
+                try:
+                    check_demand(demand, net.path)
+                except DemandError as exc:
+                    raise CliError(f"{kind}.scenarios {entry.split(':', 1)[0]}:{Path(demand.routes[0]).name}: {exc}") from None
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:

@@ -24,6 +24,7 @@ __all__ = [
 ]  # fmt: skip
 
 KINDS = ("route_selection", "forecast_data", "coordination")
+DEMAND_PREFIXES = ("routes:", "sumocfg:")  # a user's demand in a scenarios (or demands) list
 _OPTIONAL_NUMBERS = {"route_selection.ldp_epsilon"}  # fields whose default is None but whose values are numbers
 NOT_YET: dict[str, str] = {}  # kinds named in the docs that do not exist yet
 
@@ -190,9 +191,20 @@ class SweepConfig:
 
 
 def _check_scenarios(names: tuple[str, ...], where: str) -> None:
+    """Times of day, or a user's demand: ``routes:FILE[,FILE]`` / ``sumocfg:FILE`` (files must exist)."""
     from sumo_shell.scenarios import TIMES_OF_DAY
 
-    _check_members(names, tuple(TIMES_OF_DAY), f"{where}.scenarios")
+    generated = tuple(n for n in names if not n.startswith(DEMAND_PREFIXES))
+    if not names:
+        raise SweepConfigError(f"{where}.scenarios is empty")
+    if generated:
+        _check_members(generated, tuple(TIMES_OF_DAY), f"{where}.scenarios")
+    for n in names:
+        if n.startswith(DEMAND_PREFIXES):
+            files = [f for f in n.split(":", 1)[1].split(",") if f.strip()]
+            missing = [f for f in files if not Path(f).is_file()]
+            if not files or missing:
+                raise SweepConfigError(f"{where}.scenarios: {n!r}: file not found: {(missing or ['(none given)'])[0]}")
 
 
 def _check_members(values: tuple, allowed: tuple, where: str) -> None:
@@ -253,13 +265,27 @@ def _coerce(value: Any, default: Any, key: str) -> Any:
     return value
 
 
+def _resolve_demand(entry: str, base: Path) -> str:
+    if not entry.startswith(DEMAND_PREFIXES):
+        return entry
+    kind, files = entry.split(":", 1)
+    return kind + ":" + ",".join(str((base / f.strip()).resolve()) for f in files.split(",") if f.strip())
+
+
 def _grid(cls, table: dict, section: str, base: Path):
+    table = dict(table)
+    if "demands" in table:  # the same list under the name that says what it may hold
+        if "scenarios" in table:
+            raise SweepConfigError(f"[{section}]: give scenarios or demands, not both")
+        table["scenarios"] = table.pop("demands")
     names = {f.name: f for f in fields(cls)}
     unknown = sorted(set(table) - set(names))
     if unknown:
         raise SweepConfigError(f"[{section}]: unknown key(s) {', '.join(unknown)}; known: {', '.join(names)}")
     proto = cls()
     kw = {k: _coerce(v, getattr(proto, k), f"{section}.{k}") for k, v in table.items()}
+    if "scenarios" in kw:  # a user's demand files are relative to the sweep file, like networks
+        kw["scenarios"] = tuple(_resolve_demand(s, base) for s in kw["scenarios"])
     if "networks" in kw:
         kw["networks"] = tuple(
             n if n == "default" or n.startswith("sumo:") else str((base / n).resolve()) for n in kw["networks"]

@@ -179,6 +179,14 @@ def _forecaster_identity(cfg: dict) -> dict:
     return {"forecaster": _file_sha(cfg["forecaster"]), "forecaster_prior": _file_sha(str(prior)) if prior.exists() else None}
 
 
+def _demand(entry: str):
+    """A scenarios entry -> ``(label, UserDemand or None)``."""
+    from sumo_shell.demand import parse_demand_label
+
+    demand = parse_demand_label(entry)
+    return (entry, None) if demand is None else (demand.label(), demand)
+
+
 def expand(config: SweepConfig) -> list[Job]:
     """Every job of a sweep, in a stable order (kind, network, scenario, target, seed, method)."""
     from experiments.route_selection import RouteJob
@@ -189,24 +197,28 @@ def expand(config: SweepConfig) -> list[Job]:
     if rs is not None:
         for label in rs.networks:
             path, sha = _network(label)
-            for scen in rs.scenarios:
+            for entry in rs.scenarios:
+                scen, demand = _demand(entry)
                 for target in rs.targets:
                     for seed in rs.seeds:
                         for m in rs.methods:
+                            if m == "floor" and demand is not None:
+                                continue  # a user's demand draws RVs uniformly: no floor run
                             learned = m in ("paper", "ours")
                             spec = RouteJob(
                                 path, scen, target, seed, m, rs.steps, rs.forecaster if learned else None,
-                                rs.ldp_epsilon if learned else None, rs.period_steps,
+                                rs.ldp_epsilon if learned else None, rs.period_steps, demand=demand,
                             )  # fmt: skip
                             jobs.append(RouteSelectionJob(label, sha, spec, config.sumo_outputs))
     fd = config.forecast_data
     if fd is not None:
         for label in fd.networks:
             path, sha = _network(label)
-            for scen in fd.scenarios:
+            for entry in fd.scenarios:
+                scen, demand = _demand(entry)
                 for rate in fd.spawn_rv_rates:
                     for seed in fd.seeds:
-                        spec = RunSpec(path, scen, seed, fd.steps, rate, fd.radius_m)
+                        spec = RunSpec(path, scen, seed, fd.steps, rate, fd.radius_m, demand)
                         jobs.append(ForecastDataJob(label, sha, spec, config.sumo_outputs))
     co = config.coordination
     if co is not None:
@@ -214,9 +226,11 @@ def expand(config: SweepConfig) -> list[Job]:
 
         for label in co.networks:
             path, sha = _network(label)
-            specs = build_jobs(
-                path, co.scenarios, co.rates, co.methods, len(co.seeds), co.steps, co.checkpoint_path, co.forecaster,
-                seeds_list=co.seeds, physics=co.physics,
-            )  # fmt: skip
-            jobs.extend(CoordinationSweepJob(label, sha, spec, config.sumo_outputs) for spec in specs)
+            for entry in co.scenarios:
+                scen, demand = _demand(entry)
+                specs = build_jobs(
+                    path, [scen], co.rates, co.methods, len(co.seeds), co.steps, co.checkpoint_path, co.forecaster,
+                    seeds_list=co.seeds, physics=co.physics, demand=demand,
+                )  # fmt: skip
+                jobs.extend(CoordinationSweepJob(label, sha, spec, config.sumo_outputs) for spec in specs)
     return jobs
