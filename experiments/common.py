@@ -13,7 +13,7 @@ from sumo_shell.scenarios import ScenarioError
 from sumo_shell.tools import SumoToolError
 
 __all__ = ["CliError", "OneLineParser", "USER_ERRORS", "resolve_network", "scenario_list", "scenarios_arg",
-           "add_overwrite", "compilation_cache", "run_cli"]  # fmt: skip
+           "add_overwrite", "compilation_cache", "run_cli", "is_default_net", "demand_scale_for", "DEMAND_SCALE_HELP"]  # fmt: skip
 
 USER_ERRORS = (NetworkError, ScenarioError, SumoToolError, FileNotFoundError, KeyError)
 
@@ -24,7 +24,7 @@ class CliError(Exception):
 
 def resolve_network(net: str | None) -> RoadNetwork:
     """``None`` or ``default`` -> the embedded default city; ``sumo:REL`` -> a network shipped with SUMO; else a path."""
-    if net in (None, "", "default"):
+    if is_default_net(net):
         from sumo_shell.default_net import default_network
 
         return load_network(default_network())
@@ -50,6 +50,23 @@ def scenarios_arg(text: str) -> list[str]:
     from sumo_shell.scenarios import TIMES_OF_DAY
 
     return name_list(tuple(TIMES_OF_DAY), what="scenario")(text)
+
+
+def is_default_net(label: str | None) -> bool:
+    """Whether a ``--net`` value names the embedded city."""
+    return label in (None, "", "default")
+
+
+def demand_scale_for(label: str | None, given: float | None) -> float:
+    """``--demand-scale`` as given, else the network's own: the embedded city's calibrated scale, 1 elsewhere."""
+    if given is not None:
+        return float(given)
+    from sumo_shell.default_net import EMBEDDED_DEMAND_SCALE
+
+    return EMBEDDED_DEMAND_SCALE if is_default_net(label) else 1.0
+
+
+DEMAND_SCALE_HELP = "multiplies every inflow of a generated scenario (default: 0.45 on the embedded city, calibrated; 1 elsewhere)"
 
 
 def add_overwrite(p: argparse.ArgumentParser) -> None:

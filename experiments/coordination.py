@@ -35,7 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, add_overwrite, compilation_cache, resolve_network, scenarios_arg
+from experiments.common import (
+    DEMAND_SCALE_HELP, CliError, add_overwrite, compilation_cache, demand_scale_for, resolve_network, scenarios_arg,
+)
 from experiments.demand_args import add_demand_arguments, check_against, scenario_names, user_demand, window_steps
 from experiments.inputs import check_checkpoint, check_forecaster, forecaster_identity
 from experiments.figures import savefig_atomic
@@ -47,13 +49,15 @@ from mtjax.files import file_sha256, write_text_atomic
 from experiments.stats import mean_ci
 from sumo_shell.demand import UserDemand
 
-METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go")
-RV_METHODS = ("rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go")  # demand with RVs
+METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go",
+           "rv_routed", "phase_routed", "hybrid_routed")  # fmt: skip
+ROUTED_METHODS = ("ours", "rv_routed", "phase_routed", "hybrid_routed")  # + crowdsensing and route selection (OURS)
+RV_METHODS = ("rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go", *ROUTED_METHODS[1:])  # demand with RVs
 STOPGO_METHODS = ("wang", "ours")  # the paper's RL Stop/Go; need a checkpoint
-RESERVATION_METHODS = ("phase", "hybrid", "resv_go")  # Go through the reservation (sumo_shell.phase_control)
+RESERVATION_METHODS = ("phase", "hybrid", "resv_go", "phase_routed", "hybrid_routed")  # Go through the reservation
 CONTROLLED_METHODS = STOPGO_METHODS + RESERVATION_METHODS
 LIT_METHODS = ("tl", "tl_rv")  # every junction keeps its lights
-HYBRID_METHODS = ("hybrid_rv", "hybrid")  # lights kept where the calibration chose them
+HYBRID_METHODS = ("hybrid_rv", "hybrid", "hybrid_routed")  # lights kept where the calibration chose them
 DEFAULT_METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid")  # resv_go: a diagnostic
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "stopgo_colorado"
 
@@ -157,7 +161,9 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
     from sumo_shell.phase_control import PhaseControlConfig, PhaseController
     from sumo_shell.physics import Physics
     from sumo_shell.demand import user_run
+    from sumo_shell.observe import ground_truth
     from sumo_shell.scenarios import build_scenario
+    from sumo_shell.shortage_tracker import ShortageTracker
     from sumo_shell.session import SessionConfig, SumoSession
     from sumo_shell.stopgo import StopGoController
 
@@ -177,7 +183,7 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
         keep = tuple(selection["keep_lights"])
     net, layout, green = _networks(base, job, keep, tuple(selection["rv_controlled"]) if selection else None)
     controllers = []
-    if job.method == "ours":
+    if job.method in ROUTED_METHODS:
         params = propagation.load(job.forecaster, net.graph) if job.forecaster else None
         prior_file = prior_path(job.forecaster) if job.forecaster else None
         prior = np.load(prior_file) if prior_file is not None and prior_file.exists() else None
@@ -199,6 +205,8 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
         probe_layout = layout if layout is not None else load_junctions(base.path)
         controllers.append(JunctionDelay(net, probe_layout))
     log = CollisionLog(candidates)
+    n = net.n_segments
+    tracker = ShortageTracker(n, job.rv_rate)  # the shortage index against the job's RV rate, every method alike
     with tempfile.TemporaryDirectory(prefix="mtjax_coord_") as tmp:
         rule = None
         if job.demand is not None:
@@ -213,7 +221,8 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
         with SumoSession(cfg, net, rv_rule=rule) as session:
             if green:
                 session.force_green(green)
-            res = run_loop(session, job.steps, _Chain(controllers), stop_when_empty=False, collisions=log)
+            res = run_loop(session, job.steps, _Chain(controllers), stop_when_empty=False, collisions=log,
+                           on_progress=lambda k, c, s: tracker.update_truth(ground_truth(s, n)))  # fmt: skip
     m = res.metrics
     pairs = m["collision_pairs"]
     rv_controlled = [j.id for j in layout.controlled] if layout is not None and job.method in CONTROLLED_METHODS else []
@@ -233,6 +242,8 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
         "teleports": m["teleports"],
         "backlog_max": m["backlog_max"],
         "backlog_end": m["backlog_end"],
+        "shortage": tracker.summary(),
+        "per_segment_si": [None if not np.isfinite(v) else round(float(v), 5) for v in tracker.per_segment()],
         "junction_collisions": pairs["inside"],
         "metrics": m,
         "controller": res.controller,
@@ -387,7 +398,7 @@ def build_jobs(
             for r in rates:
                 for m in methods:
                     cp = checkpoint if m in STOPGO_METHODS else None
-                    fc = forecaster if m == "ours" else None
+                    fc = forecaster if m in ROUTED_METHODS else None
                     kl = keep_lights if m in HYBRID_METHODS else None
                     jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl, demand_scale, demand))
     return jobs
@@ -425,7 +436,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "RV-controlled), instead of the calibration's choice")
     p.add_argument("--seeds", type=COUNT, default=3, help="runs seeds 0..N-1 (default 3)")
     p.add_argument("--steps", type=STEPS, default=1000, help="steps of 1 s per run (default 1000)")
-    p.add_argument("--demand-scale", type=DEMAND_SCALE, default=1.0, help="multiplies every inflow (default 1; 3: near gridlock)")
+    p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP + "; 3x: near gridlock")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
                    help="Stop/Go checkpoint stem from `mtjax train intersection` (default: the shipped Colorado Springs one)")
     p.add_argument("--forecaster", default=None, help="propagation parameters (.npz) for ours' coordinator (optional)")
@@ -445,6 +456,7 @@ def main(args: argparse.Namespace) -> int:
     if demand is not None and demand.rv_types and args.rv_share is None and args.rates is None:
         rates = [0.0]  # RVs by type only: no draw
     steps = window_steps(demand, args.steps)
+    scale = demand_scale_for(net_arg, args.demand_scale)
     checkpoint = None
     if any(m in STOPGO_METHODS for m in methods):
         cp = check_checkpoint(args.checkpoint)
@@ -452,7 +464,7 @@ def main(args: argparse.Namespace) -> int:
         checkpoint = str(Path(args.checkpoint).resolve())
     net = resolve_network(net_arg)
     check_against(demand, net)
-    fc = check_forecaster(args.forecaster, net) if "ours" in methods else None
+    fc = check_forecaster(args.forecaster, net) if any(m in ROUTED_METHODS for m in methods) else None
     keep = None
     if args.keep_lights is not None:
         from sumo_shell.unsignalize import UnknownJunctionError, unsignalized
@@ -478,18 +490,18 @@ def main(args: argparse.Namespace) -> int:
     if any(m in HYBRID_METHODS for m in methods) and args.seeds > CALIBRATION_SEED:
         raise CliError(f"--seeds must stay below {CALIBRATION_SEED}, the hybrid calibration seed")
     jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, steps, checkpoint, fc,
-                      physics=args.physics, keep_lights=keep, demand_scale=args.demand_scale, demand=demand)  # fmt: skip
+                      physics=args.physics, keep_lights=keep, demand_scale=scale, demand=demand)  # fmt: skip
     cp_identity = {"checkpoint_sha256": file_sha256(checkpoint + ".msgpack")} if checkpoint else {}
     identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc), **cp_identity,
                          demand=demand.identity() if demand else None)  # fmt: skip
     with claim_folder(args.out, "mtjax experiment coordination", identity, overwrite=args.overwrite) as folder:
         for name in ("jobs", "summary.json", "summary.csv", "waiting_bar.png"):
             folder.own(name)
-        return _run(args, jobs, net, layout, keep, checkpoint, fc, folder.path, scenarios, rates, steps, demand)
+        return _run(args, jobs, net, layout, keep, checkpoint, fc, folder.path, scenarios, rates, steps, demand, scale)
 
 
 def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc, out: Path, scenarios, rates, steps,
-         demand) -> int:  # fmt: skip
+         demand, scale: float) -> int:  # fmt: skip
     methods = args.methods
     jobs_dir = out / "jobs"
     t0 = time.perf_counter()
@@ -499,7 +511,7 @@ def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc
         "command": "mtjax experiment coordination " + " ".join(sys.argv[3:]),
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "rates": rates,
         "methods": methods, "physics": args.physics, "keep_lights": list(keep) if keep is not None else None,
-        "seeds": args.seeds, "steps": steps, "demand_scale": args.demand_scale, "checkpoint": checkpoint, "forecaster": fc,
+        "seeds": args.seeds, "steps": steps, "demand_scale": scale, "checkpoint": checkpoint, "forecaster": fc,
         "demand": asdict(demand) if demand else None,
         "controlled_junctions": [j.id for j in layout.controlled] if layout else [],
         "uncontrolled_junctions": dict(layout.uncontrolled) if layout else {},

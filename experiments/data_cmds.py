@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, add_overwrite, resolve_network, scenarios_arg
+from experiments.common import DEMAND_SCALE_HELP, CliError, add_overwrite, demand_scale_for, resolve_network, scenarios_arg
 from experiments.demand_args import add_demand_arguments, check_against, scenario_names, user_demand, window_steps
 from experiments.outdir import claim_folder, config_of
 from experiments.parallel import run_parallel
-from experiments.validate import COUNT, RADIUS_M, RATE, SEED, STEPS, WORKERS, nonempty_text
+from experiments.validate import COUNT, DEMAND_SCALE, RADIUS_M, RATE, SEED, STEPS, WORKERS, nonempty_text
 from mtjax.files import remove_stale_parts, write_json_atomic
 from mtjax.forecast.dataset import DATA_FILE, META_FILE, ForecastDataset, save_dataset
 from sumo_shell.collect import RUN_ARRAYS, RunSpec, collect_run
@@ -30,6 +30,7 @@ def add_collect_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=STEPS, default=2000, help="steps per run (default 2000, as the paper)")
     p.add_argument("--seed", type=SEED, default=0, help="run r uses seed + r (default 0)")
     p.add_argument("--spawn-rv-rate", type=RATE, default=0.55, help="RV probability at spawn (default 0.55)")
+    p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP)
     p.add_argument("--radius", type=RADIUS_M, default=30.0, help="sensing radius, m, in (0, 10000] (default 30)")
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
     p.add_argument("--out", type=nonempty_text, required=True,
@@ -106,7 +107,8 @@ def collect(args: argparse.Namespace) -> int:
     out = Path(args.out)
     runs_dir = out.with_name(out.name + ".runs")
     specs = [
-        RunSpec(str(net.path), names[r % len(names)], args.seed + r, steps, share, args.radius, demand)
+        RunSpec(str(net.path), names[r % len(names)], args.seed + r, steps, share, args.radius, demand,
+                demand_scale_for(net_arg, args.demand_scale))
         for r in range(args.runs)
     ]
     sha = net.sha256

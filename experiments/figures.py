@@ -54,7 +54,7 @@ def shortage_map(shapes, si_by_method: dict[str, np.ndarray], target: float, pat
 
     plt = _plt()
     methods = list(si_by_method)
-    fig, axes = plt.subplots(1, len(methods), figsize=(6 * len(methods), 5.5))
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.6 * len(methods), 4.4))
     axes = np.atleast_1d(axes)
     drawn = [i for i, s in enumerate(shapes) if len(s) >= 2]
     lc = None
@@ -70,7 +70,7 @@ def shortage_map(shapes, si_by_method: dict[str, np.ndarray], target: float, pat
         ax.autoscale()
         ax.set_aspect("equal")
         ax.set_axis_off()
-        ax.set_title(f"{m}: avg S.I. {np.nanmean(vals):.3f} (grey: no vehicle)")
+        ax.set_title(f"{m}: avg S.I. {np.nanmean(vals):.3f}\n(grey: no vehicle)", fontsize=9)
     if lc is not None:
         fig.colorbar(lc, ax=list(axes), shrink=0.7, label="shortage index")
     if title:

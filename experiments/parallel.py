@@ -17,7 +17,7 @@ def _call(fn: Callable, args: tuple) -> Any:
 
 
 def run_parallel(
-    tasks: Sequence[tuple[str, Callable, tuple]], workers: int, *, label: str, already_done: int = 0
+    tasks: Sequence[tuple[str, Callable, tuple]], workers: int, *, label: str, already_done: int = 0, progress: bool = True
 ) -> list[str]:
     """Runs ``fn(*args)`` for each ``(name, fn, args)`` in spawned worker processes.
 
@@ -30,7 +30,7 @@ def run_parallel(
     """
     failed: list[str] = []
     state = {"done": already_done}
-    with Progress(len(tasks) + already_done, label) as bar:
+    with Progress(len(tasks) + already_done, label, enabled=progress) as bar:
         bar.update(state["done"])
         if not tasks:
             return failed
@@ -48,7 +48,9 @@ def run_parallel(
     return failed
 
 
-def run_stored_jobs(jobs: Sequence, jobs_dir: Path, store: Callable[[Any, str], str], workers: int, *, label: str) -> list[str]:
+def run_stored_jobs(
+    jobs: Sequence, jobs_dir: Path, store: Callable[[Any, str], str], workers: int, *, label: str, progress: bool = True
+) -> list[str]:
     """Runs ``store(job, path)`` for every job without ``jobs_dir/<job.key()>.json`` yet (resumable).
 
     ``store`` runs the job and writes its JSON atomically; it must be a
@@ -61,6 +63,6 @@ def run_stored_jobs(jobs: Sequence, jobs_dir: Path, store: Callable[[Any, str], 
         print(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} jobs already done", file=sys.stderr)
     tasks = [(j.key(), store, (j, str(jobs_dir / f"{j.key()}.json"))) for j in todo]
     try:
-        return run_parallel(tasks, workers, label=label, already_done=len(jobs) - len(todo))
+        return run_parallel(tasks, workers, label=label, already_done=len(jobs) - len(todo), progress=progress)
     finally:
         remove_stale_parts(jobs_dir)

@@ -19,13 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, add_overwrite, compilation_cache, resolve_network, scenarios_arg
+from experiments.common import (
+    DEMAND_SCALE_HELP, CliError, add_overwrite, compilation_cache, demand_scale_for, resolve_network, scenarios_arg,
+)
 from experiments.demand_args import add_demand_arguments, check_against, scenario_names, user_demand, window_steps
 from experiments.inputs import check_forecaster, forecaster_identity
 from experiments.outdir import claim_folder, config_of
 from experiments.validate import COUNT, DEMAND_SCALE, EPSILON, OPEN_RATE, PERIOD_STEPS, STEPS, WORKERS, name_list, number_list, nonempty_text
 from mtjax.files import write_text_atomic
 from sumo_shell.demand import UserDemand
+from sumo_shell.shortage_tracker import DEFINITIONS
 from experiments.forecast_cmds import prior_path
 from experiments.parallel import run_stored_jobs
 from experiments.results import spec_fields, write_json_atomic
@@ -169,7 +172,7 @@ def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
             row[f"si_{m}"] = r["shortage"]["segment_time_mean"]
             row[f"teleports_{m}"] = r["metrics"].get("teleports", 0)
             row[f"backlog_max_{m}"] = r["metrics"].get("backlog_max", 0)  # results from before it was measured: 0
-            defs[m] = {k: r["shortage"][k] for k in ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed")}
+            defs[m] = {k: r["shortage"].get(k) for k in DEFINITIONS}  # vehicle_weighted: None in results from before it
             if m in ("paper", "ours"):
                 row[f"reroutes_{m}"] = r["controller"].get("reroutes", 0)
                 row[f"reroute_failed_{m}"] = r["controller"].get("reroute_failed", 0)
@@ -181,8 +184,9 @@ def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
                 if m in by and row["si_baseline"] > 0:
                     row[tag] = round(1 - row[f"si_{m}"] / row["si_baseline"], 4)
                     row[f"by_definition_{tag}"] = {
-                        d: (round(1 - defs[m][d] / defs["baseline"][d], 4) if defs["baseline"][d] > 0 else None)
-                        for d in ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed")
+                        d: (round(1 - defs[m][d] / defs["baseline"][d], 4) if defs["baseline"][d] and defs[m][d] is not None
+                            else None)
+                        for d in DEFINITIONS
                     }
         if base is not None:
             # the primary definition averages over the segments that held vehicles in *that*
@@ -236,14 +240,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of target RV rates in (0, 1) (spawn rate = target + 0.05)")  # fmt: skip
     p.add_argument("--seeds", type=COUNT, default=3, help="runs seeds 0..N-1 (default 3)")
     p.add_argument("--steps", type=STEPS, default=900, help="steps per run (default 900, as the paper)")
-    p.add_argument("--methods", type=name_list(METHODS, what="method", everything=None), default="baseline,paper,ours,floor",
-                   help=f"comma list of {', '.join(METHODS)}")  # fmt: skip
+    p.add_argument("--methods", type=name_list(METHODS, what="method", everything=None), default=None,
+                   help=f"comma list of {', '.join(METHODS)} (default baseline,paper,ours,floor; with a user's demand "
+                   "without floor)")  # fmt: skip
     p.add_argument("--forecaster", default=None, help="fitted propagation parameters (.npz from `mtjax forecast fit`); "
                    "without it the coordinator detects on its current estimate")  # fmt: skip
     p.add_argument("--ldp-eps", type=number_list(EPSILON), default=[],
                    help="comma list of epsilons > 0: also run 'ours' with epsilon-LDP reports")  # fmt: skip
     p.add_argument("--period", type=PERIOD_STEPS, default=10, help="coordinator round every K steps (default 10)")
-    p.add_argument("--demand-scale", type=DEMAND_SCALE, default=1.0, help="multiplies every inflow (default 1; 3: near gridlock)")
+    p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP + "; 3x: near gridlock")
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
     p.add_argument("--out", type=nonempty_text, required=True, help="output folder (jobs/, summary.json, figures)")
     add_overwrite(p)
@@ -251,14 +256,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    targets, methods, eps = args.target, args.methods, args.ldp_eps
     net_arg, demand = user_demand(args)
+    if args.methods is None:
+        args.methods = ["baseline", "paper", "ours"] + (["floor"] if demand is None else [])
+    targets, methods, eps = args.target, args.methods, args.ldp_eps
     scenarios = scenario_names(args, "evening") if demand is None else [demand.label()]
     if demand is not None and "floor" in methods:
         raise CliError("--methods floor needs a generated scenario (a user's demand draws RVs uniformly already); drop it")
     if demand is not None and args.rv_share is not None and len(targets) > 1:
         raise CliError("--rv-share gives one RV share; give one --target with it")
     steps = window_steps(demand, args.steps)
+    scale = demand_scale_for(net_arg, args.demand_scale)
     net = resolve_network(net_arg)
     check_against(demand, net)
     fc = check_forecaster(args.forecaster, net)
@@ -266,19 +274,20 @@ def main(args: argparse.Namespace) -> int:
         demand = replace(demand, rv_share=args.rv_share)
     jobs = [
         RouteJob(str(net.path), s, t, seed, m, steps, fc if m in ("paper", "ours") else None, None, args.period,
-                 args.demand_scale, demand)
+                 scale, demand)
         for s in scenarios for t in targets for seed in range(args.seeds) for m in methods
     ]  # fmt: skip
     jobs += [
-        RouteJob(str(net.path), s, t, seed, "ours", steps, fc, e, args.period, args.demand_scale, demand)
+        RouteJob(str(net.path), s, t, seed, "ours", steps, fc, e, args.period, scale, demand)
         for s in scenarios for t in targets for seed in range(args.seeds) for e in eps
     ]  # fmt: skip
     identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc), demand=demand.identity() if demand else None)
     with claim_folder(args.out, "mtjax experiment route-selection", identity, overwrite=args.overwrite) as folder:
-        return _run(args, jobs, net, fc, folder, scenarios, steps, demand)
+        return _run(args, jobs, net, fc, folder, scenarios, steps, demand, scale)
 
 
-def _run(args: argparse.Namespace, jobs: list[RouteJob], net, fc: str | None, folder, scenarios, steps, demand) -> int:
+def _run(args: argparse.Namespace, jobs: list[RouteJob], net, fc: str | None, folder, scenarios, steps, demand,
+         scale: float) -> int:  # fmt: skip
     targets, methods, eps = args.target, args.methods, args.ldp_eps
     out = folder.path
     for name in ("jobs", "summary.json", "summary.md", "edge_hist.png", "edge_shortage.png"):
@@ -289,7 +298,7 @@ def _run(args: argparse.Namespace, jobs: list[RouteJob], net, fc: str | None, fo
         "command": "mtjax experiment route-selection " + " ".join(sys.argv[3:]),
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "targets": targets,
         "seeds": args.seeds, "steps": steps, "methods": methods, "demand": asdict(demand) if demand else None, "forecaster": fc, "ldp_eps": eps,
-        "period_steps": args.period, "demand_scale": args.demand_scale, "primary_definition": "segment_time_mean",
+        "period_steps": args.period, "demand_scale": scale, "primary_definition": "segment_time_mean",
     }  # fmt: skip
     summary = summarize(jobs, out / "jobs", config)
     summary["wall_s"] = round(time.perf_counter() - t0, 1)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from experiments.common import add_overwrite, resolve_network
+from experiments.common import DEMAND_SCALE_HELP, add_overwrite, demand_scale_for, resolve_network
 from experiments.outdir import claim_folder, config_of
 from experiments.results import write_json_atomic
 from experiments.validate import DEMAND_SCALE, RATE, SEED, WINDOW_S, one_name, nonempty_text
@@ -22,7 +22,7 @@ def add_build_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="comma-separated edge ids of low-RV spawn segments (default: chosen per network, keeping RVs in surplus)",
     )
-    p.add_argument("--demand-scale", type=DEMAND_SCALE, default=1.0, help="multiplies all inflows (default 1)")
+    p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP)
     p.add_argument("--window", type=WINDOW_S, default=1000.0, help="departure window, s (default 1000)")
     p.add_argument("--seed", type=SEED, default=0, help="demand seed (default 0)")
     p.add_argument("--out", type=nonempty_text, required=True, help="output folder for .rou.xml and .sumocfg")
@@ -37,7 +37,7 @@ def build(args: argparse.Namespace) -> int:
         spawn_rv_rate=args.spawn_rv_rate,
         low_rv_rate=args.low_rv_rate,
         low_rv_spawns=low,
-        demand_scale=args.demand_scale,
+        demand_scale=demand_scale_for(args.net, args.demand_scale),
         departure_window_s=args.window,
         seed=args.seed,
     )

@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import CliError, add_overwrite, compilation_cache, resolve_network
+from experiments.common import DEMAND_SCALE_HELP, CliError, add_overwrite, compilation_cache, demand_scale_for, resolve_network
 from experiments.figures import savefig_atomic
 from experiments.demand_args import add_demand_arguments, check_against, user_demand, window_steps
 from experiments.outdir import claim_file
-from experiments.validate import RATE, SEED, STEPS, one_name, nonempty_text
+from experiments.validate import DEMAND_SCALE, RATE, SEED, STEPS, one_name, nonempty_text
 from sumo_shell.demand import UserDemand
 from sumo_shell.physics import PHYSICS
 from experiments.progress import Progress
@@ -73,6 +73,7 @@ class TrainConfig:
     reward: str = "paper"
     physics: str = "priority"  # sumo_shell.physics.PHYSICS; recorded in the checkpoint, checked when it is used
     demand: UserDemand | None = None  # a user's demand: every episode replays its window, RVs drawn per episode seed
+    demand_scale: float = 1.0  # multiplies every inflow of the generated episodes
 
     def epsilon(self, step: int) -> float:
         frac = min(1.0, step / max(1.0, self.eps_fraction * self.steps))
@@ -148,7 +149,8 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
                                          rv_share=config.rv_rate, seed=ep_seed)  # fmt: skip
             else:
                 sumocfg = build_scenario(
-                    unet, scenario_config(scen, spawn_rv_rate=config.rv_rate, seed=ep_seed), Path(tmp) / f"ep{episode}",
+                    unet, scenario_config(scen, spawn_rv_rate=config.rv_rate, seed=ep_seed, demand_scale=config.demand_scale),
+                    Path(tmp) / f"ep{episode}",
                     end_s=steps + 1,
                 ).sumocfg
             ctrl = StopGoController(
@@ -249,6 +251,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="junction physics of training: priority (default) or allgreen (the paper's reference code); "
                         "recorded in the checkpoint, and runs under another physics refuse it")
     p.add_argument("--out", type=nonempty_text, default="results/stopgo", help="checkpoint path stem: writes OUT.msgpack, OUT.json, OUT.png")
+    p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP)
     add_overwrite(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_demand_arguments(p)
@@ -277,7 +280,8 @@ def main(args: argparse.Namespace) -> int:
     rv_rate = args.rv_share if args.rv_share is not None else args.rv_rate
     episode_steps = window_steps(demand, args.episode_steps)
     config = TrainConfig(rv_rate=rv_rate, steps=args.steps, seed=args.seed, episode_steps=episode_steps,
-                         reward=args.reward, physics=args.physics, demand=demand)  # fmt: skip
+                         reward=args.reward, physics=args.physics, demand=demand,
+                         demand_scale=demand_scale_for(net_arg, args.demand_scale))  # fmt: skip
     result = train(net, config, progress=not args.quiet)
     command = "mtjax train intersection " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 3 else ""
     meta = {

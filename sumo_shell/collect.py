@@ -45,6 +45,7 @@ class RunSpec:
       spawn_rv_rate: RV probability at spawn.
       radius_m: sensing radius.
       demand: a user's demand instead of the generated scenario.
+      demand_scale: multiplies every inflow of a generated scenario.
     """
 
     net: str
@@ -54,10 +55,13 @@ class RunSpec:
     spawn_rv_rate: float = 0.55
     radius_m: float = 30.0
     demand: UserDemand | None = None  # a user's demand (``scenario`` is its label); spawn_rv_rate is its RV share
+    demand_scale: float = 1.0  # multiplies every inflow of a generated scenario
 
     def identity(self, net_sha256: str) -> dict:
         """Everything that changes this run's arrays: the spec with the network's content in place of its path."""
         d = {k: v for k, v in asdict(self).items() if k not in ("net", "demand")}
+        if self.demand_scale == 1.0:
+            d.pop("demand_scale")  # cache names from before the field stay valid
         if self.demand is not None:
             d["demand"] = self.demand.identity()
         return {**d, "net_sha256": net_sha256, "format": RUN_FORMAT}
@@ -78,7 +82,8 @@ def collect_run(
     net = load_network(spec.net)
     n = net.n_segments
     cfg = None if spec.demand is not None else scenario_config(
-        spec.scenario, spawn_rv_rate=spec.spawn_rv_rate, seed=spec.seed, departure_window_s=float(spec.steps)
+        spec.scenario, spawn_rv_rate=spec.spawn_rv_rate, seed=spec.seed, departure_window_s=float(spec.steps),
+        demand_scale=spec.demand_scale,
     )
     tmp = Path(tempfile.mkdtemp(prefix="mtjax_collect_", dir=workdir))
     try:

@@ -15,7 +15,14 @@ from pathlib import Path
 from mtjax.files import atomic_write
 from sumo_shell.tools import run_tool
 
-__all__ = ["DefaultNetConfig", "cache_dir", "default_network"]
+__all__ = ["DefaultNetConfig", "cache_dir", "default_network", "EMBEDDED_DEMAND_SCALE"]
+
+# The embedded city's demand: every generated scenario on it runs at this scale unless a command's
+# --demand-scale says otherwise (recorded in every job). Calibrated so its evening rush is busy but not
+# congested: at 0.45 (seeds 0-2, 1000 s, RV rate 0.6) the lights give 58.1 s average waiting in the
+# evening, 46.5 s in the morning, 41.8 s at night, with about 2 vehicles waiting to be inserted; at 1.0
+# the evening waited 121 s with 400 vehicles backed up at the spawns, at 0.65 104 s and 138.
+EMBEDDED_DEMAND_SCALE = 0.45
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,10 @@ pairs that held vehicles):
   holds vehicles, then the mean over segments that ever held vehicles;
 - ``cumulative``: per segment RV-steps / vehicle-steps over the run, then the index;
 - ``crowdsensed``: the segment time-mean of the coordinator's own ``P_e``
-  estimates (steps where an RV reported on the segment).
+  estimates (steps where an RV reported on the segment);
+- ``vehicle_weighted``: the mean over vehicle-steps of the index of the
+  segment each vehicle is on (an empty road weighs nothing, so re-routed RVs
+  touring empty roads cannot lower it: no denominator effect).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from sumo_shell.observe import GroundTruth
 
 __all__ = ["ShortageTracker", "DEFINITIONS", "PRIMARY"]
 
-DEFINITIONS = ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed")
+DEFINITIONS = ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed", "vehicle_weighted")
 PRIMARY = "segment_time_mean"
 
 
@@ -35,6 +38,8 @@ class ShortageTracker:
         self._est_sum, self._est_steps = z(), z()
         self._pair_sum = 0.0
         self._pairs = 0
+        self._vw_sum = 0.0  # sum over vehicle-steps of the index of the vehicle's segment
+        self._vw_n = 0.0
 
     def update_truth(self, truth: GroundTruth) -> None:
         occ = truth.occupied
@@ -45,6 +50,8 @@ class ShortageTracker:
         self._pairs += int(occ.sum())
         self._rv_steps += truth.rv_count
         self._veh_steps += truth.count
+        self._vw_sum += float((si * truth.count).sum())
+        self._vw_n += float(truth.count.sum())
 
     def update_estimate(self, p_e: np.ndarray, observed: np.ndarray) -> None:
         self._est_sum += np.where(observed, np.maximum(0.0, self.target - p_e), 0.0)
@@ -70,6 +77,7 @@ class ShortageTracker:
         hist, _ = np.histogram(seg[np.isfinite(seg)], bins=np.linspace(0.0, 1.0, 11))
         return {
             "pair_mean": self._pair_sum / self._pairs if self._pairs else 0.0,
+            "vehicle_weighted": self._vw_sum / self._vw_n if self._vw_n else 0.0,
             "segment_time_mean": float(np.nanmean(seg)) if np.isfinite(seg).any() else 0.0,
             "cumulative": float(cum.mean()) if cum.size else 0.0,
             "crowdsensed": float(est.mean()) if est.size else 0.0,

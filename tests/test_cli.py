@@ -106,10 +106,14 @@ def test_cli__run_main_job_short(tmp_path):
     proc = subprocess.run([str(exe), "run", "--steps", "120", "--out", str(tmp_path), "--quiet"],
                           capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    assert "average per vehicle" in proc.stdout and "results" in proc.stdout
+    assert "average waiting, s/vehicle" in proc.stdout and "hybrid_routed" in proc.stdout and "results" in proc.stdout
     res = json.loads((tmp_path / "result.json").read_text())
-    assert res["config"]["steps"] == 120 and res["metrics"]["vehicles"] > 0
-    assert res["config"]["scenario"]["config"]["spawn_rv_rate"] == 0.55
+    assert res["config"]["steps"] == 120 and res["config"]["demand_scale"] == 0.45  # the embedded city's calibration
+    assert set(res["runs"]) == {"baseline", "hybrid_routed"}
+    for r in res["runs"].values():
+        assert r["vehicles"] > 0 and r["seed"] == 0 and "vehicle_weighted" in r["shortage"]
+    assert res["runs"]["baseline"]["vehicles"] == res["runs"]["hybrid_routed"]["vehicles"]  # the same demand
+    assert (tmp_path / "shortage_map.png").stat().st_size > 1000
 
 
 def test_cli__help_for_every_command():

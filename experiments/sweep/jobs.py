@@ -179,6 +179,13 @@ def _forecaster_identity(cfg: dict) -> dict:
     return {"forecaster": _file_sha(cfg["forecaster"]), "forecaster_prior": _file_sha(str(prior)) if prior.exists() else None}
 
 
+def _scale(label: str) -> float:
+    """A network's own demand scale (the embedded city's calibrated one, 1 elsewhere)."""
+    from experiments.common import demand_scale_for
+
+    return demand_scale_for(label, None)
+
+
 def _demand(entry: str):
     """A scenarios entry -> ``(label, UserDemand or None)``."""
     from sumo_shell.demand import parse_demand_label
@@ -208,6 +215,7 @@ def expand(config: SweepConfig) -> list[Job]:
                             spec = RouteJob(
                                 path, scen, target, seed, m, rs.steps, rs.forecaster if learned else None,
                                 rs.ldp_epsilon if learned else None, rs.period_steps, demand=demand,
+                                demand_scale=_scale(label),
                             )  # fmt: skip
                             jobs.append(RouteSelectionJob(label, sha, spec, config.sumo_outputs))
     fd = config.forecast_data
@@ -218,7 +226,7 @@ def expand(config: SweepConfig) -> list[Job]:
                 scen, demand = _demand(entry)
                 for rate in fd.spawn_rv_rates:
                     for seed in fd.seeds:
-                        spec = RunSpec(path, scen, seed, fd.steps, rate, fd.radius_m, demand)
+                        spec = RunSpec(path, scen, seed, fd.steps, rate, fd.radius_m, demand, _scale(label))
                         jobs.append(ForecastDataJob(label, sha, spec, config.sumo_outputs))
     co = config.coordination
     if co is not None:
@@ -230,7 +238,7 @@ def expand(config: SweepConfig) -> list[Job]:
                 scen, demand = _demand(entry)
                 specs = build_jobs(
                     path, [scen], co.rates, co.methods, len(co.seeds), co.steps, co.checkpoint_path, co.forecaster,
-                    seeds_list=co.seeds, physics=co.physics, demand=demand,
+                    seeds_list=co.seeds, physics=co.physics, demand=demand, demand_scale=_scale(label),
                 )  # fmt: skip
                 jobs.extend(CoordinationSweepJob(label, sha, spec, config.sumo_outputs) for spec in specs)
     return jobs

@@ -1,0 +1,205 @@
+"""A user's own SUMO demand (issue [4/6]): route files with <trip>, <flow> and non-car vehicles, RVs drawn per vehicle."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.cli import main
+from sumo_shell.demand import DemandError, RvRule, UserDemand, check_demand, read_sumocfg, user_run
+
+# border segments of the embedded city (spawns have no predecessor, sinks no successor)
+SPAWNS = ("-1123", "-1136", "-1241", "-1407", "-1717", "-1721")
+SINKS = ("1123", "1136", "1241", "1407", "1717", "1721")
+
+
+def user_routes(folder: Path, *, sorted_departures: bool = True) -> Path:
+    """A small hand-written demand: cars and typed RVs as <flow> and <trip>, a bicycle, a truck and a pedestrian."""
+    flows = (
+        '    <flow id="f0" type="car" begin="0" end="200" vehsPerHour="900" from="-1717" to="1721"/>\n'
+        '    <flow id="f1" type="car" begin="0" end="200" vehsPerHour="600" from="-1721" to="1123"/>\n'
+        '    <flow id="f2" type="robot" begin="0" end="200" period="20" from="-1123" to="1717"/>\n'
+        '    <person id="p0" depart="0"><walk from="-1123" to="-1136"/></person>\n'
+    )
+    trips = (
+        '    <trip id="t0" type="car" depart="0" from="-1123" to="1136"/>\n'
+        '    <trip id="t1" type="robot" depart="1" from="-1136" to="1241"/>\n'
+        '    <trip id="b0" type="bike" depart="2" from="-1241" to="1407"/>\n'
+        '    <trip id="k0" type="truck" depart="3" from="-1407" to="1123"/>\n'
+    )
+    body = flows + trips if sorted_departures else trips + flows
+    f = folder / "mine.rou.xml"
+    f.write_text(
+        "<routes>\n"
+        '    <vType id="car" vClass="passenger" sigma="0.7" tau="1.2"/>\n'
+        '    <vType id="bike" vClass="bicycle"/>\n'
+        '    <vType id="truck" vClass="truck" length="12"/>\n'
+        '    <vType id="robot" vClass="passenger" sigma="0"/>\n' + body + "</routes>\n"
+    )
+    return f
+
+
+@pytest.fixture(scope="module")
+def net():
+    from sumo_shell.default_net import default_network
+    from sumo_shell.network import load_network
+
+    return load_network(default_network())
+
+
+def test_check_demand_counts_what_the_files_hold(tmp_path, net):
+    c = check_demand(UserDemand((str(user_routes(tmp_path)),)), net.path)
+    assert (c.vehicles, c.trips, c.flows) == (0, 4, 3)
+    assert c.types == {"car": "passenger", "bike": "bicycle", "truck": "truck", "robot": "passenger"}
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("edges", "names 3 edge(s) the network city_s7_j70.net.xml lacks, e.g. nowhere1, nowhere2, nowhere3"),
+    ("not_xml", "not SUMO XML"),
+    ("not_routes", "not a SUMO route file (root element <net>"),
+    ("unsorted", "departures are not sorted ('f0' at 0 s after 'k0' at 3 s); SUMO would skip it"),
+    ("types", "--rv-types ghost: not defined in the demand's files"),
+    ("empty", "holds no <vehicle>, <trip> or <flow>"),
+])  # fmt: skip
+def test_check_demand_refuses_with_one_line(tmp_path, net, case, needle):
+    f = user_routes(tmp_path, sorted_departures=case != "unsorted")
+    types: tuple[str, ...] = ()
+    if case == "edges":
+        f.write_text(f.read_text().replace('to="1721"', 'to="nowhere1"').replace('to="1717"', 'to="nowhere2"')
+                     .replace('to="1136"', 'to="nowhere3"'))  # fmt: skip
+    elif case == "not_xml":
+        f.write_text("this is not xml <")
+    elif case == "not_routes":
+        f.write_text("<net></net>")
+    elif case == "types":
+        types = ("ghost",)
+    elif case == "empty":
+        f.write_text('<routes><vType id="car"/></routes>')
+    with pytest.raises(DemandError) as exc:
+        check_demand(UserDemand((str(f),), rv_types=types), net.path)
+    assert needle in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_sumocfg_with_missing_files_is_one_line(tmp_path):
+    cfg = tmp_path / "a.sumocfg"
+    cfg.write_text('<configuration><input><net-file value="x.net.xml"/><route-files value="gone.rou.xml"/></input></configuration>')
+    with pytest.raises(DemandError, match="net-file x.net.xml not found"):
+        read_sumocfg(cfg)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--routes", "R", "--scenario", "night"], "give --scenario or a user's demand (--routes / --sumocfg), not both"),
+    (["--routes", "R", "--sumocfg", "C"], "give --routes or --sumocfg, not both"),
+    (["--routes", "R", "--begin", "50", "--end", "10"], "--begin 50 is not before --end 10"),
+    (["--routes", "R", "--rv-types", "ghost"], "--rv-types ghost: not defined"),
+    (["--rv-share", "0.5"], "--rv-share needs a user's demand"),
+    (["--routes", "R", "--methods", "baseline,floor"], "--methods floor needs a generated scenario"),
+    (["--sumocfg", "C"], "route-files gone.rou.xml not found"),
+])  # fmt: skip
+def test_cli_bad_demand_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle):
+    routes = user_routes(tmp_path)
+    cfg = tmp_path / "c.sumocfg"
+    cfg.write_text('<configuration><input><route-files value="gone.rou.xml"/></input></configuration>')
+    argv = [str(routes) if a == "R" else str(cfg) if a == "C" else a for a in argv]
+    out = tmp_path / "o"
+    assert main(["experiment", "route-selection", "--seeds", "1", "--steps", "5", "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_rv_draw_is_seeded_per_vehicle():
+    a, b = RvRule(share=0.6, seed=3), RvRule(share=0.6, seed=4)
+    ids = [f"f0.{k}" for k in range(2000)]
+    da, db = [a.drawn(v) for v in ids], [b.drawn(v) for v in ids]
+    assert da == [RvRule(share=0.6, seed=3).drawn(v) for v in ids]  # same seed, same RVs
+    assert da != db and abs(np.mean(da) - 0.6) < 0.04 and abs(np.mean(db) - 0.6) < 0.04
+
+
+def _rv_ids(net, routes: Path, folder: Path, rule: RvRule, steps: int = 150) -> tuple[set, set, dict]:
+    from sumo_shell.session import SessionConfig, SumoSession
+
+    cfg, _ = user_run(net.path, UserDemand((str(routes),)), folder, steps=steps, rv_share=None, seed=0)
+    rvs, everyone, types = set(), set(), {}
+    with SumoSession(SessionConfig(sumocfg=cfg, seed=0), net, rv_rule=rule) as s:
+        for _ in range(steps):
+            s.step()
+            snap = s.snapshot()
+            names = [s._names[v] for v in snap.vid]  # SUMO ids of this step's vehicles
+            everyone.update(names)
+            rvs.update(n for n, r in zip(names, snap.is_rv) if r)
+            for n in names:
+                types[n] = s.traci.vehicle.getTypeID(n)
+    return rvs, everyone, types
+
+
+def test_session_draws_rvs_among_cars_only_and_keeps_others(tmp_path, net):
+    routes = user_routes(tmp_path)
+    rule = RvRule(types=frozenset({"robot"}), share=0.6, seed=5)
+    rvs, everyone, types = _rv_ids(net, routes, tmp_path / "a", rule)
+    again, _, _ = _rv_ids(net, routes, tmp_path / "b", rule)
+    assert rvs == again  # same file, same seed: the same RVs
+    assert {"b0", "k0"} <= everyone and not {"b0", "k0"} & rvs  # bicycle and truck drive, as HVs
+    assert types["b0"] == "bike" and types["k0"] == "truck"
+    robots = {v for v in everyone if v.startswith(("f2.", "t1"))}
+    assert robots <= rvs and all(types[v] == "robot" for v in robots)  # typed RVs as they are
+    cars = [v for v in everyone if v.startswith(("f0.", "f1.", "t0"))]
+    drawn = [v for v in cars if v in rvs]
+    assert all(types[v] == "car@rv" for v in drawn)  # the user's car parameters, copied
+    assert 0.35 < len(drawn) / len(cars) < 0.85
+
+
+@pytest.mark.slow
+def test_user_demand_end_to_end_same_numbers_for_same_seed(tmp_path, capsys):
+    routes = user_routes(tmp_path)
+    base = ["experiment", "coordination", "--routes", str(routes), "--rv-share", "0.6", "--rv-types", "robot",
+            "--seeds", "1", "--steps", "150", "--methods", "notl,tl,rv,phase", "--workers", "2"]  # fmt: skip
+    assert main([*base, "--out", str(tmp_path / "a")]) == 0
+    assert main([*base, "--out", str(tmp_path / "b")]) == 0
+    sa = json.loads((tmp_path / "a" / "summary.json").read_text())
+    sb = json.loads((tmp_path / "b" / "summary.json").read_text())
+    key = lambda s: [(c["method"], c["avg_waiting_s"], c["vehicles"], c["arrived"]) for c in s["cells"]]  # noqa: E731
+    assert key(sa) == key(sb)
+    cells = {c["method"]: c for c in sa["cells"]}
+    assert cells["notl"]["vehicles"] == cells["rv"]["vehicles"] > 20 and cells["notl"]["scenario"] == "mine"
+    runs = {r["method"]: r for r in sa["runs"]}
+    assert runs["rv"]["seed"] == 0
+    jobs = {json.loads(p.read_text())["method"]: json.loads(p.read_text()) for p in (tmp_path / "a" / "jobs").glob("*.json")}
+    assert jobs["notl"]["metrics"]["rv_share"] == 0.0 and 0.4 < jobs["rv"]["metrics"]["rv_share"] < 0.9
+    assert jobs["rv"]["job"]["demand"]["rv_types"] == ["robot"]
+    capsys.readouterr()
+    # route selection and data collection on the same file
+    rs = ["experiment", "route-selection", "--routes", str(routes), "--seeds", "1", "--steps", "100",
+          "--methods", "baseline,ours", "--workers", "2", "--out", str(tmp_path / "rs")]  # fmt: skip
+    assert main(rs) == 0
+    summary = json.loads((tmp_path / "rs" / "summary.json").read_text())
+    assert summary["runs"][0]["scenario"] == "mine" and "vehicle_weighted" in summary["runs"][0]["by_definition"]["baseline"]
+    dc = ["data", "collect", "--routes", str(routes), "--rv-share", "0.5", "--runs", "1", "--steps", "60",
+          "--workers", "1", "--out", str(tmp_path / "ds")]  # fmt: skip
+    assert main(dc) == 0
+    from mtjax.forecast.dataset import load_dataset
+
+    ds = load_dataset(tmp_path / "ds")
+    assert ds.n_steps == 60 and ds.true_mask.any() and ds.scenario == "mine"
+
+
+def test_sweep_demands_mix_generated_and_user_files_keyed_by_content(tmp_path):
+    from experiments.sweep.config import load_sweep
+    from experiments.sweep.jobs import expand
+
+    routes = user_routes(tmp_path)
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "u"\n[coordination]\ndemands = ["night", "routes:mine.rou.xml"]\n'
+                 'rates = [0.6]\nmethods = ["tl", "phase"]\nseeds = [0]\nsteps = 50\n')  # fmt: skip
+    jobs = expand(load_sweep(f))
+    assert sorted({j.spec.scenario for j in jobs}) == ["mine", "night"] and len(jobs) == 4
+    user = [j for j in jobs if j.spec.demand is not None]
+    assert user[0].spec.demand.routes == (str(routes.resolve()),)
+    key = user[0].key()
+    routes.write_text(routes.read_text().replace('vehsPerHour="900"', 'vehsPerHour="800"'))
+    assert expand(load_sweep(f))[[j.spec.demand is not None for j in jobs].index(True)].key() != key
+    generated = [j.key() for j in jobs if j.spec.demand is None]
+    assert [j.key() for j in expand(load_sweep(f)) if j.spec.demand is None] == generated  # the others unchanged
