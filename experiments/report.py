@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.common import CliError, add_overwrite
+from experiments.report_coordination import scenario_key
 from experiments.validate import nonempty_text
 from experiments.outdir import claim_file
 from mtjax.files import write_text_atomic
@@ -151,7 +152,7 @@ def route_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) -> list
     for net_path in nets:
         name = _net_name(net_path)
         made_by = _made_by([r for r in rows if r.result["job"]["net"] == net_path], "route_selection", origin)
-        keys = sorted({(k[1], k[2]) for k in cells if k[0] == net_path}, key=lambda x: (("morning", "evening", "night").index(x[0]), x[1]))
+        keys = sorted({(k[1], k[2]) for k in cells if k[0] == net_path}, key=lambda x: (scenario_key(x[0]), x[1]))
         methods = [m for m in ("baseline", "paper", "ours", "floor") if any((net_path, s, t, m) in cells for s, t in keys)]
         seeds = sorted({sd for k, v in cells.items() if k[0] == net_path for sd in v})
         out += [f"### {name}: average shortage index ({len(seeds)} seeds per cell)", "",
@@ -190,7 +191,7 @@ def route_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) -> list
                          title=f"{name}: average shortage index, mean ± 95 % CI over seeds")  # fmt: skip
         figs.append(("Average shortage index per scenario and target (the paper's Fig. shortplot)", p))
         net = load_network(net_path)
-        scen, target = next(((s, t) for s, t in keys if s == "evening"), keys[0])
+        scen, target = next(((s, t) for s, t in keys if s == "evening"), keys[0])  # the map: evening, else the first
         first = min(cells.get((net_path, scen, target, "baseline"), {0: None}))
         shown = {m: as_array(cells[(net_path, scen, target, m)][first]["per_segment_si"])
                  for m in ("baseline", "ours") if first in cells.get((net_path, scen, target, m), {})}  # fmt: skip
@@ -253,7 +254,7 @@ def coordination_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) 
                 "and destinations with every vehicle human-driven.", "",
                 "| scenario | method | RV rate | seeds | avg waiting s | vs TL | vs Wang | entered | arrived | collisions | in RV-controlled junctions | teleports |",
                 "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-        order = sorted(groups, key=lambda k: (("morning", "evening", "night").index(k[0]), k[2], METHODS.index(k[1])))
+        order = sorted(groups, key=lambda k: (scenario_key(k[0]), k[2], METHODS.index(k[1])))
         for scen, method, rate in order:
             runs = groups[(scen, method, rate)]
             mu, h, n = mean_ci([x["avg_waiting_s"] for x in runs])

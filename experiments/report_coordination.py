@@ -16,16 +16,26 @@ import numpy as np
 
 from experiments.stats import mean_ci
 
-__all__ = ["physics_section", "NO_CONTROL", "RV_CONTROLLED", "targets"]
+__all__ = ["physics_section", "NO_CONTROL", "RV_CONTROLLED", "targets", "scenario_key", "ordered_scenarios"]
 
 NO_CONTROL = ("notl", "tl", "rv", "tl_rv", "hybrid_rv")
-RV_CONTROLLED = ("phase", "hybrid", "wang", "ours", "resv_go")
+RV_CONTROLLED = ("phase", "hybrid", "wang", "ours", "resv_go", "phase_routed", "hybrid_routed")
 PHYSICS_TEXT = {
     "priority": "the RV-controlled junctions unsignalized (priority junctions): human drivers yield by SUMO's rules",
     "allgreen": "the paper's reference code: the lights at the RV-controlled junctions forced to all-green `G`, "
                 "so no driver yields there",
 }  # fmt: skip
 SCENARIOS = ("morning", "evening", "night")
+
+
+def scenario_key(name: str) -> tuple:
+    """Sort key of scenario labels: the times of day first, in order, then users' demands by name."""
+    return (SCENARIOS.index(name), "") if name in SCENARIOS else (len(SCENARIOS), name)
+
+
+def ordered_scenarios(cells) -> list[str]:
+    """The scenario labels of ``cells`` (keys ``(scenario, ...)``), in report order."""
+    return sorted({k[0] for k in cells}, key=scenario_key)
 THROUGHPUT_TOLERANCE = 0.005  # entered / arrived at least 99.5 % of the baseline's (a vehicle or two of insertion jitter)
 
 
@@ -101,7 +111,7 @@ def physics_section(results: list[dict], name: str, made_by: str, fig_dir: Path,
                 "3-/4-leg) junctions, split RV-RV / RV-HV / HV-HV; *outside* elsewhere. Average waiting is over "
                 "every vehicle that entered; *entered* and *arrived* show throughput. At one RV rate every method "
                 "shares one demand (NoTL and TL with every vehicle human-driven).", ""]  # fmt: skip
-        for scen in [s for s in SCENARIOS if any(k[0] == s for k in cells)]:
+        for scen in ordered_scenarios(cells):
             out += [f"**{scen}**", "",
                     "| RV rate | method | seeds | avg waiting s | vs TL | vs best no-control | entered | arrived | "
                     "in RV-ctrl | in cand. RV-RV/RV-HV/HV-HV | outside | teleports |",
@@ -129,7 +139,7 @@ def physics_section(results: list[dict], name: str, made_by: str, fig_dir: Path,
                 "| scenario | RV rate | best no-control | s | best RV-controlled | s | vs baseline | vs TL | vs NoTL | "
                 "entered / arrived vs baseline | its collisions in RV-ctrl | every controller's | goal | met |",
                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-        for scen in [s for s in SCENARIOS if any(k[0] == s for k in cells)]:
+        for scen in ordered_scenarios(cells):
             for rate in sorted({k[2] for k in cells if k[0] == scen}):
                 t = targets(cells, scen, rate)
                 if t is None:

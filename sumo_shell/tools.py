@@ -45,6 +45,12 @@ def binary(name: str) -> str:
 def run_tool(name: str, args: list[str], *, cwd: str | Path | None = None) -> subprocess.CompletedProcess:
     """Runs a SUMO tool, raising SumoToolError with its error line on failure."""
     proc = subprocess.run([binary(name), *args], cwd=cwd, capture_output=True, text=True)
+    if proc.returncode < 0 or proc.returncode in (134, 139):  # killed by a signal (segfault, abort): SUMO's own crash
+        import signal
+
+        sig = -proc.returncode if proc.returncode < 0 else proc.returncode - 128
+        raise SumoToolError(f"{name} crashed ({signal.Signals(sig).name}) on {' '.join(Path(a).name for a in args[:4])}; "
+                            "a SUMO bug with this input, not a setting mtjax can change")  # fmt: skip
     if proc.returncode != 0:
         lines = [ln for ln in (proc.stderr or proc.stdout).splitlines() if ln.strip()]
         errs = [ln for ln in lines if ln.startswith("Error")] or lines or ["(no output)"]
