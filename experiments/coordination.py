@@ -50,14 +50,16 @@ from experiments.stats import mean_ci
 from sumo_shell.demand import UserDemand
 
 METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go",
-           "rv_routed", "phase_routed", "hybrid_routed")  # fmt: skip
-ROUTED_METHODS = ("ours", "rv_routed", "phase_routed", "hybrid_routed")  # + crowdsensing and route selection (OURS)
+           "rv_routed", "phase_routed", "hybrid_routed", "hybrid_aimed")  # fmt: skip
+# + crowdsensing and route selection: the routing method each uses (sumo_shell.framework)
+ROUTING_OF = {"ours": "ours", "rv_routed": "ours", "phase_routed": "ours", "hybrid_routed": "ours", "hybrid_aimed": "aimed"}
+ROUTED_METHODS = tuple(ROUTING_OF)
 RV_METHODS = ("rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go", *ROUTED_METHODS[1:])  # demand with RVs
 STOPGO_METHODS = ("wang", "ours")  # the paper's RL Stop/Go; need a checkpoint
-RESERVATION_METHODS = ("phase", "hybrid", "resv_go", "phase_routed", "hybrid_routed")  # Go through the reservation
+RESERVATION_METHODS = ("phase", "hybrid", "resv_go", "phase_routed", "hybrid_routed", "hybrid_aimed")  # Go through the reservation
 CONTROLLED_METHODS = STOPGO_METHODS + RESERVATION_METHODS
 LIT_METHODS = ("tl", "tl_rv")  # every junction keeps its lights
-HYBRID_METHODS = ("hybrid_rv", "hybrid", "hybrid_routed")  # lights kept where the calibration chose them
+HYBRID_METHODS = ("hybrid_rv", "hybrid", "hybrid_routed", "hybrid_aimed")  # lights kept where the calibration chose them
 DEFAULT_METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid")  # resv_go: a diagnostic
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "stopgo_colorado"
 
@@ -152,10 +154,11 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
     from mtjax.forecast import propagation
     from mtjax.intersection import checkpoint as ckpt
     from mtjax.intersection.dqn import QNetwork
-    from sumo_shell.framework import OURS, FrameworkController
+    from sumo_shell.framework import FrameworkController, method_by_name
     from sumo_shell.junction_delay import JunctionDelay
     from sumo_shell.junctions import load_junctions
-    from sumo_shell.loop import run_loop
+    from sumo_shell.loop import Chain, run_loop
+    from sumo_shell.queue_heads import QueueHeads
     from sumo_shell.metrics import CollisionLog
     from sumo_shell.network import load_network
     from sumo_shell.phase_control import PhaseControlConfig, PhaseController
@@ -187,7 +190,9 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
         params = propagation.load(job.forecaster, net.graph) if job.forecaster else None
         prior_file = prior_path(job.forecaster) if job.forecaster else None
         prior = np.load(prior_file) if prior_file is not None and prior_file.exists() else None
-        controllers.append(FrameworkController(net, OURS, job.rv_rate, params, prior=prior, seed=job.seed))
+        routed = tuple(j.id for j in layout.controlled) if layout is not None else ()
+        controllers.append(FrameworkController(net, method_by_name(ROUTING_OF[job.method]), job.rv_rate, params, prior=prior,
+                                               seed=job.seed, controlled=routed))  # fmt: skip
     if job.method in STOPGO_METHODS:
         if job.checkpoint is None:
             raise CliError(f"method {job.method} needs a Stop/Go checkpoint")
@@ -218,10 +223,11 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
             sumocfg=sumocfg, seed=job.seed, lane_positions=bool(controllers),
             extra_args=physics.sumo_args() + tuple(sumo_args),
         )  # fmt: skip
+        controllers.append(QueueHeads(net, candidates))  # an observer: who leads each approach of the candidates
         with SumoSession(cfg, net, rv_rule=rule) as session:
             if green:
                 session.force_green(green)
-            res = run_loop(session, job.steps, _Chain(controllers), stop_when_empty=False, collisions=log,
+            res = run_loop(session, job.steps, Chain(controllers), stop_when_empty=False, collisions=log,
                            on_progress=lambda k, c, s: tracker.update_truth(ground_truth(s, n)))  # fmt: skip
     m = res.metrics
     pairs = m["collision_pairs"]
@@ -255,24 +261,6 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
     }
 
 
-class _Chain:
-    """Runs controllers in order each step (route selection first, then Stop/Go)."""
-
-    def __init__(self, controllers: list) -> None:
-        self.controllers = controllers
-        self.name = "+".join(c.name for c in controllers) or "none"
-
-    def on_step(self, session, snap) -> None:
-        for c in self.controllers:
-            c.on_step(session, snap)
-
-    def stats(self) -> dict:
-        out: dict = {}
-        for c in self.controllers:
-            out.update(c.stats())
-        return out
-
-
 def _run_and_store(job: CoordinationJob, path: str) -> str:
     write_json_atomic(path, run_job(job))
     return path
@@ -287,10 +275,18 @@ def _run_row(r: dict) -> dict:
     row = {k: r.get(k, "priority" if k == "physics" else None) for k in RUN_FIELDS}
     row["junction_collisions"] = r["junction_collisions"]
     row["backlog_max"] = int(r.get("backlog_max") or 0)  # results from before it was measured: 0
+    row["si_vehicle_weighted"] = (r.get("shortage") or {}).get("vehicle_weighted")  # None before it was measured
+    row["rv_head_share"] = (r.get("controller") or {}).get("rv_head_share")
     row["rv_controlled_collisions"] = (pairs.get("inside_rv_controlled") or {}).get("total", 0)
     for k in COLLISION_FIELDS:
         row[f"coll_{k}"] = pairs.get(k, 0)
     return row
+
+
+def _mean_known(values) -> float | None:
+    """Mean of the values that were measured (None: none was)."""
+    known = [v for v in values if v is not None]
+    return round(float(np.mean(known)), 4) if known else None
 
 
 def summarize(results: list[dict], config: dict) -> dict:
@@ -319,6 +315,8 @@ def summarize(results: list[dict], config: dict) -> dict:
             "rv_controlled_collisions": int(sum(r["rv_controlled_collisions"] for r in rows)),
             "teleports": int(sum(r["teleports"] for r in rows)),
             "backlog_max": int(max(r["backlog_max"] for r in rows)),
+            "si_vehicle_weighted": _mean_known(r["si_vehicle_weighted"] for r in rows),
+            "rv_head_share": _mean_known(r["rv_head_share"] for r in rows),
         }  # fmt: skip
         for k in COLLISION_FIELDS:
             cell[f"coll_{k}"] = int(sum(r[f"coll_{k}"] for r in rows))
@@ -327,7 +325,7 @@ def summarize(results: list[dict], config: dict) -> dict:
 
 
 def write_csv(summary: dict, path: Path) -> Path:
-    fields = [*RUN_FIELDS, "backlog_max", "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
+    fields = [*RUN_FIELDS, "backlog_max", "si_vehicle_weighted", "rv_head_share", "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
     buf = io.StringIO(newline="")
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()
@@ -353,7 +351,7 @@ def bar_chart(summary: dict, path: Path) -> Path:
     fig, axes = plt.subplots(1, len(scenarios), figsize=(4.6 * len(scenarios), 3.6), squeeze=False)
     colours = {"notl": "0.55", "tl": "0.3", "rv": "0.75", "tl_rv": "0.15", "hybrid_rv": "tab:brown", "wang": "tab:orange",
                "ours": "tab:blue", "phase": "tab:green", "hybrid": "tab:red", "resv_go": "tab:olive",
-               "rv_routed": "tab:gray", "phase_routed": "tab:cyan", "hybrid_routed": "tab:purple"}
+               "rv_routed": "tab:gray", "phase_routed": "tab:cyan", "hybrid_routed": "tab:purple", "hybrid_aimed": "tab:pink"}
     present = [m for m in METHODS if any(c["method"] == m for c in cells)]
     for ax, scen in zip(axes[0], scenarios):
         by = {(c["method"], c["rv_rate"]): c for c in cells if c["scenario"] == scen}

@@ -28,12 +28,14 @@ from experiments.outdir import claim_folder, config_of
 from experiments.validate import COUNT, DEMAND_SCALE, EPSILON, OPEN_RATE, PERIOD_STEPS, STEPS, WORKERS, name_list, number_list, nonempty_text
 from mtjax.files import write_text_atomic
 from sumo_shell.demand import UserDemand
-from sumo_shell.shortage_tracker import DEFINITIONS
+from sumo_shell.shortage_tracker import DEFINITIONS, PRIMARY
 from experiments.forecast_cmds import prior_path
 from experiments.parallel import run_stored_jobs
 from experiments.results import spec_fields, write_json_atomic
 
-METHODS = ("baseline", "paper", "ours", "floor")
+PRIMARY_SI = PRIMARY  # vehicle_weighted: no denominator effect, an empty road weighs nothing ([3/6])
+METHODS = ("baseline", "paper", "ours", "floor", "aimed")
+LEARNED = ("paper", "ours", "aimed")  # the framework routes them (a forecaster, a coordinator)
 
 
 @dataclass(frozen=True)
@@ -81,7 +83,9 @@ def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
     compilation_cache()
     from mtjax.forecast import propagation
     from sumo_shell.framework import FrameworkController, method_by_name
-    from sumo_shell.loop import ShortestRouteBaseline, run_loop
+    from sumo_shell.junctions import load_junctions
+    from sumo_shell.loop import Chain, ShortestRouteBaseline, run_loop
+    from sumo_shell.queue_heads import QueueHeads
     from sumo_shell.network import load_network
     from sumo_shell.observe import ground_truth
     from sumo_shell.demand import user_run
@@ -112,6 +116,7 @@ def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
                 on_estimate=lambda est: tracker.update_estimate(est["p_e"], est["observed"]),
             )  # fmt: skip
         n = net.n_segments
+        controller = Chain([controller, QueueHeads(net, [j.id for j in load_junctions(net.path).controlled])])
         with SumoSession(SessionConfig(sumocfg=sumocfg, seed=job.seed, extra_args=tuple(sumo_args)), net, rv_rule=rule) as session:
             res = run_loop(
                 session, job.steps, controller,
@@ -154,6 +159,12 @@ def run_jobs(jobs: list[RouteJob], jobs_dir: Path, workers: int, *, label: str =
     return run_stored_jobs(jobs, jobs_dir, _run_and_store, workers, label=label)
 
 
+def primary_si(shortage: dict) -> float:
+    """The primary shortage index of a run: ``vehicle_weighted`` (``segment_time_mean`` for results from before it)."""
+    v = shortage.get(PRIMARY_SI)
+    return shortage["segment_time_mean"] if v is None else v
+
+
 def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
     """Gathers stored job results into the summary layout of the issue."""
     res = {j.key(): json.loads((jobs_dir / f"{j.key()}.json").read_text()) for j in jobs if (jobs_dir / f"{j.key()}.json").exists()}
@@ -168,19 +179,28 @@ def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
         if base is not None:
             row["overall_rv_share"] = base["metrics"]["rv_share"]
         defs = {}
+        fixed = None
+        if base is not None:  # the fixed set: every segment that carried traffic in this seed's baseline run
+            fixed = np.isfinite(np.array([np.nan if v is None else v for v in base["per_segment_si"]], float))
         for m, r in by.items():
-            row[f"si_{m}"] = r["shortage"]["segment_time_mean"]
+            row[f"si_{m}"] = primary_si(r["shortage"])
+            row[f"si_vehicle_weighted_{m}"] = r["shortage"].get("vehicle_weighted")
+            row[f"si_segment_time_mean_{m}"] = r["shortage"]["segment_time_mean"]
+            if fixed is not None and fixed.any():
+                v = np.array([np.nan if x is None else x for x in r["per_segment_si"]], float)
+                row[f"si_fixed_set_{m}"] = round(float(np.where(np.isfinite(v), v, 0.0)[fixed].mean()), 6)
+            row[f"rv_head_share_{m}"] = r["controller"].get("rv_head_share")
             row[f"teleports_{m}"] = r["metrics"].get("teleports", 0)
             row[f"backlog_max_{m}"] = r["metrics"].get("backlog_max", 0)  # results from before it was measured: 0
             defs[m] = {k: r["shortage"].get(k) for k in DEFINITIONS}  # vehicle_weighted: None in results from before it
-            if m in ("paper", "ours"):
+            if m in LEARNED:
                 row[f"reroutes_{m}"] = r["controller"].get("reroutes", 0)
                 row[f"reroute_failed_{m}"] = r["controller"].get("reroute_failed", 0)
                 row[f"framework_ms_per_step_{m}"] = round(1000 * r["controller_s_per_step"], 3)
                 if base is not None and base["metrics"]["vehicle_km"] > 0:
                     row[f"extra_vkm_{m}"] = round(r["metrics"]["vehicle_km"] / base["metrics"]["vehicle_km"] - 1, 4)
         if base is not None:
-            for m, tag in (("ours", "reduction"), ("paper", "reduction_paper")):
+            for m, tag in (("ours", "reduction"), ("paper", "reduction_paper"), ("aimed", "reduction_aimed")):
                 if m in by and row["si_baseline"] > 0:
                     row[tag] = round(1 - row[f"si_{m}"] / row["si_baseline"], 4)
                     row[f"by_definition_{tag}"] = {
@@ -198,7 +218,7 @@ def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
                 common = np.isfinite(b) & np.isfinite(v)
                 defs[m]["segment_time_mean_common"] = float(v[common].mean()) if common.any() else 0.0
             defs["baseline"]["segment_time_mean_common"] = defs["baseline"]["segment_time_mean"]
-            for m, tag in (("ours", "reduction_common"), ("paper", "reduction_common_paper")):
+            for m, tag in (("ours", "reduction_common"), ("paper", "reduction_common_paper"), ("aimed", "reduction_common_aimed")):
                 if m in by:
                     v = np.array([np.nan if x is None else x for x in by[m]["per_segment_si"]], float)
                     common = np.isfinite(b) & np.isfinite(v)
@@ -273,7 +293,7 @@ def main(args: argparse.Namespace) -> int:
     if demand is not None and args.rv_share is not None:
         demand = replace(demand, rv_share=args.rv_share)
     jobs = [
-        RouteJob(str(net.path), s, t, seed, m, steps, fc if m in ("paper", "ours") else None, None, args.period,
+        RouteJob(str(net.path), s, t, seed, m, steps, fc if m in LEARNED else None, None, args.period,
                  scale, demand)
         for s in scenarios for t in targets for seed in range(args.seeds) for m in methods
     ]  # fmt: skip
@@ -298,7 +318,7 @@ def _run(args: argparse.Namespace, jobs: list[RouteJob], net, fc: str | None, fo
         "command": "mtjax experiment route-selection " + " ".join(sys.argv[3:]),
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "targets": targets,
         "seeds": args.seeds, "steps": steps, "methods": methods, "demand": asdict(demand) if demand else None, "forecaster": fc, "ldp_eps": eps,
-        "period_steps": args.period, "demand_scale": scale, "primary_definition": "segment_time_mean",
+        "period_steps": args.period, "demand_scale": scale, "primary_definition": PRIMARY_SI,
     }  # fmt: skip
     summary = summarize(jobs, out / "jobs", config)
     summary["wall_s"] = round(time.perf_counter() - t0, 1)

@@ -44,6 +44,12 @@ class CoordinatorConfig:
         as holding ``prior`` HVs and no RV (the coordinator's blind spot:
         segments with HVs only send no report).
       prior_min: only segments whose prior is at least this many vehicles.
+      donors: ``"upstream"`` (donors up to ``hops`` arcs upstream; the paper) or ``"within"``
+        (any surplus segment whose shortest path to the shortage is within ``detour_budget_m``).
+      detour_budget_m: the ``"within"`` donors' largest distance to the shortage segment, m.
+      aim: ``"all"`` (every shortage segment alike; the paper) or ``"approaches"`` (segments
+        feeding RV-controlled junctions first, by their traffic: ``shortage.feed_weight``;
+        needs the coordinator's ``approach`` mask).
     """
 
     target: float = 0.5
@@ -57,8 +63,19 @@ class CoordinatorConfig:
     max_tasks: int = 512
     use_prior: bool = False
     prior_min: float = 0.3
+    donors: str = "upstream"
+    detour_budget_m: float = 1500.0
+    aim: str = "all"
 
     def __post_init__(self) -> None:
+        if self.donors not in ("upstream", "within"):
+            raise ValueError(f"unknown donors {self.donors!r}; choose upstream or within")
+        if self.aim not in ("all", "approaches"):
+            raise ValueError(f"unknown aim {self.aim!r}; choose all or approaches")
+        if self.aim == "approaches" and self.donors != "within":
+            raise ValueError('aim="approaches" orders tasks by what they feed; it needs donors="within"')
+        if not self.detour_budget_m > 0:
+            raise ValueError(f"detour_budget_m must be > 0, got {self.detour_budget_m}")
         if not 0.0 <= self.target <= 1.0:
             raise ValueError(f"target must be in [0, 1], got {self.target}")
         if self.donor_rule not in ("surplus", "not_short"):
@@ -94,8 +111,9 @@ def aggregate_reports(
     return total, count, own_count
 
 
-@partial(jax.jit, static_argnames=("max_tasks", "hops", "width", "horizon", "donor_rule"))
-def _plan_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported, *, max_tasks, hops, width, horizon, donor_rule):
+def _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported, *, horizon,
+                   donor_rule):  # fmt: skip
+    """Shortage on the forecast horizon (or the estimate), demand less RVs in flight, and the donors allowed."""
     if horizon > 0:
         pred = propagation.rollout(params, graph, filled[:, None], horizon)[..., 0]
         det = shortage.detect_horizon(jnp.clip(pred, 0.0, 1.0), n_e, observed, target, lam)
@@ -104,8 +122,24 @@ def _plan_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_
     demand = jnp.maximum(jnp.ceil(det.demand * demand_scale) - inflight, 0).astype(jnp.int32)
     demand = jnp.where(det.is_shortage, demand, 0)
     surplus = det.surplus & reported if donor_rule == "surplus" else reported & ~det.is_shortage
-    det = det._replace(demand=demand, surplus=surplus)
+    return det._replace(demand=demand, surplus=surplus), None
+
+
+@partial(jax.jit, static_argnames=("max_tasks", "hops", "width", "horizon", "donor_rule"))
+def _plan_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported, *, max_tasks, hops, width, horizon, donor_rule):
+    det, _ = _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported,
+                            horizon=horizon, donor_rule=donor_rule)  # fmt: skip
     return det, shortage.make_tasks(graph, det, max_tasks=max_tasks, hops=hops, width=width)
+
+
+@partial(jax.jit, static_argnames=("max_tasks", "horizon", "donor_rule"))
+def _plan_within_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported, reach,
+                        distance_m, approach, aim_other, *, max_tasks, horizon, donor_rule):  # fmt: skip
+    """``_plan_kernel`` with donors by detour budget and tasks weighted by what the shortage segments feed."""
+    det, _ = _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported,
+                            horizon=horizon, donor_rule=donor_rule)  # fmt: skip
+    weight = shortage.feed_weight(approach, n_e, other=aim_other)
+    return det, shortage.make_tasks_within(det, reach, weight, distance_m, max_tasks=max_tasks)
 
 
 class Coordinator:
@@ -118,6 +152,8 @@ class Coordinator:
         required when ``config.horizon > 0``.
       prior: ``(n,) float32`` offline mean vehicle count of each segment at
         steps no RV reported from it (public statistics from earlier runs).
+      approach: ``(n,) bool`` segments that end at an RV-controlled junction (public map
+        data: which junctions the RVs control); used by ``aim="approaches"``.
     """
 
     def __init__(
@@ -126,6 +162,7 @@ class Coordinator:
         config: CoordinatorConfig,
         forecaster: propagation.PropagationParams | None = None,
         prior: np.ndarray | None = None,
+        approach: np.ndarray | None = None,
     ) -> None:
         if config.use_prior and prior is None:
             raise ValueError("use_prior needs an occupancy prior (from `mtjax forecast fit`)")
@@ -137,6 +174,14 @@ class Coordinator:
         self.forecaster = forecaster
         n = graph.n_segments
         self._n = n
+        if config.aim == "approaches" and approach is None:
+            raise ValueError('aim="approaches" needs the approach mask of the RV-controlled junctions')
+        self._approach = jnp.asarray(np.zeros(n, bool) if approach is None else np.asarray(approach, bool).reshape(n))
+        self._reach = self._distance_m = None
+        if config.donors == "within":  # the public map's all-pairs distances, once
+            mm = np.asarray(routing.distance_table(graph))
+            self._distance_m = jnp.asarray(np.where(mm >= routing.UNREACHABLE_MM, np.inf, mm / 1000.0).astype(np.float32))
+            self._reach = jnp.asarray((mm > 0) & (mm <= config.detour_budget_m * 1000.0))
         self._width = max_degree(graph)
         self._sums = np.zeros((config.window, n), np.float32)
         self._counts = np.zeros((config.window, n), np.float32)
@@ -217,12 +262,23 @@ class Coordinator:
             n_e = np.where(blind, self._prior, n_e).astype(np.float32)
             filled = np.where(blind, 0.0, filled).astype(np.float32)
             observed = observed | blind
-        det, tasks = _plan_kernel(
+        args = (
             self.graph, self.forecaster, jnp.asarray(p_e), jnp.asarray(n_e),
             jnp.asarray(observed), jnp.asarray(filled), jnp.float32(cfg.target), jnp.float32(cfg.lam),
             jnp.float32(cfg.demand_scale), jnp.asarray(self._inflight.sum(0)), jnp.asarray(est["observed"]),
-            max_tasks=cfg.max_tasks, hops=cfg.hops, width=self._width, horizon=cfg.horizon, donor_rule=cfg.donor_rule,
         )  # fmt: skip
+        if cfg.donors == "within":
+            aimed = cfg.aim == "approaches"  # else every segment weighs 1: the paper's order by shortage index
+            approach = self._approach if aimed else jnp.zeros(self._n, bool)
+            det, tasks = _plan_within_kernel(
+                *args, self._reach, self._distance_m, approach, jnp.float32(0.1 if aimed else 1.0),
+                max_tasks=cfg.max_tasks, horizon=cfg.horizon, donor_rule=cfg.donor_rule,
+            )  # fmt: skip
+        else:
+            det, tasks = _plan_kernel(
+                *args, max_tasks=cfg.max_tasks, hops=cfg.hops, width=self._width, horizon=cfg.horizon,
+                donor_rule=cfg.donor_rule,
+            )  # fmt: skip
         valid = np.asarray(tasks.valid)
         sh = np.asarray(tasks.shortage)[valid]
         donor = np.asarray(tasks.source)[valid]

@@ -19,7 +19,8 @@ import jax.numpy as jnp
 
 from mtjax.graph import RoadGraph, max_degree, padded_neighbours
 
-__all__ = ["Detection", "Tasks", "shortage_index", "detect", "detect_horizon", "make_tasks", "tasks_per_rv"]
+__all__ = ["Detection", "Tasks", "shortage_index", "detect", "detect_horizon", "make_tasks", "make_tasks_within",
+           "feed_weight", "tasks_per_rv"]
 
 DEMAND_TOLERANCE = 1e-4  # vehicles: float32 rounding must not turn an exact 2 into ceil(2.0000002) = 3
 
@@ -220,6 +221,60 @@ def make_tasks(graph: RoadGraph, detection: Detection, *, max_tasks: int, hops: 
         valid=valid,
         overflow=ok.sum() > max_tasks,
     )
+
+
+def make_tasks_within(
+    detection: Detection, reach: jnp.ndarray, weight: jnp.ndarray, distance_m: jnp.ndarray, *, max_tasks: int
+) -> Tasks:
+    """Re-routing tasks aimed at what the shortage segments feed, with donors by detour budget.
+
+    Every shortage segment ``e`` is paired with every surplus segment ``p`` that can
+    reach it (``reach[p, e]``: a shortest path within the detour budget, not only a
+    predecessor). Tasks are kept in order of ``weight[e] * index[e]`` (largest first:
+    approaches of RV-controlled junctions, by their traffic, before the rest), then the
+    nearer donor, then ids.
+
+    Args:
+      detection: output of :func:`detect` / :func:`detect_horizon`.
+      reach: ``(n, n) bool`` ``[p, e]``: ``p`` may donate to ``e`` (``p != e`` is enforced).
+      weight: ``(n,) float32`` >= 0 per shortage segment (0: never a task target).
+      distance_m: ``(n, n) float32`` ``[p, e]`` metres (ties between donors).
+      max_tasks: static task budget ``M``.
+
+    Returns:
+      :class:`Tasks` with ``M`` rows; ``hops`` is 0 (a donor by distance, not by arcs).
+    """
+    n = detection.index.shape[0]
+    e = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :], (n, n))
+    p = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], (n, n))
+    ok = (reach & (p != e) & detection.surplus[:, None] & detection.is_shortage[None, :]
+          & (detection.demand[None, :] > 0) & (weight[None, :] > 0))  # fmt: skip
+    flat = lambda a: a.reshape(-1)  # noqa: E731
+    e, p, ok, dist = flat(e), flat(p), flat(ok), flat(distance_m)
+    prio = jnp.where(ok, -(weight[e] * detection.index[e]), jnp.inf)
+    order = jnp.lexsort((p, e, jnp.where(ok, dist, jnp.inf), prio))
+    take = order[: min(max_tasks, order.shape[0])]
+    pad = max_tasks - take.shape[0]
+    valid = jnp.pad(ok[take], (0, pad))
+
+    def gather(a):
+        return jnp.where(valid, jnp.pad(a[take], (0, pad)), 0).astype(jnp.int32)
+
+    return Tasks(
+        shortage=gather(e), source=gather(p), demand=gather(detection.demand[e]),
+        hops=jnp.zeros(max_tasks, jnp.int32), valid=valid, overflow=ok.sum() > max_tasks,
+    )  # fmt: skip
+
+
+def feed_weight(approach: jnp.ndarray, n_e: jnp.ndarray, *, other: float = 0.1) -> jnp.ndarray:
+    """``(n,) float32`` task weight: approaches of RV-controlled junctions by their traffic (``1 + N_e``), others ``other``.
+
+    Args:
+      approach: ``(n,) bool`` the segment ends at an RV-controlled junction (public map data).
+      n_e: ``(n,) float32`` estimated vehicles on the segment.
+      other: weight of a segment that feeds no controlled junction (0: never a target).
+    """
+    return jnp.where(approach, 1.0 + jnp.maximum(n_e, 0.0), other).astype(jnp.float32)
 
 
 def tasks_per_rv(

@@ -24,7 +24,7 @@ from sumo_shell.network import RoadNetwork
 from sumo_shell.observe import padded_vehicles
 from sumo_shell.session import Snapshot, SumoSession
 
-__all__ = ["RoutingMethod", "FrameworkController", "PAPER", "OURS", "method_by_name"]
+__all__ = ["RoutingMethod", "FrameworkController", "PAPER", "OURS", "AIMED", "method_by_name"]
 
 
 @dataclass(frozen=True)
@@ -59,8 +59,20 @@ OURS = RoutingMethod(
 )
 
 
+# Aimed ([3/6]): ours, but the control is what the routing serves. Shortage segments that end at an
+# RV-controlled junction come first, by their traffic (an HV at a queue head cannot be held), and a
+# donor is any surplus segment whose shortest path to the shortage is within 1.5 km, not only an
+# upstream one. The RVs still score privately; the coordinator still sees rates, scores, task ids.
+AIMED = RoutingMethod(
+    "aimed",
+    CoordinatorConfig(horizon=100, window=10, inflight_rounds=3, use_prior=True, donors="within",
+                      detour_budget_m=1500.0, aim="approaches"),  # fmt: skip
+    RVSideConfig(skip_on_route=True, max_score_m=2500.0, neighbour_segments=3),
+)
+
+
 def method_by_name(name: str) -> RoutingMethod:
-    table = {"paper": PAPER, "ours": OURS}
+    table = {"paper": PAPER, "ours": OURS, "aimed": AIMED}
     if name not in table:
         raise KeyError(f"unknown routing method {name!r}; choose from {', '.join(table)}")
     return table[name]
@@ -79,6 +91,8 @@ class FrameworkController:
       seed: seeds pseudonyms and LDP noise.
       audit: if given, called with every message delivered to the coordinator.
       on_estimate: if given, called each step with the coordinator's estimate.
+      controlled: junction ids the RVs control (public; an ``aim="approaches"`` method sends RVs
+        to the segments that end there first). Default: every RV-controllable junction of the network.
     """
 
     def __init__(
@@ -92,6 +106,7 @@ class FrameworkController:
         seed: int = 0,
         audit: Callable[[object], None] | None = None,
         on_estimate: Callable[[dict], None] | None = None,
+        controlled: tuple[str, ...] | None = None,
     ) -> None:
         self.name = method.name
         self.network = network
@@ -100,7 +115,14 @@ class FrameworkController:
         horizon = cc.horizon if forecaster is not None else 0
         use_prior = cc.use_prior and prior is not None
         cfg = CoordinatorConfig(**{**cc.__dict__, "target": target, "horizon": horizon, "use_prior": use_prior})
-        self.coordinator = Coordinator(network.graph, cfg, forecaster, prior if use_prior else None)
+        approach = None
+        if cc.aim == "approaches":
+            if controlled is None:
+                from sumo_shell.junctions import load_junctions
+
+                controlled = tuple(j.id for j in load_junctions(network.path).controlled)
+            approach = np.isin(np.asarray(network.to_junction), np.asarray(list(controlled) or [""]))
+        self.coordinator = Coordinator(network.graph, cfg, forecaster, prior if use_prior else None, approach)
         self.fleet = RVFleet(network.graph, method.rv, seed=seed)
         self._audit = audit
         self._on_estimate = on_estimate

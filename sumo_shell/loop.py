@@ -14,7 +14,7 @@ from typing import Callable, Protocol
 from sumo_shell.metrics import CollisionLog, RunMetrics
 from sumo_shell.session import Snapshot, StepCounts, SumoSession
 
-__all__ = ["Controller", "ShortestRouteBaseline", "LoopResult", "run_loop"]
+__all__ = ["Controller", "ShortestRouteBaseline", "Chain", "LoopResult", "run_loop"]
 
 
 class Controller(Protocol):
@@ -37,6 +37,24 @@ class ShortestRouteBaseline:
 
     def stats(self) -> dict:
         return {}
+
+
+class Chain:
+    """Runs controllers (and observers) in order each step; their stats merged (route selection first, then control)."""
+
+    def __init__(self, controllers: list) -> None:
+        self.controllers = list(controllers)
+        self.name = "+".join(c.name for c in self.controllers) or "none"
+
+    def on_step(self, session: SumoSession, snapshot: Snapshot) -> None:
+        for c in self.controllers:
+            c.on_step(session, snapshot)
+
+    def stats(self) -> dict:
+        out: dict = {}
+        for c in self.controllers:
+            out.update(c.stats())
+        return out
 
 
 @dataclass(frozen=True)

@@ -5,12 +5,12 @@ Per (step, segment) the index is ``max(0, P_target - P)``, 0 where
 pairs that held vehicles):
 
 - ``pair_mean``: mean over (step, segment) pairs that hold vehicles;
-- ``segment_time_mean`` (primary): per segment the mean over the steps it
+- ``segment_time_mean`` (the primary one until [3/6]): per segment the mean over the steps it
   holds vehicles, then the mean over segments that ever held vehicles;
 - ``cumulative``: per segment RV-steps / vehicle-steps over the run, then the index;
 - ``crowdsensed``: the segment time-mean of the coordinator's own ``P_e``
   estimates (steps where an RV reported on the segment);
-- ``vehicle_weighted``: the mean over vehicle-steps of the index of the
+- ``vehicle_weighted`` (primary): the mean over vehicle-steps of the index of the
   segment each vehicle is on (an empty road weighs nothing, so re-routed RVs
   touring empty roads cannot lower it: no denominator effect).
 """
@@ -24,7 +24,7 @@ from sumo_shell.observe import GroundTruth
 __all__ = ["ShortageTracker", "DEFINITIONS", "PRIMARY"]
 
 DEFINITIONS = ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed", "vehicle_weighted")
-PRIMARY = "segment_time_mean"
+PRIMARY = "vehicle_weighted"
 
 
 class ShortageTracker:

@@ -76,7 +76,29 @@ def test_coordinator__rejects_other_types_and_bad_segments():
 
 def test_coordinator__constructed_without_private_data():
     params = set(inspect.signature(Coordinator.__init__).parameters) - {"self"}
-    assert params == {"graph", "config", "forecaster", "prior"}
+    # approach: a (n_segments,) bool mask of which roads end at an RV-controlled junction, public map data
+    assert params == {"graph", "config", "forecaster", "prior", "approach"}
+    c = Coordinator(_graph(), CoordinatorConfig(target=0.5, horizon=0, donors="within", aim="approaches"),
+                    approach=np.zeros(_graph().n_segments, bool))  # fmt: skip
+    with pytest.raises(ValueError):  # a mask of another length (e.g. per vehicle) is refused
+        Coordinator(_graph(), CoordinatorConfig(target=0.5, horizon=0, donors="within", aim="approaches"),
+                    approach=np.zeros(_graph().n_segments + 3, bool))  # fmt: skip
+    assert c.config.aim == "approaches"
+
+
+def test_coordinator__aimed_tasks_go_to_approaches_from_donors_within_budget():
+    g = _graph()
+    n = g.n_segments
+    approach = np.zeros(n, bool)
+    approach[5] = True
+    c = Coordinator(g, CoordinatorConfig(target=0.5, horizon=0, donors="within", detour_budget_m=10_000.0,
+                                         aim="approaches"), approach=approach)  # fmt: skip
+    c.receive_reports(_reports([(1, 0.9, 3), (5, 0.1, 1), (2, 0.1, 1)]))
+    tasks = c.plan()
+    assert tasks.shortage.size and tasks.shortage[0] == 5  # the approach first, whatever its index
+    assert set(tasks.donor.tolist()) == {1}
+    with pytest.raises(ValueError, match="needs donors"):
+        CoordinatorConfig(aim="approaches")
 
 
 def test_rv_side__unreachable_shortage_scores_inf_and_is_never_assigned():

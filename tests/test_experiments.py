@@ -39,7 +39,7 @@ def test_route_selection__summary_layout(tmp_path):
             "--methods", "baseline,paper,ours", "--period", "5", "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["config"]["steps"] == 120 and s["config"]["primary_definition"] == "segment_time_mean"
+    assert s["config"]["steps"] == 120 and s["config"]["primary_definition"] == "vehicle_weighted"
     run = s["runs"][0]
     for key in ("scenario", "target", "seed", "overall_rv_share", "si_baseline", "si_paper", "si_ours", "reduction",
                 "reduction_paper", "by_definition"):  # fmt: skip

@@ -160,3 +160,83 @@ def test_shortage__jitted_entry_points_trace_once_per_shape():
         jf(graph, p, n_e, obs, 0.4 + 0.1 * s, 0.05)
     jf(random_graph(3), p, n_e, obs, 0.5, 0.05)  # same shapes, new topology: no retrace
     assert len(traces) == 1
+
+
+# ------------------------------------------------------------- tasks aimed at the control, donors by detour budget
+within = jax.jit(shortage.make_tasks_within, static_argnames=("max_tasks",))
+
+
+def ref_within(graph, p, n_e, obs, p_target, lam, approach, budget_m, other=0.1):
+    """networkx reference: every (shortage, surplus donor within budget) pair, with its sort key."""
+    g = graph.to_networkx()
+    length = np.asarray(graph.length, float)
+    for u, v in g.edges:
+        g[u][v]["w"] = length[v]  # the target's length counts, the source's does not
+    short = obs & (p < p_target - lam)
+    rows = []
+    for e in np.flatnonzero(short):
+        demand = math.ceil((p_target - p[e]) * n_e[e] - 1e-4)
+        if demand <= 0:
+            continue
+        weight = (1.0 + n_e[e]) if approach[e] else other
+        dist = nx.single_source_dijkstra_path_length(g.reverse(copy=True), int(e), weight="w")
+        for q, d in dist.items():
+            if q != e and obs[q] and p[q] > p_target and d <= budget_m:
+                rows.append((-(weight * (p_target - p[e])), d, int(e), int(q)))
+    return sorted(rows)
+
+
+def _within_inputs(graph, seed, budget_m):
+    from mtjax import routing
+
+    p, n_e, obs = state(seed, graph.n_segments)
+    det = detect(jnp.asarray(p), jnp.asarray(n_e), jnp.asarray(obs), 0.5, 0.05)
+    mm = np.asarray(routing.distance_table(graph))
+    reach = (mm > 0) & (mm <= budget_m * 1000)
+    dist = np.where(mm >= routing.UNREACHABLE_MM, np.inf, mm / 1000.0).astype(np.float32)
+    approach = np.random.default_rng(seed + 7).random(graph.n_segments) < 0.3
+    return p, n_e, obs, det, reach, dist, approach
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_make_tasks_within__matches_networkx_reference(seed):
+    graph = random_graph(seed, 30, 80)
+    budget = 700.0
+    p, n_e, obs, det, reach, dist, approach = _within_inputs(graph, seed, budget)
+    weight = shortage.feed_weight(jnp.asarray(approach), jnp.asarray(n_e))
+    t = within(det, jnp.asarray(reach), weight, jnp.asarray(dist), max_tasks=2048)
+    ref = ref_within(graph, p, n_e, obs, 0.5, 0.05, approach, budget)
+    v = np.asarray(t.valid)
+    got = list(zip(np.asarray(t.shortage)[v].tolist(), np.asarray(t.source)[v].tolist()))
+    assert sorted(got) == sorted((e, q) for _, _, e, q in ref) and len(ref) > 0
+    # the order: weighted index first (approaches by their traffic), then the nearer donor
+    keys = {(e, q): (round(k, 5), round(d, 1)) for k, d, e, q in ref}
+    ordered = [keys[x] for x in got]
+    assert ordered == sorted(ordered)
+    assert not bool(t.overflow) and (np.asarray(t.hops) == 0).all()
+
+
+def test_make_tasks_within__budget_and_weight_zero_exclude(colorado_network):
+    graph = colorado_network.graph
+    p, n_e, obs, det, reach, dist, approach = _within_inputs(graph, 3, 1500.0)
+    w = shortage.feed_weight(jnp.asarray(approach), jnp.asarray(n_e), other=0.0)  # only approaches may be targets
+    t = within(det, jnp.asarray(reach), w, jnp.asarray(dist), max_tasks=4096)
+    v = np.asarray(t.valid)
+    e, q = np.asarray(t.shortage)[v], np.asarray(t.source)[v]
+    assert v.any() and approach[e].all() and (dist[q, e] <= 1500.0).all()
+    ref = ref_within(graph, p, n_e, obs, 0.5, 0.05, approach, 1500.0, other=0.0)
+    ref = [r for r in ref if approach[r[2]]]
+    assert sorted(zip(e.tolist(), q.tolist())) == sorted((a, b) for _, _, a, b in ref)[: int(v.sum())] or bool(t.overflow)
+
+
+def test_make_tasks_within__vmap_over_seeds_matches_loop():
+    graph = random_graph(4, 24, 60)
+    runs = [_within_inputs(graph, s, 600.0) for s in range(3)]
+    reach, dist = jnp.asarray(runs[0][4]), jnp.asarray(runs[0][5])
+    dets = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[r[3] for r in runs])
+    ws = jnp.stack([shortage.feed_weight(jnp.asarray(r[6]), jnp.asarray(r[1])) for r in runs])
+    batched = jax.vmap(lambda d, w: shortage.make_tasks_within(d, reach, w, dist, max_tasks=512))(dets, ws)
+    for k, r in enumerate(runs):
+        one = within(r[3], reach, ws[k], dist, max_tasks=512)
+        for a, b in zip(one, batched):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[k])

@@ -196,7 +196,7 @@ def _demand(entry: str):
 
 def expand(config: SweepConfig) -> list[Job]:
     """Every job of a sweep, in a stable order (kind, network, scenario, target, seed, method)."""
-    from experiments.route_selection import RouteJob
+    from experiments.route_selection import LEARNED, RouteJob
     from sumo_shell.collect import RunSpec
 
     jobs: list[Job] = []
@@ -211,7 +211,7 @@ def expand(config: SweepConfig) -> list[Job]:
                         for m in rs.methods:
                             if m == "floor" and demand is not None:
                                 continue  # a user's demand draws RVs uniformly: no floor run
-                            learned = m in ("paper", "ours")
+                            learned = m in LEARNED
                             spec = RouteJob(
                                 path, scen, target, seed, m, rs.steps, rs.forecaster if learned else None,
                                 rs.ldp_epsilon if learned else None, rs.period_steps, demand=demand,
