@@ -521,11 +521,13 @@ def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc
     write_json_atomic(out / "summary.json", summary)
     write_csv(summary, out / "summary.csv")
     png = bar_chart(summary, out / "waiting_bar.png") if summary["cells"] else None
-    print(f"{'physics':8} {'scenario':8} {'method':9} {'rate':>5} {'seeds':>5} {'wait s':>8} {'ci95':>6} {'entered':>8} "
+    sw = max([8, *(len(c["scenario"]) for c in summary["cells"])])
+    mw = max([9, *(len(c["method"]) for c in summary["cells"])])
+    print(f"{'physics':8} {'scenario':{sw}} {'method':{mw}} {'rate':>5} {'seeds':>5} {'wait s':>8} {'ci95':>6} {'entered':>8} "
           f"{'arrived':>8} {'coll':>5} {'in-jn':>5} {'in-RV':>5} {'telep':>5} {'backlog':>7}")  # fmt: skip
     for c in summary["cells"]:
         ci = "" if c["ci95_s"] is None else f"{c['ci95_s']:.2f}"
-        print(f"{c['physics']:8} {c['scenario']:8} {c['method']:9} {c['rv_rate']:5.2f} {c['seeds']:5d} {c['avg_waiting_s']:8.2f} "
+        print(f"{c['physics']:8} {c['scenario']:{sw}} {c['method']:{mw}} {c['rv_rate']:5.2f} {c['seeds']:5d} {c['avg_waiting_s']:8.2f} "
               f"{ci:>6} {c['vehicles']:8.1f} {c['arrived']:8.1f} {c['collisions']:5d} {c['junction_collisions']:5d} "
               f"{c['rv_controlled_collisions']:5d} {c['teleports']:5d} {c['backlog_max']:7d}")  # fmt: skip
     print(f"wrote {out / 'summary.json'}, {out / 'summary.csv'}" + (f", {png}" if png else ""))

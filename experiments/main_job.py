@@ -7,7 +7,9 @@ generated time of day, default the embedded city's evening rush, or a user's
 - ``baseline`` = ``tl_rv``: the network's traffic lights, RVs on shortest routes, nothing controlled;
 - ``best`` = ``hybrid_routed`` (default ``--method``): crowdsensing and route selection
   (the coordinator's re-routing, ``sumo_shell.framework.OURS``) plus RV intersection
-  control where it helps, lights kept where they do better (``experiments.hybrid``).
+  control where it helps, lights kept where they do better (``experiments.hybrid``);
+- and, for a routed method, the same control without routing (``hybrid``), so the
+  routing's own effect shows.
 
 Prints average waiting, arrivals, the shortage index and collision pairs of
 both, and writes ``OUT/result.json`` (both configs and metrics),
@@ -33,6 +35,7 @@ from sumo_shell.scenarios import TIMES_OF_DAY
 
 BASELINE = "tl_rv"
 BEST = "hybrid_routed"
+CONTROL_OF = {"hybrid_routed": "hybrid", "hybrid_aimed": "hybrid", "phase_routed": "phase", "rv_routed": "rv"}  # the same, unrouted
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -72,10 +75,11 @@ def main(args: argparse.Namespace) -> int:
     net = resolve_network(net_arg)
     check_against(demand, net)
     fc = check_forecaster(args.forecaster, net) if args.method in ROUTED_METHODS else None
+    methods = [BASELINE] + ([CONTROL_OF[args.method]] if args.method in CONTROL_OF else []) + [args.method]
     jobs = [
         CoordinationJob(str(net.path), scenario, m, rate, args.seed, steps, None, fc if m in ROUTED_METHODS else None,
                         args.physics, None, scale, demand)  # fmt: skip
-        for m in (BASELINE, args.method)
+        for m in methods
     ]
     identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc), demand=demand.identity() if demand else None)
     with claim_folder(args.out, "mtjax run", identity, overwrite=args.overwrite) as folder:
@@ -98,20 +102,22 @@ def _run(args: argparse.Namespace, jobs: list, net, out, scale: float) -> int:
         raise CliError(f"{len(failed)} run(s) failed; first: {failed[0]}")
     wall = time.perf_counter() - t0
     res = [json.loads((out / "jobs" / f"{j.key()}.json").read_text()) for j in jobs]
-    names = ["baseline", args.method]
+    names = ["baseline", *(j.method for j in jobs[1:])]
     payload = {
         "command": "mtjax run",
         "config": {
             "net": str(net.path), "net_sha256": net.sha256, "scenario": jobs[0].scenario, "rv_rate": jobs[0].rv_rate,
             "seed": args.seed, "steps": jobs[0].steps, "physics": args.physics, "demand_scale": scale,
             "demand": asdict(jobs[0].demand) if jobs[0].demand else None,
-            "methods": {"baseline": jobs[0].method, "best": jobs[1].method},
+            "methods": {"baseline": jobs[0].method, "best": jobs[-1].method,
+                        "control_only": jobs[1].method if len(jobs) == 3 else None},
         },  # fmt: skip
         "runs": {n: r for n, r in zip(names, res)},
         "wall_s": round(wall, 1),
     }
     path = write_json_atomic(out / "result.json", payload)
-    png = shortage_map(net.shapes, {(n if n == j.method else f"{n} ({j.method})"): as_array(r["per_segment_si"]) for n, j, r in zip(names, jobs, res)},
+    png = shortage_map(net.shapes, {(n if n == j.method else f"{n} ({j.method})"): as_array(r["per_segment_si"])
+                        for n, j, r in ((names[0], jobs[0], res[0]), (names[-1], jobs[-1], res[-1]))},
                        jobs[0].rv_rate, out / "shortage_map.png",
                        title=f"{net.path.name}, {jobs[0].scenario}, RV rate {jobs[0].rv_rate}, seed {args.seed}")  # fmt: skip
     print(f"network    {net.path.name}: {net.n_segments} segments, {net.graph.n_arcs} arcs")
@@ -127,7 +133,7 @@ def _run(args: argparse.Namespace, jobs: list, net, out, scale: float) -> int:
         ("teleports", "teleports", "{:d}"),
         ("vehicles not yet inserted (most at a step)", "backlog_max", "{:d}"),
     )
-    print(f"{'':52} {'baseline':>12} {args.method:>14}")
+    print(f"{'':52}" + "".join(f" {n:>14}" for n in names))
     for label, key, fmt in rows:
         cells = []
         for r in res:
@@ -136,10 +142,11 @@ def _run(args: argparse.Namespace, jobs: list, net, out, scale: float) -> int:
             else:
                 v = r[key[0]][key[1]] if isinstance(key, tuple) else r[key]
                 cells.append(fmt.format(v))
-        print(f"{label:52} {cells[0]:>12} {cells[1]:>14}")
-    b, m = res[0]["avg_waiting_s"], res[1]["avg_waiting_s"]
-    if b > 0:
-        print(f"change     average waiting {100 * (m / b - 1):+.1f} % ({args.method} vs baseline)")
+        print(f"{label:52}" + "".join(f" {c:>14}" for c in cells))
+    b = res[0]["avg_waiting_s"]
+    for n, r in zip(names[1:], res[1:]):
+        if b > 0:
+            print(f"change     average waiting {100 * (r['avg_waiting_s'] / b - 1):+.1f} % ({n} vs baseline)")
     print(f"wall time  {wall:.1f} s")
     print(f"results    {path}, map {png}")
     return 0

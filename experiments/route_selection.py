@@ -386,12 +386,19 @@ def aggregate_markdown(summary: dict) -> str:
 
 
 def _print_table(summary: dict) -> None:
-    print(f"{'scenario':8} {'target':>6} {'seed':>4} {'share':>6} {'SI base':>8} {'paper':>8} {'ours':>8} {'floor':>8} "
-          f"{'red.ours':>8} {'red.paper':>9} {'red.common':>10} {'reroutes':>8} {'+vkm':>7} {'telep':>5} {'backlog':>7}")  # fmt: skip
-    for r in summary["runs"]:
-        f = lambda k: f"{r[k]:.4f}" if isinstance(r.get(k), float) else "-"  # noqa: E731
-        print(f"{r['scenario']:8} {r['target']:6.2f} {r['seed']:4d} {r.get('overall_rv_share', float('nan')):6.3f} "
-              f"{f('si_baseline'):>8} {f('si_paper'):>8} {f('si_ours'):>8} {f('si_floor'):>8} {f('reduction'):>8} "
-              f"{f('reduction_paper'):>9} {f('reduction_common'):>10} {r.get('reroutes_ours', '-'):>8} "
-              f"{f('extra_vkm_ours'):>7} {max(v for k, v in r.items() if k.startswith('teleports_')):5d} "
-              f"{max(v for k, v in r.items() if k.startswith('backlog_max_')):7d}")  # fmt: skip
+    """One line per (scenario, target, seed): the primary (vehicle-weighted) index per method, reductions, RV head share."""
+    runs = summary["runs"]
+    sw = max([8, *(len(r["scenario"]) for r in runs)])
+    methods = [m for m in ("baseline", "paper", "ours", "aimed", "floor") if any(f"si_{m}" in r for r in runs)]
+    head = [m for m in ("baseline", "ours", "aimed") if m in methods]
+    print(f"{'scenario':{sw}} {'target':>6} {'seed':>4} {'share':>6} " + " ".join(f"{'SI ' + m:>12}" for m in methods)
+          + f" {'red.ours':>8} {'red.aimed':>9} " + " ".join(f"{'head ' + m:>13}" for m in head)
+          + f" {'reroutes':>8} {'+vkm':>7} {'telep':>5} {'backlog':>7}")  # fmt: skip
+    for r in runs:
+        f = lambda k, w=8: f"{r[k]:{w}.4f}" if isinstance(r.get(k), float) else f"{'-':>{w}}"  # noqa: E731
+        telep = max([v for k, v in r.items() if k.startswith("teleports_")] or [0])
+        backlog = max([v for k, v in r.items() if k.startswith("backlog_max_")] or [0])
+        print(f"{r['scenario']:{sw}} {r['target']:6.2f} {r['seed']:4d} {r.get('overall_rv_share', float('nan')):6.3f} "
+              + " ".join(f(f"si_{m}", 12) for m in methods) + f" {f('reduction')} {f('reduction_aimed', 9)} "
+              + " ".join(f(f"rv_head_share_{m}", 13) for m in head)
+              + f" {r.get('reroutes_ours', r.get('reroutes_aimed', '-')):>8} {f('extra_vkm_ours', 7)} {telep:5d} {backlog:7d}")  # fmt: skip

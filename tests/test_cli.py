@@ -109,7 +109,7 @@ def test_cli__run_main_job_short(tmp_path):
     assert "average waiting, s/vehicle" in proc.stdout and "hybrid_routed" in proc.stdout and "results" in proc.stdout
     res = json.loads((tmp_path / "result.json").read_text())
     assert res["config"]["steps"] == 120 and res["config"]["demand_scale"] == 0.45  # the embedded city's calibration
-    assert set(res["runs"]) == {"baseline", "hybrid_routed"}
+    assert set(res["runs"]) == {"baseline", "hybrid", "hybrid_routed"}  # the routing's own effect shows
     for r in res["runs"].values():
         assert r["vehicles"] > 0 and r["seed"] == 0 and "vehicle_weighted" in r["shortage"]
     assert res["runs"]["baseline"]["vehicles"] == res["runs"]["hybrid_routed"]["vehicles"]  # the same demand

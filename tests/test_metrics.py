@@ -41,3 +41,49 @@ def test_metrics__vmap_matches_loop():
     pred, truth = rng.normal(size=(2, 4, 6)), rng.normal(size=(2, 4, 6))
     got = jax.vmap(metrics.rmse)(pred, truth)
     np.testing.assert_allclose(np.asarray(got), [float(metrics.rmse(pred[i], truth[i])) for i in range(2)], rtol=1e-6)
+
+
+def test_queue_heads__nearest_vehicle_per_approach_counts_and_rv_share():
+    from types import SimpleNamespace
+
+    from sumo_shell.default_net import default_network
+    from sumo_shell.junctions import load_junctions
+    from sumo_shell.network import load_network
+    from sumo_shell.queue_heads import QueueHeads
+    from sumo_shell.session import Snapshot
+
+    net = load_network(default_network())
+    jid = load_junctions(net.path).controlled[0].id
+    approaches = [i for i, j in enumerate(net.to_junction) if j == jid][:2]
+    assert len(approaches) == 2
+    jx, jy = net.junctions[jid].x, net.junctions[jid].y
+    qh = QueueHeads(net, [jid], head_m=50.0)
+    # approach A: an RV 10 m out (the head) and an HV 30 m out; approach B: an HV 20 m out; one HV 200 m out (too far)
+    seg = np.array([approaches[0], approaches[0], approaches[1], approaches[1]], np.int32)
+    d = np.array([10.0, 30.0, 20.0, 200.0])
+    snap = Snapshot(1.0, np.arange(4, dtype=np.int32), seg, np.full(4, np.nan, np.float32), (jx + d).astype(np.float32),
+                    np.full(4, jy, np.float32), np.zeros(4, np.float32), np.zeros(4, np.float32),
+                    np.array([True, False, False, True]))  # fmt: skip
+    session = SimpleNamespace(config=SimpleNamespace(step_length_s=1.0))
+    for _ in range(3):
+        qh.on_step(session, snap)
+    s = qh.stats()
+    assert s["head_s"] == 6.0 and s["rv_head_share"] == 0.5 and s["rv_head_share_by_junction"][jid] == 0.5
+
+
+def test_shortage_tracker__vehicle_weighted_ignores_empty_roads():
+    from sumo_shell.observe import GroundTruth
+    from sumo_shell.shortage_tracker import ShortageTracker
+
+    def truth(rate, count):
+        count = np.asarray(count, np.float32)
+        rate = np.asarray(rate, np.float32)
+        return GroundTruth(rv_rate=rate, count=count, rv_count=rate * count, occupied=count > 0,
+                           mean_speed=np.zeros_like(count))  # fmt: skip
+
+    a, b = ShortageTracker(3, 0.5), ShortageTracker(3, 0.5)
+    a.update_truth(truth([0.25, 0.5, 0.0], [4, 4, 0]))  # index 0.25 on a road with 4 vehicles
+    b.update_truth(truth([0.25, 0.5, 0.5], [4, 4, 1]))  # the same, and a re-routed RV tours an empty road
+    assert a.summary()["vehicle_weighted"] == pytest.approx(0.25 * 4 / 8)
+    assert b.summary()["vehicle_weighted"] == pytest.approx(0.25 * 4 / 9)  # one more vehicle, no more shortage
+    assert b.summary()["segment_time_mean"] < a.summary()["segment_time_mean"]  # the denominator effect
