@@ -72,6 +72,8 @@ def _sweep_rows(paths: list[Path]):
                         "job_wall_s": round(sum(r.wall_s or 0 for r in done), 1),
                         "span_s": _span(done), "store": str(cfg.store)})  # fmt: skip
         for r in done:
+            if r.key in origin:  # the same job in two sweeps (a shared store): reported once
+                continue
             rows[r.kind].append(r)
             origin[r.key] = Path(p).name
     return configs, rows, origin
@@ -153,26 +155,41 @@ def route_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) -> list
         name = _net_name(net_path)
         made_by = _made_by([r for r in rows if r.result["job"]["net"] == net_path], "route_selection", origin)
         keys = sorted({(k[1], k[2]) for k in cells if k[0] == net_path}, key=lambda x: (scenario_key(x[0]), x[1]))
-        methods = [m for m in ("baseline", "paper", "ours", "floor") if any((net_path, s, t, m) in cells for s, t in keys)]
+        methods = [m for m in ("baseline", "paper", "ours", "aimed", "floor") if any((net_path, s, t, m) in cells for s, t in keys)]
         seeds = sorted({sd for k, v in cells.items() if k[0] == net_path for sd in v})
-        out += [f"### {name}: average shortage index ({len(seeds)} seeds per cell)", "",
-                "Primary definition: per segment, the time-mean of `max(0, P_target - P_e)` over the steps it holds vehicles, "
-                "averaged over the segments that held vehicles (`segment_time_mean`). *Reduction* is `1 - SI_ours / SI_baseline` "
-                "paired per seed; *common-segment reduction* averages only over segments that held vehicles in both runs.", ""]  # fmt: skip
-        out += ["| scenario | target | " + " | ".join(f"S.I. {m}" for m in methods) + " | reduction | common-segment reduction | reroutes |",
-                "|---|---|" + "---|" * len(methods) + "---|---|---|"]  # fmt: skip
+        routed = [m for m in ("ours", "aimed") if m in methods]
+        out += [f"### {name}: shortage index ({len(seeds)} seeds per cell)", "",
+                "Primary definition ([3/6]): `vehicle_weighted`, the mean over vehicle-seconds of `max(0, P_target - P_e)` "
+                "of the segment each vehicle is on (an empty road weighs nothing; `–`: runs from before it was measured). "
+                "*Reduction* is `1 - SI_method / SI_baseline` paired per seed. Beside it the paper-era definition "
+                "`segment_time_mean` (per segment over the steps it holds vehicles, then over segments: re-routed RVs "
+                "touring empty roads lower it) and its common-segment variant, and the RV share of queue-head "
+                "vehicle-seconds at the RV-controllable junctions (*head*).", ""]  # fmt: skip
+        out += ["| scenario | target | " + " | ".join(f"S.I. {m}" for m in methods) + " | "
+                + " | ".join(f"reduction {m}" for m in routed) + " | segment time-mean baseline / ours | "
+                "reduction ours (segment time-mean) | common-segment reduction | head " + " / ".join(["baseline", *routed])
+                + " | reroutes |",
+                "|---|---|" + "---|" * (len(methods) + len(routed)) + "---|---|---|---|---|"]  # fmt: skip
         bars: dict[str, tuple[list, list]] = {m: ([], []) for m in methods}
         groups = []
         for scen, target in keys:
             by = {m: cells.get((net_path, scen, target, m), {}) for m in methods}
             row = [scen, f"{target:.0%}"]
             for m in methods:
-                mu, h, _ = mean_ci([v["shortage"]["segment_time_mean"] for v in by[m].values()])
-                row.append(fmt(mu, h))
+                vals = [v["shortage"].get("vehicle_weighted") for v in by[m].values()]
+                vals = [x for x in vals if x is not None]
+                mu, h, _ = mean_ci(vals) if vals else (float("nan"), float("nan"), 0)
+                row.append(fmt(mu, h, 4) if vals else "–")
                 bars[m][0].append(mu)
                 bars[m][1].append(h)
             groups.append(f"{scen} {target:.0%}")
+            for m in routed:
+                red = [1 - o["shortage"]["vehicle_weighted"] / b["shortage"]["vehicle_weighted"]
+                       for sd, b in by.get("baseline", {}).items() if (o := by[m].get(sd)) is not None
+                       and b["shortage"].get("vehicle_weighted") and o["shortage"].get("vehicle_weighted") is not None]  # fmt: skip
+                row.append(fmt(*mean_ci(red)[:2], digits=1, pct=True) if red else "–")
             red, common, rer = [], [], []
+            stm = {m: [v["shortage"]["segment_time_mean"] for v in by.get(m, {}).values()] for m in ("baseline", "ours")}
             for sd, base in by.get("baseline", {}).items():
                 ours = by.get("ours", {}).get(sd)
                 if ours is None:
@@ -183,8 +200,14 @@ def route_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) -> list
                 both = np.isfinite(bv) & np.isfinite(ov)
                 common.append(1 - ov[both].mean() / bv[both].mean() if both.any() and bv[both].mean() > 0 else np.nan)
                 rer.append(ours["controller"].get("reroutes", 0))
-            row += [fmt(*mean_ci(red)[:2], digits=1, pct=True), fmt(*mean_ci(common)[:2], digits=1, pct=True),
-                    fmt(*mean_ci(rer)[:2], digits=0)]  # fmt: skip
+            heads = []
+            for m in ["baseline", *routed]:
+                hv = [v["controller"].get("rv_head_share") for v in by.get(m, {}).values()]
+                hv = [x for x in hv if x is not None]
+                heads.append(f"{np.mean(hv):.3f}" if hv else "–")
+            row += [" / ".join(f"{np.mean(stm[m]):.4f}" if stm[m] else "–" for m in ("baseline", "ours")),
+                    fmt(*mean_ci(red)[:2], digits=1, pct=True), fmt(*mean_ci(common)[:2], digits=1, pct=True),
+                    " / ".join(heads), fmt(*mean_ci(rer)[:2], digits=0)]  # fmt: skip
             out.append("| " + " | ".join(row) + " |")
         figs = []
         p = grouped_bars(groups, bars, fig_dir / f"rs_avg_si_{name}.png", ylabel="average shortage index",

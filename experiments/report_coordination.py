@@ -49,6 +49,11 @@ def _cells(results: list[dict]) -> dict:
         c["entered"].append(r["metrics"]["vehicles"])
         c["arrived"].append(r["arrived"])
         c["teleports"].append(r["teleports"])
+        c["vkm"].append(r["metrics"].get("vehicle_km", float("nan")))
+        if (r.get("shortage") or {}).get("vehicle_weighted") is not None:
+            c["si_vw"].append(r["shortage"]["vehicle_weighted"])
+        if (r.get("controller") or {}).get("rv_head_share") is not None:
+            c["head"].append(r["controller"]["rv_head_share"])
         c["in_rv"].append((pairs.get("inside_rv_controlled") or {}).get("total", 0))
         for k in ("inside_rv_rv", "inside_rv_hv", "inside_hv_hv", "outside"):
             c[k].append(pairs.get(k, 0))
@@ -162,11 +167,42 @@ def physics_section(results: list[dict], name: str, made_by: str, fig_dir: Path,
             for (scen, _, rate), s in sel:
                 out.append(f"| {scen} | {rate:.0%} | {len(s['keep_lights'])} | {len(s.get('rv_controlled', []))} | "
                            f"{len(s.get('uncontrolled', []))} |")  # fmt: skip
+        out += ablation_lines(cells, physics)
         summary = summarize(here, {})
         p = bar_chart(summary, fig_dir / f"coordination_{name}_{physics}.png")
         cap = f"Average waiting per method, RV rate and scenario under `{physics}` physics, mean ± 95 % CI"
         out += ["", f"![{cap}]({rel}/{p.name})", f"*{cap}; {made_by}.*", ""]
     return out
+
+
+ABLATION = (("rv", "rv_routed"), ("phase", "phase_routed"), ("hybrid", "hybrid_routed"), ("hybrid", "hybrid_aimed"))
+
+
+def ablation_lines(cells: dict, physics: str) -> list[str]:
+    """The routing ablation ([3/6]): each controller without and with routing, same demand and seeds."""
+    rows = []
+    for scen in ordered_scenarios(cells):
+        for rate in sorted({k[2] for k in cells if k[0] == scen}):
+            for plain, routed in ABLATION:
+                a, b = cells.get((scen, plain, rate)), cells.get((scen, routed, rate))
+                if not a or not b:
+                    continue
+                wa, wb = _mean(a["wait"]), _mean(b["wait"])
+                vkm = _mean(b["vkm"]) / _mean(a["vkm"]) - 1 if _mean(a["vkm"]) > 0 else float("nan")
+                head = (f"{_mean(a['head']):.3f} -> {_mean(b['head']):.3f}" if a["head"] and b["head"] else "–")
+                si = (f"{_mean(a['si_vw']):.4f} -> {_mean(b['si_vw']):.4f}" if a["si_vw"] and b["si_vw"] else "–")
+                rows.append(f"| {scen} | {rate:.0%} | {plain} | {routed} | {len(a['wait'])}/{len(b['wait'])} | {wa:.1f} | "
+                            f"{wb:.1f} | {wb / wa:.2f}x | {vkm:+.1%} | {si} | {head} | {sum(b['in_rv'])} |")  # fmt: skip
+    if not rows:
+        return []
+    return ["", f"**Routing ablation ({physics})**: each controller without and with route selection (`_routed`: the "
+            "`ours` routing; `hybrid_aimed`: the control-aimed routing), same demand and seeds. Goal ([3/6]): with "
+            "routing at or below 0.9x without, at most 5 % extra vehicle-km. *S.I.* is the vehicle-weighted shortage "
+            "index, *head* the RV share of queue-head vehicle-seconds at the candidate junctions (both measured from "
+            "[3/6] on; `–` for runs from before).", "",
+            "| scenario | RV rate | without | with | seeds | wait s without | wait s with | ratio | extra veh-km | "
+            "S.I. without -> with | RV head share without -> with | collisions in RV-ctrl (with) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|", *rows]  # fmt: skip
 
 
 def _fmt(mu: float, h: float) -> str:
