@@ -186,13 +186,16 @@ def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
             row[f"si_{m}"] = primary_si(r["shortage"])
             row[f"si_vehicle_weighted_{m}"] = r["shortage"].get("vehicle_weighted")
             row[f"si_segment_time_mean_{m}"] = r["shortage"]["segment_time_mean"]
+            fixed_si = None
             if fixed is not None and fixed.any():
                 v = np.array([np.nan if x is None else x for x in r["per_segment_si"]], float)
-                row[f"si_fixed_set_{m}"] = round(float(np.where(np.isfinite(v), v, 0.0)[fixed].mean()), 6)
+                fixed_si = round(float(np.where(np.isfinite(v), v, 0.0)[fixed].mean()), 6)
+                row[f"si_fixed_set_{m}"] = fixed_si
             row[f"rv_head_share_{m}"] = r["controller"].get("rv_head_share")
             row[f"teleports_{m}"] = r["metrics"].get("teleports", 0)
             row[f"backlog_max_{m}"] = r["metrics"].get("backlog_max", 0)  # results from before it was measured: 0
             defs[m] = {k: r["shortage"].get(k) for k in DEFINITIONS}  # vehicle_weighted: None in results from before it
+            defs[m]["fixed_set"] = fixed_si
             if m in LEARNED:
                 row[f"reroutes_{m}"] = r["controller"].get("reroutes", 0)
                 row[f"reroute_failed_{m}"] = r["controller"].get("reroute_failed", 0)
@@ -206,7 +209,7 @@ def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
                     row[f"by_definition_{tag}"] = {
                         d: (round(1 - defs[m][d] / defs["baseline"][d], 4) if defs["baseline"][d] and defs[m][d] is not None
                             else None)
-                        for d in DEFINITIONS
+                        for d in (*DEFINITIONS, "fixed_set")
                     }
         if base is not None:
             # the primary definition averages over the segments that held vehicles in *that*
