@@ -108,7 +108,7 @@ def test_sweep_cli__tiny_example_end_to_end(tmp_path, capsys):
     report = tmp_path / "REPORT.md"
     assert main(["report", str(toml), "--out", str(report)]) == 0
     text = report.read_text()
-    assert "12 of 12 jobs done" in text and "### city_s7_j70: average shortage index (2 seeds per cell)" in text
+    assert "12 of 12 jobs done" in text and "### city_s7_j70: shortage index (2 seeds per cell)" in text
     assert "**night**" in text and "| 60% | notl | 1 |" in text and "| evening | 50% |" in text
     assert "physics `priority`" in text and "**Targets (priority)**" in text
     for fig in ("rs_avg_si_city_s7_j70.png", "rs_map_city_s7_j70.png", "rs_hist_city_s7_j70.png", "coordination_city_s7_j70_priority.png"):
