@@ -8,6 +8,7 @@ from pathlib import Path
 
 
 from experiments.validate import OneLineParser, name_list
+from sumo_shell.demand import DemandError
 from sumo_shell.network import NetworkError, RoadNetwork, load_network
 from sumo_shell.scenarios import ScenarioError
 from sumo_shell.tools import SumoToolError
@@ -15,7 +16,7 @@ from sumo_shell.tools import SumoToolError
 __all__ = ["CliError", "OneLineParser", "USER_ERRORS", "resolve_network", "scenario_list", "scenarios_arg",
            "add_overwrite", "compilation_cache", "run_cli", "is_default_net", "demand_scale_for", "DEMAND_SCALE_HELP"]  # fmt: skip
 
-USER_ERRORS = (NetworkError, ScenarioError, SumoToolError, FileNotFoundError, KeyError)
+USER_ERRORS = (NetworkError, ScenarioError, SumoToolError, DemandError, FileNotFoundError, KeyError)
 
 
 class CliError(Exception):

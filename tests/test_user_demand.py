@@ -203,3 +203,13 @@ def test_sweep_demands_mix_generated_and_user_files_keyed_by_content(tmp_path):
     assert expand(load_sweep(f))[[j.spec.demand is not None for j in jobs].index(True)].key() != key
     generated = [j.key() for j in jobs if j.spec.demand is None]
     assert [j.key() for j in expand(load_sweep(f)) if j.spec.demand is None] == generated  # the others unchanged
+
+
+def test_sweep_with_a_broken_sumocfg_is_one_line(tmp_path, capsys):
+    cfg = tmp_path / "broken.sumocfg"
+    cfg.write_text('<configuration><input><route-files value="gone.rou.xml"/></input></configuration>')
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "u"\n[coordination]\ndemands = ["sumocfg:broken.sumocfg"]\nmethods = ["tl"]\nsteps = 10\n')
+    assert main(["sweep", "status", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert "route-files gone.rou.xml not found" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
