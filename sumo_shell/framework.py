@@ -130,6 +130,7 @@ class FrameworkController:
         self._step = 0
         self.counts = {"reroutes": 0, "reroute_failed": 0, "reroute_no_path": 0, "rounds": 0}
         self.round_s = 0.0
+        self.part_s = {"sensing": 0.0, "reports": 0.0, "plan": 0.0, "scoring": 0.0, "private": 0.0, "reroutes": 0.0}
 
     def _deliver(self, method: Callable, msg: object):
         if type(msg) not in ALLOWED_MESSAGES:  # defence in depth; the coordinator checks too
@@ -140,8 +141,12 @@ class FrameworkController:
 
     def on_step(self, session: SumoSession, snap: Snapshot) -> None:
         self._step += 1
-        vehicles = padded_vehicles(snap)
-        self._deliver(self.coordinator.receive_reports, self.fleet.reports(vehicles))
+        t0 = time.perf_counter()
+        reports = self.fleet.reports(padded_vehicles(snap))
+        t1 = time.perf_counter()
+        self._deliver(self.coordinator.receive_reports, reports)
+        self.part_s["sensing"] += t1 - t0
+        self.part_s["reports"] += time.perf_counter() - t1
         if self._on_estimate is not None:
             self._on_estimate(self.coordinator.estimate())
         if self._step % self.method.period_steps == 0:
@@ -151,12 +156,20 @@ class FrameworkController:
 
     def _round(self, session: SumoSession, snap: Snapshot) -> None:
         self.counts["rounds"] += 1
+        clock = time.perf_counter
+        t0 = clock()
         tasks = self.coordinator.plan()
+        t1 = clock()
         rv_seg = np.where(snap.is_rv, snap.segment, -1)
         rows = self.fleet.candidates(tasks, rv_seg)
         private = self._private(session, snap, rows)
+        t2 = clock()
         responses = self.fleet.respond(tasks, private)
         assignments = self._deliver(self.coordinator.assign, responses)
+        t3 = clock()
+        self.part_s["plan"] += t1 - t0
+        self.part_s["private"] += t2 - t1
+        self.part_s["scoring"] += t3 - t2
         vids, routes = [], []
         for row, via in self.fleet.resolve(assignments):
             k = int(np.flatnonzero(private.row == row)[0])
@@ -170,6 +183,7 @@ class FrameworkController:
             applied, failed = session.set_routes(vids, routes)
             self.counts["reroutes"] += applied
             self.counts["reroute_failed"] += failed
+        self.part_s["reroutes"] += clock() - t3
 
     def _private(self, session: SumoSession, snap: Snapshot, rows: np.ndarray) -> RVPrivate:
         """Route state of candidate RVs, read from SUMO (RV side only)."""
@@ -201,4 +215,5 @@ class FrameworkController:
             **{f"coordinator_{k}": v for k, v in self.coordinator.stats.items()},
             **{f"rv_{k}": v for k, v in self.fleet.stats.items()},
             "round_s": round(self.round_s, 4),
+            "part_s": {k: round(v, 4) for k, v in self.part_s.items()},
         }

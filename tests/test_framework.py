@@ -99,3 +99,18 @@ def test_privacy__coordinator_imports_only_kernels_and_messages():
 def test_framework__ours_differs_from_paper_in_documented_ways():
     assert OURS.coordinator.hops > PAPER.coordinator.hops and PAPER.coordinator.hops == 1
     assert PAPER.coordinator.donor_rule == "surplus" and not PAPER.rv.skip_on_route
+
+
+@pytest.mark.slow
+def test_benchmark_framework__quick_run_reports_every_key(capsys):
+    """The benchmark runs end to end (timing bounds live in the benchmark, not here)."""
+    import json
+
+    from benchmarks.framework import main as bench
+
+    assert bench(["--net", "default", "--steps", "40", "--repeats", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for k in ("baseline_s", "ours_s", "ours_over_baseline", "stopgo_over_rv", "framework_ms_per_step"):
+        assert out[k] > 0, k
+    assert {"sensing", "plan", "scoring", "reroutes", "stopgo_decide"} <= set(out["parts_ms_per_step"])
+    assert bench(["--steps", "0"]) == 2

@@ -1,0 +1,137 @@
+"""What the framework costs on top of SUMO: the same seed and demand as the baseline, as ``ours`` and as Stop/Go.
+
+Four runs of one generated evening scenario (target 50 %, spawn RV rate 0.55,
+seed 0) on Colorado Springs (or ``--net``), in this process one after the
+other, repeated and interleaved, after one warm-up run that fills JAX's
+compilation cache:
+
+- ``baseline``: shortest routes, nothing steers (the network as it is);
+- ``ours``: crowdsensing + the coordinator's route selection (``sumo_shell.framework.OURS``;
+  the shipped Colorado forecaster when the network is Colorado Springs);
+- ``rv``: the network unsignalized at its RV-controllable junctions, RVs uncontrolled;
+- ``wang``: the same with the shipped Stop/Go policy deciding (``sumo_shell.stopgo``).
+
+Prints medians of the wall times and ``ours_over_baseline``, ``stopgo_over_rv``, and the
+framework's parts in ms per step (sensing, coordinator reports, plan, private route reads,
+scoring, reroutes; Stop/Go decisions). ``--json`` ends with one JSON line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+COLORADO = REPO.parent / "shared" / "data" / "colorado_springs" / "colorado_springs.net.xml.gz"
+FORECASTER = REPO / "experiments" / "models" / "colorado_prop.npz"
+CHECKPOINT = REPO / "experiments" / "checkpoints" / "stopgo_colorado"
+METHODS = ("baseline", "ours", "rv", "wang")
+
+
+def _run(method: str, net, unet, layout, steps: int, seed: int, params, prior) -> dict:
+    """One run; returns wall seconds, SUMO-only seconds estimate and the controller's part timers."""
+    from mtjax.intersection import checkpoint as ckpt
+    from mtjax.intersection.dqn import QNetwork
+    from sumo_shell.framework import OURS, FrameworkController
+    from sumo_shell.loop import ShortestRouteBaseline, run_loop
+    from sumo_shell.scenarios import build_scenario, scenario_config
+    from sumo_shell.session import SessionConfig, SumoSession
+    from sumo_shell.stopgo import StopGoController
+
+    run_net = net if method in ("baseline", "ours") else unet
+    if method == "ours":
+        ctrl = FrameworkController(net, OURS, 0.5, params, prior=prior, seed=seed)
+    elif method == "wang":
+        cp = ckpt.load(CHECKPOINT)
+        ctrl = StopGoController(unet, layout, cp.params, QNetwork(hidden=cp.dqn.hidden), obs_config=cp.obs, seed=seed)
+    else:
+        ctrl = ShortestRouteBaseline()
+    with tempfile.TemporaryDirectory(prefix="mtjax_bench_") as tmp:
+        built = build_scenario(run_net, scenario_config("evening", spawn_rv_rate=0.55, seed=seed), tmp, end_s=steps + 1)
+        cfg = SessionConfig(sumocfg=built.sumocfg, seed=seed, lane_positions=method == "wang")
+        t0 = time.perf_counter()
+        with SumoSession(cfg, run_net) as session:
+            res = run_loop(session, steps, ctrl, stop_when_empty=False)
+        wall = time.perf_counter() - t0
+    stats = res.controller
+    parts = dict(stats.get("part_s", {}))
+    if "decide_s" in stats:
+        parts["stopgo_decide"] = stats["decide_s"]
+    return {"wall_s": wall, "controller_s": res.controller_s, "parts_s": parts, "steps": res.metrics["steps"]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from experiments.validate import COUNT, STEPS, OneLineParser
+
+    p = OneLineParser(prog="python -m benchmarks.framework", description=__doc__.split("\n\n")[0])
+    p.add_argument("--net", default=None, help="network file, or 'default' for the embedded city (default: Colorado Springs, else the embedded city)")
+    p.add_argument("--steps", type=STEPS, default=900, help="steps per run (default 900)")
+    p.add_argument("--repeats", type=COUNT, default=3, help="interleaved repeats (default 3)")
+    p.add_argument("--seed", type=int, default=0, help="demand and SUMO seed (default 0)")
+    p.add_argument("--json", action="store_true", help="end with one JSON line")
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    from experiments.common import compilation_cache
+    from mtjax.forecast import propagation
+    from sumo_shell.default_net import default_network
+    from sumo_shell.network import NetworkError, load_network
+    from sumo_shell.unsignalize import unsignalized
+
+    compilation_cache()
+    if args.net == "default":
+        path = default_network()
+    else:
+        path = Path(args.net) if args.net else (COLORADO if COLORADO.exists() else default_network())
+    try:
+        net = load_network(path)
+    except NetworkError as exc:
+        sys.stderr.write(f"python -m benchmarks.framework: error: {exc}\n")
+        return 2
+    params = prior = None
+    if FORECASTER.exists() and net.path.resolve() == COLORADO.resolve():
+        params = propagation.load(FORECASTER, net.graph)
+        prior = np.load(FORECASTER.with_name(FORECASTER.stem + ".prior.npy"))
+    unet, layout = unsignalized(net)
+    print(f"warming up (compilation cache) on {net.path.name} ...", file=sys.stderr, flush=True)
+    _run("ours", net, unet, layout, min(args.steps, 60), args.seed, params, prior)
+    _run("wang", net, unet, layout, min(args.steps, 60), args.seed, params, prior)
+    runs: dict[str, list[dict]] = {m: [] for m in METHODS}
+    for r in range(args.repeats):
+        for m in METHODS:  # interleaved: load drifts hit every method alike
+            runs[m].append(_run(m, net, unet, layout, args.steps, args.seed, params, prior))
+            print(f"repeat {r + 1}/{args.repeats} {m:8} {runs[m][-1]['wall_s']:6.1f} s", file=sys.stderr, flush=True)
+    med = {m: float(np.median([x["wall_s"] for x in v])) for m, v in runs.items()}
+    parts: dict[str, float] = {}
+    for m in ("ours", "wang"):
+        keys = set().union(*(x["parts_s"] for x in runs[m]))
+        for k in sorted(keys):
+            parts[k] = round(1000 * float(np.median([x["parts_s"].get(k, 0.0) for x in runs[m]])) / args.steps, 3)
+    out = {
+        "net": net.path.name, "steps": args.steps, "repeats": args.repeats, "seed": args.seed,
+        "baseline_s": round(med["baseline"], 2), "ours_s": round(med["ours"], 2), "rv_s": round(med["rv"], 2),
+        "wang_s": round(med["wang"], 2),
+        "ours_over_baseline": round(med["ours"] / med["baseline"], 3),
+        "stopgo_over_rv": round(med["wang"] / med["rv"], 3),
+        "framework_ms_per_step": round(1000 * (med["ours"] - med["baseline"]) / args.steps, 3),
+        "parts_ms_per_step": parts,
+        "forecaster": bool(params is not None),
+    }  # fmt: skip
+    print(f"{net.path.name}, {args.steps} steps, median of {args.repeats}: baseline {out['baseline_s']} s, ours {out['ours_s']} s "
+          f"({out['ours_over_baseline']}x), rv {out['rv_s']} s, wang {out['wang_s']} s ({out['stopgo_over_rv']}x)")  # fmt: skip
+    print("parts, ms per step: " + ", ".join(f"{k} {v}" for k, v in parts.items()))
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
