@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
-from experiments.common import CliError
+from experiments.common import CliError, scenario_list
 from experiments.validate import RATE, SECONDS, nonempty_text, one_name
 from sumo_shell.demand import RV_PARAMS, DemandError, UserDemand, check_demand, read_sumocfg
 
@@ -65,12 +66,8 @@ def user_demand(args: argparse.Namespace) -> tuple[str, UserDemand | None]:
             demand = UserDemand(files)
         begin = args.begin if args.begin is not None else demand.begin_s
         end = args.end if args.end is not None else demand.end_s
-        from dataclasses import replace
-
         demand = replace(demand, begin_s=float(begin), end_s=None if end is None else float(end),
                          rv_types=tuple(args.rv_types or ()), rv_params=args.rv_params)  # fmt: skip
-        if demand.end_s is not None and demand.end_s <= demand.begin_s:
-            raise DemandError(f"--begin {demand.begin_s:g} is not before --end {demand.end_s:g}")
     except DemandError as exc:
         raise CliError(str(exc)) from None
     return net, demand
@@ -81,7 +78,7 @@ def check_against(demand: UserDemand | None, net) -> None:
     if demand is None:
         return
     try:
-        check_demand(demand, net.path)
+        check_demand(demand, net)
     except DemandError as exc:
         raise CliError(str(exc)) from None
 
@@ -95,8 +92,6 @@ def window_steps(demand: UserDemand | None, steps: int) -> int:
 
 def scenario_names(args: argparse.Namespace, default: str) -> list[str]:
     """``--scenario`` as a list (its default when not given)."""
-    from experiments.common import scenario_list
-
     value = getattr(args, "scenario", None)
     if value is None:
         return scenario_list(default)

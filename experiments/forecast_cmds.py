@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.common import CliError, add_overwrite
-from experiments.outdir import claim_file, json_written_by
+from experiments.outdir import claim_file, side_file_names
 from experiments.validate import RIDGE, nonempty_text
 from mtjax.files import atomic_write, write_text_atomic
 from mtjax.forecast import propagation
@@ -35,9 +35,9 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
 
 def fit(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    ours = json_written_by("mtjax forecast fit")
+    ours = side_file_names(out.with_suffix(".json"), "written_by", "mtjax forecast fit")
     for p in (out, prior_path(out), out.with_suffix(".json")):
-        claim_file(p, overwrite=args.overwrite, ours=lambda _p: ours(out.with_suffix(".json")))
+        claim_file(p, overwrite=args.overwrite, ours=ours)
     try:
         ds = load_dataset(args.data)
         split = split_by_run(ds)

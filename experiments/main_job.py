@@ -24,7 +24,7 @@ import os
 import time
 from dataclasses import asdict
 
-from experiments.common import DEMAND_SCALE_HELP, add_overwrite, demand_scale_for, resolve_network, scenario_list
+from experiments.common import DEMAND_SCALE_HELP, add_overwrite, demand_scale_for, resolve_network
 from experiments.demand_args import add_demand_arguments, check_against, user_demand, window_steps
 from experiments.inputs import check_forecaster, forecaster_identity
 from experiments.outdir import claim_folder, config_of
@@ -67,8 +67,6 @@ def main(args: argparse.Namespace) -> int:
 
     net_arg, demand = user_demand(args)
     scenario = demand.label() if demand is not None else (args.scenario or "evening")
-    if demand is None:
-        scenario_list(scenario)
     steps = window_steps(demand, args.steps)
     scale = demand_scale_for(net_arg, args.demand_scale)
     rate = args.rv_share if args.rv_share is not None else args.rv_rate

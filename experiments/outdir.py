@@ -29,7 +29,7 @@ from typing import Any, Callable
 from experiments.common import CliError
 from mtjax.files import remove_stale_parts, write_json_atomic
 
-__all__ = ["MANIFEST", "OutputFolder", "claim_folder", "claim_file", "config_sha256", "config_of"]
+__all__ = ["MANIFEST", "OutputFolder", "claim_folder", "claim_file", "config_sha256", "config_of", "side_file_names"]
 
 MANIFEST = ".mtjax-output.json"
 OUTPUT_FORMAT = 1  # bump when what a command writes changes meaning
@@ -162,12 +162,12 @@ def claim_file(path: str | Path, *, overwrite: bool, ours: Callable[[Path], bool
     return p
 
 
-def json_written_by(command: str) -> Callable[[Path], bool]:
-    """``ours`` for a JSON side file that records ``"written_by": command``."""
+def side_file_names(side: Path, key: str, command: str) -> Callable[[Path], bool]:
+    """``ours`` for the outputs of one command: the JSON file ``side`` records ``key`` starting with ``command``."""
 
-    def ours(p: Path) -> bool:
+    def ours(_: Path) -> bool:
         try:
-            return json.loads(p.read_text()).get("written_by") == command
+            return str(json.loads(side.read_text()).get(key, "")).startswith(command)
         except (OSError, ValueError, AttributeError):
             return False
 

@@ -13,7 +13,6 @@ simulation step once the buffer holds a batch. Writes a checkpoint
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import sys
@@ -27,7 +26,7 @@ import numpy as np
 from experiments.common import DEMAND_SCALE_HELP, CliError, add_overwrite, compilation_cache, demand_scale_for, resolve_network
 from experiments.figures import savefig_atomic
 from experiments.demand_args import add_demand_arguments, check_against, user_demand, window_steps
-from experiments.outdir import claim_file
+from experiments.outdir import claim_file, side_file_names
 from experiments.validate import DEMAND_SCALE, RATE, SEED, STEPS, one_name, nonempty_text
 from sumo_shell.demand import UserDemand
 from sumo_shell.physics import PHYSICS
@@ -257,22 +256,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_demand_arguments(p)
 
 
-def _ours(stem: Path):
-    def ours(_p: Path) -> bool:
-        try:
-            return str(json.loads(stem.with_suffix(".json").read_text()).get("command", "")).startswith("mtjax train intersection")
-        except (OSError, ValueError, AttributeError):
-            return False
-
-    return ours
-
-
 def main(args: argparse.Namespace) -> int:
     from mtjax.intersection import checkpoint
 
     out = Path(args.out)
     for suffix in (".msgpack", ".json", ".png"):
-        claim_file(out.with_suffix(suffix), overwrite=args.overwrite, ours=_ours(out))
+        claim_file(out.with_suffix(suffix), overwrite=args.overwrite,
+                   ours=side_file_names(out.with_suffix(".json"), "command", "mtjax train intersection"))  # fmt: skip
     args.scenario = None  # training cycles the times of day; a user's demand replaces them
     net_arg, demand = user_demand(args)
     net = resolve_network(net_arg)

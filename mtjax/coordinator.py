@@ -122,13 +122,13 @@ def _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, deman
     demand = jnp.maximum(jnp.ceil(det.demand * demand_scale) - inflight, 0).astype(jnp.int32)
     demand = jnp.where(det.is_shortage, demand, 0)
     surplus = det.surplus & reported if donor_rule == "surplus" else reported & ~det.is_shortage
-    return det._replace(demand=demand, surplus=surplus), None
+    return det._replace(demand=demand, surplus=surplus)
 
 
 @partial(jax.jit, static_argnames=("max_tasks", "hops", "width", "horizon", "donor_rule"))
 def _plan_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported, *, max_tasks, hops, width, horizon, donor_rule):
-    det, _ = _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported,
-                            horizon=horizon, donor_rule=donor_rule)  # fmt: skip
+    det = _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported,
+                         horizon=horizon, donor_rule=donor_rule)  # fmt: skip
     return det, shortage.make_tasks(graph, det, max_tasks=max_tasks, hops=hops, width=width)
 
 
@@ -136,8 +136,8 @@ def _plan_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_
 def _plan_within_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported, reach,
                         distance_m, approach, aim_other, *, max_tasks, horizon, donor_rule):  # fmt: skip
     """``_plan_kernel`` with donors by detour budget and tasks weighted by what the shortage segments feed."""
-    det, _ = _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported,
-                            horizon=horizon, donor_rule=donor_rule)  # fmt: skip
+    det = _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported,
+                         horizon=horizon, donor_rule=donor_rule)  # fmt: skip
     weight = shortage.feed_weight(approach, n_e, other=aim_other)
     return det, shortage.make_tasks_within(det, reach, weight, distance_m, max_tasks=max_tasks)
 

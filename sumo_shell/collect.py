@@ -13,7 +13,7 @@ import hashlib
 import json
 import shutil
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
@@ -21,7 +21,7 @@ import numpy as np
 
 from mtjax import sensing
 from mtjax.files import atomic_write
-from sumo_shell.demand import UserDemand, user_run
+from sumo_shell.demand import UserDemand, key_fields, user_run
 from sumo_shell.network import load_network
 from sumo_shell.observe import ground_truth, padded_vehicles
 from sumo_shell.scenarios import build_scenario, scenario_config
@@ -59,11 +59,7 @@ class RunSpec:
 
     def identity(self, net_sha256: str) -> dict:
         """Everything that changes this run's arrays: the spec with the network's content in place of its path."""
-        d = {k: v for k, v in asdict(self).items() if k not in ("net", "demand")}
-        if self.demand_scale == 1.0:
-            d.pop("demand_scale")  # cache names from before the field stay valid
-        if self.demand is not None:
-            d["demand"] = self.demand.identity()
+        d = {k: v for k, v in key_fields(self).items() if k != "net"}
         return {**d, "net_sha256": net_sha256, "format": RUN_FORMAT}
 
     def filename(self, net_sha256: str) -> str:

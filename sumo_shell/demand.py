@@ -23,13 +23,14 @@ from __future__ import annotations
 import gzip
 import hashlib
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from mtjax.files import file_sha256, write_text_atomic
+from sumo_shell.network import RoadNetwork, open_xml
 
 __all__ = ["DemandError", "UserDemand", "RvRule", "DemandCheck", "check_demand", "demand_sumocfg", "read_sumocfg",
-           "parse_demand_label", "user_run", "RV_SUFFIX", "RV_PARAMS", "PASSENGER_CLASSES"]  # fmt: skip
+           "parse_demand_label", "user_run", "key_fields", "RV_SUFFIX", "RV_PARAMS", "PASSENGER_CLASSES"]  # fmt: skip
 
 RV_SUFFIX = "@rv"
 RV_PARAMS = ("keep", "mtjax")
@@ -112,22 +113,6 @@ class DemandCheck:
     last_depart_s: float | None = None
 
 
-def _open(path: Path):
-    with open(path, "rb") as fh:
-        head = fh.read(2)
-    return gzip.open(path, "rb") if head == b"\x1f\x8b" else open(path, "rb")
-
-
-def _network_edges(net_path: Path) -> set[str]:
-    edges = set()
-    with _open(net_path) as fh:
-        for _, el in ET.iterparse(fh, events=("end",)):
-            if el.tag == "edge" and el.get("function") != "internal":
-                edges.add(el.get("id"))
-            el.clear()
-    return edges
-
-
 def _depart(text: str | None) -> float | None:
     try:
         return float(text) if text is not None else None
@@ -135,15 +120,15 @@ def _depart(text: str | None) -> float | None:
         return None
 
 
-def check_demand(demand: UserDemand, net_path: str | Path) -> DemandCheck:
-    """Reads the demand's files against the network; raises :class:`DemandError` with one line."""
+def check_demand(demand: UserDemand, network: RoadNetwork) -> DemandCheck:
+    """Reads the demand's files against the loaded network (its ``all_edges``); raises :class:`DemandError` with one line."""
     if not demand.routes:
         raise DemandError("no route file given")
     if demand.end_s is not None and demand.end_s <= demand.begin_s:
         raise DemandError(f"--begin {demand.begin_s:g} is not before --end {demand.end_s:g}")
     if demand.rv_params not in RV_PARAMS:
         raise DemandError(f"unknown RV parameters {demand.rv_params!r}; choose from {', '.join(RV_PARAMS)}")
-    edges = _network_edges(Path(net_path))
+    edges = network.all_edges
     unknown: dict[str, None] = {}
     types: dict[str, str] = {}
     counts = {"vehicle": 0, "trip": 0, "flow": 0}
@@ -153,7 +138,7 @@ def check_demand(demand: UserDemand, net_path: str | Path) -> DemandCheck:
         if not p.is_file():
             raise DemandError(f"route file not found: {f}")
         try:
-            with _open(p) as fh:
+            with open_xml(p) as fh:
                 root_tag, last = None, None
                 for event, el in ET.iterparse(fh, events=("start", "end")):
                     if event == "start":
@@ -197,7 +182,7 @@ def check_demand(demand: UserDemand, net_path: str | Path) -> DemandCheck:
             raise DemandError(f"{p.name}: cannot be read ({exc})") from None
     if unknown:
         ids = list(unknown)
-        raise DemandError(f"the demand names {len(ids)} edge(s) the network {Path(net_path).name} lacks, e.g. "
+        raise DemandError(f"the demand names {len(ids)} edge(s) the network {network.path.name} lacks, e.g. "
                           + ", ".join(ids[:5]))  # fmt: skip
     missing = [t for t in demand.rv_types if t not in types and t != "DEFAULT_VEHTYPE"]
     if missing:
@@ -266,6 +251,24 @@ def parse_demand_label(text: str) -> UserDemand | None:
     if text.startswith("sumocfg:"):
         return read_sumocfg(text[len("sumocfg:"):])[1]
     return None
+
+
+def key_fields(spec) -> dict:
+    """A job spec dataclass's fields for its cache key (every job kind uses this one rule).
+
+    ``demand_scale`` only where it is not 1 and ``demand`` only where given (keys from before
+    they existed stay valid); a user's demand by its files' content, not their paths.
+    """
+    d = asdict(spec)
+    if d.get("demand_scale", 1.0) == 1.0:
+        d.pop("demand_scale", None)
+    if "demand" in d:
+        demand = getattr(spec, "demand", None)
+        if demand is None:
+            d.pop("demand")
+        else:
+            d["demand"] = demand.identity()
+    return d
 
 
 def user_run(net_file: str | Path, demand: UserDemand, out_dir: str | Path, *, steps: int, rv_share: float | None,

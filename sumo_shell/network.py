@@ -66,6 +66,7 @@ class RoadNetwork:
       junctions: junction id -> ``Junction`` for every non-internal junction.
       passenger_lanes: per segment, the ids of its passenger lanes.
       dropped_connections: connections skipped because a car may not use them.
+      all_edges: ids of every non-internal edge, car or not (what a route file may name).
     """
 
     path: Path
@@ -81,6 +82,7 @@ class RoadNetwork:
     passenger_lanes: tuple[tuple[str, ...], ...]
     dropped_connections: int = 0
     index: dict[str, int] = field(default_factory=dict)
+    all_edges: frozenset[str] = frozenset()
 
     @property
     def n_segments(self) -> int:
@@ -121,12 +123,17 @@ class RoadNetwork:
         }
 
 
-def _open_xml(path: Path):
-    if not path.exists():
-        raise NetworkError(f"network file not found: {path}")
+def open_xml(path: str | Path):
+    """A binary file object for a SUMO XML file, gunzipped when it is gzipped (by its magic bytes, not its name)."""
     with open(path, "rb") as fh:
         head = fh.read(2)
     return gzip.open(path, "rb") if head == b"\x1f\x8b" else open(path, "rb")
+
+
+def _open_xml(path: Path):
+    if not path.exists():
+        raise NetworkError(f"network file not found: {path}")
+    return open_xml(path)
 
 
 def _parse_shape(text: str | None) -> np.ndarray:
@@ -181,10 +188,13 @@ def load_network(path: str | Path) -> RoadNetwork:
     lane_ok: dict[str, bool] = {}
     conns: list[tuple[str, str, str, str, str | None, str]] = []
     junction_xml: dict[str, tuple[str, float, float]] = {}
+    all_edges: set[str] = set()
     for el in iter_net_elements(path):
         tag = el.tag
         if tag == "edge":
             eid = el.get("id")
+            if el.get("function") != "internal":
+                all_edges.add(eid)
             lanes = el.findall("lane")
             if el.get("function") == "internal":
                 for ln in lanes:
@@ -271,5 +281,6 @@ def load_network(path: str | Path) -> RoadNetwork:
         passenger_lanes=tuple(edges[e]["lanes"] for e in ids),
         dropped_connections=dropped,
         index=index,
+        all_edges=frozenset(all_edges),
     )
 

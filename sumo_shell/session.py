@@ -135,6 +135,7 @@ class SumoSession:
         self.rv_rule = rv_rule if rv_rule is not None else RvRule(types=frozenset({rv_type}))
         self._rv_types: set[str] = set(self.rv_rule.types)  # grows with the drawn RVs' types
         self._draw_type: dict[str, str | None] = {}  # original type -> its RV type (None: not a passenger car)
+        self._departed_type: dict[str, str] = {}  # type read by the draw, until the vehicle is registered
         self._traci = None
         self._vid: dict[str, int] = {}
         self._vid_rv: list[bool] = []
@@ -202,6 +203,7 @@ class SumoSession:
         rule = self.rv_rule
         for v in departed:
             orig = veh.getTypeID(v)
+            self._departed_type[v] = orig
             if orig in self._rv_types or not rule.drawn(v):
                 continue
             if orig not in self._draw_type:
@@ -217,6 +219,7 @@ class SumoSession:
             new = self._draw_type[orig]
             if new is not None:
                 veh.setType(v, new)
+                self._departed_type[v] = new
 
     def vehicles_remaining(self) -> int:
         """Vehicles still to depart or in the network."""
@@ -234,7 +237,8 @@ class SumoSession:
                 i = len(self._vid_rv)
                 self._vid[v] = i
                 self._names.append(v)
-                self._vid_rv.append(veh.getTypeID(v) in self._rv_types)
+                vtype = self._departed_type.pop(v, None) or veh.getTypeID(v)  # read once: the draw may have read it
+                self._vid_rv.append(vtype in self._rv_types)
                 out[k] = i
         return out
 

@@ -51,7 +51,7 @@ def net():
 
 
 def test_check_demand_counts_what_the_files_hold(tmp_path, net):
-    c = check_demand(UserDemand((str(user_routes(tmp_path)),)), net.path)
+    c = check_demand(UserDemand((str(user_routes(tmp_path)),)), net)
     assert (c.vehicles, c.trips, c.flows) == (0, 4, 3)
     assert c.types == {"car": "passenger", "bike": "bicycle", "truck": "truck", "robot": "passenger"}
 
@@ -79,7 +79,7 @@ def test_check_demand_refuses_with_one_line(tmp_path, net, case, needle):
     elif case == "empty":
         f.write_text('<routes><vType id="car"/></routes>')
     with pytest.raises(DemandError) as exc:
-        check_demand(UserDemand((str(f),), rv_types=types), net.path)
+        check_demand(UserDemand((str(f),), rv_types=types), net)
     assert needle in str(exc.value) and "\n" not in str(exc.value)
 
 

@@ -126,7 +126,7 @@ def _check_inputs(config: SweepConfig) -> None:
                 check_forecaster(forecaster, net, flag=f"{kind}.forecaster")
             for entry, demand in demands:
                 try:
-                    check_demand(demand, net.path)
+                    check_demand(demand, net)
                 except DemandError as exc:
                     raise CliError(f"{kind}.scenarios {entry.split(':', 1)[0]}:{Path(demand.routes[0]).name}: {exc}") from None
 

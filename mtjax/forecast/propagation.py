@@ -376,16 +376,15 @@ def load(path: str | Path, graph: RoadGraph | None = None) -> PropagationParams:
     """
     try:
         with np.load(Path(path), allow_pickle=False) as data:
-            missing = [k for k in PropagationParams._fields if k not in data]
-            if missing:
-                raise ValueError(f"{path}: not a propagation parameter file (missing {missing})")
-            params = PropagationParams(**{k: jnp.asarray(data[k]) for k in PropagationParams._fields})
+            arrays = {k: np.asarray(data[k]) for k in data.files}
     except FileNotFoundError:
         raise ValueError(f"{path}: no such file") from None
-    except (OSError, EOFError, ValueError) as exc:  # zip, pickle and format errors alike
-        if str(exc).startswith(f"{path}:"):
-            raise
+    except (OSError, EOFError, ValueError):  # zip, pickle and format errors alike
         raise ValueError(f"{path}: not a propagation parameter file (.npz from `mtjax forecast fit`)") from None
+    missing = [k for k in PropagationParams._fields if k not in arrays]
+    if missing:
+        raise ValueError(f"{path}: not a propagation parameter file (missing {missing})")
+    params = PropagationParams(**{k: jnp.asarray(arrays[k]) for k in PropagationParams._fields})
     if graph is not None:
         if params.intercept.shape[0] != graph.n_segments or params.neighbours.shape[0] != graph.n_segments:
             raise ValueError(
