@@ -101,7 +101,7 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
 
     from mtjax.intersection.dqn import DQNConfig, make_dqn, replay_add, replay_init
     from mtjax.intersection.obs import ObsConfig, obs_dim
-    from sumo_shell.metrics import RunMetrics
+    from sumo_shell.loop import run_loop
     from sumo_shell.demand import user_run
     from sumo_shell.scenarios import build_scenario, scenario_config
     from sumo_shell.session import SessionConfig, SumoSession
@@ -157,34 +157,33 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
                 epsilon=config.epsilon(done_steps), seed=ep_seed, learn=True,
             )  # fmt: skip
             losses, rewards, added = [], [], 0
-            waiting = 0.0
             session_cfg = SessionConfig(sumocfg=sumocfg, seed=ep_seed, lane_positions=True, extra_args=physics.sumo_args())
+
+            def learn(k: int, counts, snap, ctrl=ctrl, losses=losses, rewards=rewards, start=done_steps) -> None:
+                """After step ``k`` (1-based) and its actions: store transitions, train, set the next step's epsilon."""
+                nonlocal buffer, state, key, added
+                tr = ctrl.drain_transitions()
+                if tr is not None:
+                    rewards.extend(tr.reward.tolist())
+                    for first in range(0, len(tr.action), REPLAY_CHUNK):
+                        chunk, mask = _pad_chunk(tr, first)
+                        buffer = add(buffer, chunk, jnp.asarray(mask))
+                    added += len(tr.action)
+                if int(buffer.size) >= max(config.warmup, config.batch_size):
+                    key, k_train = jax.random.split(key)
+                    state, info = dqn.train_step(state, buffer, k_train)
+                    if (k - 1) % 10 == 0:
+                        losses.append(float(info["loss"]))
+                ctrl.epsilon = config.epsilon(start + k)
+                ctrl.params = state.params
+                if (k - 1) % 20 == 0:
+                    bar.update(start + k, f"episode {episode} {scen}")
+
             with SumoSession(session_cfg, unet, rv_rule=rule) as session:
                 if green:
                     session.force_green(green)
-                metrics = RunMetrics()
-                for k in range(steps):
-                    counts = session.step()
-                    snap = session.snapshot()
-                    metrics.update(counts, snap)
-                    ctrl.epsilon = config.epsilon(done_steps + k)
-                    ctrl.params = state.params
-                    ctrl.on_step(session, snap)
-                    tr = ctrl.drain_transitions()
-                    if tr is not None:
-                        rewards.extend(tr.reward.tolist())
-                        for start in range(0, len(tr.action), REPLAY_CHUNK):
-                            chunk, mask = _pad_chunk(tr, start)
-                            buffer = add(buffer, chunk, jnp.asarray(mask))
-                        added += len(tr.action)
-                    if int(buffer.size) >= max(config.warmup, config.batch_size):
-                        key, k_train = jax.random.split(key)
-                        state, info = dqn.train_step(state, buffer, k_train)
-                        if k % 10 == 0:
-                            losses.append(float(info["loss"]))
-                    if k % 20 == 0:
-                        bar.update(done_steps + k + 1, f"episode {episode} {scen}")
-                waiting = metrics.avg_waiting_s
+                res = run_loop(session, steps, ctrl, on_progress=learn, stop_when_empty=False)
+            waiting = res.metrics["avg_waiting_s"]
             st = ctrl.stats()
             curve.append({
                 "episode": episode, "scenario": scen, "steps": steps, "end_step": done_steps + steps,

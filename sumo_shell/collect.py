@@ -21,13 +21,16 @@ import numpy as np
 
 from mtjax import sensing
 from mtjax.files import atomic_write
+from sumo_shell.actions import NO_ACTIONS, Actions
 from sumo_shell.demand import UserDemand, key_fields, user_run
-from sumo_shell.network import load_network
+from sumo_shell.loop import run_loop
+from sumo_shell.network import RoadNetwork, load_network
 from sumo_shell.observe import ground_truth, padded_vehicles
 from sumo_shell.scenarios import build_scenario, scenario_config
 from sumo_shell.session import SessionConfig, SumoSession
+from sumo_shell.state import Snapshot, StateView
 
-__all__ = ["RunSpec", "collect_run", "RUN_ARRAYS", "RUN_FORMAT", "collect_rv_rate"]
+__all__ = ["RunSpec", "SeriesRecorder", "collect_run", "RUN_ARRAYS", "RUN_FORMAT", "collect_rv_rate"]
 
 RUN_FORMAT = 1  # bump when a run's arrays change meaning: cached runs of another format are not reused
 RUN_ARRAYS = ("est_rv_rate", "est_count", "est_mask", "true_rv_rate", "true_count", "true_mask", "mean_speed")
@@ -68,6 +71,39 @@ class RunSpec:
         return f"run_{self.scenario}_s{self.seed}_{h}.npz"
 
 
+class SeriesRecorder:
+    """An observer (a ``sumo_shell.loop.Controller`` that never acts) filling ``arrays``: ``RUN_ARRAYS``, ``(steps, E)`` each.
+
+    Per step: the crowdsensed estimates (``mtjax.sensing.crowdsense`` within ``radius_m``) and the ground truth.
+    """
+
+    name = "series"
+
+    def __init__(self, net: RoadNetwork, steps: int, radius_m: float) -> None:
+        n = net.n_segments
+        self.n = n
+        self._sense = jax.jit(lambda v: sensing.crowdsense(net.graph, v, radius_m)[1])
+        self.arrays = {k: np.zeros((steps, n), np.bool_ if k.endswith("mask") else np.float32) for k in RUN_ARRAYS}
+        self._t = 0
+
+    def on_step(self, snap: Snapshot, state: StateView) -> Actions:
+        t, out = self._t, self.arrays
+        est = self._sense(padded_vehicles(snap))
+        truth = ground_truth(snap, self.n)
+        out["est_rv_rate"][t] = np.asarray(est.p_e)
+        out["est_count"][t] = np.asarray(est.n_e)
+        out["est_mask"][t] = np.asarray(est.observed)
+        out["true_rv_rate"][t] = truth.rv_rate
+        out["true_count"][t] = truth.count
+        out["true_mask"][t] = truth.occupied
+        out["mean_speed"][t] = truth.mean_speed
+        self._t += 1
+        return NO_ACTIONS
+
+    def stats(self) -> dict:
+        return {"recorded_steps": self._t}
+
+
 def collect_run(
     spec: RunSpec, out_file: str | Path | None = None, *, workdir: str | Path | None = None, extra_args: tuple[str, ...] = ()
 ) -> dict[str, np.ndarray]:
@@ -76,7 +112,6 @@ def collect_run(
     ``extra_args``: further SUMO options (output files, ``sumo_shell.outputs``).
     """
     net = load_network(spec.net)
-    n = net.n_segments
     cfg = None if spec.demand is not None else scenario_config(
         spec.scenario, spawn_rv_rate=spec.spawn_rv_rate, seed=spec.seed, departure_window_s=float(spec.steps),
         demand_scale=spec.demand_scale,
@@ -88,22 +123,11 @@ def collect_run(
             sumocfg, rule = user_run(net.path, spec.demand, tmp, steps=spec.steps, rv_share=spec.spawn_rv_rate, seed=spec.seed)
         else:
             sumocfg = build_scenario(net, cfg, tmp, end_s=spec.steps + 1).sumocfg
-        sense = jax.jit(lambda v: sensing.crowdsense(net.graph, v, spec.radius_m)[1])
-        out = {k: np.zeros((spec.steps, n), np.bool_ if k.endswith("mask") else np.float32) for k in RUN_ARRAYS}
+        recorder = SeriesRecorder(net, spec.steps, spec.radius_m)
         session_cfg = SessionConfig(sumocfg=sumocfg, seed=spec.seed, extra_args=tuple(extra_args))
         with SumoSession(session_cfg, net, rv_rule=rule) as session:
-            for t in range(spec.steps):
-                session.step()
-                snap = session.snapshot()
-                est = sense(padded_vehicles(snap))
-                truth = ground_truth(snap, n)
-                out["est_rv_rate"][t] = np.asarray(est.p_e)
-                out["est_count"][t] = np.asarray(est.n_e)
-                out["est_mask"][t] = np.asarray(est.observed)
-                out["true_rv_rate"][t] = truth.rv_rate
-                out["true_count"][t] = truth.count
-                out["true_mask"][t] = truth.occupied
-                out["mean_speed"][t] = truth.mean_speed
+            run_loop(session, spec.steps, recorder, stop_when_empty=False)
+        out = recorder.arrays
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if out_file is not None:

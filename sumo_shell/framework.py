@@ -1,8 +1,8 @@
 """The paper's pipeline in the loop: RVs sense and report, the coordinator
-estimates, forecasts and assigns, assigned RVs get new routes through libsumo.
+estimates, forecasts and assigns, assigned RVs get new routes (returned as ``Actions``).
 
 This controller is the simulated fleet's onboard computers plus the radio:
-it reads private state (routes) from SUMO for the RV side only, and passes
+it reads private state (routes, ``StateView.routes``) for the RV side only, and passes
 the coordinator nothing but ``mtjax.messages`` types (every delivery goes
 through ``_deliver``, which an audit hook can watch).
 """
@@ -20,9 +20,10 @@ from mtjax.coordinator import Coordinator, CoordinatorConfig
 from mtjax.forecast import propagation
 from mtjax.messages import ALLOWED_MESSAGES
 from mtjax.rv_side import RVFleet, RVPrivate, RVSideConfig
+from sumo_shell.actions import NO_ACTIONS, ActionList, Actions, ApplyResult
 from sumo_shell.network import RoadNetwork
 from sumo_shell.observe import padded_vehicles
-from sumo_shell.session import Snapshot, SumoSession
+from sumo_shell.state import Snapshot, StateView
 
 __all__ = ["RoutingMethod", "FrameworkController", "PAPER", "OURS", "AIMED", "method_by_name"]
 
@@ -139,7 +140,7 @@ class FrameworkController:
             self._audit(msg)
         return method(msg)
 
-    def on_step(self, session: SumoSession, snap: Snapshot) -> None:
+    def on_step(self, snap: Snapshot, state: StateView) -> Actions:
         self._step += 1
         t0 = time.perf_counter()
         reports = self.fleet.reports(padded_vehicles(snap))
@@ -149,12 +150,19 @@ class FrameworkController:
         self.part_s["reports"] += time.perf_counter() - t1
         if self._on_estimate is not None:
             self._on_estimate(self.coordinator.estimate())
-        if self._step % self.method.period_steps == 0:
-            t0 = time.perf_counter()
-            self._round(session, snap)
-            self.round_s += time.perf_counter() - t0
+        if self._step % self.method.period_steps != 0:
+            return NO_ACTIONS
+        t0 = time.perf_counter()
+        actions = self._round(state, snap)
+        self.round_s += time.perf_counter() - t0
+        return actions
 
-    def _round(self, session: SumoSession, snap: Snapshot) -> None:
+    def on_applied(self, result: ApplyResult) -> None:
+        """Counts the reroutes SUMO accepted and those it skipped."""
+        self.counts["reroutes"] += result.routes_applied
+        self.counts["reroute_failed"] += result.routes_failed
+
+    def _round(self, state: StateView, snap: Snapshot) -> Actions:
         self.counts["rounds"] += 1
         clock = time.perf_counter
         t0 = clock()
@@ -162,7 +170,7 @@ class FrameworkController:
         t1 = clock()
         rv_seg = np.where(snap.is_rv, snap.segment, -1)
         rows = self.fleet.candidates(tasks, rv_seg)
-        private = self._private(session, snap, rows)
+        private = self._private(state, snap, rows)
         t2 = clock()
         responses = self.fleet.respond(tasks, private)
         assignments = self._deliver(self.coordinator.assign, responses)
@@ -170,28 +178,24 @@ class FrameworkController:
         self.part_s["plan"] += t1 - t0
         self.part_s["private"] += t2 - t1
         self.part_s["scoring"] += t3 - t2
-        vids, routes = [], []
+        out = ActionList()
         for row, via in self.fleet.resolve(assignments):
             k = int(np.flatnonzero(private.row == row)[0])
             route = routing.route_via(self.network.graph, int(private.segment[k]), via, int(private.destination[k]))
             if route is None:
                 self.counts["reroute_no_path"] += 1
                 continue
-            vids.append(int(snap.vid[row]))
-            routes.append(route)
-        if vids:
-            applied, failed = session.set_routes(vids, routes)
-            self.counts["reroutes"] += applied
-            self.counts["reroute_failed"] += failed
+            out.route(int(snap.vid[row]), route)
         self.part_s["reroutes"] += clock() - t3
+        return out.build()
 
-    def _private(self, session: SumoSession, snap: Snapshot, rows: np.ndarray) -> RVPrivate:
-        """Route state of candidate RVs, read from SUMO (RV side only)."""
+    def _private(self, state: StateView, snap: Snapshot, rows: np.ndarray) -> RVPrivate:
+        """Route state of candidate RVs (RV side only)."""
         keep, dest, rem = [], [], []
         n = self.network.n_segments
         on_route = np.zeros((rows.size, n), bool)
         for i, row in enumerate(rows.tolist()):
-            idx, route = session.current_route(int(snap.vid[row]))
+            idx, route = state.routes.route(int(snap.vid[row]))
             rest = route[idx + 1 :]
             if not route or route[idx] != snap.segment[row] or min(route) < 0:
                 continue

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from sumo_shell.actions import NO_ACTIONS, Actions
 from sumo_shell.junction_state import RouteLookahead, inner_vehicles, link_tables
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
-from sumo_shell.session import WAITING_SPEED, Snapshot, SumoSession
+from sumo_shell.state import WAITING_SPEED, Snapshot, StateView
 
 __all__ = ["JunctionDelay"]
 
@@ -30,18 +31,19 @@ class JunctionDelay:
         self.zone_m = zone_m
         self.delay = np.zeros(self.tables.n, np.float64)
 
-    def on_step(self, session: SumoSession, snap: Snapshot) -> None:
+    def on_step(self, snap: Snapshot, state: StateView) -> Actions:
         if self.tables.n == 0:
-            return
-        appr = self.lookahead.update(session, snap)
+            return NO_ACTIONS
+        appr = self.lookahead.update(state, snap)
         halted = snap.speed < WAITING_SPEED
         near = (appr.junction >= 0) & (appr.dist_m <= self.zone_m) & halted
-        dt = session.config.step_length_s
+        dt = state.step_length_s
         np.add.at(self.delay, appr.junction[near], dt)
-        inner = inner_vehicles(session, snap, self.tables)
+        inner = inner_vehicles(snap, self.tables)
         stuck = halted[inner.row] if inner.row.size else np.zeros(0, bool)
         np.add.at(self.delay, inner.junction[stuck], dt)
         self.lookahead.forget_absent(set(snap.vid.tolist()))
+        return NO_ACTIONS
 
     def stats(self) -> dict:
         return {"junction_delay_s": {j: round(float(d), 1) for j, d in zip(self.tables.ids, self.delay)}}

@@ -4,8 +4,10 @@ For every vehicle this module knows, from its route, the next RV-controlled
 junction it will enter, its movement there and its distance to the entrance
 line measured along the route (not only on the current segment, which can be
 a few metres long on OSM networks). Routes are read from SUMO once per
-vehicle and again only after ``SumoSession.set_routes`` changed them; per
-step, only vehicles that moved onto a new segment take a Python path.
+vehicle (``sumo_shell.state.RouteBook``) and again only after the session
+gave it a new route; per step, only vehicles that moved onto a new segment
+take a Python path. Everything here reads a ``Snapshot`` and a ``StateView``;
+nothing acts on the simulation.
 
 ``JunctionTraffic`` arrays for the policy are built with numpy scatters
 (vehicles in the 100 m approach zone per direction, vehicles inside the
@@ -14,14 +16,14 @@ junction with their fraction along the internal path).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
 
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
-from sumo_shell.session import WAITING_SPEED, Snapshot, SumoSession
+from sumo_shell.state import WAITING_SPEED, Snapshot, StateView
 
 __all__ = ["JunctionTables", "junction_tables", "link_tables", "lane_leaders", "bucket_size", "Approaches", "RouteLookahead", "InnerVehicles", "inner_vehicles", "traffic_arrays"]
 
@@ -38,6 +40,8 @@ class JunctionTables:
       pair_move: ``(from segment, to segment) -> (junction, direction)``.
       internal: internal lane id -> ``(junction, direction, offset_m, chain_m)``.
       crossing_m: ``(from segment, to segment) -> metres`` driven inside the junction between them.
+      inner: per ``RoadNetwork.internal_lanes`` entry, ``(L, 4)`` columns junction (-1: not a
+        controlled junction's), direction, offset along the chain m, chain length m (``internal`` as an array; float64).
     """
 
     ids: tuple[str, ...]
@@ -46,6 +50,7 @@ class JunctionTables:
     pair_move: dict[tuple[int, int], tuple[int, int]]
     internal: dict[str, tuple[int, int, float, float]]
     crossing_m: dict[tuple[int, int], float]
+    inner: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float64))
 
     @property
     def n(self) -> int:
@@ -66,7 +71,18 @@ def junction_tables(layout: JunctionLayout, network: RoadNetwork) -> JunctionTab
     mask = np.stack([j.movement_mask for j in layout.controlled]) if n else np.zeros((0, 8), bool)
     idx = network.index
     crossing = {(idx[a], idx[b]): m for (a, b), m in layout.crossing_m.items() if a in idx and b in idx}
-    return JunctionTables(tuple(j.id for j in layout.controlled), conflicts, mask, pair_move, internal, crossing)
+    ids = tuple(j.id for j in layout.controlled)
+    return JunctionTables(ids, conflicts, mask, pair_move, internal, crossing, _inner_array(internal, network))
+
+
+def _inner_array(internal: dict[str, tuple[int, int, float, float]], network: RoadNetwork) -> np.ndarray:
+    out = np.zeros((len(network.internal_lanes), 4), np.float64)
+    out[:, 0] = -1.0
+    for lane, row in internal.items():
+        k = network.internal_index.get(lane)
+        if k is not None:
+            out[k] = row
+    return out
 
 
 def link_tables(layout: JunctionLayout, network: RoadNetwork) -> JunctionTables:
@@ -84,22 +100,21 @@ def link_tables(layout: JunctionLayout, network: RoadNetwork) -> JunctionTables:
                 pair_move[(network.index[a], network.index[b])] = (k, g)
         for lane, (g, off, total) in j.links.internal.items():
             internal[lane] = (k, g, off, total)
-    return JunctionTables(base.ids, base.conflicts, base.movement_mask, pair_move, internal, base.crossing_m)
+    return JunctionTables(
+        base.ids, base.conflicts, base.movement_mask, pair_move, internal, base.crossing_m, _inner_array(internal, network)
+    )
 
 
 _VEHICLE_M = 5.0  # a leader whose gap plus this is short of the line is still before it
 
 
-def lane_leaders(session: SumoSession, snap: Snapshot, dist_m: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Mask over ``rows``: no other vehicle between the vehicle and its entrance line (one getter each)."""
-    veh = session.traci.vehicle
-    keep = np.ones(rows.size, bool)
-    for i, r in enumerate(rows.tolist()):
-        dist = float(dist_m[r])
-        leader = veh.getLeader(session.sumo_id(int(snap.vid[r])), dist)
-        if leader and leader[0] and leader[1] + _VEHICLE_M < dist:
-            keep[i] = False
-    return keep
+def lane_leaders(state: StateView, snap: Snapshot, dist_m: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Mask over ``rows``: no other vehicle between the vehicle and its entrance line (``state.leaders``)."""
+    if rows.size == 0:
+        return np.ones(0, bool)
+    dist = dist_m[rows].astype(np.float64)
+    gap = state.leaders(snap.vid[rows], dist)
+    return ~(gap + _VEHICLE_M < dist)
 
 
 class Approaches(NamedTuple):
@@ -136,8 +151,8 @@ class RouteLookahead:
         self.through_internal = through_internal
         self._routes: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]] = {}
         self._ptr: dict[int, int] = {}
-        self._rerouted_seen = 0  # entries of SumoSession.rerouted already handled
         size = 0
+        self._version = np.zeros(size, np.int32)  # per vid: the route version last seen
         self._seg = np.full(size, -2, np.int32)  # per vid: segment the cached values belong to
         self._j = np.full(size, -1, np.int32)
         self._d = np.full(size, -1, np.int32)
@@ -158,6 +173,7 @@ class RouteLookahead:
         self._key = np.pad(self._key, (0, extra), constant_values=-1)
         self._wait = np.pad(self._wait, (0, extra))
         self._dist = np.pad(self._dist, (0, extra), constant_values=_FAR)
+        self._version = np.pad(self._version, (0, extra))
 
     def _route_table(self, route: list[int]):
         """Per route position: next junction, direction and metres from the position's end to its line."""
@@ -179,11 +195,10 @@ class RouteLookahead:
                 nj[i], nd[i], extra[i] = nxt_j, nxt_d, nxt_extra
         return np.asarray(route, np.int32), nj, nd, extra
 
-    def _refresh(self, session: SumoSession, vid: int, seg: int) -> None:
-        version = session.route_changes.get(vid, 0)
+    def _refresh(self, state: StateView, vid: int, seg: int, version: int) -> None:
         cached = self._routes.get(vid)
         if cached is None or cached[4] != version:
-            idx, route = session.current_route(vid)
+            idx, route = state.routes.route(vid)
             cached = (*self._route_table(route), version)
             self._routes[vid] = cached
             self._ptr[vid] = max(int(idx), 0)
@@ -198,19 +213,18 @@ class RouteLookahead:
         self._ptr[vid] = p
         self._j[vid], self._d[vid], self._extra[vid] = nj[p], nd[p], extra[p]
 
-    def update(self, session: SumoSession, snap: Snapshot) -> Approaches:
+    def update(self, state: StateView, snap: Snapshot) -> Approaches:
         """Advances every vehicle's route position to this snapshot; needs ``snap.lane_pos``."""
         vid, seg = snap.vid, snap.segment
         if vid.size:
             self._grow(int(vid.max()) + 1)
         on_road = seg >= 0
-        for v in session.rerouted[self._rerouted_seen :]:
-            if v < self._seg.size:
-                self._seg[v] = -2  # rerouted since the last step: read the route again
-        self._rerouted_seen = len(session.rerouted)
-        stale = on_road & (self._seg[vid] != seg)
+        version = state.routes.versions(vid)
+        rerouted = version != self._version[vid]  # given a new route since the last step: read it again
+        self._version[vid] = version
+        stale = on_road & ((self._seg[vid] != seg) | rerouted)
         for k in np.flatnonzero(stale).tolist():
-            self._refresh(session, int(vid[k]), int(seg[k]))
+            self._refresh(state, int(vid[k]), int(seg[k]), int(version[k]))
         # on an internal lane: no junction, or (through_internal) the one ahead, dead-reckoned
         carried = ~on_road & self.through_internal & (self._dist[vid] < _FAR)
         j = np.where(on_road | carried, self._j[vid], -1).astype(np.int32)
@@ -218,7 +232,7 @@ class RouteLookahead:
         seg_len = self.length[np.maximum(seg, 0)]
         dist = np.where(j >= 0, np.maximum(seg_len - snap.lane_pos, 0.0) + self._extra[vid], _FAR).astype(np.float32)
         if self.through_internal:
-            reckoned = np.maximum(self._dist[vid] - snap.speed * session.config.step_length_s, 0.0)
+            reckoned = np.maximum(self._dist[vid] - snap.speed * state.step_length_s, 0.0)
             dist = np.where(carried & (j >= 0), reckoned, dist).astype(np.float32)
             self._dist[vid] = np.where(j >= 0, dist, _FAR)
         # halted seconds since the vehicle began approaching this junction movement
@@ -227,7 +241,7 @@ class RouteLookahead:
         self._wait[vid[moved_on]] = 0.0
         self._key[vid[on_road]] = key[on_road]
         halted = (j >= 0) & (snap.speed < WAITING_SPEED)
-        self._wait[vid[halted]] += session.config.step_length_s
+        self._wait[vid[halted]] += state.step_length_s
         wait = np.where(j >= 0, self._wait[vid], 0.0).astype(np.float32)
         return Approaches(j, d, dist, wait)
 
@@ -249,24 +263,19 @@ class InnerVehicles(NamedTuple):
     progress_m: np.ndarray
 
 
-def inner_vehicles(session: SumoSession, snap: Snapshot, tables: JunctionTables) -> InnerVehicles:
-    """Reads the lane of each vehicle on an internal lane (one getter each) and places it."""
-    rows = np.flatnonzero(snap.segment < 0)
-    lane_of = session.traci.vehicle.getLaneID
-    keep, jn, dr, fr, pm = [], [], [], [], []
-    for r in rows.tolist():
-        hit = tables.internal.get(lane_of(session.sumo_id(int(snap.vid[r]))))
-        if hit is None:
-            continue
-        k, d, off, total = hit
-        keep.append(r)
-        jn.append(k)
-        dr.append(d)
-        fr.append(min(max((off + float(snap.lane_pos[r])) / max(total, 1e-6), 0.0), 1.0))
-        pm.append(max(off + float(snap.lane_pos[r]), 0.0))
+def inner_vehicles(snap: Snapshot, tables: JunctionTables) -> InnerVehicles:
+    """Places each vehicle inside a controlled junction from ``snap.internal_lane`` (numpy, no SUMO call)."""
+    if snap.internal_lane is None:
+        raise ValueError("junction control needs internal lanes: run the session with SessionConfig(lane_positions=True)")
+    rows = np.flatnonzero((snap.segment < 0) & (snap.internal_lane >= 0))
+    hit = tables.inner[snap.internal_lane[rows]] if tables.inner.size else np.zeros((rows.size, 4))
+    keep = hit[:, 0] >= 0
+    rows, hit = rows[keep], hit[keep]
+    along = hit[:, 2] + snap.lane_pos[rows]
+    frac = np.clip(along / np.maximum(hit[:, 3], 1e-6), 0.0, 1.0)
     return InnerVehicles(
-        np.asarray(keep, np.int64), np.asarray(jn, np.int32), np.asarray(dr, np.int32), np.asarray(fr, np.float32),
-        np.asarray(pm, np.float32),
+        rows.astype(np.int64), hit[:, 0].astype(np.int32), hit[:, 1].astype(np.int32), frac.astype(np.float32),
+        np.maximum(along, 0.0).astype(np.float32),
     )
 
 

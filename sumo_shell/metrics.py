@@ -6,7 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sumo_shell.session import Snapshot, StepCounts
+from sumo_shell.session import StepCounts
+from sumo_shell.state import Snapshot
 
 __all__ = ["RunMetrics", "CollisionLog"]
 

@@ -67,6 +67,8 @@ class RoadNetwork:
       passenger_lanes: per segment, the ids of its passenger lanes.
       dropped_connections: connections skipped because a car may not use them.
       all_edges: ids of every non-internal edge, car or not (what a route file may name).
+      internal_lanes: ids of every internal (junction) lane, sorted; ``Snapshot.internal_lane`` indexes it.
+      internal_index: internal lane id -> its index in ``internal_lanes``.
     """
 
     path: Path
@@ -83,6 +85,8 @@ class RoadNetwork:
     dropped_connections: int = 0
     index: dict[str, int] = field(default_factory=dict)
     all_edges: frozenset[str] = frozenset()
+    internal_lanes: tuple[str, ...] = ()
+    internal_index: dict[str, int] = field(default_factory=dict)
 
     @property
     def n_segments(self) -> int:
@@ -282,5 +286,7 @@ def load_network(path: str | Path) -> RoadNetwork:
         dropped_connections=dropped,
         index=index,
         all_edges=frozenset(all_edges),
+        internal_lanes=(inner := tuple(sorted(internal_ok))),
+        internal_index={lane: i for i, lane in enumerate(inner)},
     )
 

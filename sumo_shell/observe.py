@@ -11,7 +11,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mtjax.sensing import Vehicles
-from sumo_shell.session import Snapshot
+from sumo_shell.state import Snapshot
 
 __all__ = ["padded_vehicles", "GroundTruth", "ground_truth", "pad_size"]
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,15 +35,13 @@ import numpy as np
 
 from mtjax.intersection import phases as ph
 from mtjax.intersection import reservation as rs
+from sumo_shell.actions import RELEASE, SPEED_MODE_DEFAULT, SPEED_MODE_RIGHT_OF_WAY, ActionList, Actions
 from sumo_shell.junction_state import RouteLookahead, bucket_size, inner_vehicles, link_tables
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
-from sumo_shell.session import Snapshot, SumoSession
+from sumo_shell.state import Snapshot, StateView
 
-__all__ = ["PhaseControlConfig", "PhaseController", "zone_length_m", "euler_stop_m"]
-
-SPEED_MODE_DEFAULT = 31
-SPEED_MODE_RIGHT_OF_WAY = 7  # safe speed, accel and decel bounds kept; approaching foes and signals ignored
+__all__ = ["PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m"]
 
 
 @dataclass(frozen=True)
@@ -92,6 +91,43 @@ def euler_stop_m(speed, decel, dt: float):
     b = np.asarray(decel, np.float64)
     n = np.floor(v / (b * dt))
     return (n * v * dt - b * dt * dt * n * (n + 1) / 2.0).astype(np.float32)
+
+
+class PhaseStep(NamedTuple):
+    """One step of ``PhaseController.observe`` (host arrays; ``R`` rows = vehicles near or inside a controlled junction).
+
+    ``rows`` index the snapshot; ``jn``/``grp`` junction and link group, ``dist`` metres to the line (negative
+    inside), ``move`` the movement (-1: a right or U-turn), ``wait`` halted seconds on the approach, ``served``
+    by the phase, ``cand`` the rows that decide this step (zone RVs before their line), ``stop_m`` stopping
+    distance. ``agents``: the candidates a policy decides for (not yet granted, a movement the phase holds).
+    """
+
+    snap: Snapshot
+    dt: float
+    appr: object
+    inner: object
+    present: set
+    out: ActionList
+    near: np.ndarray
+    rows: np.ndarray
+    jn: np.ndarray
+    grp: np.ndarray
+    dist: np.ndarray
+    speed: np.ndarray
+    granted: np.ndarray
+    move: np.ndarray
+    wait: np.ndarray
+    served: np.ndarray
+    approaching: np.ndarray
+    is_rv: np.ndarray
+    cand: np.ndarray
+    stop_m: np.ndarray
+    pad: int
+
+    @property
+    def agents(self) -> np.ndarray:
+        """Row indices (into ``rows``) of the candidates a policy chooses for."""
+        return self.cand[~self.granted[self.cand] & (self.move[self.cand] >= 0)]
 
 
 class PhaseController:
@@ -162,14 +198,20 @@ class PhaseController:
         self.decide_s = 0.0
 
     # ------------------------------------------------------------------
-    def on_step(self, session: SumoSession, snap: Snapshot) -> None:
+    def on_step(self, snap: Snapshot, state: StateView) -> Actions:
+        return self.act(self.observe(snap, state))
+
+    def observe(self, snap: Snapshot, state: StateView) -> "PhaseStep":
+        """Everything up to the decisions: route look-ahead, the phase of each junction, the candidates."""
         t0 = time.perf_counter()
         if snap.vid.size and np.isnan(snap.lane_pos).all():
             raise ValueError("PhaseController needs lane positions: run the session with SessionConfig(lane_positions=True)")
-        appr = self.lookahead.update(session, snap)
-        inner = inner_vehicles(session, snap, self.tables)
+        dt = state.step_length_s
+        appr = self.lookahead.update(state, snap)
+        inner = inner_vehicles(snap, self.tables)
         present = set(snap.vid.tolist())
-        self._end_passed(session, snap, appr, inner, present)
+        out = ActionList()
+        self._end_passed(out, snap, appr, inner, present)
 
         # every vehicle near or inside a controlled junction
         in_junction = np.zeros(snap.vid.size, bool)
@@ -186,14 +228,13 @@ class PhaseController:
 
         # the phase of each junction from the queued vehicles' pressure
         n_rows = rows.size
-        size = bucket_size(n_rows, 64)
-        pad = size - n_rows
+        pad = bucket_size(n_rows, 64) - n_rows
         queued = (dist >= 0.0) & (dist <= self.config.queue_zone_m) & (move >= 0)
         wait = np.zeros(n_rows, np.float32)
         wait[: near.size] = appr.wait_s[near]
         pressure = self._pressure(_pad(jn, pad, -1), _pad(move, pad, -1), _pad(wait, pad, 0.0), _pad(queued, pad, False))
         old = np.asarray(self.phase_state.phase)
-        self.phase_state = self._select(self.phase_state, pressure, self.sets, self.set_mask, np.float32(session.config.step_length_s))
+        self.phase_state = self._select(self.phase_state, pressure, self.sets, self.set_mask, np.float32(dt))
         phase = np.asarray(self.phase_state.phase)
         self.counts["phase_switches"] += int((phase != old).sum())
         served_set = self._sets_np[np.arange(phase.size), phase]  # (J, 8)
@@ -213,12 +254,37 @@ class PhaseController:
         # can it still stop at the line? a held RV may brake up to its vType's decel, a new hold only up to hold_decel
         held_now = np.fromiter((int(v) in self._held for v in vids), bool, count=vids.size)
         decel = np.where(held_now, self.config.max_decel, self.config.hold_decel)
-        stop_m = euler_stop_m(speed, decel, session.config.step_length_s) + self.config.stop_slack_m
+        stop_m = euler_stop_m(speed, decel, dt) + self.config.stop_slack_m
+        self.decide_s += time.perf_counter() - t0
+        return PhaseStep(snap, dt, appr, inner, present, out, near, rows, jn, grp, dist, speed, granted, move, wait,
+                         served, approaching, is_rv, cand, stop_m, pad)  # fmt: skip
+
+    def act(self, step: "PhaseStep", go: np.ndarray | None = None) -> Actions:
+        """The step's actions: each candidate asks for a reservation, by the phase rule or by ``go``.
+
+        Args:
+          step: this step's ``observe``.
+          go: ``(len(step.agents),) bool``, a policy's choice for each of ``step.agents`` (True: ask for a
+            reservation; False: stop at the line); None: the phase rule decides.
+        """
+        t0 = time.perf_counter()
+        snap, dt, rows, jn, grp, dist, speed, granted = step.snap, step.dt, step.rows, step.jn, step.grp, step.dist, step.speed, step.granted
+        served, cand, pad, out = step.served, step.cand, step.pad, step.out
+        if go is not None:
+            agents = step.agents
+            go = np.asarray(go, bool).reshape(-1)
+            if go.size != agents.size:
+                raise ValueError(f"act: {go.size} choices for {agents.size} agents")
+            served = served.copy()
+            served[agents] = go
+            cand = cand[~np.isin(cand, agents[~go])]
+            self.counts["policy_stop"] = self.counts.get("policy_stop", 0) + int((~go).sum())
         # an ungranted RV that can still stop is held at its line; beyond its zone the hold is only the braking
         # curve's speed cap (it binds only for a vehicle faster than the zone assumes), so it can stop once there
-        holdable = approaching & is_rv & ~granted & (dist >= stop_m) & ~served
+        holdable = step.approaching & step.is_rv & ~granted & (dist >= step.stop_m) & ~served
         order = np.lexsort((dist[cand], ~served[cand], ~granted[cand])) if cand.size else np.zeros(0, np.int64)
         cand = cand[order]
+        n_rows = rows.size
         exit_free = self._exit_free(snap, jn, grp)
         veh = rs.Vehicles(
             _pad(jn, pad, -1), _pad(grp, pad, -1), _pad(dist, pad, 1e6), _pad(speed, pad, 0.0),
@@ -232,13 +298,14 @@ class PhaseController:
             c_mask = np.arange(c_size) < cand.size
             ok_all, blocker = self._grant(self.links, veh, c_row, c_mask, _pad(exit_free, pad, False))
             ok = np.asarray(ok_all)[: cand.size]
-            self._tally_refusals(ok, np.asarray(blocker)[: cand.size], cand, exit_free, dist, speed, granted, is_rv, served)
+            self._tally_refusals(ok, np.asarray(blocker)[: cand.size], cand, exit_free, dist, speed, granted, step.is_rv, served)
         beyond = np.setdiff1d(np.flatnonzero(holdable), cand)
-        self._act(session, snap, rows, jn, grp, dist, served, granted, cand, ok, stop_m, present, beyond)
-        self.lookahead.forget_absent(present)
+        self._act(out, dt, snap, rows, jn, grp, dist, served, granted, cand, ok, step.stop_m, step.present, beyond)
+        self.lookahead.forget_absent(step.present)
         self.decide_s += time.perf_counter() - t0
+        return out.build()
 
-    def _act(self, session, snap, rows, jn, grp, dist, served, granted, cand, ok, stop_m, present, beyond) -> None:
+    def _act(self, out: ActionList, dt: float, snap, rows, jn, grp, dist, served, granted, cand, ok, stop_m, present, beyond) -> None:
         c = self.counts
         go_vids, hold_vids, hold_speeds, free_vids, revoked = [], [], [], [], []
         for k, r in enumerate(cand.tolist()):
@@ -261,16 +328,14 @@ class PhaseController:
                 c["refused"] += 1
             if dist[r] >= stop_m[r]:
                 hold_vids.append(vid)
-                hold_speeds.append(self._stop_speed(float(dist[r]), float(snap.speed[rows[r]]), session.config.step_length_s))
+                hold_speeds.append(self._stop_speed(float(dist[r]), float(snap.speed[rows[r]]), dt))
                 self._held.add(vid)
                 c["held"] += 1
             elif vid in self._held:
                 free_vids.append(vid)
                 self._held.discard(vid)
                 c["released_unstoppable"] += 1
-        if revoked:
-            session.set_speed_modes(revoked, SPEED_MODE_DEFAULT)
-        dt = session.config.step_length_s
+        out.mode(revoked, SPEED_MODE_DEFAULT)
         for r in beyond.tolist():  # holdable RVs before their zone: the braking curve as a speed cap
             vid = int(snap.vid[rows[r]])
             hold_vids.append(vid)
@@ -281,13 +346,10 @@ class PhaseController:
             self._held.discard(v)
             if v in present:
                 free_vids.append(v)
-        if go_vids:
-            session.set_speed_modes(go_vids, SPEED_MODE_RIGHT_OF_WAY)
-            session.set_speeds(go_vids, [-1.0] * len(go_vids))
-        if hold_vids:
-            session.set_speeds(hold_vids, hold_speeds)
-        if free_vids:
-            session.set_speeds(free_vids, [-1.0] * len(free_vids))
+        out.mode(go_vids, SPEED_MODE_RIGHT_OF_WAY)
+        out.speed(go_vids, RELEASE)
+        out.speed(hold_vids, hold_speeds)
+        out.speed(free_vids, RELEASE)
 
     def _tally_refusals(self, ok, blocker, cand, exit_free, dist, speed, granted, is_rv, served) -> None:
         """Why Gos were refused: ``refused_by`` counts per reason (for diagnostics and the report)."""
@@ -336,7 +398,7 @@ class PhaseController:
         room = last[np.maximum(ex, 0)] >= self.config.reservation.vehicle_m + 2.0
         return (ex >= 0) & (room | ~slow[np.maximum(ex, 0)])
 
-    def _end_passed(self, session, snap, appr, inner, present) -> None:
+    def _end_passed(self, out: ActionList, snap, appr, inner, present) -> None:
         """Ends the reservations of granted RVs that crossed (or left, or timed out)."""
         if not self._granted:
             return
@@ -355,9 +417,11 @@ class PhaseController:
                 done.append(vid)
         for vid in done:
             del self._granted[vid]
-        back = [v for v in done if v in present]
-        if back:
-            session.set_speed_modes(back, SPEED_MODE_DEFAULT)
+        out.mode([v for v in done if v in present], SPEED_MODE_DEFAULT)
+
+    def is_granted(self, vid: int) -> bool:
+        """Whether ``vid`` holds a reservation now."""
+        return int(vid) in self._granted
 
     def stats(self) -> dict:
         return {**self.counts, "controlled_junctions": self.tables.n, "decide_s": round(self.decide_s, 3)}

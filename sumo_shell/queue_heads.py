@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from sumo_shell.actions import NO_ACTIONS, Actions
 from sumo_shell.network import RoadNetwork
-from sumo_shell.session import Snapshot, SumoSession
+from sumo_shell.state import Snapshot, StateView
 
 __all__ = ["QueueHeads"]
 
@@ -33,7 +34,11 @@ class QueueHeads:
         self.head_s = np.zeros(len(self.ids), np.float64)
         self.rv_head_s = np.zeros(len(self.ids), np.float64)
 
-    def on_step(self, session: SumoSession, snap: Snapshot) -> None:
+    def on_step(self, snap: Snapshot, state: StateView) -> Actions:
+        self._measure(snap, state.step_length_s)
+        return NO_ACTIONS
+
+    def _measure(self, snap: Snapshot, dt: float) -> None:
         if not self.ids or snap.vid.size == 0:
             return
         seg = snap.segment
@@ -52,7 +57,6 @@ class QueueHeads:
         first = np.ones(rows.size, bool)
         first[1:] = seg[rows][1:] != seg[rows][:-1]
         heads, hj = rows[first], jj[first]
-        dt = session.config.step_length_s
         np.add.at(self.head_s, hj, dt)
         np.add.at(self.rv_head_s, hj[snap.is_rv[heads]], dt)
 

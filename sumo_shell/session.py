@@ -1,7 +1,10 @@
-"""The libsumo session: start, step, read a numpy snapshot, apply routes, close.
+"""The libsumo session: start, step, apply a controller's ``Actions``, close.
 
-libsumo allows one simulation per process; parallel runs are separate
-processes. Policies (stated once, here): step length 1 s; a vehicle waiting
+The one place that acts on the simulation through libsumo: ``apply``
+(routes, speed modes, speed commands), the RV draw of a user's demand
+(``setType``) and ``force_green``. Reading is ``sumo_shell.state.SimState``
+(``session.state``). libsumo allows one simulation per process; parallel runs
+are separate processes. Policies (stated once, here): step length 1 s; a vehicle waiting
 300 s is teleported (``time-to-teleport``); collisions are counted and the
 vehicles kept (``collision.action warn``); routes that turn out invalid are
 ignored by SUMO (``ignore-route-errors``) and counted by us on ``set_routes``.
@@ -10,21 +13,19 @@ ignored by SUMO (``ignore-route-errors``) and counted by us on ``set_routes``.
 from __future__ import annotations
 
 import contextlib
-from itertools import repeat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, Sequence
 
-import numpy as np
-
+from sumo_shell.actions import Actions, ApplyResult, check_actions
 from sumo_shell.demand import PASSENGER_CLASSES, RV_SUFFIX, RvRule
 from sumo_shell.network import RoadNetwork
+from sumo_shell.state import Collision, SimState, Snapshot
 from sumo_shell.tools import sumo_home
 
-__all__ = ["SessionConfig", "Snapshot", "StepCounts", "SumoSession", "READERS"]
+__all__ = ["SessionConfig", "StepCounts", "SumoSession", "READERS"]
 
 READERS = ("getters", "subscriptions")
-WAITING_SPEED = 0.1  # m/s: SUMO counts a vehicle as waiting below this speed
 
 
 @dataclass(frozen=True)
@@ -40,8 +41,10 @@ class SessionConfig:
       reader: ``getters`` (per-vehicle libsumo getters; measured faster here)
         or ``subscriptions`` (per-vehicle variable subscriptions).
       lane_positions: also read each vehicle's lane position (one more
-        getter per vehicle); NaN in the snapshot otherwise.
+        getter per vehicle) and the lane of each vehicle inside a junction
+        (what junction control needs); NaN / -1 in the snapshot otherwise.
       extra_args: further SUMO command-line options (e.g. output files).
+      gui: run ``sumo-gui`` (needs a display) instead of ``sumo``.
     """
 
     sumocfg: Path | None = None
@@ -53,11 +56,12 @@ class SessionConfig:
     reader: str = "getters"
     lane_positions: bool = False
     extra_args: tuple[str, ...] = ()
+    gui: bool = False
 
     def command(self) -> list[str]:
         if self.reader not in READERS:
             raise ValueError(f"unknown reader {self.reader!r}; choose from {READERS}")
-        cmd = ["sumo"]
+        cmd = ["sumo-gui" if self.gui else "sumo"]
         if self.sumocfg is not None:
             cmd += ["-c", str(self.sumocfg)]
         else:
@@ -79,32 +83,6 @@ class SessionConfig:
         return cmd + list(self.extra_args)
 
 
-class Snapshot(NamedTuple):
-    """All vehicles in the network at one step (numpy, ``V`` vehicles).
-
-    Attributes:
-      time_s: simulation time after the step, s.
-      vid: ``(V,) int32`` stable vehicle index (order of first appearance).
-      segment: ``(V,) int32`` segment index, -1 on an internal junction lane.
-      lane_pos: ``(V,) float32`` position along the lane, m (NaN unless
-        ``SessionConfig.lane_positions``).
-      x, y: ``(V,) float32`` position, m.
-      speed: ``(V,) float32`` m/s.
-      waiting: ``(V,) float32`` seconds spent below 0.1 m/s since departure.
-      is_rv: ``(V,) bool``.
-    """
-
-    time_s: float
-    vid: np.ndarray
-    segment: np.ndarray
-    lane_pos: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    speed: np.ndarray
-    waiting: np.ndarray
-    is_rv: np.ndarray
-
-
 class StepCounts(NamedTuple):
     """Events of one step."""
 
@@ -116,7 +94,7 @@ class StepCounts(NamedTuple):
 
 
 class SumoSession:
-    """One libsumo simulation. Use as a context manager so it always closes.
+    """One libsumo simulation: lifecycle, stepping and acting. Use as a context manager so it always closes.
 
     Args:
       config: the session options.
@@ -124,6 +102,8 @@ class SumoSession:
       rv_type: SUMO vehicle type id of robot vehicles (the generated scenarios' ``rv``).
       rv_rule: which vehicles are RVs in a user's demand (``sumo_shell.demand.RvRule``:
         RV types, and a seeded per-vehicle draw applied as vehicles depart); default: ``rv_type``.
+
+    After ``start``, ``state`` (``sumo_shell.state.SimState``) reads the simulation.
     """
 
     _active = False  # libsumo: one simulation per process
@@ -135,17 +115,9 @@ class SumoSession:
         self.rv_rule = rv_rule if rv_rule is not None else RvRule(types=frozenset({rv_type}))
         self._rv_types: set[str] = set(self.rv_rule.types)  # grows with the drawn RVs' types
         self._draw_type: dict[str, str | None] = {}  # original type -> its RV type (None: not a passenger car)
-        self._departed_type: dict[str, str] = {}  # type read by the draw, until the vehicle is registered
-        self._traci = None
-        self._vid: dict[str, int] = {}
-        self._vid_rv: list[bool] = []
-        self._names: list[str] = []  # vid -> SUMO id
-        self._edge_index = dict(network.index)
-        self._subscribed: set[str] = set()
-        self._rv_arr = np.zeros(0, bool)
-        self._wait = np.zeros(0, np.float64)
-        self.route_changes: dict[int, int] = {}  # vid -> routes applied by set_routes (route caches check it)
-        self.rerouted: list[int] = []  # vid of every applied set_routes, in order (caches read the new tail)
+        self._sumo = None
+        self._state: SimState | None = None
+        self.applied = ApplyResult()  # totals over the run
 
     # lifecycle -----------------------------------------------------------
     def start(self) -> "SumoSession":
@@ -156,14 +128,18 @@ class SumoSession:
 
         libsumo.start(self.config.command())
         SumoSession._active = True
-        self._traci = libsumo
+        self._sumo = libsumo
+        self._state = SimState(
+            libsumo, self.network, self._rv_types, step_length_s=self.config.step_length_s,
+            lane_positions=self.config.lane_positions, reader=self.config.reader,
+        )  # fmt: skip
         return self
 
     def close(self) -> None:
-        if self._traci is not None:
+        if self._sumo is not None:
             with contextlib.suppress(Exception):
-                self._traci.close()
-            self._traci = None
+                self._sumo.close()
+            self._sumo = None
             SumoSession._active = False
 
     def __enter__(self) -> "SumoSession":
@@ -173,25 +149,36 @@ class SumoSession:
         self.close()
 
     @property
-    def traci(self):
-        if self._traci is None:
+    def _api(self):
+        if self._sumo is None:
             raise RuntimeError("session is not started")
-        return self._traci
+        return self._sumo
+
+    @property
+    def state(self) -> SimState:
+        """The state reader (snapshot, routes, batched queries) of the started simulation."""
+        if self._state is None or self._sumo is None:
+            raise RuntimeError("session is not started")
+        return self._state
 
     # stepping ------------------------------------------------------------
     @property
     def time_s(self) -> float:
-        return float(self.traci.simulation.getTime())
+        return float(self._api.simulation.getTime())
 
     def step(self) -> StepCounts:
         """Advances one step and returns its events."""
-        sim = self.traci.simulation
+        sim = self._api.simulation
         sim.step()
         if self.rv_rule.share:
             self._draw_rvs(sim.getDepartedIDList())
+        arrived = sim.getArrivedNumber()
+        if arrived:
+            state = self.state
+            state.routes.forget(state.vid_of(sim.getArrivedIDList()).tolist())
         return StepCounts(
             sim.getDepartedNumber(),
-            sim.getArrivedNumber(),
+            arrived,
             sim.getStartingTeleportNumber(),
             sim.getCollidingVehiclesNumber(),
             len(sim.getPendingVehicles()),
@@ -199,11 +186,12 @@ class SumoSession:
 
     def _draw_rvs(self, departed: Sequence[str]) -> None:
         """Turns the departed passenger cars the rule draws into RVs (one ``setType`` each)."""
-        veh, vt = self.traci.vehicle, self.traci.vehicletype
+        veh, vt = self._api.vehicle, self._api.vehicletype
         rule = self.rv_rule
+        seen = self.state.departed_type
         for v in departed:
             orig = veh.getTypeID(v)
-            self._departed_type[v] = orig
+            seen[v] = orig
             if orig in self._rv_types or not rule.drawn(v):
                 continue
             if orig not in self._draw_type:
@@ -219,168 +207,71 @@ class SumoSession:
             new = self._draw_type[orig]
             if new is not None:
                 veh.setType(v, new)
-                self._departed_type[v] = new
+                seen[v] = new
 
     def vehicles_remaining(self) -> int:
         """Vehicles still to depart or in the network."""
-        return int(self.traci.simulation.getMinExpectedNumber())
-
-    # state ---------------------------------------------------------------
-    def _register(self, ids: Sequence[str]) -> np.ndarray:
-        # one C-level dict lookup per vehicle; only new vehicles take the Python path
-        out = np.fromiter(map(self._vid.get, ids, repeat(-1)), dtype=np.int32, count=len(ids))
-        new = np.flatnonzero(out < 0)
-        if new.size:
-            veh = self.traci.vehicle
-            for k in new.tolist():
-                v = ids[k]
-                i = len(self._vid_rv)
-                self._vid[v] = i
-                self._names.append(v)
-                vtype = self._departed_type.pop(v, None) or veh.getTypeID(v)  # read once: the draw may have read it
-                self._vid_rv.append(vtype in self._rv_types)
-                out[k] = i
-        return out
+        return int(self._api.simulation.getMinExpectedNumber())
 
     def snapshot(self) -> Snapshot:
-        """Reads every vehicle once into numpy arrays.
+        """This step's ``Snapshot`` (``state.snapshot()``)."""
+        return self.state.snapshot()
 
-        Three libsumo getters per vehicle (road, position, speed), the fastest
-        way measured here (``benchmarks/shell_overhead.py``); lane positions
-        are a fourth getter, read only with ``SessionConfig.lane_positions``
-        (NaN otherwise). Waiting time is accumulated here from the speeds:
-        seconds below 0.1 m/s since departure (SUMO's definition, without
-        its 100 s memory window).
-        """
-        veh = self.traci.vehicle
-        ids = veh.getIDList()
-        n = len(ids)
-        vid = self._register(ids)
-        if self.config.reader == "subscriptions":
-            road, pos, speed, lane_pos = self._read_subscriptions(ids)
-        else:
-            road = map(veh.getRoadID, ids)
-            pos = np.array(list(map(veh.getPosition, ids)), dtype=np.float32).reshape(n, 2)
-            speed = np.fromiter(map(veh.getSpeed, ids), dtype=np.float32, count=n)
-            if self.config.lane_positions:
-                lane_pos = np.fromiter(map(veh.getLanePosition, ids), dtype=np.float32, count=n)
-            else:
-                lane_pos = np.full(n, np.nan, dtype=np.float32)
-        segment = np.fromiter(map(self._edge_index.get, road, repeat(-1)), dtype=np.int32, count=n)
-        waiting = self._accumulate_waiting(vid, speed)
-        rv = self._rv_of(vid)
-        return Snapshot(self.time_s, vid, segment, lane_pos, pos[:, 0], pos[:, 1], speed, waiting, rv)
-
-    def _rv_of(self, vid: np.ndarray) -> np.ndarray:
-        if self._rv_arr.size < len(self._vid_rv):
-            self._rv_arr = np.asarray(self._vid_rv, dtype=bool)
-        return self._rv_arr[vid]
-
-    def _accumulate_waiting(self, vid: np.ndarray, speed: np.ndarray) -> np.ndarray:
-        if self._wait.size < len(self._vid_rv):
-            self._wait = np.pad(self._wait, (0, 2 * len(self._vid_rv) - self._wait.size))
-        halted = vid[speed < WAITING_SPEED]
-        self._wait[halted] += self.config.step_length_s
-        return self._wait[vid].astype(np.float32)
-
-    def _read_subscriptions(self, ids: Sequence[str]):
-        tc = self.traci  # libsumo exposes the TraCI constants at module level
-        veh = self.traci.vehicle
-        wanted = [tc.VAR_ROAD_ID, tc.VAR_POSITION, tc.VAR_SPEED]
-        if self.config.lane_positions:
-            wanted.append(tc.VAR_LANEPOSITION)
-        for v in ids:
-            if v not in self._subscribed:
-                veh.subscribe(v, wanted)
-                self._subscribed.add(v)
-        res = veh.getAllSubscriptionResults()
-        n = len(ids)
-        road, pos = [], np.empty((n, 2), np.float32)
-        speed = np.empty(n, np.float32)
-        lane_pos = np.full(n, np.nan, np.float32)
-        for k, v in enumerate(ids):
-            r = res.get(v)
-            if not r or len(r) < len(wanted):  # subscribed this very step: read directly once
-                r = {tc.VAR_ROAD_ID: veh.getRoadID(v), tc.VAR_POSITION: veh.getPosition(v), tc.VAR_SPEED: veh.getSpeed(v)}
-                if self.config.lane_positions:
-                    r[tc.VAR_LANEPOSITION] = veh.getLanePosition(v)
-            road.append(r[tc.VAR_ROAD_ID])
-            pos[k] = r[tc.VAR_POSITION]
-            speed[k] = r[tc.VAR_SPEED]
-            if self.config.lane_positions:
-                lane_pos[k] = r[tc.VAR_LANEPOSITION]
-        self._subscribed.intersection_update(ids)
-        return road, pos, speed, lane_pos
+    def collisions(self) -> list[Collision]:
+        """Collisions of the last step (``state.collisions()``)."""
+        return self.state.collisions()
 
     def sumo_id(self, vid: int) -> str:
         """SUMO id of a stable vehicle index (host side only)."""
-        return self._names[vid]
+        return self.state.sumo_id(vid)
 
-    # actions -------------------------------------------------------------
-    def set_routes(self, vids: Sequence[int], routes: Sequence[Sequence[int]]) -> tuple[int, int]:
-        """Gives vehicles new routes (segment index lists starting at their current segment).
+    # acting --------------------------------------------------------------
+    def apply(self, actions: Actions) -> ApplyResult:
+        """Carries out a controller's ``Actions``: routes, then speed modes, then speed commands.
 
-        Returns:
-          ``(applied, failed)``: routes SUMO accepted; vehicles skipped because
-          they left the network or SUMO rejected the route (they keep the old one).
+        A vehicle that left the network is skipped; a route SUMO refuses is
+        counted as failed and the vehicle keeps its old one.
+        Raises:
+          ValueError: a malformed ``Actions`` (``sumo_shell.actions.check_actions``), before anything is applied.
         """
-        veh = self.traci.vehicle
-        names = self._names
-        present = set(veh.getIDList())
-        ids = self.network.segment_ids
+        if actions.empty:
+            return ApplyResult()
+        state = self.state
+        check_actions(actions, self.network.n_segments, state.n_vehicles)
+        api = self._api
+        veh, error = api.vehicle, api.TraCIException
         applied = failed = 0
-        for vid, route in zip(vids, routes):
-            name = names[int(vid)]
-            if name not in present:
-                failed += 1
-                continue
-            try:
-                veh.setRoute(name, [ids[int(i)] for i in route])
+        if actions.route_vid.size:
+            present = set(veh.getIDList())
+            ids = self.network.segment_ids
+            for vid, route in actions.routes():
+                name = state.sumo_id(vid)
+                if name not in present:
+                    failed += 1
+                    continue
+                try:
+                    veh.setRoute(name, [ids[i] for i in route.tolist()])
+                except error:
+                    failed += 1
+                    continue
                 applied += 1
-                self.route_changes[int(vid)] = self.route_changes.get(int(vid), 0) + 1
-                self.rerouted.append(int(vid))
-            except self.traci.TraCIException:
-                failed += 1
-        return applied, failed
-
-    def set_speeds(self, vids: Sequence[int], speeds: Sequence[float]) -> None:
-        """Speed commands (m/s; -1 hands the vehicle back to SUMO's driving); absent vehicles are skipped."""
-        veh = self.traci.vehicle
-        for vid, v in zip(vids, speeds):
-            try:
-                veh.setSpeed(self._names[int(vid)], float(v))
-            except self.traci.TraCIException:
-                pass
-
-    def set_speed_modes(self, vids: Sequence[int], mode: int) -> None:
-        """SUMO speed mode bits for vehicles (31 default; 7 ignores approaching foes' right-of-way)."""
-        veh = self.traci.vehicle
-        for vid in vids:
-            try:
-                veh.setSpeedMode(self._names[int(vid)], int(mode))
-            except self.traci.TraCIException:
-                pass
+                state.routes.changed(vid)
+        for vid, mode in zip(actions.mode_vid.tolist(), actions.mode.tolist()):
+            with contextlib.suppress(error):
+                veh.setSpeedMode(state.sumo_id(vid), mode)
+        for vid, speed in zip(actions.speed_vid.tolist(), actions.speed.tolist()):
+            with contextlib.suppress(error):
+                veh.setSpeed(state.sumo_id(vid), speed)
+        result = ApplyResult(applied, failed)
+        self.applied = ApplyResult(self.applied.routes_applied + applied, self.applied.routes_failed + failed)
+        return result
 
     def force_green(self, tls_ids) -> int:
         """Sets every signal of the given programs to ``G`` for the rest of the run; returns links changed."""
-        tls = self.traci.trafficlight
+        tls = self._api.trafficlight
         n = 0
         for t in tls_ids:
             state = tls.getRedYellowGreenState(t)
             tls.setRedYellowGreenState(t, "G" * len(state))
             n += len(state)
         return n
-
-    def collisions(self) -> list[tuple[str, str, bool, bool, str]]:
-        """Collisions of the last step: ``(collider, victim, collider is RV, victim is RV, lane)``."""
-        out = []
-        for c in self.traci.simulation.getCollisions():
-            out.append((c.collider, c.victim, c.colliderType == self.rv_type, c.victimType == self.rv_type, c.lane))
-        return out
-
-    def current_route(self, vid: int) -> tuple[int, list[int]]:
-        """``(route_index, segment indices of the route)`` of a vehicle (RV side only)."""
-        veh = self.traci.vehicle
-        name = self._names[vid]
-        return veh.getRouteIndex(name), [self._edge_index.get(e, -1) for e in veh.getRoute(name)]
-

@@ -4,10 +4,10 @@ Per step (``on_step``): route look-ahead for every vehicle, the lane of each
 vehicle inside a controlled junction, the padded ``JunctionTraffic``, then
 one jitted call (``mtjax.intersection.policy``) observes, chooses and
 coordinates for every deciding RV (an RV within ``control_zone_m`` of the
-entrance line along its route, not yet granted). Stop is applied as a speed
+entrance line along its route, not yet granted). Stop is returned as a speed
 command that halts the RV at the line with a comfortable deceleration
-(``setSpeed`` each step), Go releases it to SUMO's own driving
-(``setSpeed(-1)``) and commits it until it has crossed. HVs follow SUMO's
+(one each step), Go releases it to SUMO's own driving (``RELEASE``) and
+commits it until it has crossed. HVs follow SUMO's
 priority rules. Transitions for learning are kept only when ``learn=True``.
 """
 
@@ -25,10 +25,11 @@ from mtjax.intersection import reward as rw
 from mtjax.intersection.dqn import QNetwork, Transitions
 from mtjax.intersection.obs import JunctionTraffic, ObsConfig
 from mtjax.intersection.policy import make_policy
+from sumo_shell.actions import RELEASE, ActionList, Actions
 from sumo_shell.junction_state import RouteLookahead, inner_vehicles, junction_tables, lane_leaders, traffic_arrays
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
-from sumo_shell.session import WAITING_SPEED, Snapshot, SumoSession
+from sumo_shell.state import WAITING_SPEED, Snapshot, StateView
 
 __all__ = ["StopGoConfig", "StopGoController"]
 
@@ -117,15 +118,16 @@ class StopGoController:
         self.decide_s = 0.0
 
     # ------------------------------------------------------------------
-    def on_step(self, session: SumoSession, snap: Snapshot) -> None:
+    def on_step(self, snap: Snapshot, state: StateView) -> Actions:
         t0 = time.perf_counter()
         if snap.vid.size and np.isnan(snap.lane_pos).all():
             raise ValueError("StopGoController needs lane positions: run the session with SessionConfig(lane_positions=True)")
-        self._count_collisions(session)
-        appr = self.lookahead.update(session, snap)
-        inner = inner_vehicles(session, snap, self.tables)
+        self._count_collisions(state)
+        appr = self.lookahead.update(state, snap)
+        inner = inner_vehicles(snap, self.tables)
         present = set(snap.vid.tolist())
-        self._release_passed(session, snap, appr, present)
+        self._release_passed(snap, appr)
+        out = ActionList()
 
         occupied = np.zeros((self.tables.n, 8), bool)
         holding = np.ones(inner.row.size, bool) if self.config.halted_inside_blocks else snap.speed[inner.row] >= WAITING_SPEED
@@ -135,21 +137,22 @@ class StopGoController:
         occupied[appr.junction[near], appr.direction[near]] = True
 
         zone = np.flatnonzero(snap.is_rv & (appr.junction >= 0) & (appr.dist_m <= self.config.control_zone_m) & ~committed)
-        deciding = zone[lane_leaders(session, snap, appr.dist_m, zone)]
+        deciding = zone[lane_leaders(state, snap, appr.dist_m, zone)]
         deciding = deciding[np.argsort(appr.dist_m[deciding], kind="stable")]
         decided_vids: set[int] = set()
         if deciding.size:
-            decided_vids = self._decide(session, snap, appr, inner, occupied, deciding)
+            decided_vids = self._decide(out, state.step_length_s, snap, appr, inner, occupied, deciding)
         for v in list(self._pending):  # an RV that left the zone without a granted Go ends its decision
             if v not in decided_vids:
                 obs, a, r = self._pending.pop(v)
                 self._emit(obs, a, r, obs, True)
         for v in [v for v in self._held if v not in decided_vids]:
-            self._release(session, v, present)
+            self._release(out, v, present)
         self.lookahead.forget_absent(present)
         self.decide_s += time.perf_counter() - t0
+        return out.build()
 
-    def _decide(self, session, snap, appr, inner, occupied, rows) -> set[int]:
+    def _decide(self, out: ActionList, dt: float, snap, appr, inner, occupied, rows) -> set[int]:
         n = rows.size
         size = max(32, 1 << (n - 1).bit_length())
         pad = size - n
@@ -165,17 +168,16 @@ class StopGoController:
             self.tables, appr, inner, queue_zone_m=self.config.queue_zone_m
         )
         traffic = JunctionTraffic(q_dir, q_wait, q_mask, i_dir, i_frac, i_mask, movement_mask)
-        self._key, *out = self._policy(
+        self._key, *policy_out = self._policy(
             self.params, self._key, traffic, ej, ed, dist, mask, self._conflicts, occupied, np.float32(self.epsilon)
         )
-        obs, action, executed, conflicted, reward = (np.asarray(x)[:n] for x in out)
+        obs, action, executed, conflicted, reward = (np.asarray(x)[:n] for x in policy_out)
         c = self.counts
         c["decisions"] += n
         c["go"] += int((action == rw.GO).sum())
         c["stop"] += int((action == rw.STOP).sum())
         c["overridden"] += int(conflicted.sum())
         c["granted"] += int((executed == rw.GO).sum())
-        veh = session.traci.vehicle
         decided = set()
         for k, row in enumerate(rows.tolist()):
             vid = int(snap.vid[row])
@@ -184,18 +186,17 @@ class StopGoController:
                 prev = self._pending.pop(vid, None)
                 if prev is not None:
                     self._emit(prev[0], prev[1], prev[2], obs[k], False)
-            name = session.sumo_id(vid)
             if executed[k] == rw.GO:
                 self._committed[vid] = (int(ej[k]), int(ed[k]), snap.time_s)
                 if self.learn:
                     self._emit(obs[k], int(action[k]), float(reward[k]), obs[k], True)
                 if vid in self._held:
-                    self._release(session, vid)
+                    self._release(out, vid)
                 decided.discard(vid)
                 continue
             if self.learn:
                 self._pending[vid] = (obs[k], int(action[k]), float(reward[k]))
-            veh.setSpeed(name, self._stop_speed(float(dist[k]), session.config.step_length_s))
+            out.speed([vid], [self._stop_speed(float(dist[k]), dt)])
             self._held.add(vid)
         return decided
 
@@ -208,16 +209,13 @@ class StopGoController:
         room = max(dist_m - self.config.stop_margin_m, 0.0)
         return 0.0 if room < 0.1 else min(math.sqrt(2.0 * self.config.comfort_decel * room), room / dt)
 
-    def _release(self, session: SumoSession, vid: int, present: set[int] | None = None) -> None:
+    def _release(self, out: ActionList, vid: int, present: set[int] | None = None) -> None:
         """Hands a held RV back to SUMO's driving (``present``: vehicles in the network, if known)."""
         self._held.discard(vid)
         if present is None or vid in present:
-            try:
-                session.traci.vehicle.setSpeed(session.sumo_id(vid), -1.0)
-            except session.traci.TraCIException:
-                pass
+            out.speed([vid], RELEASE)
 
-    def _release_passed(self, session, snap, appr, present) -> None:
+    def _release_passed(self, snap, appr) -> None:
         """Ends the commitment of granted RVs that crossed (now heading elsewhere) or left."""
         if not self._committed:
             return
@@ -231,10 +229,9 @@ class StopGoController:
             elif snap.segment[k] >= 0 and snap.time_s - since > self.config.commit_timeout_s:
                 del self._committed[vid]  # still before the line: decide again
 
-    def _count_collisions(self, session: SumoSession) -> None:
-        for col in session.traci.simulation.getCollisions():
-            lane = getattr(col, "lane", "")
-            if lane in self.tables.internal:
+    def _count_collisions(self, state: StateView) -> None:
+        for col in state.collisions():
+            if col.lane in self.tables.internal:
                 self.counts["junction_collisions"] += 1
 
     # learning ---------------------------------------------------------

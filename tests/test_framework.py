@@ -34,8 +34,8 @@ def audited_run(tmp_path_factory):
     ctrl = FrameworkController(net, method, 0.5, None, seed=0, audit=seen.append)
     with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=2), net) as s:
         res = run_loop(s, 250, ctrl)
-        sumo_ids = set(s._vid)  # host-side names, to prove none leaked
-        n_vids = len(s._vid_rv)
+        sumo_ids = {s.sumo_id(v) for v in range(s.state.n_vehicles)}  # host-side names, to prove none leaked
+        n_vids = s.state.n_vehicles
     # the coordinator's outgoing messages are audited too (tasks, assignments)
     return net, seen, res, sumo_ids, n_vids, ctrl
 

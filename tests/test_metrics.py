@@ -50,7 +50,7 @@ def test_queue_heads__nearest_vehicle_per_approach_counts_and_rv_share():
     from sumo_shell.junctions import load_junctions
     from sumo_shell.network import load_network
     from sumo_shell.queue_heads import QueueHeads
-    from sumo_shell.session import Snapshot
+    from sumo_shell.state import Snapshot
 
     net = load_network(default_network())
     jid = load_junctions(net.path).controlled[0].id
@@ -64,9 +64,9 @@ def test_queue_heads__nearest_vehicle_per_approach_counts_and_rv_share():
     snap = Snapshot(1.0, np.arange(4, dtype=np.int32), seg, np.full(4, np.nan, np.float32), (jx + d).astype(np.float32),
                     np.full(4, jy, np.float32), np.zeros(4, np.float32), np.zeros(4, np.float32),
                     np.array([True, False, False, True]))  # fmt: skip
-    session = SimpleNamespace(config=SimpleNamespace(step_length_s=1.0))
+    state = SimpleNamespace(step_length_s=1.0)  # a StateView: QueueHeads asks nothing of it but the step length
     for _ in range(3):
-        qh.on_step(session, snap)
+        assert qh.on_step(snap, state).empty
     s = qh.stats()
     assert s["head_s"] == 6.0 and s["rv_head_share"] == 0.5 and s["rv_head_share_by_junction"][jid] == 0.5
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sumo_shell.actions import ActionList
 from sumo_shell.default_net import default_network
 from sumo_shell.loop import run_loop
 from sumo_shell.network import load_network
@@ -24,7 +25,9 @@ def test_session__snapshot_equals_getters(city_scenario, reader):
     net, built = city_scenario
     cfg = SessionConfig(sumocfg=built.sumocfg, reader=reader, lane_positions=True)
     with SumoSession(cfg, net) as s:
-        veh = s.traci.vehicle
+        import libsumo
+
+        veh = libsumo.vehicle
         checked = 0
         for step in range(1, 121):
             s.step()
@@ -42,6 +45,8 @@ def test_session__snapshot_equals_getters(city_scenario, reader):
                 assert snap.speed[k] == pytest.approx(veh.getSpeed(v), abs=1e-4)
                 assert snap.lane_pos[k] == pytest.approx(veh.getLanePosition(v), abs=1e-3)
                 assert snap.is_rv[k] == (veh.getTypeID(v) == "rv")
+                lane = veh.getLaneID(v)
+                assert snap.internal_lane[k] == (net.internal_index[lane] if road not in net.index else -1)
                 # our waiting counter never memory-expires, SUMO's does after 100 s
                 assert snap.waiting[k] >= veh.getAccumulatedWaitingTime(v) - 1e-6
                 checked += 1
@@ -69,7 +74,13 @@ def test_session__one_simulation_per_process(city_scenario):
             SumoSession(SessionConfig(sumocfg=built.sumocfg), net).start()
 
 
-def test_session__set_routes_counts_failures(city_scenario):
+def _reroute(vid, route):
+    out = ActionList()
+    out.route(vid, route)
+    return out.build()
+
+
+def test_session__apply_counts_failed_routes_and_the_book_rereads_only_changed_ones(city_scenario):
     net, built = city_scenario
     with SumoSession(SessionConfig(sumocfg=built.sumocfg), net) as s:
         for _ in range(30):
@@ -78,15 +89,42 @@ def test_session__set_routes_counts_failures(city_scenario):
         on_road = np.flatnonzero(snap.segment >= 0)
         k = int(on_road[0])
         vid = int(snap.vid[k])
-        _, route = s.current_route(vid)
-        idx, _ = s.current_route(vid)
+        book = s.state.routes
+        idx, route = book.route(vid)
+        reads = book.reads
+        assert book.route(vid) == (idx, route) and book.reads == reads  # unchanged: not read again
         keep = route[idx:]
-        applied, failed = s.set_routes([vid], [keep])
-        assert (applied, failed) == (1, 0)
+        assert s.apply(_reroute(vid, keep)) == (1, 0)
+        assert book.versions(np.array([vid]))[0] == 1
+        import libsumo
+
+        name = s.sumo_id(vid)
+        fresh = (libsumo.vehicle.getRouteIndex(name), [net.index[e] for e in libsumo.vehicle.getRoute(name)])
+        assert book.route(vid) == fresh and book.reads == reads + 1  # changed: read once more
+        assert fresh[1][fresh[0]:] == keep
         # a route that does not start at the vehicle's segment is rejected by SUMO
         far = [i for i in range(net.n_segments) if i not in route][:1]
-        applied, failed = s.set_routes([vid], [far])
-        assert (applied, failed) == (0, 1)
+        assert s.apply(_reroute(vid, far)) == (0, 1)
+        assert book.versions(np.array([vid]))[0] == 1 and s.applied == (1, 1)
+
+
+def test_session__apply_refuses_malformed_actions_before_acting(city_scenario):
+    net, built = city_scenario
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg), net) as s:
+        for _ in range(20):
+            s.step()
+        snap = s.snapshot()
+        vid = int(snap.vid[0])
+        bad = ActionList()
+        bad.speed([vid], [float("nan")])
+        with pytest.raises(ValueError, match="finite"):
+            s.apply(bad.build())
+        unknown = ActionList()
+        unknown.speed([s.state.n_vehicles + 5], [1.0])
+        with pytest.raises(ValueError, match="not a known vehicle"):
+            s.apply(unknown.build())
+        with pytest.raises(ValueError, match="segment index"):
+            s.apply(_reroute(vid, [net.n_segments]))
 
 
 def test_session__loop_metrics_are_consistent(city_scenario):

@@ -56,18 +56,20 @@ def test_lookahead__distance_along_route_matches_sumo(cross):
     checked = multi_segment = 0
     entry = {(a, b): layout.controlled[j].id for (a, b), (j, _) in tables.pair_move.items()}
     with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=3, lane_positions=True), unet) as s:
-        veh = s.traci.vehicle
+        import libsumo
+
+        veh = libsumo.vehicle
         for _ in range(150):
             s.step()
             snap = s.snapshot()
-            appr = look.update(s, snap)
+            appr = look.update(s.state, snap)
             for k in np.flatnonzero(appr.junction >= 0)[:20].tolist():
                 name = s.sumo_id(int(snap.vid[k]))
                 route, idx = veh.getRoute(name), veh.getRouteIndex(name)
                 segs = [unet.index[e] for e in route]
                 hop = next(i for i in range(idx, len(segs) - 1) if (segs[i], segs[i + 1]) in entry)
                 approach = route[hop]
-                want = veh.getDrivingDistance(name, approach, s.traci.lane.getLength(f"{approach}_0"))
+                want = veh.getDrivingDistance(name, approach, libsumo.lane.getLength(f"{approach}_0"))
                 assert appr.dist_m[k] == pytest.approx(want, abs=1.0 + 0.5 * (hop - idx))  # internal lanes add < 1 m each
                 checked += 1
                 multi_segment += hop > idx
@@ -82,7 +84,7 @@ def _run(built, unet, layout, params, network, steps=300, **kw):
 
         def watch(k, counts, snap):
             nonlocal rv_inside
-            inner = inner_vehicles(s, snap, ctrl.tables)
+            inner = inner_vehicles(snap, ctrl.tables)
             rv_inside += int(snap.is_rv[inner.row].sum())
 
         res = run_loop(s, steps, ctrl, on_progress=watch, stop_when_empty=False)
@@ -126,7 +128,7 @@ def test_stopgo__needs_lane_positions(cross):
         for _ in range(30):
             s.step()
         with pytest.raises(ValueError, match="lane_positions=True"):
-            ctrl.on_step(s, s.snapshot())
+            ctrl.on_step(s.snapshot(), s.state)
 
 
 def test_stopgo__pressure_reward_pays_a_stop_for_a_longer_waiting_conflict(cross):
@@ -141,7 +143,9 @@ def test_stopgo__pressure_reward_pays_a_stop_for_a_longer_waiting_conflict(cross
     assert (gain >= -1e-6).all() and (gain > 0.01).any()
 
 
-def test_lookahead__reads_the_route_again_after_set_routes(cross):
+def test_lookahead__reads_the_route_again_after_a_reroute(cross):
+    from sumo_shell.actions import ActionList
+
     _, unet, layout, built = cross
     tables = junction_tables(layout, unet)
     look = RouteLookahead(tables, unet)
@@ -150,13 +154,15 @@ def test_lookahead__reads_the_route_again_after_set_routes(cross):
         for _ in range(200):
             s.step()
             snap = s.snapshot()
-            appr = look.update(s, snap)
+            appr = look.update(s.state, snap)
             on_w = np.flatnonzero((snap.segment == idx["W2C"]) & (appr.junction >= 0))
             if on_w.size:
                 break
         k = int(on_w[0])
-        _, route = s.current_route(int(snap.vid[k]))
+        _, route = s.state.routes.route(int(snap.vid[k]))
         new_to = "C2N" if unet.segment_ids[route[1]] != "C2N" else "C2E"  # a left turn or straight on
-        assert s.set_routes([int(snap.vid[k])], [[idx["W2C"], idx[new_to]]]) == (1, 0)
-        appr = look.update(s, snap)  # same snapshot: only the new route differs
+        reroute = ActionList()
+        reroute.route(int(snap.vid[k]), [idx["W2C"], idx[new_to]])
+        assert s.apply(reroute.build()) == (1, 0)
+        appr = look.update(s.state, snap)  # same snapshot: only the new route differs
         assert (appr.junction[k], appr.direction[k]) == tables.pair_move[(idx["W2C"], idx[new_to])]

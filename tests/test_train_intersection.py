@@ -13,6 +13,7 @@ from mtjax.intersection import checkpoint as ckpt
 from mtjax.intersection.dqn import QNetwork
 from sumo_shell.network import load_network
 from sumo_shell.scenarios import build_scenario, scenario_config
+from sumo_shell.loop import run_loop
 from sumo_shell.session import SessionConfig, SumoSession
 from sumo_shell.stopgo import StopGoController
 from sumo_shell.unsignalize import unsignalized
@@ -22,13 +23,14 @@ from tests.helpers_sumo import cross_and_t
 def _mean_reward(unet, layout, params, hidden, built, epsilon, steps=300):
     ctrl = StopGoController(unet, layout, params, QNetwork(hidden=hidden), epsilon=epsilon, seed=5, learn=True)
     rewards = []
+
+    def drain(k, counts, snap):
+        tr = ctrl.drain_transitions()
+        if tr is not None:
+            rewards.extend(tr.reward.tolist())
+
     with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=5, lane_positions=True), unet) as s:
-        for _ in range(steps):
-            s.step()
-            ctrl.on_step(s, s.snapshot())
-            tr = ctrl.drain_transitions()
-            if tr is not None:
-                rewards.extend(tr.reward.tolist())
+        run_loop(s, steps, ctrl, on_progress=drain, stop_when_empty=False)
     return float(np.mean(rewards)), ctrl.stats()
 
 

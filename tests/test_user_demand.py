@@ -120,6 +120,8 @@ def test_rv_draw_is_seeded_per_vehicle():
 
 
 def _rv_ids(net, routes: Path, folder: Path, rule: RvRule, steps: int = 150) -> tuple[set, set, dict]:
+    import libsumo
+
     from sumo_shell.session import SessionConfig, SumoSession
 
     cfg, _ = user_run(net.path, UserDemand((str(routes),)), folder, steps=steps, rv_share=None, seed=0)
@@ -128,11 +130,11 @@ def _rv_ids(net, routes: Path, folder: Path, rule: RvRule, steps: int = 150) -> 
         for _ in range(steps):
             s.step()
             snap = s.snapshot()
-            names = [s._names[v] for v in snap.vid]  # SUMO ids of this step's vehicles
+            names = [s.sumo_id(v) for v in snap.vid.tolist()]  # SUMO ids of this step's vehicles
             everyone.update(names)
             rvs.update(n for n, r in zip(names, snap.is_rv) if r)
             for n in names:
-                types[n] = s.traci.vehicle.getTypeID(n)
+                types[n] = libsumo.vehicle.getTypeID(n)
     return rvs, everyone, types
 
 

@@ -1,0 +1,309 @@
+"""Reading the simulation's state: one numpy ``Snapshot`` per step, the route book, batched queries.
+
+This is the read half of the session (``sumo_shell.session`` starts, steps and
+acts). Controllers get a ``StateView`` (this module's ``SimState``, or a
+recorded one in tests) next to each step's snapshot: it answers the few
+questions a snapshot column does not (routes, leaders, this step's collisions)
+and has no way to act. Only libsumo *getters* are called here.
+"""
+
+from __future__ import annotations
+
+from itertools import repeat
+from typing import NamedTuple, Protocol, Sequence
+
+import numpy as np
+
+from sumo_shell.network import RoadNetwork
+
+__all__ = ["Snapshot", "StateView", "RouteView", "SimState", "RouteBook", "Collision", "WAITING_SPEED"]
+
+WAITING_SPEED = 0.1  # m/s: SUMO counts a vehicle as waiting below this speed
+
+
+class Snapshot(NamedTuple):
+    """All vehicles in the network at one step (numpy, ``V`` vehicles).
+
+    Attributes:
+      time_s: simulation time after the step, s.
+      vid: ``(V,) int32`` stable vehicle index (order of first appearance).
+      segment: ``(V,) int32`` segment index, -1 on an internal junction lane.
+      lane_pos: ``(V,) float32`` position along the lane, m (NaN unless
+        ``SessionConfig.lane_positions``).
+      x, y: ``(V,) float32`` position, m.
+      speed: ``(V,) float32`` m/s.
+      waiting: ``(V,) float32`` seconds spent below 0.1 m/s since departure.
+      is_rv: ``(V,) bool``.
+      internal_lane: ``(V,) int32`` index into ``RoadNetwork.internal_lanes`` of a vehicle inside a
+        junction, -1 on a segment (all -1 unless ``SessionConfig.lane_positions``).
+    """
+
+    time_s: float
+    vid: np.ndarray
+    segment: np.ndarray
+    lane_pos: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    speed: np.ndarray
+    waiting: np.ndarray
+    is_rv: np.ndarray
+    internal_lane: np.ndarray | None = None
+
+
+class Collision(NamedTuple):
+    """One collision of the last step (SUMO ids: the host side only)."""
+
+    collider: str
+    victim: str
+    collider_rv: bool
+    victim_rv: bool
+    lane: str
+
+
+class RouteView(Protocol):
+    """Vehicles' routes as SUMO holds them (``RouteBook``; a recording in tests)."""
+
+    def versions(self, vids: np.ndarray) -> np.ndarray:
+        """``(n,) int32`` routes applied to each vehicle by the session so far (0: its departure route)."""
+        ...
+
+    def route(self, vid: int) -> tuple[int, list[int]]:
+        """``(position on the route, segment indices of the route)`` of one vehicle."""
+        ...
+
+
+class StateView(Protocol):
+    """What a controller may ask besides the snapshot; nothing here acts on the simulation."""
+
+    step_length_s: float
+    routes: RouteView
+
+    def leaders(self, vids: np.ndarray, dist_m: np.ndarray) -> np.ndarray:
+        """``(n,) float64`` gap to the vehicle ahead within ``dist_m`` along the route, m (inf: none)."""
+        ...
+
+    def collisions(self) -> list[Collision]:
+        """Collisions of the last step."""
+        ...
+
+
+class RouteBook:
+    """Every vehicle's route, read from SUMO once per change (``RouteView``).
+
+    The session bumps a vehicle's version each time ``apply`` gives it a new route;
+    a route is read again only then. With SUMO's own rerouting device on (a
+    user's configuration), routes change behind our back, so nothing is cached.
+    """
+
+    def __init__(self, vehicle_api, names: list[str], edge_index: dict[str, int], *, cache: bool = True) -> None:
+        self._veh = vehicle_api
+        self._names = names
+        self._edge_index = edge_index
+        self.cache = cache
+        self._version = np.zeros(0, np.int32)
+        self._routes: dict[int, tuple[int, list[int]]] = {}  # vid -> (version, segments)
+        self.reads = 0  # getRoute calls, for benchmarks
+
+    def _grow(self, need: int) -> None:
+        if self._version.size < need:
+            self._version = np.pad(self._version, (0, max(need, 2 * self._version.size, 256) - self._version.size))
+
+    def versions(self, vids: np.ndarray) -> np.ndarray:
+        vids = np.asarray(vids, np.int64)
+        if vids.size:
+            self._grow(int(vids.max()) + 1)
+        return self._version[vids]
+
+    def changed(self, vid: int) -> None:
+        """Records that the session gave ``vid`` a new route."""
+        self._grow(vid + 1)
+        self._version[vid] += 1
+
+    def route(self, vid: int) -> tuple[int, list[int]]:
+        name = self._names[vid]
+        self._grow(vid + 1)
+        version = int(self._version[vid])
+        hit = self._routes.get(vid)
+        if hit is None or hit[0] != version or not self.cache:
+            self.reads += 1
+            hit = (version, [self._edge_index.get(e, -1) for e in self._veh.getRoute(name)])
+            self._routes[vid] = hit
+        return int(self._veh.getRouteIndex(name)), hit[1]
+
+    def forget(self, vids: Sequence[int]) -> None:
+        """Drops the routes of vehicles that left the network."""
+        for v in vids:
+            self._routes.pop(v, None)
+
+
+class SimState:
+    """The state-reading half of a started session (``StateView``); built by ``SumoSession.start``.
+
+    Args:
+      libsumo: the started libsumo module; network: the network it runs.
+      rv_types: vehicle type ids that are RVs (grows as the session draws RVs).
+      step_length_s: seconds per step.
+      lane_positions: also read lane positions and, inside junctions, internal lanes.
+      reader: ``getters`` or ``subscriptions`` (``SessionConfig.reader``).
+    """
+
+    def __init__(
+        self, libsumo, network: RoadNetwork, rv_types: set[str], *, step_length_s: float, lane_positions: bool, reader: str
+    ) -> None:
+        self._sumo = libsumo
+        self.network = network
+        self.step_length_s = float(step_length_s)
+        self.lane_positions = lane_positions
+        self.reader = reader
+        self._rv_types = rv_types
+        self._vid: dict[str, int] = {}
+        self._vid_rv: list[bool] = []
+        self._names: list[str] = []  # vid -> SUMO id
+        self._edge_index = dict(network.index)
+        self._subscribed: set[str] = set()
+        self._rv_arr = np.zeros(0, bool)
+        self._wait = np.zeros(0, np.float64)
+        self.departed_type: dict[str, str] = {}  # type read by the RV draw, until the vehicle is registered
+        rerouting = _option(libsumo, "device.rerouting.probability")
+        self.routes = RouteBook(libsumo.vehicle, self._names, self._edge_index, cache=not (rerouting and float(rerouting) > 0))
+        self._collisions: tuple[float, list[Collision]] | None = None
+
+    @property
+    def time_s(self) -> float:
+        return float(self._sumo.simulation.getTime())
+
+    def sumo_id(self, vid: int) -> str:
+        """SUMO id of a stable vehicle index (host side only)."""
+        return self._names[vid]
+
+    def vid_of(self, names: Sequence[str]) -> np.ndarray:
+        """``(n,) int32`` stable indices of SUMO ids (-1: never seen)."""
+        return np.fromiter(map(self._vid.get, names, repeat(-1)), dtype=np.int32, count=len(names))
+
+    @property
+    def n_vehicles(self) -> int:
+        """Vehicles registered so far (every valid ``vid`` is below this)."""
+        return len(self._names)
+
+    # the snapshot ---------------------------------------------------------
+    def _register(self, ids: Sequence[str]) -> np.ndarray:
+        # one C-level dict lookup per vehicle; only new vehicles take the Python path
+        out = self.vid_of(ids)
+        new = np.flatnonzero(out < 0)
+        if new.size:
+            veh = self._sumo.vehicle
+            for k in new.tolist():
+                v = ids[k]
+                i = len(self._vid_rv)
+                self._vid[v] = i
+                self._names.append(v)
+                vtype = self.departed_type.pop(v, None) or veh.getTypeID(v)  # read once: the draw may have read it
+                self._vid_rv.append(vtype in self._rv_types)
+                out[k] = i
+        return out
+
+    def snapshot(self) -> Snapshot:
+        """Reads every vehicle once into numpy arrays.
+
+        Three libsumo getters per vehicle (road, position, speed), the fastest
+        way measured here (``benchmarks/shell_overhead.py``); with
+        ``lane_positions`` a fourth (lane position) and, for the vehicles inside
+        a junction only, their lane (NaN / -1 otherwise). Waiting time is
+        accumulated here from the speeds: seconds below 0.1 m/s since departure
+        (SUMO's definition, without its 100 s memory window).
+        """
+        veh = self._sumo.vehicle
+        ids = veh.getIDList()
+        n = len(ids)
+        vid = self._register(ids)
+        if self.reader == "subscriptions":
+            road, pos, speed, lane_pos = self._read_subscriptions(ids)
+        else:
+            road = map(veh.getRoadID, ids)
+            pos = np.array(list(map(veh.getPosition, ids)), dtype=np.float32).reshape(n, 2)
+            speed = np.fromiter(map(veh.getSpeed, ids), dtype=np.float32, count=n)
+            if self.lane_positions:
+                lane_pos = np.fromiter(map(veh.getLanePosition, ids), dtype=np.float32, count=n)
+            else:
+                lane_pos = np.full(n, np.nan, dtype=np.float32)
+        segment = np.fromiter(map(self._edge_index.get, road, repeat(-1)), dtype=np.int32, count=n)
+        internal = np.full(n, -1, np.int32)
+        if self.lane_positions:
+            inside = np.flatnonzero(segment < 0)
+            lanes = self.network.internal_index
+            internal[inside] = [lanes.get(veh.getLaneID(ids[k]), -1) for k in inside.tolist()]
+        waiting = self._accumulate_waiting(vid, speed)
+        rv = self._rv_of(vid)
+        return Snapshot(self.time_s, vid, segment, lane_pos, pos[:, 0], pos[:, 1], speed, waiting, rv, internal)
+
+    def _rv_of(self, vid: np.ndarray) -> np.ndarray:
+        if self._rv_arr.size < len(self._vid_rv):
+            self._rv_arr = np.asarray(self._vid_rv, dtype=bool)
+        return self._rv_arr[vid]
+
+    def _accumulate_waiting(self, vid: np.ndarray, speed: np.ndarray) -> np.ndarray:
+        if self._wait.size < len(self._vid_rv):
+            self._wait = np.pad(self._wait, (0, 2 * len(self._vid_rv) - self._wait.size))
+        halted = vid[speed < WAITING_SPEED]
+        self._wait[halted] += self.step_length_s
+        return self._wait[vid].astype(np.float32)
+
+    def _read_subscriptions(self, ids: Sequence[str]):
+        tc = self._sumo  # libsumo exposes the TraCI constants at module level
+        veh = self._sumo.vehicle
+        wanted = [tc.VAR_ROAD_ID, tc.VAR_POSITION, tc.VAR_SPEED]
+        if self.lane_positions:
+            wanted.append(tc.VAR_LANEPOSITION)
+        for v in ids:
+            if v not in self._subscribed:
+                veh.subscribe(v, wanted)
+                self._subscribed.add(v)
+        res = veh.getAllSubscriptionResults()
+        n = len(ids)
+        road, pos = [], np.empty((n, 2), np.float32)
+        speed = np.empty(n, np.float32)
+        lane_pos = np.full(n, np.nan, np.float32)
+        for k, v in enumerate(ids):
+            r = res.get(v)
+            if not r or len(r) < len(wanted):  # subscribed this very step: read directly once
+                r = {tc.VAR_ROAD_ID: veh.getRoadID(v), tc.VAR_POSITION: veh.getPosition(v), tc.VAR_SPEED: veh.getSpeed(v)}
+                if self.lane_positions:
+                    r[tc.VAR_LANEPOSITION] = veh.getLanePosition(v)
+            road.append(r[tc.VAR_ROAD_ID])
+            pos[k] = r[tc.VAR_POSITION]
+            speed[k] = r[tc.VAR_SPEED]
+            if self.lane_positions:
+                lane_pos[k] = r[tc.VAR_LANEPOSITION]
+        self._subscribed.intersection_update(ids)
+        return road, pos, speed, lane_pos
+
+    # batched queries -------------------------------------------------------
+    def leaders(self, vids: np.ndarray, dist_m: np.ndarray) -> np.ndarray:
+        """``(n,) float64`` gap to the vehicle ahead within ``dist_m`` along the route, m (inf: none); one getter each."""
+        get = self._sumo.vehicle.getLeader
+        out = np.full(len(vids), np.inf, np.float64)
+        for i, (v, d) in enumerate(zip(np.asarray(vids).tolist(), np.asarray(dist_m, np.float64).tolist())):
+            hit = get(self._names[v], d)
+            if hit and hit[0]:
+                out[i] = hit[1]
+        return out
+
+    def collisions(self) -> list[Collision]:
+        """Collisions of the last step (read once per step)."""
+        now = self.time_s
+        if self._collisions is None or self._collisions[0] != now:
+            rv = self._rv_types
+            found = [
+                Collision(c.collider, c.victim, c.colliderType in rv, c.victimType in rv, c.lane)
+                for c in self._sumo.simulation.getCollisions()
+            ]
+            self._collisions = (now, found)
+        return self._collisions[1]
+
+
+def _option(libsumo, name: str) -> str | None:
+    """A SUMO option's value, or None where this SUMO cannot tell."""
+    try:
+        return libsumo.simulation.getOption(name)
+    except Exception:
+        return None

@@ -1,0 +1,212 @@
+"""The action boundary: controllers return Actions, only the session acts, one step loop; controllers replayed without SUMO."""
+
+from __future__ import annotations
+
+import ast
+import inspect
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sumo_shell
+from sumo_shell.actions import RELEASE, SPEED_MODE_RIGHT_OF_WAY, ActionList, Actions, check_actions
+from sumo_shell.network import load_network
+from sumo_shell.replay import Recorded, ReplayDiverged, ReplayState, replay
+from sumo_shell.state import Snapshot
+from tests.helpers_sumo import cross_and_t
+
+SHELL = Path(sumo_shell.__file__).parent
+ROOT = SHELL.parent
+
+
+def _libsumo_actors() -> set[str]:
+    """Names of every libsumo function that is not a read (``get*``) in any domain."""
+    import libsumo
+
+    names = set()
+    for domain in ("vehicle", "vehicletype", "simulation", "trafficlight", "lane", "edge", "route", "person", "junction",
+                   "poi", "polygon", "inductionloop", "lanearea", "calibrator", "routeprobe", "variablespeedsign"):  # fmt: skip
+        mod = getattr(libsumo, domain, None)
+        for name in dir(mod) if mod is not None else ():
+            if not name.startswith(("get", "_")) and callable(getattr(mod, name)) and name[0].islower():
+                names.add(name)
+    return names
+
+
+def _calls(path: Path) -> list[tuple[str, str, int]]:
+    """``(receiver source, attribute, line)`` of every method call in a module."""
+    tree = ast.parse(path.read_text())
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+            out.append((ast.unparse(node.func.value), node.func.attr, node.lineno))
+    return out
+
+
+def test_boundary__no_shell_module_but_the_session_calls_a_libsumo_setter():
+    actors = _libsumo_actors()
+    assert {"setSpeed", "setRoute", "setSpeedMode", "setType", "setRedYellowGreenState"} <= actors
+    # python idioms that share a libsumo name; their receivers below are never libsumo objects
+    python = {"add", "remove", "copy", "clear", "update", "pop", "close", "step", "load", "start", "subscribe"}
+    found = []
+    for path in sorted(SHELL.glob("*.py")):
+        if path.name == "session.py":
+            continue
+        for recv, attr, line in _calls(path):
+            if attr in actors and not (attr in python and "libsumo" not in recv and "_sumo" not in recv):
+                found.append(f"{path.name}:{line} {recv}.{attr}")
+            if attr == "subscribe" and path.name != "state.py":
+                found.append(f"{path.name}:{line} {recv}.{attr}")
+    assert found == []
+
+
+def test_boundary__controllers_never_reach_libsumo_or_the_session():
+    for path in sorted(SHELL.glob("*.py")):
+        if path.name in ("session.py", "state.py", "tools.py"):
+            continue
+        text = path.read_text()
+        assert "session.traci" not in text and ".traci" not in text, path.name
+        assert "import libsumo" not in text, path.name
+    from sumo_shell.collect import SeriesRecorder
+    from sumo_shell.framework import FrameworkController
+    from sumo_shell.junction_delay import JunctionDelay
+    from sumo_shell.loop import ShortestRouteBaseline
+    from sumo_shell.phase_control import PhaseController
+    from sumo_shell.queue_heads import QueueHeads
+    from sumo_shell.stopgo import StopGoController
+
+    for cls in (SeriesRecorder, FrameworkController, JunctionDelay, ShortestRouteBaseline, PhaseController, QueueHeads, StopGoController):
+        params = list(inspect.signature(cls.on_step).parameters)
+        assert params == ["self", "snapshot" if cls is ShortestRouteBaseline else params[1], "state"], cls
+        assert inspect.signature(cls.on_step).return_annotation in ("Actions", Actions), cls
+
+
+def test_boundary__one_step_loop():
+    """Only ``StepLoop.step`` advances a simulation (``session.step()``) in the shell and the experiments."""
+    found = []
+    for path in [*SHELL.glob("*.py"), *(ROOT / "experiments").glob("*.py")]:
+        for recv, attr, line in _calls(path):
+            if attr == "step" and ("session" in recv or recv in ("s", "sim")):
+                found.append(f"{path.relative_to(ROOT)}:{line} {recv}.step()")
+    assert sorted(found) == ["sumo_shell/loop.py:%d self.session.step()" % _line_of(SHELL / "loop.py", "self.session.step()"),
+                             "sumo_shell/session.py:%d sim.step()" % _line_of(SHELL / "session.py", "sim.step()")]  # fmt: skip
+
+
+def _line_of(path: Path, text: str) -> int:
+    return next(k for k, line in enumerate(path.read_text().splitlines(), 1) if text in line)
+
+
+def test_actions__builder_keeps_order_and_check_names_the_bad_field():
+    out = ActionList()
+    out.route(3, [1, 2, 5])
+    out.mode([3, 4], SPEED_MODE_RIGHT_OF_WAY)
+    out.speed([4], RELEASE)
+    out.speed([3], [2.5])
+    a = out.build()
+    assert [(v, s.tolist()) for v, s in a.routes()] == [(3, [1, 2, 5])]
+    assert a.speed_vid.tolist() == [4, 3] and a.speed.tolist() == [-1.0, 2.5] and a.mode.tolist() == [7, 7]
+    check_actions(a, n_segments=6, n_vehicles=5)
+    with pytest.raises(ValueError, match="route_segments"):
+        check_actions(a, n_segments=5, n_vehicles=5)
+    with pytest.raises(ValueError, match="not a known vehicle"):
+        check_actions(a, n_segments=6, n_vehicles=4)
+    with pytest.raises(ValueError, match="speed must be finite"):
+        check_actions(a._replace(speed=np.array([-3.0, 1.0])), n_segments=6, n_vehicles=5)
+    with pytest.raises(ValueError, match="speed has 1 entries"):
+        check_actions(a._replace(speed=np.array([1.0])), n_segments=6, n_vehicles=5)
+    assert ActionList().build().empty
+
+
+# -- controllers without SUMO ---------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cross(tmp_path_factory):
+    from sumo_shell.unsignalize import unsignalized
+
+    folder = tmp_path_factory.mktemp("boundary")
+    net = load_network(cross_and_t(folder, "traffic_light"))
+    unet, layout = unsignalized(net, cache=folder)
+    return unet, layout, folder
+
+
+class _FixedRoutes:
+    def __init__(self, routes: dict[int, list[int]]) -> None:
+        self._routes = routes
+
+    def versions(self, vids):
+        return np.zeros(len(vids), np.int32)
+
+    def route(self, vid):
+        return 0, self._routes[vid]
+
+
+class _FixedState:
+    """A StateView over hand-written routes: no leaders, no collisions."""
+
+    step_length_s = 1.0
+
+    def __init__(self, routes: dict[int, list[int]]) -> None:
+        self.routes = _FixedRoutes(routes)
+
+    def leaders(self, vids, dist_m):
+        return np.full(len(vids), np.inf)
+
+    def collisions(self):
+        return []
+
+
+def _approaching(unet, entries: list[tuple[str, str, float]], *, speed=8.0) -> tuple[Snapshot, dict]:
+    """RVs on ``from`` edges, ``metres`` before the line, routed on to ``to``."""
+    n = len(entries)
+    seg = np.array([unet.index[a] for a, _, _ in entries], np.int32)
+    length = np.asarray(unet.graph.length)[seg]
+    pos = (length - np.array([m for _, _, m in entries])).astype(np.float32)
+    snap = Snapshot(10.0, np.arange(n, dtype=np.int32), seg, pos, np.zeros(n, np.float32), np.zeros(n, np.float32),
+                    np.full(n, speed, np.float32), np.zeros(n, np.float32), np.ones(n, bool), np.full(n, -1, np.int32))  # fmt: skip
+    routes = {k: [unet.index[a], unet.index[b]] for k, (a, b, _) in enumerate(entries)}
+    return snap, routes
+
+
+def test_phase_controller__decides_from_arrays_alone(cross):
+    from sumo_shell.phase_control import PhaseController
+
+    unet, layout, _ = cross
+    # one RV from the west going straight: nothing conflicts, it is granted (speed mode 7, released)
+    ctrl = PhaseController(unet, layout)
+    snap, routes = _approaching(unet, [("W2C", "C2E", 20.0)])
+    a = ctrl.on_step(snap, _FixedState(routes))
+    assert a.mode.tolist() == [SPEED_MODE_RIGHT_OF_WAY] and a.mode_vid.tolist() == [0]
+    assert a.speed_vid.tolist() == [0] and a.speed.tolist() == [RELEASE]
+    # two RVs on crossing movements, both 20 m out: one granted, the other held with a braking command
+    ctrl = PhaseController(unet, layout)
+    snap, routes = _approaching(unet, [("W2C", "C2E", 20.0), ("N2C", "C2S", 20.0)])
+    a = ctrl.on_step(snap, _FixedState(routes))
+    granted = set(a.mode_vid[a.mode == SPEED_MODE_RIGHT_OF_WAY].tolist())
+    assert len(granted) == 1
+    (held,) = {0, 1} - granted
+    k = a.speed_vid.tolist().index(held)
+    assert a.speed[k] != RELEASE and 0.0 <= a.speed[k] <= np.sqrt(2 * 2.5 * (20.0 - 1.0)) + 1e-6  # on the braking curve to the line
+
+
+def test_replay__the_same_controller_gives_the_same_actions_without_sumo(cross):
+    from sumo_shell.loop import run_loop
+    from sumo_shell.phase_control import PhaseController
+    from sumo_shell.scenarios import build_scenario, scenario_config
+    from sumo_shell.session import SessionConfig, SumoSession
+
+    unet, layout, folder = cross
+    built = build_scenario(unet, scenario_config("evening", spawn_rv_rate=0.7, seed=4), folder / "scen", end_s=260)
+    rec = Recorded(PhaseController(unet, layout))
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=4, lane_positions=True), unet) as s:
+        run_loop(s, 250, rec, stop_when_empty=False)
+    assert sum(st.actions.speed_vid.size for st in rec.steps) > 50  # the run acted
+    again = replay(PhaseController(unet, layout), rec.steps)
+    for k, (st, a) in enumerate(zip(rec.steps, again)):
+        for name in Actions._fields:
+            assert np.array_equal(getattr(st.actions, name), getattr(a, name)), (k, name)
+    # a controller that asks other questions is told where it diverged
+    step = next(st for st in rec.steps if st.calls)
+    with pytest.raises(ReplayDiverged, match="step 7"):
+        ReplayState(step, 1.0, index=7).leaders(np.array([999]), np.array([1.0]))
