@@ -6,7 +6,7 @@ import os
 import sys
 from typing import Callable
 
-from experiments import data_cmds, forecast_cmds, main_job, net_cmds, coordination, report, route_selection, scenario_cmds, train_intersection
+from experiments import data_cmds, forecast_cmds, main_job, net_cmds, coordination, report, route_selection, scenario_cmds, train_intersection, train_policy
 from experiments.common import OneLineParser, run_cli
 from experiments.sweep import cli as sweep_cli
 
@@ -44,6 +44,10 @@ COMMANDS: tuple[tuple[str | None, str, str, str, Callable, Callable], ...] = (
      "Train one Stop/Go policy for every RV-controlled junction (the network's 3-/4-way signalized junctions, run "
      "unsignalized) with double DQN on SUMO episodes; writes OUT.msgpack (parameters), OUT.json (config, command, "
      "wall time, curve) and OUT.png (training curve).", train_intersection.add_arguments, train_intersection.main),
+    ("train", "policy", "train the learned Stop/Go policy v2 through the PettingZoo environment",
+     "Imitate the phase rule, then double DQN through sumo_shell.envs.StopGoEnv (v2 observation, every Go through "
+     "the reservation, junction-delay reward); keeps the checkpoint of least validation waiting; writes "
+     "OUT.msgpack, OUT.json (config, command, curve, wall time) and OUT.png.", train_policy.add_arguments, train_policy.main),
     (None, "report", "sweep stores -> experiments/REPORT.md with the paper's tables and figures",
      "Turn the results stores of one or more sweep files into a Markdown report: the forecasting table, the "
      "shortage index (table, map, histogram, bars) and the coordination comparison, each with mean and 95 % CI over "

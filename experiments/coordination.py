@@ -50,18 +50,20 @@ from experiments.stats import mean_ci
 from sumo_shell.demand import UserDemand
 
 METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go",
-           "rv_routed", "phase_routed", "hybrid_routed", "hybrid_aimed")  # fmt: skip
+           "rv_routed", "phase_routed", "hybrid_routed", "hybrid_aimed", "learned")  # fmt: skip
 # + crowdsensing and route selection: the routing method each uses (sumo_shell.framework)
 ROUTING_OF = {"ours": "ours", "rv_routed": "ours", "phase_routed": "ours", "hybrid_routed": "ours", "hybrid_aimed": "aimed"}
 ROUTED_METHODS = tuple(ROUTING_OF)
-RV_METHODS = ("rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go", *ROUTED_METHODS[1:])  # demand with RVs
+RV_METHODS = ("rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go", *ROUTED_METHODS[1:], "learned")  # demand with RVs
 STOPGO_METHODS = ("wang", "ours")  # the paper's RL Stop/Go; need a checkpoint
+LEARNED_METHODS = ("learned",)  # the learned policy v2 (`mtjax train policy`) choosing, Gos through the reservation
 RESERVATION_METHODS = ("phase", "hybrid", "resv_go", "phase_routed", "hybrid_routed", "hybrid_aimed")  # Go through the reservation
-CONTROLLED_METHODS = STOPGO_METHODS + RESERVATION_METHODS
+CONTROLLED_METHODS = STOPGO_METHODS + RESERVATION_METHODS + LEARNED_METHODS
 LIT_METHODS = ("tl", "tl_rv")  # every junction keeps its lights
 HYBRID_METHODS = ("hybrid_rv", "hybrid", "hybrid_routed", "hybrid_aimed")  # lights kept where the calibration chose them
 DEFAULT_METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid")  # resv_go: a diagnostic
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "stopgo_colorado"
+DEFAULT_POLICY = Path(__file__).resolve().parent / "checkpoints" / "policy_v2_colorado"  # `learned`'s v2 checkpoint
 
 
 @dataclass(frozen=True)
@@ -200,6 +202,12 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
         controllers.append(
             StopGoController(net, layout, cp.params, QNetwork(hidden=cp.dqn.hidden), obs_config=cp.obs, seed=job.seed)
         )
+    if job.method in LEARNED_METHODS:
+        from sumo_shell.learned_control import LearnedController
+
+        if job.checkpoint is None:
+            raise CliError(f"method {job.method} needs a v2 policy checkpoint (`mtjax train policy`)")
+        controllers.append(LearnedController(net, layout, ckpt.load(job.checkpoint), yields_by_rules=physics.unsignalizes))
     if job.method in RESERVATION_METHODS and layout is not None and layout.controlled:
         controllers.append(PhaseController(
             net, layout, config=PhaseControlConfig(always_go=job.method == "resv_go"), yields_by_rules=physics.unsignalizes
@@ -388,15 +396,15 @@ def bar_chart(summary: dict, path: Path) -> Path:
 def build_jobs(
     net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None,
     physics: str = "priority", keep_lights: tuple[str, ...] | None = None, demand_scale: float = 1.0,
-    demand: UserDemand | None = None,
+    demand: UserDemand | None = None, policy: str | None = None,
 ) -> list[CoordinationJob]:
-    """The grid: every method at every scenario, RV rate (its demand) and seed."""
+    """The grid: every method at every scenario, RV rate (its demand) and seed (``policy``: ``learned``'s checkpoint)."""
     jobs = []
     for s in scenarios:
         for seed in seeds_list if seeds_list is not None else range(seeds):
             for r in rates:
                 for m in methods:
-                    cp = checkpoint if m in STOPGO_METHODS else None
+                    cp = checkpoint if m in STOPGO_METHODS else (policy if m in LEARNED_METHODS else None)
                     fc = forecaster if m in ROUTED_METHODS else None
                     kl = keep_lights if m in HYBRID_METHODS else None
                     jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl, demand_scale, demand))
@@ -438,6 +446,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP + "; 3x: near gridlock")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
                    help="Stop/Go checkpoint stem from `mtjax train intersection` (default: the shipped Colorado Springs one)")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY),
+                   help="v2 policy checkpoint stem from `mtjax train policy`, for the learned method (default: the shipped one)")
     p.add_argument("--forecaster", default=None, help="propagation parameters (.npz) for ours' coordinator (optional)")
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
     p.add_argument("--out", type=nonempty_text, required=True, help="output folder (jobs/, summary.json, summary.csv, waiting_bar.png)")
@@ -461,6 +471,13 @@ def main(args: argparse.Namespace) -> int:
         cp = check_checkpoint(args.checkpoint)
         check_checkpoint_physics(cp, args.physics, args.checkpoint)
         checkpoint = str(Path(args.checkpoint).resolve())
+    policy = None
+    if any(m in LEARNED_METHODS for m in methods):
+        pol = check_checkpoint(args.policy)
+        if pol.observation != "v2":
+            raise CliError(f"--policy {args.policy}: not a v2 policy checkpoint (it observes {pol.observation!r})")
+        check_checkpoint_physics(pol, args.physics, args.policy)
+        policy = str(Path(args.policy).resolve())
     net = resolve_network(net_arg)
     check_against(demand, net)
     fc = check_forecaster(args.forecaster, net) if any(m in ROUTED_METHODS for m in methods) else None
@@ -489,8 +506,10 @@ def main(args: argparse.Namespace) -> int:
     if any(m in HYBRID_METHODS for m in methods) and args.seeds > CALIBRATION_SEED:
         raise CliError(f"--seeds must stay below {CALIBRATION_SEED}, the hybrid calibration seed")
     jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, steps, checkpoint, fc,
-                      physics=args.physics, keep_lights=keep, demand_scale=scale, demand=demand)  # fmt: skip
+                      physics=args.physics, keep_lights=keep, demand_scale=scale, demand=demand, policy=policy)  # fmt: skip
     cp_identity = {"checkpoint_sha256": file_sha256(checkpoint + ".msgpack")} if checkpoint else {}
+    if policy:
+        cp_identity["policy_sha256"] = file_sha256(policy + ".msgpack")
     identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc), **cp_identity,
                          demand=demand.identity() if demand else None)  # fmt: skip
     with claim_folder(args.out, "mtjax experiment coordination", identity, overwrite=args.overwrite) as folder:

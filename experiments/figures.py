@@ -23,6 +23,23 @@ def savefig_atomic(fig, path: str | Path, *, dpi: int) -> Path:
     return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"), suffix=".png")
 
 
+def training_panels(n: int, width: float):
+    """``(fig, axes)``: ``n`` side-by-side panels for a training curve."""
+    return _plt().subplots(1, n, figsize=(width, 3.2))
+
+
+def finish_training_figure(fig, axes, path: Path, title: str) -> Path:
+    """Step axis labels and grids, the title, an atomic PNG; closes the figure."""
+    for ax in axes:
+        ax.set_xlabel("simulation steps")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    savefig_atomic(fig, path, dpi=110)
+    _plt().close(fig)
+    return path
+
+
 def as_array(values) -> np.ndarray:
     """A JSON list with ``None`` for missing values -> float array with NaN."""
     return np.array([np.nan if v is None else v for v in values], float)

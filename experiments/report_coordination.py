@@ -19,7 +19,7 @@ from experiments.stats import mean_ci
 __all__ = ["physics_section", "NO_CONTROL", "RV_CONTROLLED", "targets", "scenario_key", "ordered_scenarios"]
 
 NO_CONTROL = ("notl", "tl", "rv", "tl_rv", "hybrid_rv")
-RV_CONTROLLED = ("phase", "hybrid", "wang", "ours", "resv_go", "phase_routed", "hybrid_routed", "hybrid_aimed")
+RV_CONTROLLED = ("phase", "hybrid", "wang", "ours", "resv_go", "phase_routed", "hybrid_routed", "hybrid_aimed", "learned")
 PHYSICS_TEXT = {
     "priority": "the RV-controlled junctions unsignalized (priority junctions): human drivers yield by SUMO's rules",
     "allgreen": "the paper's reference code: the lights at the RV-controlled junctions forced to all-green `G`, "

@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 
 from experiments.common import DEMAND_SCALE_HELP, CliError, add_overwrite, compilation_cache, demand_scale_for, resolve_network
-from experiments.figures import savefig_atomic
 from experiments.demand_args import add_demand_arguments, check_against, user_demand, window_steps
 from experiments.outdir import claim_file, side_file_names
 from experiments.validate import DEMAND_SCALE, RATE, SEED, STEPS, one_name, nonempty_text
@@ -212,12 +211,9 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
 
 def curve_png(curve: list[dict], path: Path, title: str) -> Path:
     """Training curve per episode, one line per scenario: mean reward, loss, network waiting."""
-    import matplotlib
+    from experiments.figures import finish_training_figure, training_panels
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
+    fig, axes = training_panels(3, 12)
     panels = (("mean_reward", "mean reward per decision"), ("loss", "TD loss (Huber)"), ("avg_waiting_s", "avg waiting s (all vehicles)"))
     for scen in dict.fromkeys(c["scenario"] for c in curve):
         rows = [c for c in curve if c["scenario"] == scen]
@@ -225,15 +221,9 @@ def curve_png(curve: list[dict], path: Path, title: str) -> Path:
         for ax, (key, _) in zip(axes, panels):
             ax.plot(x, [c[key] if c[key] is not None else np.nan for c in rows], marker=".", label=scen)
     for ax, (_, label) in zip(axes, panels):
-        ax.set_xlabel("simulation steps")
         ax.set_title(label, fontsize=9)
-        ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    savefig_atomic(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    return finish_training_figure(fig, axes, path, title)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

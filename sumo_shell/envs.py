@@ -21,7 +21,11 @@ queue length, average wait and internal occupancy of the 8 movements rotated
 to the ego's, and its distance), a ``Box(0, 1, (97,))``. Reward: an injected
 ``reward_fn(DecisionOutcome) -> (n,) float`` (default ``paper_reward``;
 ``junction_delay_reward`` pays for the junction's delay, all vehicles).
-``infos`` carry the junction, movement, vehicle and distance.
+``infos`` carry the junction, movement, vehicle, distance and ``phase_go``
+(the phase rule's choice for the agent: its movement is served; an imitation label).
+``observation="v2"`` gives ``mtjax.intersection.obs_v2``'s 69 values instead;
+``stop="yield"`` makes a Stop yield rather than halt (the phase rule's unserved
+semantics: with ``go = phase_go`` the environment runs the phase rule exactly).
 
 Built from a network (default: the embedded city), a generated time of day or
 a user's route files, and the junction physics (``priority``: the junctions
@@ -46,10 +50,12 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from mtjax.intersection.obs import JunctionTraffic, ObsConfig, obs_dim, observe_fleet
+from mtjax.intersection.obs_v2 import V2Config, v2_dim
 from sumo_shell.actions import NO_ACTIONS, Actions
 from sumo_shell.demand import UserDemand, user_run
 from sumo_shell.junction_state import Approaches, InnerVehicles, traffic_arrays
 from sumo_shell.junctions import load_junctions
+from sumo_shell.learned_control import V2Observer
 from sumo_shell.loop import StepLoop
 from sumo_shell.network import RoadNetwork, load_network
 from sumo_shell.phase_control import PhaseController, PhaseStep
@@ -139,6 +145,9 @@ class StopGoEnv(ParallelEnv):
       episode_steps: SUMO steps (s) per episode.
       demand_scale: multiplies a generated scenario's inflows (default: 0.45 on the embedded city, else 1).
       reward_fn: ``DecisionOutcome -> (n,) float`` rewards.
+      observation: ``paper`` (Wang et al.'s 97 values) or ``v2`` (``mtjax.intersection.obs_v2``, 69 values).
+      stop: ``halt`` (a Stop halts at the line) or ``yield`` (it still asks for a reservation as a movement
+        the phase does not serve: granted only where it blocks no one; the phase rule's semantics).
       render_mode: None or ``"human"`` (sumo-gui).
     """
 
@@ -155,6 +164,8 @@ class StopGoEnv(ParallelEnv):
         episode_steps: int = 600,
         demand_scale: float | None = None,
         reward_fn: RewardFn = paper_reward,
+        observation: str = "paper",
+        stop: str = "halt",
         render_mode: str | None = None,
     ) -> None:
         from sumo_shell.default_net import EMBEDDED_DEMAND_SCALE, default_network
@@ -170,10 +181,14 @@ class StopGoEnv(ParallelEnv):
             raise ValueError(f"rv_rate {rv_rate} is not in (0, 1]")
         if int(episode_steps) < 1:
             raise ValueError(f"episode_steps {episode_steps} is not a positive number of steps")
+        if observation not in ("paper", "v2"):
+            raise ValueError(f"observation {observation!r}: choose 'paper' (Wang et al.'s) or 'v2'")
+        if stop not in ("halt", "yield"):
+            raise ValueError(f"stop {stop!r}: choose 'halt' or 'yield'")
         if not callable(reward_fn):
             raise TypeError("reward_fn must be a function DecisionOutcome -> (n,) rewards")
-        embedded = net is None
         base = net if isinstance(net, RoadNetwork) else load_network(default_network() if net is None else net)
+        embedded = net is None or Path(base.path).resolve() == Path(default_network()).resolve()
         self.physics = Physics(physics)
         self._green: tuple[str, ...] = ()
         if self.physics.unsignalizes:
@@ -193,10 +208,13 @@ class StopGoEnv(ParallelEnv):
         self.demand_scale = demand_scale if demand_scale is not None else (EMBEDDED_DEMAND_SCALE if embedded else 1.0)
         self.reward_fn = reward_fn
         self.render_mode = render_mode
-        self.obs_config = ObsConfig()
-        self._observation_space = spaces.Box(0.0, 1.0, (obs_dim(self.obs_config),), np.float32)
+        self.observation = observation
+        self.halt = stop == "halt"
+        self.obs_config = ObsConfig() if observation == "paper" else V2Config()
+        dim = obs_dim(self.obs_config) if observation == "paper" else v2_dim(self.obs_config)
+        self._observation_space = spaces.Box(0.0, 1.0, (dim,), np.float32)
         self._action_space = spaces.Discrete(2)
-        self._observe = jax.jit(lambda t, j, d, m: observe_fleet(t, j, d, m, config=self.obs_config))
+        self._observe = jax.jit(lambda t, j, d, m: observe_fleet(t, j, d, m, config=ObsConfig()))
         self._seed = 0
         self._episode = -1
         self._tmp: Path | None = None
@@ -245,6 +263,7 @@ class StopGoEnv(ParallelEnv):
             self._session.force_green(self._green)
         ctrl = PhaseController(self.network, self.layout, yields_by_rules=self.physics.unsignalizes)
         self._point = _DecisionPoint(ctrl, ctrl.config.queue_zone_m)
+        self._v2 = V2Observer(ctrl, self.obs_config) if self.observation == "v2" else None
         self._loop = StepLoop(self._session, self._point)
         self._seen: dict[str, int] = {}
         self.agents, self.possible_agents, self._live = [], [], {}
@@ -278,7 +297,7 @@ class StopGoEnv(ParallelEnv):
         # the policy's choices in the order of step.agents
         choice = dict(zip(rows.tolist(), go.tolist()))
         order = step.agents
-        self._session.apply(ctrl.act(step, np.array([choice[int(r)] for r in order.tolist()], bool)))
+        self._session.apply(ctrl.act(step, np.array([choice[int(r)] for r in order.tolist()], bool), halt=self.halt))
         vids = step.snap.vid[step.rows[rows]]
         granted = np.array([ctrl.is_granted(int(v)) for v in vids], bool)
         point.pending = None
@@ -334,7 +353,7 @@ class StopGoEnv(ParallelEnv):
         step = point.pending
         rows = step.agents
         vids = step.snap.vid[step.rows[rows]]
-        obs = self._observations(step, rows)
+        obs = self._observations(step, rows) if self._v2 is None else self._v2(step, rows)
         state = self._session.state
         live, out_obs, out_info = {}, {}, {}
         prev_by_key = {(o["vid"], o["junction"]): a for a, o in old.items()}
@@ -348,7 +367,7 @@ class StopGoEnv(ParallelEnv):
                 agent = name if visit == 1 else f"{name}#{visit}"
                 self.possible_agents.append(agent)
             info = {"junction": self.layout.controlled[j].id, "movement": int(step.move[r]), "vehicle": state.sumo_id(v),
-                    "distance_m": float(step.dist[r])}  # fmt: skip
+                    "distance_m": float(step.dist[r]), "phase_go": bool(step.served[r])}  # fmt: skip
             live[agent] = {"row": r, "vid": v, "junction": j, "obs": obs[k], "info": info}
             out_obs[agent], out_info[agent] = obs[k], info
         self._live = live

@@ -99,7 +99,7 @@ class PhaseStep(NamedTuple):
     ``rows`` index the snapshot; ``jn``/``grp`` junction and link group, ``dist`` metres to the line (negative
     inside), ``move`` the movement (-1: a right or U-turn), ``wait`` halted seconds on the approach, ``served``
     by the phase, ``cand`` the rows that decide this step (zone RVs before their line), ``stop_m`` stopping
-    distance. ``agents``: the candidates a policy decides for (not yet granted, a movement the phase holds).
+    distance, ``zone`` the control zone of each row's approach, m. ``agents``: the candidates a policy decides for (not yet granted, a movement the phase holds).
     """
 
     snap: Snapshot
@@ -123,6 +123,7 @@ class PhaseStep(NamedTuple):
     cand: np.ndarray
     stop_m: np.ndarray
     pad: int
+    zone: np.ndarray
 
     @property
     def agents(self) -> np.ndarray:
@@ -178,6 +179,7 @@ class PhaseController:
         if not yields_by_rules:
             yields[:] = False
         self.movement = movement
+        self.movement_conflicts = np.stack([j.conflicts for j in layout.controlled]).astype(bool)  # (J, 8, 8)
         self.group_zone = zone_length_m(vmax, config.comfort_decel, config.min_zone_m)  # (J, G) by the faster side
         self.vmax = np.maximum(vmax * config.speed_factor_cap, 5.0).astype(np.float32)
         self.links = rs.LinkTables(*(jnp.asarray(a) for a in (length, foe, yields, span_from, span_to)))
@@ -257,15 +259,18 @@ class PhaseController:
         stop_m = euler_stop_m(speed, decel, dt) + self.config.stop_slack_m
         self.decide_s += time.perf_counter() - t0
         return PhaseStep(snap, dt, appr, inner, present, out, near, rows, jn, grp, dist, speed, granted, move, wait,
-                         served, approaching, is_rv, cand, stop_m, pad)  # fmt: skip
+                         served, approaching, is_rv, cand, stop_m, pad, zone)  # fmt: skip
 
-    def act(self, step: "PhaseStep", go: np.ndarray | None = None) -> Actions:
+    def act(self, step: "PhaseStep", go: np.ndarray | None = None, *, halt: bool = True) -> Actions:
         """The step's actions: each candidate asks for a reservation, by the phase rule or by ``go``.
 
         Args:
           step: this step's ``observe``.
-          go: ``(len(step.agents),) bool``, a policy's choice for each of ``step.agents`` (True: ask for a
-            reservation; False: stop at the line); None: the phase rule decides.
+          go: ``(len(step.agents),) bool``, a policy's choice for each of ``step.agents`` (True: Go, ask for a
+            reservation as a served movement); None: the phase rule decides.
+          halt: a policy's Stop halts at the line (True), or yields (False): it still asks, as the phase rule's
+            unserved movements do, and is granted only where it blocks no one (so ``go`` = the phase's
+            served bits reproduces the phase rule).
         """
         t0 = time.perf_counter()
         snap, dt, rows, jn, grp, dist, speed, granted = step.snap, step.dt, step.rows, step.jn, step.grp, step.dist, step.speed, step.granted
@@ -277,7 +282,8 @@ class PhaseController:
                 raise ValueError(f"act: {go.size} choices for {agents.size} agents")
             served = served.copy()
             served[agents] = go
-            cand = cand[~np.isin(cand, agents[~go])]
+            if halt:
+                cand = cand[~np.isin(cand, agents[~go])]
             self.counts["policy_stop"] = self.counts.get("policy_stop", 0) + int((~go).sum())
         # an ungranted RV that can still stop is held at its line; beyond its zone the hold is only the braking
         # curve's speed cap (it binds only for a vehicle faster than the zone assumes), so it can stop once there

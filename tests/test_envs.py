@@ -125,3 +125,14 @@ def test_env_example__fits_a_rule_and_reports_it(capsys):
     assert main(["--steps", "60", "--episodes", "1", "--thetas", "0,1"]) == 0
     out = capsys.readouterr().out
     assert "chosen theta" in out and out.count("theta ") >= 2 and "collisions 0" in out
+
+
+def test_env__runs_a_users_route_file(cross_net, tmp_path):
+    from sumo_shell.scenarios import build_scenario, scenario_config
+
+    built = build_scenario(cross_net, scenario_config("morning", spawn_rv_rate=0.0, seed=8), tmp_path / "user", end_s=200)
+    env = StopGoEnv(cross_net, routes=[str(built.routes_file)], rv_rate=0.7, episode_steps=150)
+    seen, _ = _episode(env, _near_go, seed=0)
+    assert len(seen) > 10  # the draw made RVs of the user's cars, and they decided
+    with pytest.raises(FileNotFoundError, match="route file"):
+        StopGoEnv(cross_net, routes=[str(tmp_path / "missing.rou.xml")])

@@ -112,6 +112,7 @@ class CoordinationGrid:
       seeds: demand and SUMO seeds.
       steps: simulated seconds per job.
       checkpoint: Stop/Go checkpoint stem; empty: the shipped Colorado Springs one.
+      policy: the ``learned`` method's v2 checkpoint stem; empty: the shipped one.
       forecaster: propagation parameters (.npz) for ours' coordinator, or None.
       physics: junction physics (``sumo_shell.physics.PHYSICS``), recorded in every job.
     """
@@ -125,6 +126,7 @@ class CoordinationGrid:
     checkpoint: str = ""
     forecaster: str | None = None
     physics: str = "priority"
+    policy: str = ""
 
     def validate(self) -> None:
         from experiments.coordination import METHODS
@@ -146,8 +148,15 @@ class CoordinationGrid:
             raise SweepConfigError(f"coordination.forecaster not found: {self.forecaster}")
         from mtjax.intersection import checkpoint as ckpt
 
-        from experiments.coordination import STOPGO_METHODS, checkpoint_physics
+        from experiments.coordination import LEARNED_METHODS, STOPGO_METHODS, checkpoint_physics
 
+        if any(m in LEARNED_METHODS for m in self.methods):
+            try:
+                pol = ckpt.load(self.policy_path)
+            except ckpt.CheckpointError as exc:
+                raise SweepConfigError(f"coordination.policy: {exc}") from None
+            if pol.observation != "v2" or checkpoint_physics(pol) != self.physics:
+                raise SweepConfigError(f"coordination.policy: not a v2 checkpoint trained under physics {self.physics}")
         if not any(m in STOPGO_METHODS for m in self.methods):
             return
         try:
@@ -164,6 +173,12 @@ class CoordinationGrid:
         from experiments.coordination import DEFAULT_CHECKPOINT
 
         return self.checkpoint or str(DEFAULT_CHECKPOINT)
+
+    @property
+    def policy_path(self) -> str:
+        from experiments.coordination import DEFAULT_POLICY
+
+        return self.policy or str(DEFAULT_POLICY)
 
 
 @dataclass(frozen=True)
@@ -294,6 +309,8 @@ def _grid(cls, table: dict, section: str, base: Path):
         kw["forecaster"] = str((base / kw["forecaster"]).resolve())
     if kw.get("checkpoint"):
         kw["checkpoint"] = str((base / kw["checkpoint"]).resolve())
+    if kw.get("policy"):
+        kw["policy"] = str((base / kw["policy"]).resolve())
     grid = replace(proto, **kw)
     grid.validate()
     return grid

@@ -238,7 +238,7 @@ def expand(config: SweepConfig) -> list[Job]:
                 scen, demand = _demand(entry)
                 specs = build_jobs(
                     path, [scen], co.rates, co.methods, len(co.seeds), co.steps, co.checkpoint_path, co.forecaster,
-                    seeds_list=co.seeds, physics=co.physics, demand=demand, demand_scale=_scale(label),
+                    seeds_list=co.seeds, physics=co.physics, demand=demand, demand_scale=_scale(label), policy=co.policy_path,
                 )  # fmt: skip
                 jobs.extend(CoordinationSweepJob(label, sha, spec, config.sumo_outputs) for spec in specs)
     return jobs

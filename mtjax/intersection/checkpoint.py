@@ -1,6 +1,7 @@
 """Stop/Go policy checkpoints: ``NAME.msgpack`` (flax-serialised parameters) + ``NAME.json`` (config).
 
-The JSON side holds the ``DQNConfig``, the ``ObsConfig``, the observation
+The JSON side holds the ``DQNConfig``, the observation variant
+(``paper``: ``obs.ObsConfig``, Wang et al.'s; ``v2``: ``obs_v2.V2Config``) and its config, the observation
 size, the network hash it was trained on, the command and wall time, and the
 training curve. Both files are written atomically (temp file + rename), the
 parameters first, so a reader never sees a config without its parameters.
@@ -20,6 +21,7 @@ from flax import serialization
 from mtjax.files import write_bytes_atomic
 from mtjax.intersection.dqn import DQNConfig, QNetwork
 from mtjax.intersection.obs import ObsConfig, obs_dim
+from mtjax.intersection.obs_v2 import V2Config, v2_dim
 
 __all__ = ["CheckpointError", "Checkpoint", "save", "load"]
 
@@ -31,8 +33,16 @@ class CheckpointError(ValueError):
 class Checkpoint(NamedTuple):
     params: dict
     dqn: DQNConfig
-    obs: ObsConfig
+    obs: ObsConfig | V2Config  # the observation variant is the config's type
     meta: dict  # everything else in the JSON (network sha256, command, curve, ...)
+
+    @property
+    def observation(self) -> str:
+        return "v2" if isinstance(self.obs, V2Config) else "paper"
+
+
+def _dim(obs: ObsConfig | V2Config) -> int:
+    return v2_dim(obs) if isinstance(obs, V2Config) else obs_dim(obs)
 
 
 def _paths(path: str | Path) -> tuple[Path, Path]:
@@ -41,16 +51,17 @@ def _paths(path: str | Path) -> tuple[Path, Path]:
     return stem.with_suffix(".msgpack"), stem.with_suffix(".json")
 
 
-def save(path: str | Path, params, dqn: DQNConfig, obs: ObsConfig, meta: dict) -> Path:
+def save(path: str | Path, params, dqn: DQNConfig, obs: ObsConfig | V2Config, meta: dict) -> Path:
     """Writes ``path.msgpack`` and ``path.json``; returns the JSON path."""
     p_params, p_json = _paths(path)
     write_bytes_atomic(p_params, serialization.to_bytes(jax.device_get(params)))
-    doc = {"dqn": dataclasses.asdict(dqn), "obs": dataclasses.asdict(obs), "obs_dim": obs_dim(obs), **meta}
+    variant = "v2" if isinstance(obs, V2Config) else "paper"
+    doc = {"dqn": dataclasses.asdict(dqn), "observation": variant, "obs": dataclasses.asdict(obs), "obs_dim": _dim(obs), **meta}
     write_bytes_atomic(p_json, (json.dumps(doc, indent=1) + "\n").encode())
     return p_json
 
 
-def load(path: str | Path, *, expected_obs: ObsConfig | None = None) -> Checkpoint:
+def load(path: str | Path, *, expected_obs: ObsConfig | V2Config | None = None) -> Checkpoint:
     """Reads a checkpoint written by ``save``.
 
     Raises:
@@ -64,15 +75,19 @@ def load(path: str | Path, *, expected_obs: ObsConfig | None = None) -> Checkpoi
     try:
         doc = json.loads(p_json.read_text())
         dqn = DQNConfig(**{**doc["dqn"], "hidden": tuple(doc["dqn"]["hidden"])})
-        obs = ObsConfig(**doc["obs"])
+        variant = doc.get("observation", "paper")  # checkpoints from before v2 hold the paper's
+        if variant not in ("paper", "v2"):
+            raise ValueError(f"unknown observation variant {variant!r}")
+        obs = (V2Config if variant == "v2" else ObsConfig)(**doc["obs"])
         size = int(doc["obs_dim"])
     except (ValueError, KeyError, TypeError) as exc:
         raise CheckpointError(f"{p_json}: not a Stop/Go checkpoint config ({exc})") from None
-    if size != obs_dim(obs):
-        raise CheckpointError(f"{p_json}: obs_dim {size} does not match its ObsConfig ({obs_dim(obs)})")
-    if expected_obs is not None and obs_dim(expected_obs) != size:
+    if size != _dim(obs):
+        raise CheckpointError(f"{p_json}: obs_dim {size} does not match its {type(obs).__name__} ({_dim(obs)})")
+    if expected_obs is not None and (_dim(expected_obs) != size or type(expected_obs) is not type(obs)):
         raise CheckpointError(
-            f"{p_json}: observation size {size} does not match the controller's {obs_dim(expected_obs)}"
+            f"{p_json}: {variant} observation size {size} does not match the controller's {_dim(expected_obs)} "
+            f"({type(expected_obs).__name__})"
         )
     template = QNetwork(hidden=dqn.hidden).init(jax.random.PRNGKey(0), jnp.zeros((1, size), jnp.float32))
     try:
@@ -84,5 +99,5 @@ def load(path: str | Path, *, expected_obs: ObsConfig | None = None) -> Checkpoi
     )
     if not shapes_ok:
         raise CheckpointError(f"{p_params}: parameter shapes do not match a {dqn.hidden} network of input {size}")
-    meta = {k: v for k, v in doc.items() if k not in ("dqn", "obs", "obs_dim")}
+    meta = {k: v for k, v in doc.items() if k not in ("dqn", "obs", "obs_dim", "observation")}
     return Checkpoint(params, dqn, obs, meta)
