@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from experiments.progress import Progress
+from experiments.sweep.schedule import longest_first
 from experiments.sweep.pool import run_pool
 from experiments.sweep.store import SweepStore, files_dir
 from mtjax.files import part_path, remove_stale_parts
@@ -118,7 +119,8 @@ def _start(jobs: Sequence, store_path: Path, label: str) -> tuple[list, list, di
     with SweepStore(store_path) as store:  # creates the file and schema before any worker opens it
         before = store.statuses()
         attempts = store.attempts()
-    todo = [j for j in jobs if before.get(j.key()) != "done"]
+        rows = store.rows()
+    todo = longest_first([j for j in jobs if before.get(j.key()) != "done"], rows)  # the tail does not run alone
     if len(todo) < len(jobs):
         retried = sum(before.get(j.key()) == "failed" for j in todo)
         print(f"{label}: resuming: {len(jobs) - len(todo)} of {len(jobs)} jobs already done"
