@@ -359,7 +359,8 @@ def bar_chart(summary: dict, path: Path) -> Path:
     fig, axes = plt.subplots(1, len(scenarios), figsize=(4.6 * len(scenarios), 3.6), squeeze=False)
     colours = {"notl": "0.55", "tl": "0.3", "rv": "0.75", "tl_rv": "0.15", "hybrid_rv": "tab:brown", "wang": "tab:orange",
                "ours": "tab:blue", "phase": "tab:green", "hybrid": "tab:red", "resv_go": "tab:olive",
-               "rv_routed": "tab:gray", "phase_routed": "tab:cyan", "hybrid_routed": "tab:purple", "hybrid_aimed": "tab:pink"}
+               "rv_routed": "tab:gray", "phase_routed": "tab:cyan", "hybrid_routed": "tab:purple", "hybrid_aimed": "tab:pink",
+               "learned": "gold"}
     present = [m for m in METHODS if any(c["method"] == m for c in cells)]
     for ax, scen in zip(axes[0], scenarios):
         by = {(c["method"], c["rv_rate"]): c for c in cells if c["scenario"] == scen}
