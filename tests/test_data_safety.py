@@ -36,6 +36,7 @@ REQUIRED = {
     ("experiment", "route-selection"): ["--out", "o"],
     ("experiment", "coordination"): ["--out", "o"],
     ("train", "intersection"): [],
+    ("train", "policy"): [],
     ("report",): ["s.toml"],
     ("sweep", "run"): ["s.toml"],
     ("sweep", "status"): ["s.toml"],
