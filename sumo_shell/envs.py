@@ -294,10 +294,8 @@ class StopGoEnv(ParallelEnv):
         point, ctrl = self._point, self._point.ctrl
         step = point.pending
         rows = np.array([self._live[a]["row"] for a in live], np.int64)
-        # the policy's choices in the order of step.agents
-        choice = dict(zip(rows.tolist(), go.tolist()))
-        order = step.agents
-        self._session.apply(ctrl.act(step, np.array([choice[int(r)] for r in order.tolist()], bool), halt=self.halt))
+        assert np.array_equal(rows, step.agents), "live agents are kept in the order of step.agents"
+        self._session.apply(ctrl.act(step, go, halt=self.halt))
         vids = step.snap.vid[step.rows[rows]]
         granted = np.array([ctrl.is_granted(int(v)) for v in vids], bool)
         point.pending = None

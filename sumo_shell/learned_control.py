@@ -54,12 +54,10 @@ class V2Observer:
         per_seg = np.bincount(snap.segment[on], minlength=self._capacity_m.size)
         exit_seg = ctrl.exit_segment[step.jn[rows], step.grp[rows]]
         occ = np.where(exit_seg >= 0, per_seg[np.maximum(exit_seg, 0)] * _VEHICLE_SPACE_M / self._capacity_m[np.maximum(exit_seg, 0)], 0.0)
-        phase = np.asarray(ctrl.phase_state.phase)
-        served = ctrl._sets_np[np.arange(phase.size), phase]
         out = self._observe(
             _pad(step.jn, size, -1), _pad(step.move, size, -1), _pad(step.dist, size, 0.0), _pad(step.speed, size, 0.0),
             _pad(step.wait, size, 0.0), _pad(step.is_rv, size, False), _pad(np.ones(n, bool), size, False),
-            served, np.asarray(ctrl.phase_state.since_s, np.float32), self._conflicts,
+            step.served_set, np.asarray(ctrl.phase_state.since_s, np.float32), self._conflicts,
             _pad(rows.astype(np.int32), a_size, 0), _pad(step.zone[rows].astype(np.float32), a_size, 1.0),
             _pad(ctrl.vmax[step.jn[rows], step.grp[rows]], a_size, 1.0), _pad(occ.astype(np.float32), a_size, 0.0),
         )  # fmt: skip

@@ -99,7 +99,8 @@ class PhaseStep(NamedTuple):
     ``rows`` index the snapshot; ``jn``/``grp`` junction and link group, ``dist`` metres to the line (negative
     inside), ``move`` the movement (-1: a right or U-turn), ``wait`` halted seconds on the approach, ``served``
     by the phase, ``cand`` the rows that decide this step (zone RVs before their line), ``stop_m`` stopping
-    distance, ``zone`` the control zone of each row's approach, m. ``agents``: the candidates a policy decides for (not yet granted, a movement the phase holds).
+    distance, ``zone`` the control zone of each row's approach, m; ``served_set`` ``(J, 8) bool`` the movements
+    each junction's phase serves. ``agents``: the candidates a policy decides for (not yet granted, a movement the phase holds).
     """
 
     snap: Snapshot
@@ -124,6 +125,7 @@ class PhaseStep(NamedTuple):
     stop_m: np.ndarray
     pad: int
     zone: np.ndarray
+    served_set: np.ndarray
 
     @property
     def agents(self) -> np.ndarray:
@@ -259,7 +261,7 @@ class PhaseController:
         stop_m = euler_stop_m(speed, decel, dt) + self.config.stop_slack_m
         self.decide_s += time.perf_counter() - t0
         return PhaseStep(snap, dt, appr, inner, present, out, near, rows, jn, grp, dist, speed, granted, move, wait,
-                         served, approaching, is_rv, cand, stop_m, pad, zone)  # fmt: skip
+                         served, approaching, is_rv, cand, stop_m, pad, zone, served_set)  # fmt: skip
 
     def act(self, step: "PhaseStep", go: np.ndarray | None = None, *, halt: bool = True) -> Actions:
         """The step's actions: each candidate asks for a reservation, by the phase rule or by ``go``.

@@ -7,7 +7,7 @@ The one place that acts on the simulation through libsumo: ``apply``
 are separate processes. Policies (stated once, here): step length 1 s; a vehicle waiting
 300 s is teleported (``time-to-teleport``); collisions are counted and the
 vehicles kept (``collision.action warn``); routes that turn out invalid are
-ignored by SUMO (``ignore-route-errors``) and counted by us on ``set_routes``.
+ignored by SUMO (``ignore-route-errors``) and counted by us in ``apply``.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import NamedTuple, Sequence
 from sumo_shell.actions import Actions, ApplyResult, check_actions
 from sumo_shell.demand import PASSENGER_CLASSES, RV_SUFFIX, RvRule
 from sumo_shell.network import RoadNetwork
-from sumo_shell.state import Collision, SimState, Snapshot
+from sumo_shell.state import SimState, Snapshot
 from sumo_shell.tools import sumo_home
 
 __all__ = ["SessionConfig", "StepCounts", "SumoSession", "READERS"]
@@ -216,10 +216,6 @@ class SumoSession:
     def snapshot(self) -> Snapshot:
         """This step's ``Snapshot`` (``state.snapshot()``)."""
         return self.state.snapshot()
-
-    def collisions(self) -> list[Collision]:
-        """Collisions of the last step (``state.collisions()``)."""
-        return self.state.collisions()
 
     def sumo_id(self, vid: int) -> str:
         """SUMO id of a stable vehicle index (host side only)."""
