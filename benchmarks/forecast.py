@@ -313,6 +313,9 @@ def format_table(report: dict[str, Any]) -> str:
             row += f"{'-' if v is None else f'{v:.2f} ':>{width}}"
         lines.append(row)
     lines.append("* best per row (lowest); MAPE skips points whose truth is 0")
+    if "compile_cache" in report:
+        lines.append("fit s / predict s include XLA compilation unless the persistent compilation cache "
+                     + ("(on) already held these shapes" if report["compile_cache"] else "was on (it was off)"))
     for m, msg in report["errors"].items():
         lines.append(f"{m} failed: {msg}")
     return "\n".join(lines)
@@ -388,6 +391,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dcrnn-batches", type=COUNT, default=None, help="DCRNN batches per epoch")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object on the last line")
     p.add_argument("--list", action="store_true", help="list the models and exit")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="do not use JAX's persistent compilation cache ($MTJAX_CACHE/jax): every run then pays "
+                        "XLA compilation inside fit s / predict s")
 
 
 def _fail(msg: str) -> int:
@@ -417,10 +423,15 @@ def main_from_args(args: argparse.Namespace) -> int:
     def progress(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
+    if not args.no_compile_cache:
+        from experiments.common import compilation_cache
+
+        compilation_cache()  # a second run of the same shapes skips XLA compilation (fit_s then excludes it)
     try:
         report = run_benchmark(cfg, progress)
     except (BenchmarkInputError, fds.DatasetError) as e:
         return _fail(str(e))
+    report["compile_cache"] = not args.no_compile_cache
     print(format_table(report))
     if args.out:
         jpath, cpath = write_outputs(report, args.out)

@@ -375,10 +375,13 @@ def bench_fit(graph: RoadGraph, data: ForecastData, repeats: int):
     mtrain, mtest = data.train_mask, data.test_mask
     runs, t, n = train.shape
     width = routing.max_degree(graph)
-    # chunk is fit's static accumulation block; 64 steps measured about 2x
-    # faster than the default 512 on this 2-core CPU (16-32 alike, 8 and 2048 slower).
-    chunk = 64
-    fit_fn = jax.jit(functools.partial(propagation.fit, width=width, chunk=chunk))
+    # The graph is a traced argument here, so the in-degree buckets are passed
+    # as static counts (a concrete graph computes them itself). chunk is the
+    # accumulation block in transitions: 512 measured best on this 2-core CPU
+    # (256 and 1024 within 10 %).
+    chunk = 512
+    buckets = propagation.degree_buckets(graph, width)
+    fit_fn = jax.jit(functools.partial(propagation.fit, width=width, chunk=chunk, buckets=buckets))
     # Host-to-device copies are made once, outside the timed calls (VAR gets its array ready too).
     train_d, mtrain_d = jax.block_until_ready((jnp.asarray(train), jnp.asarray(mtrain)))
     params, first_call_s = compile_and_run(fit_fn, graph, train_d, mtrain_d)
@@ -454,6 +457,9 @@ def bench_sensing(graph: RoadGraph, shapes, n_vehicles: int, repeats: int):
 # ----------------------------------------------------------------------------- main
 
 
+PARTS = ("route", "fit", "rollout", "sensing")
+
+
 def main(argv: list[str] | None = None) -> int:
     from experiments.validate import OneLineParser
 
@@ -465,15 +471,45 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="dataset folder (dataset.npz + meta.json, mtjax.forecast.dataset) or npz with rv_rate/est_rv_rate (runs, T, n) and mask/est_mask",
     )
+    parser.add_argument(
+        "--only",
+        default=",".join(PARTS),
+        help=f"comma-separated parts to run, of {', '.join(PARTS)} (default: all)",
+    )
     args = parser.parse_args(argv)
+    parts = [p.strip() for p in args.only.split(",") if p.strip()]
+    unknown = [p for p in parts if p not in PARTS]
+    if unknown or not parts:
+        parser.error(f"--only: unknown part {unknown[0]!r} (choose from {', '.join(PARTS)})" if unknown
+                     else "--only: name at least one part")
 
     from sumo_shell.network import load_network
-    from sumo_shell.tools import run_tool
 
     repeats = 3 if args.quick else 7
     net = load_network(COLORADO_NET)
     graph = net.graph
     summary: dict = {"device": jax.devices()[0].platform, "quick": args.quick}
+
+    if "route" in parts:
+        _route_parts(graph, repeats, args.quick, summary)
+    if "fit" in parts:
+        _fit_part(graph, args.data, args.quick, summary)
+    if "rollout" in parts:
+        _rollout_part(graph, repeats, summary)
+    if "sensing" in parts:
+        log("[sensing] 3000 vehicles on Colorado Springs")
+        se = bench_sensing(graph, net.shapes, 3000, repeats * 3)
+        log(json.dumps(se, indent=1))
+        summary.update(se)
+
+    if args.json:
+        print(json.dumps(summary))
+    return 0
+
+
+def _route_parts(graph: RoadGraph, repeats: int, quick: bool, summary: dict) -> None:
+    from sumo_shell.network import load_network
+    from sumo_shell.tools import run_tool
 
     log("[route] Colorado Springs, 1000 RV-task pairs")
     col = bench_routing(graph, 1000, repeats, with_networkx=True, with_table=True, n_shortage=64)
@@ -488,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
         route_max_abs_err_m=col["jax_vs_networkx_max_abs_m"],
     )
 
-    grid_n = 20 if args.quick else 60
+    grid_n = 20 if quick else 60
     log(f"[route] {grid_n} x {grid_n} netgenerate grid, 1000 RV-task pairs, no all-pairs table")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "grid.net.xml"
@@ -507,17 +543,22 @@ def main(argv: list[str] | None = None) -> int:
         route_grid_segments=grid.n_segments,
     )
 
-    data = load_forecast_data(args.data, args.quick, graph)
+
+
+def _fit_part(graph: RoadGraph, data_arg: str | None, quick: bool, summary: dict) -> None:
+    data = load_forecast_data(data_arg, quick, graph)
     if isinstance(data, str):
         log(f"[fit] skipped: {data}")
         summary["fit_vs_var"] = None
     else:
         log(f"[fit] data: {data.source}; {data.split}; train {data.train_rate.shape}, test {data.test_rate.shape}")
-        fit_res = bench_fit(graph, data, 3)
+        fit_res = bench_fit(graph, data, 9)
         log(json.dumps(fit_res, indent=1))
         summary.update(fit_res)
         summary["fit_data"] = data.source
 
+
+def _rollout_part(graph: RoadGraph, repeats: int, summary: dict) -> None:
     horizon = 100
     log(f"[rollout] {horizon} steps on Colorado Springs, random stable parameters (values do not change the timing)")
     ro = bench_rollout(graph, _stable_params(graph), horizon, repeats * 9)  # cheap: many rounds for a steady median
@@ -532,15 +573,6 @@ def main(argv: list[str] | None = None) -> int:
         rollout64_ms=ro["jax64_ms"],
         rollout_compile_s=ro["rollout64_compile_s"],
     )
-
-    log("[sensing] 3000 vehicles on Colorado Springs")
-    se = bench_sensing(graph, net.shapes, 3000, repeats * 3)
-    log(json.dumps(se, indent=1))
-    summary.update(se)
-
-    if args.json:
-        print(json.dumps(summary))
-    return 0
 
 
 if __name__ == "__main__":

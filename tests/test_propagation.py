@@ -12,7 +12,19 @@ import pytest
 from tests.graphs import WIDTH, random_graph
 from mtjax import RoadGraph, predecessor_table, propagation
 
-fit = jax.jit(propagation.fit, static_argnames=("self_loop", "ridge", "width", "chunk", "observed_inputs", "huber", "iterations"))
+_fit = jax.jit(propagation.fit, static_argnames=("self_loop", "ridge", "width", "chunk", "observed_inputs", "huber",
+                                                 "iterations", "buckets"))
+
+
+@pytest.fixture
+def fit():
+    """Jitted fit with a traced graph, by in-degree buckets (the "wide" layout is compared below)."""
+
+    def run(graph, *args, **kw):
+        kw["buckets"] = propagation.degree_buckets(graph, kw.get("width"))
+        return _fit(graph, *args, **kw)
+
+    return run
 rollout = jax.jit(propagation.rollout, static_argnames=("horizon",))
 
 
@@ -58,7 +70,7 @@ def ref_fit(graph, x, mask, self_loop=True):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_fit__matches_numpy_lstsq_with_mask(seed):
+def test_fit__matches_numpy_lstsq_with_mask(seed, fit):
     graph = random_graph(seed)
     x = simulate(graph, seed)
     mask = np.random.default_rng(seed).random(x.shape[:3]) > 0.1
@@ -69,7 +81,7 @@ def test_fit__matches_numpy_lstsq_with_mask(seed):
     np.testing.assert_allclose(np.asarray(params.intercept), icpt, atol=2e-3)
 
 
-def test_fit__multi_feature_and_no_self_term():
+def test_fit__multi_feature_and_no_self_term(fit):
     graph = random_graph(0)
     x = simulate(graph, 5, features=2)
     mask = np.ones(x.shape[:3], bool)
@@ -80,7 +92,7 @@ def test_fit__multi_feature_and_no_self_term():
     np.testing.assert_allclose(np.asarray(params.intercept), icpt, atol=2e-3)
 
 
-def test_fit__rank_deficient_and_unobserved_segments_stay_finite():
+def test_fit__rank_deficient_and_unobserved_segments_stay_finite(fit):
     graph = random_graph(1)
     x = simulate(graph, 1)
     x[:, :, 3] = 0.25  # constant segment: its self column is collinear with the intercept
@@ -94,7 +106,7 @@ def test_fit__rank_deficient_and_unobserved_segments_stay_finite():
     assert np.all(np.isfinite(np.asarray(y)))
 
 
-def test_fit__colorado_reaches_lstsq_residual(colorado_network):
+def test_fit__colorado_reaches_lstsq_residual(colorado_network, fit):
     graph = colorado_network.graph
     x = simulate(graph, 0, runs=1, steps=120)
     mask = np.ones(x.shape[:3], bool)
@@ -127,7 +139,7 @@ def ref_rollout(params, graph, x0, horizon):
     return np.stack(out)
 
 
-def test_rollout__matches_numpy_loop_and_vmap_matches_batched():
+def test_rollout__matches_numpy_loop_and_vmap_matches_batched(fit):
     graph = random_graph(2)
     x = simulate(graph, 2)
     params = fit(graph, x[..., 0], width=WIDTH)
@@ -142,7 +154,7 @@ def test_rollout__matches_numpy_loop_and_vmap_matches_batched():
         np.testing.assert_allclose(np.asarray(vm[i]), np.asarray(rollout(params, graph, starts[i], horizon=100)), atol=1e-5)
 
 
-def test_save_load__roundtrip(tmp_path):
+def test_save_load__roundtrip(tmp_path, fit):
     graph = random_graph(0)
     params = fit(graph, simulate(graph, 0)[..., 0], width=WIDTH)
     propagation.save(tmp_path / "p.npz", params)
@@ -172,7 +184,7 @@ def test_propagation__jitted_entry_points_trace_once_per_shape():
     assert traces == {"fit": 1, "rollout": 1}
 
 
-def test_fit__target_only_mask_matches_numpy_lstsq():
+def test_fit__target_only_mask_matches_numpy_lstsq(fit):
     graph = random_graph(3)
     x = simulate(graph, 3)
     mask = np.random.default_rng(3).random(x.shape[:3]) > 0.3
@@ -201,7 +213,7 @@ def ref_fit_target_only(graph, x, mask):
     return self_w, alpha, icpt
 
 
-def test_fit__huber_matches_numpy_irls():
+def test_fit__huber_matches_numpy_irls(fit):
     graph = random_graph(4)
     x = simulate(graph, 4)
     rng = np.random.default_rng(4)
@@ -227,3 +239,36 @@ def test_fit__huber_matches_numpy_irls():
         for j, q in enumerate(preds):
             alpha[np.flatnonzero((s == q) & (r == e))[0]] = coef[j + 1]
     np.testing.assert_allclose(np.asarray(propagation.arc_weights(params, graph))[:, 0], alpha, atol=3e-3)
+
+
+@pytest.mark.parametrize("options", [{}, {"self_loop": False}, {"huber": 0.05, "iterations": 2},
+                                     {"observed_inputs": False}])
+def test_fit__buckets_match_the_wide_layout(options):
+    graph = random_graph(2)
+    x = simulate(graph, 2, features=1 if options else 2)
+    x = x[..., 0] if options else x
+    mask = np.random.default_rng(2).random(x.shape[:3]) > 0.2
+    wide = _fit(graph, x, mask, width=WIDTH, **options)  # traced graph, no buckets: every segment WIDTH slots
+    own = propagation.fit(graph, x, mask, width=WIDTH, chunk=37, **options)  # concrete: buckets computed here
+    for a, b in zip(wide, own):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=2e-4)
+
+
+def test_fit__nan_counts_as_unobserved():
+    graph = random_graph(2)
+    x = simulate(graph, 2)[..., 0]
+    mask = np.random.default_rng(2).random(x.shape) > 0.2
+    holes = np.where(mask, x, np.nan)
+    for a, b in zip(propagation.fit(graph, x, mask, width=WIDTH), propagation.fit(graph, holes, mask, width=WIDTH)):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=2e-4)
+
+
+def test_fit__wrong_buckets_for_a_concrete_graph_are_refused():
+    graph = random_graph(0)
+    x = simulate(graph, 0)[..., 0]
+    counts = list(propagation.degree_buckets(graph, WIDTH))
+    counts[0], counts[-1] = counts[0] + 1, counts[-1] - 1
+    with pytest.raises(ValueError, match="do not match"):
+        propagation.fit(graph, x, width=WIDTH, buckets=tuple(counts))
+    with pytest.raises(ValueError, match="traced"):
+        jax.jit(lambda g: propagation.degree_buckets(g, WIDTH))(graph)

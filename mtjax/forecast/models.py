@@ -93,11 +93,14 @@ def _jitted_rollouts() -> Callable:
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted_fit(width: int, huber: float | None, iterations: int, masked: bool) -> Callable:
-    """Jitted ``propagation.fit(graph, inputs, mask)`` per static option set (inputs taken as given)."""
+def _jitted_fit(width: int, buckets: tuple[int, ...], huber: float | None, iterations: int, masked: bool) -> Callable:
+    """Jitted ``propagation.fit(graph, inputs, mask)`` per static option set (inputs taken as given).
+
+    ``buckets`` are the graph's static in-degree counts (``propagation.degree_buckets``).
+    """
     prop = _propagation_module()
     f = functools.partial(prop.fit, width=width, observed_inputs=False, huber=huber, iterations=iterations,
-                          chunk=512)
+                          chunk=512, buckets=buckets)
     return jax.jit(f) if masked else jax.jit(lambda g, x, _m: f(g, x))
 
 
@@ -187,12 +190,13 @@ class PropagationForecaster:
         spread = float(np.std(train.targets[seen])) if seen.any() else 1.0
         huber = None if self.huber_scale is None else float(self.huber_scale * max(spread, 1e-6))
         width = max(1, int(max_degree(train.graph)))
+        buckets = _propagation_module().degree_buckets(train.graph, width)
         x = jnp.asarray(train.inputs, dtype=jnp.float32)
         candidates = {
             # The paper's least squares on the filled series (every transition).
-            "filled": lambda: _jitted_fit(width, None, 0, False)(train.graph, x, None),
+            "filled": lambda: _jitted_fit(width, buckets, None, 0, False)(train.graph, x, None),
             # Only transitions with an observed target, Huber loss.
-            "observed": lambda: _jitted_fit(width, huber, int(self.iterations), True)(
+            "observed": lambda: _jitted_fit(width, buckets, huber, int(self.iterations), True)(
                 train.graph, x, jnp.asarray(seen)),
         }
         if not self.select_on_val:

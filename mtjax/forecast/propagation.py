@@ -14,17 +14,20 @@ across features): ``alpha`` is per arc *and* feature.
 Fit: for each segment, a least-squares problem over the training
 transitions whose target (and, with ``observed_inputs``, every regressor) is
 observed; optionally a Huber loss by iteratively reweighted least squares.
-The per-segment moment sums of ``[regressors, target]`` are accumulated in one
-pass over row chunks, in a ``(F*n, rows)`` layout (row gathers from a 2-D
-view, sums along the contiguous axis), around a fixed per-segment shift that
-keeps float32 accurate; the exact weighted centring follows, so the
-intercept is unpenalised. One batched ``solve``; a ridge term
+Segments are grouped by in-degree (most road segments have one predecessor),
+and each group gets only as many regressor columns as it needs. The
+per-segment moment sums of ``[regressors, target]`` are accumulated in one
+pass over blocks of transitions: each block is sliced from the time-major
+series and transposed in cache to a ``(F*n, c)`` layout (row gathers, sums
+along the contiguous axis), around a fixed per-segment shift that keeps
+float32 accurate; the exact weighted centring follows, so the intercept is
+unpenalised. One batched ``solve`` per group; a ridge term
 ``ridge * mean(diag)`` keeps rank-deficient segments (constant or duplicated
 predecessors) solvable and tends to the minimum-norm least-squares solution
 as ``ridge -> 0``.
 
 Predict gathers over the padded predecessor table (no dense adjacency). The
-rollout is a ``lax.scan``; :func:`rollout_many` keeps the batch on the
+rollout fills one preallocated ``(H, ...)`` buffer in place; :func:`rollout_many` keeps the batch on the
 trailing axis (in and out), which measured faster than ``vmap`` over
 :func:`rollout` on CPU.
 """
@@ -41,7 +44,7 @@ import numpy as np
 from mtjax.files import atomic_write
 from mtjax.graph import RoadGraph, max_degree, padded_neighbours
 
-__all__ = ["PropagationParams", "fit", "predict", "rollout", "rollout_many", "arc_weights", "save", "load"]
+__all__ = ["PropagationParams", "degree_buckets", "fit", "predict", "rollout", "rollout_many", "arc_weights", "save", "load"]
 
 
 class PropagationParams(NamedTuple):
@@ -81,6 +84,68 @@ def _as_runs(series: jnp.ndarray) -> jnp.ndarray:
     raise ValueError(f"series must be (T, n), (R, T, n) or (R, T, n, F); got shape {x.shape}")
 
 
+def degree_buckets(graph: RoadGraph, width: int | None = None) -> tuple[int, ...]:
+    """Static ``counts[d]``: the number of segments with ``d`` predecessors (host only).
+
+    In-degrees are clipped to ``width`` (the predecessor table keeps at most
+    ``width`` per segment). Pass the result as ``fit(..., buckets=...)`` when
+    ``fit`` is jitted with the graph as a traced argument; with a concrete
+    graph ``fit`` computes it itself.
+
+    Raises:
+      ValueError: if the graph is traced.
+    """
+    w = max_degree(graph) if width is None else int(width)
+    if isinstance(graph.receivers, jax.core.Tracer):
+        raise ValueError("graph is traced: call degree_buckets outside jit and pass the result as buckets=")
+    indeg = np.minimum(np.bincount(np.asarray(graph.receivers), minlength=graph.n_segments), w)
+    return tuple(int(c) for c in np.bincount(indeg, minlength=w + 1))
+
+
+class _Bucket(NamedTuple):
+    """Segments that share one regressor count ``k`` (host-static shape)."""
+
+    rows: jnp.ndarray  # (m,) int32 segment indices
+    nb: jnp.ndarray  # (m, k) int32 regressor segments (self first with self_loop)
+    nbm: jnp.ndarray  # (m, k) bool regressor valid
+
+
+def _buckets(pred, pmask, counts: tuple[int, ...], self_loop: bool) -> list[_Bucket]:
+    """Splits segments by (clipped) in-degree into buckets of static sizes.
+
+    Degrees 0 and 1 share a bucket (one predecessor slot); a bucket holding
+    under 1/16 of the segments joins the next wider one (fewer reductions to
+    compile, little padding added).
+    """
+    n, w = pred.shape
+    order = jnp.argsort(pmask.sum(1), stable=True).astype(jnp.int32)
+    spans: list[list[int]] = []  # [count, width] per bucket, narrowest first
+    for d, cnt in enumerate(counts):
+        wd = min(max(d, 1), w)
+        if cnt and spans and spans[-1][1] == wd:
+            spans[-1][0] += cnt
+        elif cnt:
+            spans.append([cnt, wd])
+    merged: list[list[int]] = []
+    for cnt, wd in spans:
+        if merged and merged[-1][0] * 16 < n:
+            merged[-1] = [merged[-1][0] + cnt, wd]
+        else:
+            merged.append([cnt, wd])
+    if len(merged) > 1 and merged[-1][0] * 16 < n:
+        merged[-2:] = [[merged[-2][0] + merged[-1][0], merged[-1][1]]]
+    out, start = [], 0
+    for cnt, wd in merged:
+        rows = order[start:start + cnt]
+        start += cnt
+        nb, nbm = pred[rows, :wd], pmask[rows, :wd]
+        if self_loop:
+            nb = jnp.concatenate([rows[:, None], nb], axis=1)
+            nbm = jnp.concatenate([jnp.ones((cnt, 1), bool), nbm], axis=1)
+        out.append(_Bucket(rows, nb, nbm))
+    return out
+
+
 def fit(
     graph: RoadGraph,
     series: jnp.ndarray,
@@ -93,6 +158,7 @@ def fit(
     observed_inputs: bool = True,
     huber: float | None = None,
     iterations: int = 6,
+    buckets: tuple[int, ...] | None = None,
 ) -> PropagationParams:
     """Least-squares (or Huber) fit of the propagation model, one problem per segment.
 
@@ -105,12 +171,12 @@ def fit(
         observed. A transition ``t -> t+1`` of segment ``e`` is used only if
         ``X_{t+1}[e]`` is observed and (with ``observed_inputs``) every
         regressor ``X_t[.]`` is too (all features share the mask). ``None``:
-        all observed.
+        all observed. With ``observed_inputs``, a NaN counts as unobserved.
       self_loop: static; include the self term ``a_e X_t[e]``.
       ridge: relative ridge ``ridge * mean(diag(Gram))`` (static float).
       width: static predecessor-table width (default: largest in-degree;
         required under ``jit`` with a traced graph).
-      chunk: static number of time steps per accumulation chunk.
+      chunk: static number of transitions per accumulation block.
       observed_inputs: static; if False only the target ``X_{t+1}[e]`` has to
         be observed and the regressors are taken as given (e.g. a series whose
         gaps were filled, which is what the model is fed when forecasting).
@@ -120,6 +186,14 @@ def fit(
         least-squares fit: robust to the jumps of a crowdsensed estimate and
         closer to the median, which is what MAE scores.
       iterations: static number of reweighting passes when ``huber`` is set.
+      buckets: static :func:`degree_buckets` of the graph. Segments are then
+        fitted in groups of equal in-degree, each with only as many
+        regressors as it has (most road segments have one predecessor, the
+        widest a few): about 3x less work on Colorado Springs. Computed here
+        when the graph is concrete; with a traced graph and ``None`` every
+        segment gets ``width`` regressor slots (same numbers, slower). Wrong
+        counts for a traced graph drop predecessors: take them from
+        :func:`degree_buckets` of the same graph.
 
     Returns:
       :class:`PropagationParams`.
@@ -128,109 +202,163 @@ def fit(
     r, t, n, f = x.shape
     if n != graph.n_segments:
         raise ValueError(f"series has {n} segments, graph has {graph.n_segments}")
-    m = jnp.ones((r, t, n), bool) if mask is None else jnp.broadcast_to(jnp.asarray(mask, bool), (r, t, n))
+    if t < 2:
+        raise ValueError(f"series needs at least 2 time steps per run, got {t}")
     w = max_degree(graph) if width is None else int(width)
+    concrete = not isinstance(graph.receivers, jax.core.Tracer)
+    if concrete:
+        own = degree_buckets(graph, w)
+        if buckets is not None and tuple(buckets) != own:
+            raise ValueError(f"buckets {tuple(buckets)} do not match this graph's in-degree counts {own}")
+        buckets = own
+    elif buckets is None:
+        buckets = (0,) * w + (n,)
+    if sum(buckets) != n or len(buckets) != w + 1:
+        raise ValueError(f"buckets must hold {w + 1} counts summing to {n} segments, got {tuple(buckets)}")
     pred, pmask, _ = padded_neighbours(graph, width=w)
+    groups = _buckets(pred, pmask, tuple(buckets), self_loop)
+
+    rows = r * t  # the runs laid end to end; transition (i, i+1) is valid unless i ends a run
+    flat_x = x.reshape(rows, n, f)
+    nan_mask = mask is not None and observed_inputs
+    if mask is not None:
+        m = jnp.broadcast_to(jnp.asarray(mask, bool), (r, t, n)).reshape(rows, n)
+    # A fixed per-segment shift (the mean where observed) keeps the one-pass
+    # float32 moment sums accurate; the exact weighted centring is applied
+    # afterwards, which leaves the intercept unpenalised.
+    seen_x = jnp.isfinite(flat_x) & (m[..., None] if mask is not None else True)
+    shift = jnp.sum(jnp.where(seen_x, flat_x, 0.0), axis=0) / jnp.maximum(jnp.sum(seen_x, axis=0), 1)  # (n, F)
+    if nan_mask:  # one array carries both: NaN where unobserved (one transpose per block, not two)
+        data = jnp.where(m[..., None], flat_x - shift[None], jnp.nan)
+    else:
+        data = flat_x - shift[None]
+    c = max(1, min(int(chunk), rows - 1))  # transitions per block
+    n_blocks = -(-(rows - 1) // c)
+    ends_run = (jnp.arange(rows) % t) == t - 1
+
+    def block(i):
+        """Block ``i``: inputs ``(F*n, c)``, targets, input / target observed ``(n, c)``, row valid ``(c,)``.
+
+        The last block is shifted back to end at the last transition; rows it
+        repeats from the block before are marked invalid.
+        """
+        st = jnp.minimum(i * c, rows - 1 - c)
+        b = jax.lax.dynamic_slice_in_dim(data, st, c + 1)  # (c+1, n, F), rows major
+        b = jnp.transpose(b, (2, 1, 0)).reshape(f * n, c + 1)  # a small transpose, cache-resident
+        valid = ~jax.lax.dynamic_slice_in_dim(ends_run, st, c) & (st + jnp.arange(c) >= i * c)
+        if nan_mask:
+            bad = jnp.isnan(b)
+            ob = ~bad.reshape(f, n, c + 1).any(0)
+            b = jnp.where(bad, 0.0, b)
+        elif mask is not None:
+            ob = jax.lax.dynamic_slice_in_dim(m, st, c + 1).T
+        else:
+            ob = None
+        return b[:, :-1], b[:, 1:], (None if ob is None else ob[:, :-1]), (None if ob is None else ob[:, 1:]), valid
+
+    feat = n * jnp.arange(f, dtype=jnp.int32)
+
+    def columns(g: _Bucket, xc, yc, mc, oc, valid):
+        """Regressor columns ``k x (F*m, c)`` (0 where padded), the target, row weights ``(F*m, c)``."""
+        k = g.nb.shape[1]
+        flat_nb = (g.nb[None] + feat[:, None, None]).reshape(-1, k)  # (F*m, k)
+        nbm_f = jnp.tile(g.nbm, (f, 1))
+        cols = [jnp.where(nbm_f[:, j:j + 1], xc[flat_nb[:, j]], 0.0) for j in range(k)]
+        y = yc[(g.rows[None] + feat[:, None]).reshape(-1)]
+        ok = valid[None, :]
+        if oc is not None:
+            ok = ok & oc[g.rows]
+            if observed_inputs:
+                for j in range(k):
+                    ok = ok & (mc[g.nb[:, j]] | ~g.nbm[:, j:j + 1])
+        ok = jnp.broadcast_to(ok, (g.rows.shape[0], c))
+        return cols + [y], jnp.tile(ok.astype(jnp.float32), (f, 1))
+
+    def moments(fits):
+        """Per bucket weighted sums ``S0 (F*m,)``, ``S1 (k+1, F*m)``, ``S2 (pairs, F*m)`` of ``[z, y]``."""
+
+        def body(i, carry):
+            xc, yc, mc, oc, valid = block(i)
+            out = []
+            for gi, (g, (s0, s1, s2)) in enumerate(zip(groups, carry)):
+                k = g.nb.shape[1]
+                u, wf = columns(g, xc, yc, mc, oc, valid)
+                if fits is not None:
+                    cf, ic = fits[gi]
+                    res = u[k] - ic
+                    for j in range(k):
+                        res = res - cf[:, j:j + 1] * u[j]
+                    wf = wf * jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(res), 1e-12))
+                wu = [wf * a for a in u]
+                pairs = [(a, b) for a in range(k + 1) for b in range(a, k + 1)]  # upper triangle of [z, y]
+                # One fused multiply-reduce per column pair, along the contiguous axis.
+                out.append((s0 + wf.sum(1), s1 + jnp.stack([a.sum(1) for a in wu]),
+                            s2 + jnp.stack([jnp.sum(wu[a] * u[b], axis=1) for a, b in pairs])))
+            return tuple(out)
+
+        init = []
+        for g in groups:
+            mf, k = f * g.rows.shape[0], g.nb.shape[1]
+            init.append((jnp.zeros((mf,)), jnp.zeros((k + 1, mf)), jnp.zeros(((k + 1) * (k + 2) // 2, mf))))
+        return jax.lax.fori_loop(0, n_blocks, body, tuple(init))
+
+    def solve(g: _Bucket, s0, s1, s2):
+        """``coef (m, F, k)`` and shifted ``icpt (m, F)`` from one bucket's sums."""
+        mseg, k = g.nb.shape
+        pairs = [(a, b) for a in range(k + 1) for b in range(a, k + 1)]
+        full = [[None] * (k + 1) for _ in range(k + 1)]
+        for p, (a, b) in enumerate(pairs):
+            full[a][b] = full[b][a] = s2[p]
+        s2 = jnp.transpose(jnp.stack([jnp.stack(row) for row in full]).reshape(k + 1, k + 1, f, mseg), (3, 2, 0, 1))
+        s1 = jnp.transpose(s1.reshape(k + 1, f, mseg), (2, 1, 0))
+        s0 = s0.reshape(f, mseg).T
+        safe = jnp.maximum(s0, 1e-12)
+        mean = s1 / safe[..., None]  # (m, F, k+1)
+        cov = s2 - s1[..., :, None] * mean[..., None, :]
+        a, b = cov[..., :k, :k], cov[..., :k, k]
+        diag = jnp.diagonal(a, axis1=2, axis2=3)  # (m, F, k)
+        scale = jnp.sum(diag, axis=-1, keepdims=True) / jnp.maximum(g.nbm.sum(1), 1)[:, None, None]
+        eye = jnp.eye(k)[None, None]
+        # Padded columns get a unit diagonal so the system stays regular; their
+        # coefficient is then exactly 0 (zero right-hand side).
+        pad_diag = jnp.where(g.nbm, 0.0, 1.0)[:, None, :]
+        reg = ridge * scale + 1e-12
+        coef = jnp.linalg.solve(a + eye * (reg + pad_diag)[..., None], b[..., None])[..., 0]
+        icpt = mean[..., k] - jnp.sum(coef * mean[..., :k], axis=-1)  # shifted units
+        return coef, icpt, s0[:, 0]
+
+    def solve_all(sums):
+        return [solve(g, *s) for g, s in zip(groups, sums)]
+
+    def as_fits(solved):  # the layout `moments` reweights with: (F*m, k) and (F*m, 1)
+        return [(jnp.transpose(cf, (1, 0, 2)).reshape(-1, cf.shape[-1]), ic.T.reshape(-1, 1)) for cf, ic, _ in solved]
+
+    solved = solve_all(moments(None))
+    if huber is not None and int(iterations) > 0:  # one compiled reweighting pass, run `iterations` times
+        solved = jax.lax.fori_loop(0, int(iterations), lambda _, sv: solve_all(moments(as_fits(sv))), solved)
+
+    # Back to the full (n, 1 + W) regressor layout, then to the original units.
+    off = 1 if self_loop else 0
+    kf = w + off
+    coef = jnp.zeros((n, f, kf))
+    icpt = jnp.zeros((n, f))
+    cnt = jnp.zeros((n,))
+    for g, (cf, ic, s0) in zip(groups, solved):
+        coef = coef.at[g.rows, :, :cf.shape[-1]].set(cf)
+        icpt = icpt.at[g.rows].set(ic)
+        cnt = cnt.at[g.rows].set(s0)
     if self_loop:
         nb = jnp.concatenate([jnp.arange(n, dtype=jnp.int32)[:, None], pred], axis=1)
         nbm = jnp.concatenate([jnp.ones((n, 1), bool), pmask], axis=1)
     else:
         nb, nbm = pred, pmask
-    k = nb.shape[1]
-
-    # A fixed per-segment shift (the unweighted mean) keeps the one-pass float32
-    # moment sums accurate; the exact weighted centring is applied afterwards,
-    # which leaves the intercept unpenalised.
-    shift = jnp.mean(x, axis=(0, 1))  # (n, F)
-    # Layout (F*n, rows): a segment's rows are contiguous, so each regressor
-    # column is a gather of whole rows from a 2-D view (the fast path on CPU,
-    # as in the rollout) and every sum runs along the contiguous axis.
-    x = x - shift[None, None]
-    xin = jnp.transpose(x[:, :-1], (3, 2, 0, 1)).reshape(f * n, -1)  # (F*n, rows)
-    yout = jnp.transpose(x[:, 1:], (3, 2, 0, 1)).reshape(f * n, -1)
-    min_ = jnp.transpose(m[:, :-1], (2, 0, 1)).reshape(n, -1)  # (n, rows)
-    mout = jnp.transpose(m[:, 1:], (2, 0, 1)).reshape(n, -1)
-    rows = xin.shape[1]
-    c = max(1, min(chunk * 8, rows))  # rows per chunk (wider chunks: the work per row is small)
-    n_chunks = -(-rows // c)
-    pad = n_chunks * c - rows
-
-    def chunked(a):
-        a = jnp.pad(a, [(0, 0), (0, pad)])  # padding rows have weight 0
-        return jnp.transpose(a.reshape(a.shape[0], n_chunks, c), (1, 0, 2))
-
-    xin, yout, min_, mout = chunked(xin), chunked(yout), chunked(min_), chunked(mout)
-    zshift = jnp.where(nbm[:, :, None], shift[nb], 0.0)  # (n, k, F)
-    flat_nb = (nb[None, :, :] + n * jnp.arange(f, dtype=jnp.int32)[:, None, None]).reshape(f * n, k)
-    nbm_f = jnp.tile(nbm, (f, 1))  # (F*n, k)
-    pairs = [(i, j) for i in range(k + 1) for j in range(i, k + 1)]  # upper triangle of [z, y]
-
-    def columns(xc, yc, mc, oc):
-        """Regressor columns ``k x (F*n, c)`` (0 where padded), the target, row weights ``(F*n, c)``."""
-        cols = [jnp.where(nbm_f[:, j:j + 1], xc[flat_nb[:, j]], 0.0) for j in range(k)]
-        ok = oc
-        if observed_inputs:
-            for j in range(k):
-                ok = ok & (mc[nb[:, j]] | ~nbm[:, j:j + 1])
-        return cols + [yc], jnp.tile(ok.astype(jnp.float32), (f, 1))
-
-    def moments(coef, icpt, reweight):
-        """Weighted sums ``S0 (n,F)``, ``S1 (n,F,k+1)``, ``S2 (n,F,k+1,k+1)`` of ``[z, y]``."""
-        cf = None if coef is None else jnp.transpose(coef, (1, 0, 2)).reshape(f * n, k)
-        ic = None if icpt is None else icpt.T.reshape(f * n, 1)
-
-        def body(carry, data):
-            u, wf = columns(*data)
-            if reweight:
-                res = u[k] - ic
-                for j in range(k):
-                    res = res - cf[:, j:j + 1] * u[j]
-                wf = wf * jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(res), 1e-12))
-            s0, s1, s2 = carry
-            wu = [wf * a for a in u]
-            # One fused multiply-reduce per column pair, along the contiguous axis.
-            s1 = s1 + jnp.stack([a.sum(1) for a in wu])
-            s2 = s2 + jnp.stack([jnp.sum(wu[i] * u[j], axis=1) for i, j in pairs])
-            return (s0 + wf.sum(1), s1, s2), None
-
-        init = (jnp.zeros((f * n,)), jnp.zeros((k + 1, f * n)), jnp.zeros((len(pairs), f * n)))
-        (s0, s1, s2), _ = jax.lax.scan(body, init, (xin, yout, min_, mout))
-        full = [[None] * (k + 1) for _ in range(k + 1)]
-        for p, (i, j) in enumerate(pairs):
-            full[i][j] = full[j][i] = s2[p]
-        s2 = jnp.stack([jnp.stack(row) for row in full]).reshape(k + 1, k + 1, f, n)
-        s1 = s1.reshape(k + 1, f, n)
-        return s0.reshape(f, n).T, jnp.transpose(s1, (2, 1, 0)), jnp.transpose(s2, (3, 2, 0, 1))
-
-    def solve(s0, s1, s2):
-        safe = jnp.maximum(s0, 1e-12)
-        mean = s1 / safe[..., None]  # (n, F, k+1)
-        cov = s2 - s1[..., :, None] * mean[..., None, :]
-        a, b = cov[..., :k, :k], cov[..., :k, k]
-        diag = jnp.diagonal(a, axis1=2, axis2=3)  # (n, F, k)
-        scale = jnp.sum(diag, axis=-1, keepdims=True) / jnp.maximum(nbm.sum(1), 1)[:, None, None]
-        eye = jnp.eye(k)[None, None]
-        # Padded columns get a unit diagonal so the system stays regular; their
-        # coefficient is then exactly 0 (zero right-hand side).
-        pad_diag = jnp.where(nbm, 0.0, 1.0)[:, None, :]
-        reg = ridge * scale + 1e-12
-        coef = jnp.linalg.solve(a + eye * (reg + pad_diag)[..., None], b[..., None])[..., 0]  # (n, F, k)
-        icpt = mean[..., k] - jnp.sum(coef * mean[..., :k], axis=-1)  # shifted units
-        return coef, icpt
-
-    s0, s1, s2 = moments(None, None, False)
-    cnt = s0[:, 0]
-    coef, icpt = solve(s0, s1, s2)
-    if huber is not None:
-        for _ in range(int(iterations)):
-            coef, icpt = solve(*moments(coef, icpt, True))
     seen = cnt > 0
     coef = jnp.where(seen[:, None, None], coef, 0.0)
-    # Back to the original units: y = coef . (z - zshift) + icpt + yshift.
+    # y = coef . (z - zshift) + icpt + yshift.
+    zshift = jnp.where(nbm[:, :, None], shift[nb], 0.0)  # (n, k, F)
     intercept = icpt + shift - jnp.einsum("nfk,nkf->nf", coef, zshift)
     intercept = jnp.where(seen[:, None], intercept, 0.0)
     coef = jnp.transpose(coef, (0, 2, 1))  # (n, k, F)
-    off = 1 if self_loop else 0
     self_weight = coef[:, 0, :] if self_loop else jnp.zeros((n, f))
     weight = jnp.where(pmask[:, :, None], coef[:, off:, :], 0.0)
     return PropagationParams(
@@ -238,7 +366,7 @@ def fit(
         weight=weight.astype(jnp.float32),
         self_weight=self_weight.astype(jnp.float32),
         intercept=intercept.astype(jnp.float32),
-        n_obs=cnt.astype(jnp.int32),
+        n_obs=jnp.round(cnt).astype(jnp.int32),
     )
 
 
@@ -296,8 +424,28 @@ def predict(params: PropagationParams, graph: RoadGraph, x: jnp.ndarray) -> jnp.
     return y[:, 0] if squeeze else y
 
 
+def _iterate(step, x0: jnp.ndarray, horizon: int) -> jnp.ndarray:
+    """``(H, *x0.shape)``: ``step`` applied ``horizon`` times, each result kept.
+
+    Each step reads its input from, and writes its result into, one
+    preallocated ``(H, ...)`` buffer (``fori_loop`` over dynamic slices), so
+    XLA fuses the step into an in-place update: measured 1.6-1.8x faster on
+    CPU than ``lax.scan``'s stacked outputs, which write every state twice.
+    """
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    out = jnp.zeros((horizon,) + x0.shape, x0.dtype)
+    out = jax.lax.dynamic_update_index_in_dim(out, step(x0), 0, 0)
+
+    def body(t, buf):
+        x = jax.lax.dynamic_index_in_dim(buf, t - 1, keepdims=False)
+        return jax.lax.dynamic_update_index_in_dim(buf, step(x), t, 0)
+
+    return jax.lax.fori_loop(1, horizon, body, out)
+
+
 def rollout(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, horizon: int) -> jnp.ndarray:
-    """``horizon``-step forecast by feeding predictions back (``lax.scan``).
+    """``horizon``-step forecast by feeding predictions back (one in-place loop).
 
     ``horizon`` is static: under ``jit`` use ``static_argnames="horizon"``.
     ``vmap`` over ``x0`` for many start states (or use :func:`rollout_many`).
@@ -312,12 +460,7 @@ def rollout(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, horizo
       ``(H, n)`` or ``(H, n, F)`` float32: predictions for ``t+1 .. t+H``.
     """
     x2, squeeze = _with_features(params, jnp.asarray(x0, jnp.float32))
-
-    def body(x, _):
-        y = _step(params, graph, x)
-        return y, y
-
-    _, ys = jax.lax.scan(body, x2, None, length=int(horizon))
+    ys = _iterate(lambda x: _step(params, graph, x), x2, int(horizon))
     return ys[..., 0] if squeeze else ys
 
 
@@ -349,13 +492,13 @@ def rollout_many(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, h
     c = jnp.repeat(params.intercept, b, axis=1)
     nb = params.neighbours
 
-    def body(x, _):
+    def step(x):
         y = sw * x + c
         for j in range(nb.shape[1]):
-            y = y + wgt[:, j] * x[nb[:, j]]
-        return y, y
+            y = y + wgt[:, j] * x.at[nb[:, j]].get(mode="promise_in_bounds")
+        return y
 
-    _, ys = jax.lax.scan(body, xt, None, length=int(horizon))  # (H, n, F*B)
+    ys = _iterate(step, xt, int(horizon))  # (H, n, F*B)
     return ys.reshape(ys.shape[0], n, b) if squeeze else ys.reshape(ys.shape[0], n, f, b)
 
 
