@@ -132,7 +132,11 @@ def forecast_section(files: list[Path]) -> list[str]:
                     row += " " + " / ".join(f"{x:.3f}" for x in PAPER_FORECAST[(h, metric)]) + " |"
                 out.append(row)
         fit = {m: d.get("fit_s", {}).get(m) for _, d in docs for m in d.get("fit_s", {})}
-        out += ["", "Fit seconds: " + ", ".join(f"{m} {fit[m]:.1f}" for m in models if fit.get(m) is not None), ""]
+        cached = any(d.get("compile_cache") for _, d in docs)
+        note = (" (the JAX models' times include XLA compilation unless JAX's persistent compilation cache, on "
+                "in these runs, already held their shapes; see docs/forecasting.md)") if cached else ""
+        out += ["", "Fit seconds: " + ", ".join(f"{m} {fit[m]:.1f}" for m in models if fit.get(m) is not None)
+                + note, ""]
     out.append("Commands: " + "; ".join(f"`{d['command'] if d['command'] != 'forecast' else 'mtjax-bench forecast'} --data {Path(d['data']).name} "
                                        f"--models {','.join(d['models'])} --target {d['target']}`" for docs in meta.values() for _, d in docs))  # fmt: skip
     return out

@@ -91,6 +91,10 @@ class RVFleet:
         self._rng = np.random.default_rng(seed)
         self._key = jax.random.PRNGKey(seed)
         self._table = routing.distance_table(graph) if graph.n_segments <= config.table_max_segments else None
+        # Without a table, the Gauss-Seidel sweep order (topology only) is built once per network here
+        # instead of inside every scoring call (about a third of a cold call on a 14k-segment grid).
+        self._order = routing.sweep_order(graph) if self._table is None else None
+        self._width = max(routing.max_degree(graph), routing.max_degree(graph, reverse=True))  # static, for jit
         self._score = jax.jit(routing.score_tasks, static_argnames=("width", "max_sources"))
         self._pseudonyms: dict[int, tuple[int, int]] = {}  # pseudonym -> (row, shortage)
         self._used: set[int] = set()
@@ -173,7 +177,8 @@ class RVFleet:
         score = self._score(
             self.graph, padded(private.segment[pairs_rv], np.int32), padded(sh, np.int32),
             padded(private.destination[pairs_rv], np.int32), padded(private.remaining_m[pairs_rv], np.float32),
-            jnp.asarray(np.pad(valid, (0, pad))), table=self._table,
+            jnp.asarray(np.pad(valid, (0, pad))), table=self._table, order=self._order,
+            width=self._width,
         )  # fmt: skip
         score = np.asarray(score)[:p]
         score = np.where(score > self.config.max_score_m, np.inf, score)

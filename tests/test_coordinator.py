@@ -101,9 +101,10 @@ def test_coordinator__aimed_tasks_go_to_approaches_from_donors_within_budget():
         CoordinatorConfig(aim="approaches")
 
 
-def test_rv_side__unreachable_shortage_scores_inf_and_is_never_assigned():
+@pytest.mark.parametrize("table_max_segments", [4000, 0])  # all-pairs table, or searches with the cached order
+def test_rv_side__unreachable_shortage_scores_inf_and_is_never_assigned(table_max_segments):
     g = _graph()
-    fleet = RVFleet(g, RVSideConfig())
+    fleet = RVFleet(g, RVSideConfig(table_max_segments=table_max_segments))
     c = Coordinator(g, CoordinatorConfig(target=0.5, horizon=0, hops=1))
     c.receive_reports(_reports([(1, 0.9, 3), (5, 0.1, 1)]))
     tasks = c.plan()
@@ -119,9 +120,10 @@ def test_rv_side__unreachable_shortage_scores_inf_and_is_never_assigned():
     assert rows == [(0, 5)]
 
 
-def test_rv_side__score_matches_paper_formula():
+@pytest.mark.parametrize("table_max_segments", [4000, 0])
+def test_rv_side__score_matches_paper_formula(table_max_segments):
     g = _graph()
-    fleet = RVFleet(g)
+    fleet = RVFleet(g, RVSideConfig(table_max_segments=table_max_segments))
     tasks = RerouteTasks(round=1, task_id=[7], shortage=[5], donor=[1])
     # on 1, destination 4 via 2-3-4 (300 m); via 5: Dis = 0 (5 follows 1), new = 5 + 4 = 200 m
     priv = RVPrivate(row=np.array([0]), segment=np.array([1], np.int32), destination=np.array([4], np.int32),
