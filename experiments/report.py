@@ -132,6 +132,11 @@ def forecast_section(files: list[Path]) -> list[str]:
                     row += " " + " / ".join(f"{x:.3f}" for x in PAPER_FORECAST[(h, metric)]) + " |"
                 out.append(row)
         fit = {m: d.get("fit_s", {}).get(m) for _, d in docs for m in d.get("fit_s", {})}
+        if "dcrnn" in models:
+            size = next((d["info"]["dcrnn"].get("size") for _, d in docs if "dcrnn" in d.get("info", {})), None)
+            ran = (f"{size['layers']} layers x {size['units']} units, K = {size['diffusion_steps']}" if size
+                   else "not recorded in its result file (see the command in docs/forecasting.md)")
+            out += ["", f"DCRNN size: {ran}; the published size is 2 layers x 64 units, K = 2."]
         cached = any(d.get("compile_cache") for _, d in docs)
         note = (" (the JAX models' times include XLA compilation unless JAX's persistent compilation cache, on "
                 "in these runs, already held their shapes; see docs/forecasting.md)") if cached else ""

@@ -241,15 +241,16 @@ def test_fit__huber_matches_numpy_irls(fit):
     np.testing.assert_allclose(np.asarray(propagation.arc_weights(params, graph))[:, 0], alpha, atol=3e-3)
 
 
-@pytest.mark.parametrize("options", [{}, {"self_loop": False}, {"huber": 0.05, "iterations": 2},
-                                     {"observed_inputs": False}])
+@pytest.mark.parametrize("options", [{"self_loop": False}, {"huber": 0.05, "iterations": 2, "observed_inputs": False}])
 def test_fit__buckets_match_the_wide_layout(options):
-    graph = random_graph(2)
-    x = simulate(graph, 2, features=1 if options else 2)
-    x = x[..., 0] if options else x
+    graph = random_graph(2, n=16, m=30)  # small: the wide layout compiles every moment pair of WIDTH slots
+    features = 2 if "huber" not in options else 1  # two features (and no self term), or Huber on a target-only mask
+    x = simulate(graph, 2, features=features)
+    x = x[..., 0] if features == 1 else x
     mask = np.random.default_rng(2).random(x.shape[:3]) > 0.2
-    wide = _fit(graph, x, mask, width=WIDTH, **options)  # traced graph, no buckets: every segment WIDTH slots
-    own = propagation.fit(graph, x, mask, width=WIDTH, chunk=37, **options)  # concrete: buckets computed here
+    width = propagation.max_degree(graph)
+    wide = _fit(graph, x, mask, width=width, **options)  # traced graph, no buckets: every segment `width` slots
+    own = propagation.fit(graph, x, mask, width=width, chunk=37, **options)  # concrete: buckets computed here
     for a, b in zip(wide, own):
         np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=2e-4)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -59,3 +61,21 @@ def test_physics_section__targets_compare_the_best_controller_with_the_best_base
     assert "| morning | 95% | tl | 50.0 | phase | 20.0 | 0.40x | 0.40x |" in text
     assert "90 / 80 vs 100 / 80 (fewer) | 0 | phase 0 | ≤ 0.6x TL | no |" in text
     assert (tmp_path / "coordination_city_priority.png").stat().st_size > 1000
+
+
+def test_forecast_section__says_which_dcrnn_size_ran_and_whether_the_cache_was_on(tmp_path):
+    from experiments.report import forecast_section
+
+    def doc(models, info, cache):
+        res = {m: {"10": {"mae": 0.1, "rmse": 0.2, "mape": 0.3}} for m in models}
+        return {"command": "forecast", "data": "d/colorado_v2", "split": "by run", "windows": 3, "horizons": [10],
+                "target": "rv_rate", "models": models, "results": res, "fit_s": {m: 1.0 for m in models},
+                "info": info, "compile_cache": cache}
+
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(doc(["var", "propagation"], {}, True)))
+    b.write_text(json.dumps(doc(["dcrnn"], {"dcrnn": {"size": {"layers": 2, "units": 64, "diffusion_steps": 2}}}, False)))
+    text = "\n".join(forecast_section([a, b]))
+    assert "DCRNN size: 2 layers x 64 units, K = 2" in text and "compilation cache" in text
+    b.write_text(json.dumps(doc(["dcrnn"], {"dcrnn": {}}, False)))
+    assert "not recorded" in "\n".join(forecast_section([b]))

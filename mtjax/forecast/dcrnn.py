@@ -482,7 +482,8 @@ class DcrnnForecaster:
                 break
         info = {"epochs_run": epochs_run, "best_epoch": best[2], "best_val_mae": best[0],
                 "batches_per_epoch": n_batches, "train_windows": int(len(train_idx)),
-                "teacher_prob_end": teacher_probability(step, cfg.ss_decay)}
+                "teacher_prob_end": teacher_probability(step, cfg.ss_decay),
+                "size": {"layers": cfg.layers, "units": cfg.units, "diffusion_steps": cfg.diffusion_steps}}
         return FittedDcrnn(cfg, jax.tree_util.tree_map(jnp.asarray, best[1]), support, mean, std, n, info)
 
     def load(self, path: str | os.PathLike, graph: RoadGraph) -> FittedDcrnn:

@@ -34,6 +34,7 @@ trailing axis (in and out), which measured faster than ``vmap`` over
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import NamedTuple
 
@@ -215,6 +216,21 @@ def fit(
         buckets = (0,) * w + (n,)
     if sum(buckets) != n or len(buckets) != w + 1:
         raise ValueError(f"buckets must hold {w + 1} counts summing to {n} segments, got {tuple(buckets)}")
+    m = None if mask is None else jnp.broadcast_to(jnp.asarray(mask, bool), (r, t, n))
+    # One compiled call (inlined under an outer jit): called eagerly, the op-by-op setup took ~16 s.
+    return _fit_compiled(graph, x, m, self_loop=bool(self_loop), ridge=float(ridge), width=w, chunk=int(chunk),
+                         observed_inputs=bool(observed_inputs), huber=None if huber is None else float(huber),
+                         iterations=int(iterations), buckets=tuple(int(b) for b in buckets))
+
+
+@functools.partial(jax.jit, static_argnames=("self_loop", "ridge", "width", "chunk", "observed_inputs", "huber",
+                                             "iterations", "buckets"))
+def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *, self_loop: bool, ridge: float,
+                  width: int, chunk: int, observed_inputs: bool, huber: float | None, iterations: int,
+                  buckets: tuple[int, ...]) -> PropagationParams:
+    """:func:`fit` on checked inputs: ``x (R, T, n, F)``, ``mask (R, T, n)`` or ``None``."""
+    r, t, n, f = x.shape
+    w = width
     pred, pmask, _ = padded_neighbours(graph, width=w)
     groups = _buckets(pred, pmask, tuple(buckets), self_loop)
 
@@ -222,7 +238,7 @@ def fit(
     flat_x = x.reshape(rows, n, f)
     nan_mask = mask is not None and observed_inputs
     if mask is not None:
-        m = jnp.broadcast_to(jnp.asarray(mask, bool), (r, t, n)).reshape(rows, n)
+        m = mask.reshape(rows, n)
     # A fixed per-segment shift (the mean where observed) keeps the one-pass
     # float32 moment sums accurate; the exact weighted centring is applied
     # afterwards, which leaves the intercept unpenalised.
