@@ -167,6 +167,14 @@ class SimState:
         rerouting = _option(libsumo, "device.rerouting.probability")
         self.routes = RouteBook(libsumo.vehicle, self._names, self._edge_index, cache=not (rerouting and float(rerouting) > 0))
         self._collisions: tuple[float, list[Collision]] | None = None
+        # The per-vehicle getters, called on SWIG's C functions directly: libsumo's Python wrappers
+        # (``vehicle.getSpeed`` -> ``_libsumo.vehicle_getSpeed``) cost about a fifth of each read.
+        raw, veh = getattr(libsumo, "_libsumo", None), libsumo.vehicle
+        self._get_road = getattr(raw, "vehicle_getRoadID", veh.getRoadID)
+        self._get_speed = getattr(raw, "vehicle_getSpeed", veh.getSpeed)
+        self._get_lane_pos = getattr(raw, "vehicle_getLanePosition", veh.getLanePosition)
+        c_pos = getattr(raw, "vehicle_getPosition", None)
+        self._get_pos = (lambda ids: map(c_pos, ids, repeat(False))) if c_pos else (lambda ids: map(veh.getPosition, ids))
 
     @property
     def time_s(self) -> float:
@@ -205,7 +213,8 @@ class SimState:
     def snapshot(self) -> Snapshot:
         """Reads every vehicle once into numpy arrays.
 
-        Three libsumo getters per vehicle (road, position, speed), the fastest
+        Three libsumo getters per vehicle (road, position, speed; SWIG's C functions
+        called directly, without libsumo's forwarding wrappers), the fastest
         way measured here (``benchmarks/shell_overhead.py``); with
         ``lane_positions`` a fourth (lane position) and, for the vehicles inside
         a junction only, their lane (NaN / -1 otherwise). Waiting time is
@@ -219,11 +228,11 @@ class SimState:
         if self.reader == "subscriptions":
             road, pos, speed, lane_pos = self._read_subscriptions(ids)
         else:
-            road = map(veh.getRoadID, ids)
-            pos = np.array(list(map(veh.getPosition, ids)), dtype=np.float32).reshape(n, 2)
-            speed = np.fromiter(map(veh.getSpeed, ids), dtype=np.float32, count=n)
+            road = map(self._get_road, ids)
+            pos = np.array(list(self._get_pos(ids)), dtype=np.float32).reshape(n, 2)
+            speed = np.fromiter(map(self._get_speed, ids), dtype=np.float32, count=n)
             if self.lane_positions:
-                lane_pos = np.fromiter(map(veh.getLanePosition, ids), dtype=np.float32, count=n)
+                lane_pos = np.fromiter(map(self._get_lane_pos, ids), dtype=np.float32, count=n)
             else:
                 lane_pos = np.full(n, np.nan, dtype=np.float32)
         segment = np.fromiter(map(self._edge_index.get, road, repeat(-1)), dtype=np.int32, count=n)
