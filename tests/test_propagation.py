@@ -102,6 +102,8 @@ def test_fit__rank_deficient_and_unobserved_segments_stay_finite(fit):
     for leaf in params:
         assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
     assert int(params.n_obs[5]) == 0 and float(params.intercept[5, 0]) == 0.0
+    # no data: the segment holds its value (CONST), it does not fall to 0
+    assert float(params.self_weight[5, 0]) == 1.0 and float(jnp.abs(params.weight[5]).max()) == 0.0
     y = propagation.predict(params, graph, jnp.asarray(x[0, 10, :, 0]))
     assert np.all(np.isfinite(np.asarray(y)))
 

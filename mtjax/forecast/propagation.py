@@ -63,8 +63,9 @@ class PropagationParams(NamedTuple):
       self_weight: ``(n_segments, F) float32`` self term (0 if
         ``self_loop=False``).
       intercept: ``(n_segments, F) float32`` ``c_e``.
-      n_obs: ``(n_segments,) int32`` transitions used in the fit (0: the
-        segment has no data and predicts 0).
+      n_obs: ``(n_segments,) int32`` transitions used in the fit. A segment
+        with fewer than its coefficients (regressors + 1) holds its value
+        (self term 1, the rest 0: CONST), or predicts 0 without a self term.
     """
 
     neighbours: jnp.ndarray
@@ -368,12 +369,17 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
         nbm = jnp.concatenate([jnp.ones((n, 1), bool), pmask], axis=1)
     else:
         nb, nbm = pred, pmask
-    seen = cnt > 0
+    # A segment with fewer observed transitions than coefficients (regressors + intercept) has no
+    # unique fit (any exact fit of its few points is one, and some explode when rolled out): it holds
+    # its value instead (CONST: self term 1, the rest 0), or predicts 0 without a self term.
+    seen = cnt >= nbm.sum(1) + 1
     coef = jnp.where(seen[:, None, None], coef, 0.0)
     # y = coef . (z - zshift) + icpt + yshift.
     zshift = jnp.where(nbm[:, :, None], shift[nb], 0.0)  # (n, k, F)
     intercept = icpt + shift - jnp.einsum("nfk,nkf->nf", coef, zshift)
     intercept = jnp.where(seen[:, None], intercept, 0.0)
+    if self_loop:
+        coef = coef.at[:, :, 0].set(jnp.where(seen[:, None], coef[:, :, 0], 1.0))
     coef = jnp.transpose(coef, (0, 2, 1))  # (n, k, F)
     self_weight = coef[:, 0, :] if self_loop else jnp.zeros((n, f))
     weight = jnp.where(pmask[:, :, None], coef[:, off:, :], 0.0)
