@@ -314,8 +314,9 @@ def format_table(report: dict[str, Any]) -> str:
         lines.append(row)
     lines.append("* best per row (lowest); MAPE skips points whose truth is 0")
     if "compile_cache" in report:
-        lines.append("fit s / predict s include XLA compilation unless the persistent compilation cache "
-                     + ("(on) already held these shapes" if report["compile_cache"] else "was on (it was off)"))
+        lines.append("fit s / predict s include XLA compilation"
+                     + (" unless JAX's persistent compilation cache (on) already held these shapes"
+                        if report["compile_cache"] else " (persistent compilation cache off)"))
     for m, msg in report["errors"].items():
         lines.append(f"{m} failed: {msg}")
     return "\n".join(lines)

@@ -93,8 +93,8 @@ class RVFleet:
         self._table = routing.distance_table(graph) if graph.n_segments <= config.table_max_segments else None
         # Without a table, the Gauss-Seidel sweep order (topology only) is built once per network here
         # instead of inside every scoring call (about a third of a cold call on a 14k-segment grid).
-        self._order = routing.sweep_order(graph) if self._table is None else None
         self._width = max(routing.max_degree(graph), routing.max_degree(graph, reverse=True))  # static, for jit
+        self._order = routing.sweep_order(graph, width=self._width) if self._table is None else None
         self._score = jax.jit(routing.score_tasks, static_argnames=("width", "max_sources"))
         self._pseudonyms: dict[int, tuple[int, int]] = {}  # pseudonym -> (row, shortage)
         self._used: set[int] = set()

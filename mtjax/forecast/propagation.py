@@ -97,11 +97,16 @@ def degree_buckets(graph: RoadGraph, width: int | None = None) -> tuple[int, ...
     Raises:
       ValueError: if the graph is traced.
     """
-    w = max_degree(graph) if width is None else int(width)
     if isinstance(graph.receivers, jax.core.Tracer):
         raise ValueError("graph is traced: call degree_buckets outside jit and pass the result as buckets=")
+    w = max_degree(graph) if width is None else int(width)
     indeg = np.minimum(np.bincount(np.asarray(graph.receivers), minlength=graph.n_segments), w)
     return tuple(int(c) for c in np.bincount(indeg, minlength=w + 1))
+
+
+def _upper_pairs(k: int) -> list[tuple[int, int]]:
+    """Index pairs ``(a, b)``, ``a <= b``, of the upper triangle of a ``(k+1, k+1)`` moment matrix of ``[z, y]``."""
+    return [(a, b) for a in range(k + 1) for b in range(a, k + 1)]
 
 
 class _Bucket(NamedTuple):
@@ -231,8 +236,7 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
                   buckets: tuple[int, ...]) -> PropagationParams:
     """:func:`fit` on checked inputs: ``x (R, T, n, F)``, ``mask (R, T, n)`` or ``None``."""
     r, t, n, f = x.shape
-    w = width
-    pred, pmask, _ = padded_neighbours(graph, width=w)
+    pred, pmask, _ = padded_neighbours(graph, width=width)
     groups = _buckets(pred, pmask, tuple(buckets), self_loop)
 
     rows = r * t  # the runs laid end to end; transition (i, i+1) is valid unless i ends a run
@@ -273,15 +277,17 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
             ob = None
         return b[:, :-1], b[:, 1:], (None if ob is None else ob[:, :-1]), (None if ob is None else ob[:, 1:]), valid
 
+    # Row indices into a block's (F*n, c) layout, per bucket: regressors (F*m, k), their mask, targets (F*m,).
     feat = n * jnp.arange(f, dtype=jnp.int32)
+    flat = [((g.nb[None] + feat[:, None, None]).reshape(-1, g.nb.shape[1]), jnp.tile(g.nbm, (f, 1)),
+             (g.rows[None] + feat[:, None]).reshape(-1)) for g in groups]
 
-    def columns(g: _Bucket, xc, yc, mc, oc, valid):
+    def columns(gi: int, xc, yc, mc, oc, valid):
         """Regressor columns ``k x (F*m, c)`` (0 where padded), the target, row weights ``(F*m, c)``."""
+        g, (flat_nb, nbm_f, flat_rows) = groups[gi], flat[gi]
         k = g.nb.shape[1]
-        flat_nb = (g.nb[None] + feat[:, None, None]).reshape(-1, k)  # (F*m, k)
-        nbm_f = jnp.tile(g.nbm, (f, 1))
         cols = [jnp.where(nbm_f[:, j:j + 1], xc[flat_nb[:, j]], 0.0) for j in range(k)]
-        y = yc[(g.rows[None] + feat[:, None]).reshape(-1)]
+        y = yc[flat_rows]
         ok = valid[None, :]
         if oc is not None:
             ok = ok & oc[g.rows]
@@ -299,7 +305,7 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
             out = []
             for gi, (g, (s0, s1, s2)) in enumerate(zip(groups, carry)):
                 k = g.nb.shape[1]
-                u, wf = columns(g, xc, yc, mc, oc, valid)
+                u, wf = columns(gi, xc, yc, mc, oc, valid)
                 if fits is not None:
                     cf, ic = fits[gi]
                     res = u[k] - ic
@@ -307,24 +313,22 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
                         res = res - cf[:, j:j + 1] * u[j]
                     wf = wf * jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(res), 1e-12))
                 wu = [wf * a for a in u]
-                pairs = [(a, b) for a in range(k + 1) for b in range(a, k + 1)]  # upper triangle of [z, y]
                 # One fused multiply-reduce per column pair, along the contiguous axis.
                 out.append((s0 + wf.sum(1), s1 + jnp.stack([a.sum(1) for a in wu]),
-                            s2 + jnp.stack([jnp.sum(wu[a] * u[b], axis=1) for a, b in pairs])))
+                            s2 + jnp.stack([jnp.sum(wu[a] * u[b], axis=1) for a, b in _upper_pairs(k)])))
             return tuple(out)
 
         init = []
         for g in groups:
             mf, k = f * g.rows.shape[0], g.nb.shape[1]
-            init.append((jnp.zeros((mf,)), jnp.zeros((k + 1, mf)), jnp.zeros(((k + 1) * (k + 2) // 2, mf))))
+            init.append((jnp.zeros((mf,)), jnp.zeros((k + 1, mf)), jnp.zeros((len(_upper_pairs(k)), mf))))
         return jax.lax.fori_loop(0, n_blocks, body, tuple(init))
 
     def solve(g: _Bucket, s0, s1, s2):
         """``coef (m, F, k)`` and shifted ``icpt (m, F)`` from one bucket's sums."""
         mseg, k = g.nb.shape
-        pairs = [(a, b) for a in range(k + 1) for b in range(a, k + 1)]
         full = [[None] * (k + 1) for _ in range(k + 1)]
-        for p, (a, b) in enumerate(pairs):
+        for p, (a, b) in enumerate(_upper_pairs(k)):
             full[a][b] = full[b][a] = s2[p]
         s2 = jnp.transpose(jnp.stack([jnp.stack(row) for row in full]).reshape(k + 1, k + 1, f, mseg), (3, 2, 0, 1))
         s1 = jnp.transpose(s1.reshape(k + 1, f, mseg), (2, 1, 0))
@@ -356,7 +360,7 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
 
     # Back to the full (n, 1 + W) regressor layout, then to the original units.
     off = 1 if self_loop else 0
-    kf = w + off
+    kf = width + off
     coef = jnp.zeros((n, f, kf))
     icpt = jnp.zeros((n, f))
     cnt = jnp.zeros((n,))
