@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import hashlib
 import io
 import json
@@ -91,8 +92,19 @@ class CoordinationJob:
             from experiments.hybrid import selection_version
 
             spec["hybrid_selection"] = selection_version()
+        spec.update(controller_identity(self.method))
         blob = json.dumps(spec, sort_keys=True)
         return f"{self.scenario}_{self.method}_r{self.rv_rate}_s{self.seed}_" + hashlib.sha256(blob.encode()).hexdigest()[:8]
+
+
+def controller_identity(method: str) -> dict:
+    """``{"controller": version}`` for methods that run the reservation controller (its behaviour keys their jobs);
+    ``{}`` for the rest, so their keys from before the version existed stay valid."""
+    if method in RESERVATION_METHODS + LEARNED_METHODS:
+        from sumo_shell.phase_control import CONTROLLER_VERSION
+
+        return {"controller": CONTROLLER_VERSION}
+    return {}
 
 
 def _scenario(net, job: CoordinationJob):
@@ -136,12 +148,10 @@ def _networks(base, job: CoordinationJob, keep_lights: tuple[str, ...], rv_contr
 
 def _only(layout, ids):
     """``layout`` with only the junctions ``ids`` controlled (the others listed as left uncontrolled)."""
-    from sumo_shell.junctions import JunctionLayout
-
     keep = set(ids)
     rest = {j.id: "not RV-controlled (hybrid selection)" for j in layout.controlled if j.id not in keep}
-    return JunctionLayout(
-        layout.path, tuple(j for j in layout.controlled if j.id in keep), {**layout.uncontrolled, **rest}, layout.crossing_m
+    return dataclasses.replace(
+        layout, controlled=tuple(j for j in layout.controlled if j.id in keep), uncontrolled={**layout.uncontrolled, **rest}
     )
 
 

@@ -29,9 +29,10 @@ _VERSION = 5  # bump when the calibration's controller or delay probe changes be
 
 def selection_version() -> str:
     """What changes a hybrid choice beyond the job's own fields (goes into hybrid jobs' keys)."""
-    from sumo_shell.phase_control import PhaseControlConfig
+    from sumo_shell.phase_control import CONTROLLER_VERSION, PhaseControlConfig
 
-    return f"v{_VERSION}-m{MARGIN}-s{CALIBRATION_SEED}-" + hashlib.sha256(repr(PhaseControlConfig()).encode()).hexdigest()[:8]
+    config = hashlib.sha256(repr(PhaseControlConfig()).encode()).hexdigest()[:8]
+    return f"v{_VERSION}-c{CONTROLLER_VERSION}-m{MARGIN}-s{CALIBRATION_SEED}-{config}"
 
 
 def choose(
@@ -60,8 +61,9 @@ def _cache_file(job) -> Path:
     from sumo_shell.default_net import cache_dir
 
     h = hashlib.sha256(Path(job.net).read_bytes())
-    from sumo_shell.phase_control import PhaseControlConfig
+    from sumo_shell.phase_control import CONTROLLER_VERSION, PhaseControlConfig
 
+    h.update(f"controller {CONTROLLER_VERSION}".encode())
     h.update(json.dumps([job.scenario, job.rv_rate, job.steps, CALIBRATION_SEED, job.physics, MARGIN, _VERSION]).encode())
     extra = {k: v for k, v in spec_fields(job).items() if k in ("demand_scale", "demand")}  # only where not the default
     if extra:

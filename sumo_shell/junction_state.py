@@ -42,6 +42,11 @@ class JunctionTables:
       crossing_m: ``(from segment, to segment) -> metres`` driven inside the junction between them.
       inner: per ``RoadNetwork.internal_lanes`` entry, ``(L, 4)`` columns junction (-1: not a
         controlled junction's), direction, offset along the chain m, chain length m (``internal`` as an array; float64).
+      stop_m: ``(L,) float32`` per internal lane of a controlled junction that ends at an internal junction (a left
+        turn's wait inside), its length m (where that wait is); -1 elsewhere.
+      stop_foes: ``(L, K) int32`` the internal lanes (``RoadNetwork.internal_lanes`` indices, -1 padded) whose
+        vehicles SUMO's drivers expect a vehicle waiting there to let pass.
+      stop_approaches: ``(L, A) int32`` the segments (-1 padded) whose approaching vehicles it must let pass there.
     """
 
     ids: tuple[str, ...]
@@ -51,6 +56,9 @@ class JunctionTables:
     internal: dict[str, tuple[int, int, float, float]]
     crossing_m: dict[tuple[int, int], float]
     inner: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float64))
+    stop_m: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    stop_foes: np.ndarray = field(default_factory=lambda: np.zeros((0, 1), np.int32))
+    stop_approaches: np.ndarray = field(default_factory=lambda: np.zeros((0, 1), np.int32))
 
     @property
     def n(self) -> int:
@@ -72,7 +80,29 @@ def junction_tables(layout: JunctionLayout, network: RoadNetwork) -> JunctionTab
     idx = network.index
     crossing = {(idx[a], idx[b]): m for (a, b), m in layout.crossing_m.items() if a in idx and b in idx}
     ids = tuple(j.id for j in layout.controlled)
-    return JunctionTables(ids, conflicts, mask, pair_move, internal, crossing, _inner_array(internal, network))
+    stop_m, stop_foes, stop_approaches = _internal_stops(layout, network)
+    return JunctionTables(ids, conflicts, mask, pair_move, internal, crossing, _inner_array(internal, network), stop_m,
+                          stop_foes, stop_approaches)  # fmt: skip
+
+
+def _internal_stops(layout: JunctionLayout, network: RoadNetwork) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``JunctionTables.stop_m``, ``stop_foes`` and ``stop_approaches`` for ``layout``'s controlled junctions."""
+    mine = {ln for j in layout.controlled for ln in j.internal_position}
+    mine |= {ln for j in layout.controlled if j.links is not None for ln in j.links.internal}
+    index, n_lanes = network.internal_index, len(network.internal_lanes)
+    rows = {}
+    for ln, (_, foes, inc) in layout.internal_stops.items():
+        if ln in mine and ln in index:
+            edges = sorted({network.index[e] for e in (x.rsplit("_", 1)[0] for x in inc) if e in network.index})
+            rows[index[ln]] = ([index[f] for f in foes if f in index], edges)
+    stop_m = np.full(n_lanes, -1.0, np.float32)
+    stop_foes = np.full((n_lanes, max([len(f) for f, _ in rows.values()] + [1])), -1, np.int32)
+    stop_approaches = np.full((n_lanes, max([len(e) for _, e in rows.values()] + [1])), -1, np.int32)
+    for k, (foes, edges) in rows.items():
+        stop_m[k] = layout.internal_stops[network.internal_lanes[k]][0]
+        stop_foes[k, : len(foes)] = foes
+        stop_approaches[k, : len(edges)] = edges
+    return stop_m, stop_foes, stop_approaches
 
 
 def _inner_array(internal: dict[str, tuple[int, int, float, float]], network: RoadNetwork) -> np.ndarray:
@@ -101,7 +131,8 @@ def link_tables(layout: JunctionLayout, network: RoadNetwork) -> JunctionTables:
         for lane, (g, off, total) in j.links.internal.items():
             internal[lane] = (k, g, off, total)
     return JunctionTables(
-        base.ids, base.conflicts, base.movement_mask, pair_move, internal, base.crossing_m, _inner_array(internal, network)
+        base.ids, base.conflicts, base.movement_mask, pair_move, internal, base.crossing_m, _inner_array(internal, network),
+        base.stop_m, base.stop_foes, base.stop_approaches,
     )
 
 

@@ -173,6 +173,10 @@ class JunctionLayout:
     controlled: tuple[ControlledJunction, ...]
     uncontrolled: dict[str, str]  # junction id -> reason
     crossing_m: dict[tuple[str, str], float] = field(default_factory=dict)  # (from, to) edge -> internal path, m
+    # internal lane that ends at an internal junction (a left turn's wait inside) -> (its length m, the internal
+    # lanes whose vehicles it must let pass there: SUMO's ``intLanes`` of that internal junction, and the
+    # approach lanes whose vehicles it must let pass: its ``incLanes`` other than the internal lane itself)
+    internal_stops: dict[str, tuple[float, tuple[str, ...], tuple[str, ...]]] = field(default_factory=dict)
 
     def by_id(self) -> dict[str, ControlledJunction]:
         return {j.id: j for j in self.controlled}
@@ -285,6 +289,7 @@ def _parse(path: Path):
     junctions: dict[str, dict] = {}
     conns: list[_Conn] = []
     internal_next: dict[str, str] = {}  # internal lane -> the next internal lane of its chain
+    stops: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {}  # lane before an internal junction -> its intLanes, incLanes
     for el in iter_net_elements(path):
         tag = el.tag
         if tag == "edge":
@@ -304,7 +309,13 @@ def _parse(path: Path):
                         "shape": good[0].get("shape"),
                     }
         elif tag == "junction":
-            if el.get("type") != "internal":
+            if el.get("type") == "internal":
+                foes = tuple((el.get("intLanes") or "").split())
+                inc = (el.get("incLanes") or "").split()
+                for lane in inc:
+                    if lane.startswith(":"):
+                        stops[lane] = (foes, tuple(x for x in inc if not x.startswith(":")))
+            else:
                 reqs = el.findall("request")
                 requests = {int(r.get("index")): r.get("foes", "") for r in reqs}
                 responses = {int(r.get("index")): r.get("response", "") for r in reqs}
@@ -335,7 +346,8 @@ def _parse(path: Path):
                         el.get("tl"),
                     )
                 )
-    return edges, edge_to, internal_len, junctions, conns, internal_next, internal_shape
+    internal_stops = {lane: (internal_len.get(lane, 0.0), foes, inc) for lane, (foes, inc) in stops.items()}
+    return edges, edge_to, internal_len, junctions, conns, internal_next, internal_shape, internal_stops
 
 
 def _request_indices(incoming: list[_Conn], inc_lanes: list[str]) -> dict[int, int]:
@@ -378,7 +390,7 @@ def load_junctions(
       NetworkError: file missing, malformed, or not a SUMO network.
     """
     path = Path(path)
-    edges, edge_to, internal_len, junctions, conns, internal_next, internal_shape = _parse(path)
+    edges, edge_to, internal_len, junctions, conns, internal_next, internal_shape, internal_stops = _parse(path)
     types = SIGNALIZED_TYPES | (PRIORITY_TYPES if include_priority else frozenset())
 
     touching: dict[str, list[str]] = {}
@@ -405,7 +417,8 @@ def load_junctions(
         else:
             controlled.append(result)
     return JunctionLayout(
-        path=path, controlled=tuple(controlled), uncontrolled=uncontrolled, crossing_m=_crossing_lengths(conns, internal_len, internal_next)
+        path=path, controlled=tuple(controlled), uncontrolled=uncontrolled,
+        crossing_m=_crossing_lengths(conns, internal_len, internal_next), internal_stops=internal_stops,
     )
 
 

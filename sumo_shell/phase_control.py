@@ -41,7 +41,12 @@ from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.state import Snapshot, StateView
 
-__all__ = ["PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m"]
+# bump when the controller's behaviour changes: jobs that ran it are keyed by it (their stored results stay valid)
+# 2, 3 (never shipped): first forms of 4; 4: granted RVs wait at internal stop lines for the vehicles SUMO's drivers
+# expect them to let pass. (5, measured and not shipped: a 2.0 s reservation margin.)
+CONTROLLER_VERSION = 4
+
+__all__ = ["CONTROLLER_VERSION", "PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m"]
 
 
 @dataclass(frozen=True)
@@ -80,6 +85,20 @@ def zone_length_m(speed_limit, comfort_decel: float, min_zone_m: float):
     """Control zone per approach: stopping distance at the limit plus 1 s reaction and 5 m, at least ``min_zone_m``."""
     v = np.asarray(speed_limit, np.float32)
     return np.maximum(v * v / (2.0 * comfort_decel) + v + 5.0, min_zone_m).astype(np.float32)
+
+
+def euler_brake_speed(room_m: float, decel: float, dt: float) -> float:
+    """The fastest speed for the next step from which braking at ``decel`` under SUMO's Euler update halts within
+    ``room_m`` metres, this step's move included: the largest ``v`` with ``dt * sum_i max(v - i decel dt, 0) <= room``."""
+    if room_m <= 0.0:
+        return 0.0
+    step = decel * dt
+    k = 1
+    while True:  # k positive terms: v in ((k - 1) step, k step]
+        v = (room_m / dt + step * k * (k - 1) / 2.0) / k
+        if v <= k * step + 1e-9:
+            return max(v, (k - 1) * step)
+        k += 1
 
 
 def euler_stop_m(speed, decel, dt: float):
@@ -185,6 +204,7 @@ class PhaseController:
         self.group_zone = zone_length_m(vmax, config.comfort_decel, config.min_zone_m)  # (J, G) by the faster side
         self.vmax = np.maximum(vmax * config.speed_factor_cap, 5.0).astype(np.float32)
         self.links = rs.LinkTables(*(jnp.asarray(a) for a in (length, foe, yields, span_from, span_to)))
+        self._length_np, self._foe_np, self._span_from_np, self._span_to_np = length, foe, span_from, span_to
         sets, set_mask = ph.stack_phase_sets([ph.phase_sets(j.conflicts, j.movement_mask) for j in layout.controlled])
         self.sets, self.set_mask = jnp.asarray(sets), jnp.asarray(set_mask)
         self._sets_np = sets
@@ -197,6 +217,9 @@ class PhaseController:
         )
         self._granted: dict[int, tuple[int, int, float]] = {}  # vid -> (junction, group, time granted)
         self._held: set[int] = set()
+        self._stops = _InternalStops(self.tables, network.internal_index)
+        self._at_stop: set[int] = set()  # granted RVs slowed for (or halted at) an internal stop line
+        self._recheck: dict[int, bool] = {}  # this step's grant check of RVs waiting at an internal stop
         self.counts = {"decisions": 0, "granted": 0, "refused": 0, "held": 0, "released_unstoppable": 0,
                        "permissive": 0, "revoked": 0, "phase_switches": 0}  # fmt: skip
         self.decide_s = 0.0
@@ -298,6 +321,7 @@ class PhaseController:
             _pad(jn, pad, -1), _pad(grp, pad, -1), _pad(dist, pad, 1e6), _pad(speed, pad, 0.0),
             _pad(self.vmax[jn, grp] if n_rows else np.zeros(0, np.float32), pad, 0.0),
             _pad(granted, pad, False), _pad(holdable, pad, False), _pad(np.ones(n_rows, bool), pad, False),
+            _pad(np.isin(snap.vid[rows], list(self._at_stop)), pad, False),
         )  # fmt: skip
         ok = np.zeros(0, bool)
         if cand.size:
@@ -307,8 +331,10 @@ class PhaseController:
             ok_all, blocker = self._grant(self.links, veh, c_row, c_mask, _pad(exit_free, pad, False))
             ok = np.asarray(ok_all)[: cand.size]
             self._tally_refusals(ok, np.asarray(blocker)[: cand.size], cand, exit_free, dist, speed, granted, step.is_rv, served)
+        self._recheck = self._check_waiting(step)
         beyond = np.setdiff1d(np.flatnonzero(holdable), cand)
         self._act(out, dt, snap, rows, jn, grp, dist, served, granted, cand, ok, step.stop_m, step.present, beyond)
+        self._yield_inside(out, step)
         self.lookahead.forget_absent(step.present)
         self.decide_s += time.perf_counter() - t0
         return out.build()
@@ -358,6 +384,111 @@ class PhaseController:
         out.speed(go_vids, RELEASE)
         out.speed(hold_vids, hold_speeds)
         out.speed(free_vids, RELEASE)
+
+    def _yield_inside(self, out: ActionList, step: "PhaseStep") -> None:
+        """Granted RVs wait at internal stop lines as SUMO's drivers expect (a left turn's wait inside a junction).
+
+        A human driver whose link must yield to an RV's at the entrance no longer does so once the RV is inside:
+        SUMO has the RV wait at the internal junction for the vehicles on that junction's foe lanes. So a granted
+        RV whose path has such a stop ahead is halted there while a vehicle on one of its foe lanes has not yet
+        left the area they share (one halted before that area does not count: it waits too). While it approaches,
+        it is slowed on the braking curve to that stop whenever such a vehicle is inside or a human driver is ready
+        to enter a foe lane (halted or slow just before its line), so it can halt there once that driver enters.
+        (Waiting at the stop for ready drivers too was measured: 2x the waiting, as they often wait for others.)
+        Once clear, its speed is released. An RV that cannot stop there any more is left alone. RVs are taken in
+        id order; one released this step counts as moving for the rest.
+        """
+        if not self._granted and not self._at_stop:
+            return
+        snap, rows, dt = step.snap, step.rows, step.dt
+        stops, cfg = self._stops, self.config
+        lane = np.where(step.approaching, -1, snap.internal_lane[rows])  # (R,) internal lane of rows inside
+        ready_lanes = np.zeros(stops.n_lanes + 1, bool)  # lanes a halted or slow human driver is about to enter
+        ready = step.approaching & ~step.is_rv & (step.dist <= _READY_M) & (step.speed < _READY_SPEED)
+        for r in np.flatnonzero(ready).tolist():
+            ready_lanes[stops.first_lanes(int(step.jn[r]), int(step.grp[r]))] = True
+        ready_lanes[-1] = False
+        row_of = {int(snap.vid[rows[r]]): r for r in range(rows.size)}
+        moving = step.speed >= 0.5
+        slowed, speeds = [], []
+        for vid in sorted(self._granted):
+            r = row_of.get(vid)
+            if r is None:
+                continue
+            speed = float(step.speed[r])
+            if step.approaching[r]:
+                to_stop, foes = stops.ahead(int(step.jn[r]), int(step.grp[r]))
+                d = float(step.dist[r]) + to_stop
+            else:
+                here = int(lane[r])
+                if here < 0 or stops.stop_m[here] < 0:
+                    continue
+                foes = stops.foes[here]
+                d = float(stops.stop_m[here] - snap.lane_pos[rows[r]])
+            if foes.size == 0:
+                continue
+            threat = self._blocked(step, r, np.flatnonzero(np.isin(lane, foes) & (np.arange(rows.size) != r)), moving)
+            threat = threat or not self._recheck.get(vid, True)
+            if step.approaching[r]:
+                threat = threat or bool(ready_lanes[foes].any())
+            if not threat or euler_stop_m(speed, cfg.max_decel, dt) > max(d - cfg.stop_margin_m, 0.0) + _STOP_TOL_M:
+                moving[r] = True  # released (or never held): it drives on
+                continue
+            v = euler_brake_speed(d - cfg.stop_margin_m, cfg.hold_decel, dt)
+            if v < 0.1:
+                v = 0.0
+            if v < speed + _BIND_ACCEL * dt:  # the curve binds (a cap above what it would drive is no command)
+                slowed.append(vid)
+                speeds.append(v)
+            moving[r] = v >= 0.5
+        kept = set(slowed)
+        release = [v for v in self._at_stop if v not in kept and v in step.present]
+        self._at_stop = kept
+        self.counts["internal_stop_steps"] = self.counts.get("internal_stop_steps", 0) + len(slowed)
+        out.speed(release, RELEASE)
+        out.speed(slowed, speeds)
+
+    def _check_waiting(self, step: "PhaseStep") -> dict[int, bool]:
+        """``{vid: clear}`` for the granted RVs waiting at an internal stop: whether each could clear the junction
+        before any vehicle approaching on the lanes that internal junction lets go first (SUMO's ``incLanes``) on a
+        conflicting link reaches its line at its present speed, ``_WAIT_MARGIN_S`` apart (the first window may have
+        passed while it waited). Ungranted RVs are held by the controller and do not count; vehicles inside are
+        ``_blocked``'s."""
+        snap, rows = step.snap, step.rows
+        waiting = np.flatnonzero(~step.approaching & step.granted & np.isin(snap.vid[rows], list(self._at_stop)))
+        if waiting.size == 0:
+            return {}
+        cfg = self.config.reservation
+        coming = np.flatnonzero(step.approaching & (~step.is_rv | step.granted))
+        out = {}
+        for r in waiting.tolist():
+            lane = int(snap.internal_lane[rows[r]])
+            segs = self._stops.approaches[lane]
+            x = coming[(step.jn[coming] == step.jn[r]) & np.isin(snap.segment[rows[coming]], segs[segs >= 0])]
+            x = x[self._foe_np[step.jn[r], step.grp[x], step.grp[r]]]
+            if x.size == 0:
+                out[int(snap.vid[rows[r]])] = True
+                continue
+            remaining = float(self._length_np[step.jn[r], step.grp[r]] + step.dist[r] + cfg.vehicle_m)
+            v0 = float(step.speed[r])
+            t_clear = _cover_s(remaining, v0, max(cfg.ego_v_floor, v0), cfg.ego_accel)
+            t_in = step.dist[x] / np.maximum(step.speed[x], 1.0)
+            out[int(snap.vid[rows[r]])] = bool((t_in >= t_clear + _WAIT_MARGIN_S).all())
+        return out
+
+    def _blocked(self, step: "PhaseStep", ego: int, others: np.ndarray, moving: np.ndarray) -> bool:
+        """Whether a vehicle inside (rows ``others``, on the ego's foe lanes) has not yet left the area it shares
+        with the ego's link group and is not halted before it."""
+        if others.size == 0:
+            return False
+        j, ge, gx = int(step.jn[ego]), int(step.grp[ego]), step.grp[others]
+        progress = -step.dist[others]  # metres driven inside
+        shared = self._foe_np[j, gx, ge]
+        start = np.where(shared, self._span_from_np[j, gx, ge], 0.0)
+        end = np.where(shared, self._span_to_np[j, gx, ge], self._length_np[j, gx])
+        left = progress - self.config.reservation.vehicle_m >= end
+        waiting_before = ~moving[others] & (progress < start)
+        return bool((~left & ~waiting_before).any())
 
     def _tally_refusals(self, ok, blocker, cand, exit_free, dist, speed, granted, is_rv, served) -> None:
         """Why Gos were refused: ``refused_by`` counts per reason (for diagnostics and the report)."""
@@ -433,6 +564,58 @@ class PhaseController:
 
     def stats(self) -> dict:
         return {**self.counts, "controlled_junctions": self.tables.n, "decide_s": round(self.decide_s, 3)}
+
+
+_WAIT_MARGIN_S = 1.0  # s: an RV leaving an internal stop clears before an approaching foe arrives, this far apart
+_READY_M = 8.0  # m: a human driver this close to its line ...
+_READY_SPEED = 3.0  # m/s: ... and this slow may enter as soon as the RV it yielded to is inside
+_STOP_TOL_M = 0.05  # m: an RV this far past its halting point still counts as halted there
+_BIND_ACCEL = 2.6  # m/s^2: a speed command above speed + this * dt would not slow the RV
+
+
+def _cover_s(dist: float, v0: float, vcap: float, accel: float) -> float:
+    """Seconds to drive ``dist`` m from ``v0`` accelerating at ``accel`` up to ``vcap`` m/s (host-side scalar)."""
+    if dist <= 0.0:
+        return 0.0
+    t1 = max(vcap - v0, 0.0) / accel
+    d1 = v0 * t1 + 0.5 * accel * t1 * t1
+    if dist <= d1:
+        return (math.sqrt(v0 * v0 + 2.0 * accel * dist) - v0) / accel
+    return t1 + (dist - d1) / max(vcap, 1e-3)
+
+
+class _InternalStops:
+    """Static lookups of the internal stop lines (``JunctionTables.stop_m`` / ``stop_foes``) by link group."""
+
+    def __init__(self, tables, internal_index: dict[str, int]) -> None:
+        self.n_lanes = tables.stop_m.shape[0]
+        self.stop_m = tables.stop_m
+        self.foes = np.where(tables.stop_foes >= 0, tables.stop_foes, self.n_lanes)  # padding -> a spare empty lane
+        self.approaches = tables.stop_approaches  # (L, A) segments, -1 padded
+        self._first: dict[tuple[int, int], np.ndarray] = {}
+        self._ahead: dict[tuple[int, int], tuple[float, np.ndarray]] = {}
+        first: dict[tuple[int, int], list[int]] = {}
+        ahead: dict[tuple[int, int], list[tuple[float, np.ndarray]]] = {}
+        for lane, (k, g, offset, _) in tables.internal.items():
+            i = internal_index.get(lane)
+            if i is None:
+                continue
+            if offset <= 1e-6:
+                first.setdefault((k, g), []).append(i)
+            if self.stop_m[i] >= 0:
+                ahead.setdefault((k, g), []).append((float(offset + self.stop_m[i]), self.foes[i]))
+        self._first = {key: np.asarray(v, np.int64) for key, v in first.items()}
+        for key, items in ahead.items():
+            self._ahead[key] = (min(d for d, _ in items), np.unique(np.concatenate([f for _, f in items])))
+        self._none = np.zeros(0, np.int64)
+
+    def first_lanes(self, junction: int, group: int) -> np.ndarray:
+        """Internal lane indices a vehicle of ``group`` enters first."""
+        return self._first.get((junction, group), self._none)
+
+    def ahead(self, junction: int, group: int) -> tuple[float, np.ndarray]:
+        """``(metres from the line to the nearest internal stop of the group, foe lanes of all its stops)``."""
+        return self._ahead.get((junction, group), (0.0, self._none))
 
 
 def _pad(a: np.ndarray, pad: int, value) -> np.ndarray:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 from typing import Iterable
 from xml.sax.saxutils import quoteattr
@@ -82,10 +83,8 @@ def unsignalized(
     ids = [j.id for j in original.controlled if j.id not in keep]
     kept = {i: "keeps its lights (hybrid selection)" for i in sorted(keep)}
     if not ids:
-        return net, JunctionLayout(original.path, (), {**original.uncontrolled, **kept}, original.crossing_m)
+        return net, replace(original, controlled=(), uncontrolled={**original.uncontrolled, **kept})
     path = unsignalized_net_path(net.path, ids, cache=cache)
     layout = load_junctions(path, only=ids)
-    merged = JunctionLayout(
-        layout.path, layout.controlled, {**original.uncontrolled, **layout.uncontrolled, **kept}, layout.crossing_m
-    )
+    merged = replace(layout, uncontrolled={**original.uncontrolled, **layout.uncontrolled, **kept})
     return load_network(path), merged

@@ -166,3 +166,111 @@ def test_phase_controller__under_allgreen_counts_on_no_yielding():
     net, layout = unsignalized(load_network(default_network()))
     assert np.asarray(PhaseController(net, layout).links.yields).any()
     assert not np.asarray(PhaseController(net, layout, yields_by_rules=False).links.yields).any()
+
+
+def _left_turn_controller(tmp_path):
+    """A PhaseController on the unsignalized cross of ``cross_and_t``, and its left turn from the east's lanes."""
+    from sumo_shell.network import load_network
+    from sumo_shell.phase_control import PhaseController
+    from sumo_shell.unsignalize import unsignalized
+    from tests.helpers_sumo import cross_and_t
+
+    net, layout = unsignalized(load_network(cross_and_t(tmp_path, "traffic_light")))
+    ctrl = PhaseController(net, layout)
+    c = next(j for j in layout.controlled if j.id == "C")
+    first = next(m.internal_lanes[0] for m in c.movements if m.internal_lanes[0] in layout.internal_stops)  # a left turn
+    return net, layout, ctrl, first
+
+
+def _step(ctrl, snap, jn, grp, dist, approaching):
+    from sumo_shell.actions import ActionList
+    from sumo_shell.phase_control import PhaseStep
+
+    n = snap.vid.size
+    z = np.zeros(n, np.float32)
+    return PhaseStep(snap, 1.0, None, None, set(range(n)), ActionList(), np.zeros(0, np.int64), np.arange(n),
+                     np.asarray(jn, np.int32), np.asarray(grp, np.int32), np.asarray(dist, np.float32), snap.speed,
+                     np.array([True] + [False] * (n - 1)), np.zeros(n, np.int32), z, np.ones(n, bool),
+                     np.asarray(approaching, bool), snap.is_rv, np.zeros(0, np.int64), z, 0, z, np.zeros((1, 8), bool))  # fmt: skip
+
+
+def _snap(lane_idx, pos, speed, is_rv):
+    from sumo_shell.state import Snapshot
+
+    n = len(pos)
+    f = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    return Snapshot(10.0, np.arange(n, dtype=np.int32), np.where(np.asarray(lane_idx) >= 0, -1, 0).astype(np.int32), f(pos),
+                    f(np.zeros(n)), f(np.zeros(n)), f(speed), f(np.zeros(n)), np.asarray(is_rv), np.asarray(lane_idx, np.int32))  # fmt: skip
+
+
+def _inside_step(ctrl, net, lane: str, pos: float, speed: float, foe_lane: str | None):
+    """A PhaseStep with a granted RV (vid 0) inside on ``lane`` and, on ``foe_lane``, a human driver (vid 1)."""
+    k, g, off, _ = ctrl.tables.internal[lane]
+    lanes = [net.internal_index[lane]] + ([net.internal_index[foe_lane]] if foe_lane else [])
+    n = len(lanes)
+    snap = _snap(lanes, [pos, 3.0][:n], [speed, 5.0][:n], [True, False][:n])
+    return _step(ctrl, snap, [k] * n, [g] * n, [-(off + pos), -3.0][:n], [False] * n)
+
+
+def test_phase_controller__granted_rv_waits_at_the_internal_stop_while_a_foe_lane_is_occupied(tmp_path):
+    from sumo_shell.actions import RELEASE
+
+    net, layout, ctrl, first = _left_turn_controller(tmp_path)
+    stop_len, foes, _ = layout.internal_stops[first]
+    ctrl._granted[0] = (0, 0, 0.0)
+    # a human driver on one of the internal junction's foe lanes: the RV is braked to halt before the stop line
+    step = _inside_step(ctrl, net, first, 1.0, 3.0, foes[0])
+    ctrl._yield_inside(step.out, step)
+    acts = step.out.build()
+    assert acts.speed_vid.tolist() == [0]
+    v = float(acts.speed[0])
+    assert 0.0 <= v < 3.0 + 2.6 and v <= stop_len - 1.0 - ctrl.config.stop_margin_m + 1e-4  # one step stays before it
+    assert 0 in ctrl._at_stop
+    # the foe lane clear again: the speed is released
+    step = _inside_step(ctrl, net, first, 1.0 + v, v, None)
+    ctrl._yield_inside(step.out, step)
+    acts = step.out.build()
+    assert acts.speed_vid.tolist() == [0] and float(acts.speed[0]) == RELEASE and not ctrl._at_stop
+    # an RV too fast to stop before the line is left alone
+    step = _inside_step(ctrl, net, first, 0.5, 40.0, foes[0])
+    ctrl._yield_inside(step.out, step)
+    assert step.out.build().speed_vid.size == 0
+
+
+def test_phase_controller__granted_rv_approaching_slows_for_a_human_driver_ready_to_enter_a_foe_lane(tmp_path):
+    net, layout, ctrl, first = _left_turn_controller(tmp_path)
+    k, g, _, _ = ctrl.tables.internal[first]
+    foes = {net.internal_index[f] for f in layout.internal_stops[first][1]}
+    h = next(q for q in range(ctrl.links.length_m.shape[1]) if set(ctrl._stops.first_lanes(k, q).tolist()) & foes)
+    ctrl._granted[0] = (k, g, 0.0)
+    # the RV 20 m before its line at 12 m/s; a human driver halted 2 m before a line whose first lane is a foe lane
+    step = _step(ctrl, _snap([-1, -1], [100.0, 100.0], [12.0, 0.0], [True, False]), [k, k], [g, h], [20.0, 2.0], [True, True])
+    ctrl._yield_inside(step.out, step)
+    acts = step.out.build()
+    assert acts.speed_vid.tolist() == [0] and float(acts.speed[0]) < 12.0  # on the braking curve to the internal stop
+    # the human driver far away and driving: no command
+    ctrl._at_stop.clear()
+    step = _step(ctrl, _snap([-1, -1], [100.0, 10.0], [12.0, 12.0], [True, False]), [k, k], [g, h], [20.0, 90.0], [True, True])
+    ctrl._yield_inside(step.out, step)
+    assert step.out.build().speed_vid.size == 0
+
+
+def test_phase_controller__rv_waiting_at_an_internal_stop_leaves_only_before_a_priority_approach_arrives(tmp_path):
+    net, layout, ctrl, first = _left_turn_controller(tmp_path)
+    k, g, off, _ = ctrl.tables.internal[first]
+    lane = net.internal_index[first]
+    segs = [int(x) for x in ctrl.tables.stop_approaches[lane] if x >= 0]
+    assert segs  # the approaches the internal junction lets go first (SUMO's incLanes)
+    h = next(q for q in range(ctrl.links.length_m.shape[1])
+             if ctrl._foe_np[k, q, g] and (k, q) in {ctrl.tables.pair_move[p] for p in ctrl.tables.pair_move if p[0] == segs[0]})  # fmt: skip
+    ctrl._granted[0] = (k, g, 0.0)
+    ctrl._at_stop.add(0)
+
+    def clear(hv_dist: float, hv_speed: float) -> bool:
+        snap = _snap([lane, -1], [4.0, 50.0], [0.0, hv_speed], [True, False])
+        snap = snap._replace(segment=np.array([-1, segs[0]], np.int32))
+        step = _step(ctrl, snap, [k, k], [g, h], [-(off + 4.0), hv_dist], [False, True])
+        return ctrl._check_waiting(step)[0]
+
+    assert not clear(40.0, 13.9)  # arrives in about 3 s: the halted RV could not clear before it
+    assert clear(400.0, 13.9)  # about 29 s away: it can go

@@ -87,7 +87,7 @@ def test_junctions__t_junction_masks(small_layout):
 
 def test_junctions__request_order_matches_link_index(small_nets):
     """Without ``linkIndex`` (priority junctions) rows follow incLanes order; check it on a TL net."""
-    edges, edge_to, internal_len, junctions, conns, internal_next, _ = jn._parse(small_nets["tl"])
+    edges, edge_to, internal_len, junctions, conns, internal_next, _, _ = jn._parse(small_nets["tl"])
     for jid in ("C", "T"):
         incoming = [c for c in conns if edge_to.get(c.frm) == jid]
         with_tl = jn._request_indices(incoming, junctions[jid]["incLanes"])
@@ -145,3 +145,21 @@ def test_junctions__not_a_network(tmp_path):
     bad.write_text("<routes/>")
     with pytest.raises(NetworkError, match="not a SUMO network"):
         load_junctions(bad)
+
+
+def test_junctions__internal_stops_are_sumos_internal_junctions(small_nets):
+    import xml.etree.ElementTree as ET
+
+    layout = load_junctions(small_nets["tl"])
+    root = ET.parse(small_nets["tl"]).getroot()
+    length = {ln.get("id"): float(ln.get("length")) for e in root.iter("edge") for ln in e.iter("lane")}
+    expected = {}
+    for j in root.iter("junction"):
+        if j.get("type") == "internal":
+            inc = j.get("incLanes").split()
+            for lane in inc:
+                if lane.startswith(":"):
+                    expected[lane] = (length[lane], tuple(j.get("intLanes").split()), tuple(x for x in inc if x[0] != ":"))
+    assert expected and layout.internal_stops == expected
+    first, _ = layout.by_id()["C"].movements[1].internal_lanes  # the left turn from the east waits halfway
+    assert first in layout.internal_stops and layout.internal_stops[first][1]

@@ -151,12 +151,13 @@ class CoordinationSweepJob(_SpecJob):
         cfg = super().config()
         if cfg.get("keep_lights", 0) is None:
             del cfg["keep_lights"]  # the calibration's choice: keys of jobs from before the option stay valid
-        from experiments.coordination import HYBRID_METHODS
+        from experiments.coordination import HYBRID_METHODS, controller_identity
 
         if cfg.get("method") in HYBRID_METHODS:
             from experiments.hybrid import selection_version
 
             cfg["hybrid_selection"] = selection_version()  # the calibration's code and settings
+        cfg.update(controller_identity(cfg.get("method", "")))  # the reservation controller's behaviour
         return cfg
 
     def run(self, folder: Path) -> tuple[dict, list[str]]:

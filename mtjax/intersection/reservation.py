@@ -24,8 +24,8 @@ ungranted RV that the controller can still hold is skipped (``holdable``), and
 so is a vehicle whose link must yield to the ego's by SUMO's rules while it
 can still stop at its line (``stop distance = v^2 / (2 decel) + v * reaction``)
 or, inside the junction, waits halted before the shared area. A granted RV
-still before its line is bounded as it drives (``ego_*``); once inside, as a
-foe (it may be slowed there).
+still before its line is bounded as it drives (``ego_*``); once inside, or
+when the controller slows it (``slowed``), as a foe.
 A counted foe blocks the Go unless one window ends ``margin_s`` before the
 other begins, and an ego is granted only once it clears within ``horizon_s``
 (the host tracks foes over ``foe_reach_m``). Candidates are taken in the order given (``lax.scan``), each
@@ -111,6 +111,8 @@ class Vehicles(NamedTuple):
       granted: ``(N,) bool`` holds a reservation (a granted Go not yet through).
       holdable: ``(N,) bool`` an RV the controller holds unless it grants it.
       mask: ``(N,) bool`` real rows.
+      slowed: ``(N,) bool`` or None: a granted RV the controller slows before its line (for an internal stop), so
+        it is bounded as a foe, not as a granted RV driving as planned.
     """
 
     junction: jax.Array
@@ -121,6 +123,7 @@ class Vehicles(NamedTuple):
     granted: jax.Array
     holdable: jax.Array
     mask: jax.Array
+    slowed: jax.Array | None = None
 
 
 def _cover_time(dist, v0, vcap, accel):
@@ -204,7 +207,10 @@ def grant(tables: LinkTables, veh: Vehicles, cand_row, cand_mask, exit_free, par
         f_in, f_out_foe = _area_window(veh.dist_m, veh.speed, veh.vmax, f_from, f_to, params, False)
         _, f_out_ego = _area_window(veh.dist_m, veh.speed, veh.vmax, f_from, f_to, params, True)
         # a granted RV still before its line drives as planned; once inside it may be slowed: a foe's bound
-        f_out = jnp.where(granted_now & (veh.dist_m > 0.0), f_out_ego, f_out_foe)
+        as_planned = granted_now & (veh.dist_m > 0.0)
+        if veh.slowed is not None:
+            as_planned = as_planned & ~veh.slowed
+        f_out = jnp.where(as_planned, f_out_ego, f_out_foe)
         # yielding by SUMO's rules happens at the line (approaching) or halted before the area (inside)
         approaching = veh.dist_m > 0.0
         can_stop = jnp.where(
