@@ -46,7 +46,8 @@ from sumo_shell.state import Snapshot, StateView
 # expect them to let pass. (5, measured and not shipped: a 2.0 s reservation margin.)
 CONTROLLER_VERSION = 4
 
-__all__ = ["CONTROLLER_VERSION", "PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m"]
+__all__ = ["CONTROLLER_VERSION", "PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m",
+           "euler_brake_speed"]
 
 
 @dataclass(frozen=True)

@@ -62,6 +62,23 @@ def test_euler_stop__matches_a_step_by_step_brake():
         assert float(euler_stop_m(v, 4.5, 1.0)) == pytest.approx(x, abs=1e-4)
 
 
+def test_euler_brake_speed__is_the_fastest_speed_that_still_halts_within_the_room():
+    from sumo_shell.phase_control import euler_brake_speed
+
+    def driven(v: float, decel: float) -> float:  # this step at v, then braking at decel (SUMO's Euler update)
+        x = 0.0
+        while v > 0:
+            x += v
+            v = max(v - decel, 0.0)
+        return x
+
+    assert euler_brake_speed(0.0, 3.5, 1.0) == 0.0
+    for room in (0.3, 1.44, 3.5, 5.0, 7.64, 20.0, 120.0):
+        v = euler_brake_speed(room, 3.5, 1.0)
+        assert driven(v, 3.5) == pytest.approx(room, abs=1e-6)  # exactly the room ...
+        assert driven(v + 0.05, 3.5) > room  # ... and no faster
+
+
 # --- the command line ----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def allgreen_checkpoint(tmp_path_factory):

@@ -176,6 +176,18 @@ def test_reservation__grants_in_one_call_enter_the_next_ones_reservation():
     assert ok == [True, False]  # the second conflicts with the first's fresh grant
 
 
+def test_reservation__a_granted_rv_the_controller_slows_is_bounded_as_a_foe():
+    t = tables(**CROSS)
+    # the major-road RV holds a reservation, 2 m from its line at 6 m/s; the minor-road ego is 100 m out at 14 m/s.
+    # Driving as planned (2 m/s^2 up to 14 m/s) the RV clears well before the ego arrives; slowed by the
+    # controller (for an internal stop) it is bounded as a foe (1 m/s^2), and might still be there
+    planned = vehicles(group=[1, 0], dist=[100.0, 2.0], speed=[14.0, 6.0], granted=[False, True])
+    slowed = planned._replace(slowed=jnp.asarray([False, True]))
+    assert _grant(t, planned, [0]) == ([True], [-1])
+    assert _grant(t, slowed, [0]) == ([False], [1])
+    assert _grant(t, slowed._replace(slowed=jnp.asarray([False, False])), [0]) == ([True], [-1])
+
+
 def test_reservation__exit_room_and_horizon_refuse_without_a_blocker():
     t = tables(**CROSS)
     v = vehicles(group=[0, 1], dist=[2.0, 300.0], speed=[5.0, 5.0])
