@@ -318,11 +318,12 @@ class PhaseController:
         cand = cand[order]
         n_rows = rows.size
         exit_free = self._exit_free(snap, jn, grp)
+        at_stop = np.isin(snap.vid[rows], list(self._at_stop))  # (R,) slowed for an internal stop last step
         veh = rs.Vehicles(
             _pad(jn, pad, -1), _pad(grp, pad, -1), _pad(dist, pad, 1e6), _pad(speed, pad, 0.0),
             _pad(self.vmax[jn, grp] if n_rows else np.zeros(0, np.float32), pad, 0.0),
             _pad(granted, pad, False), _pad(holdable, pad, False), _pad(np.ones(n_rows, bool), pad, False),
-            _pad(np.isin(snap.vid[rows], list(self._at_stop)), pad, False),
+            _pad(at_stop, pad, False),
         )  # fmt: skip
         ok = np.zeros(0, bool)
         if cand.size:
@@ -332,7 +333,7 @@ class PhaseController:
             ok_all, blocker = self._grant(self.links, veh, c_row, c_mask, _pad(exit_free, pad, False))
             ok = np.asarray(ok_all)[: cand.size]
             self._tally_refusals(ok, np.asarray(blocker)[: cand.size], cand, exit_free, dist, speed, granted, step.is_rv, served)
-        self._recheck = self._check_waiting(step)
+        self._recheck = self._check_waiting(step, at_stop)
         beyond = np.setdiff1d(np.flatnonzero(holdable), cand)
         self._act(out, dt, snap, rows, jn, grp, dist, served, granted, cand, ok, step.stop_m, step.present, beyond)
         self._yield_inside(out, step)
@@ -449,32 +450,28 @@ class PhaseController:
         out.speed(release, RELEASE)
         out.speed(slowed, speeds)
 
-    def _check_waiting(self, step: "PhaseStep") -> dict[int, bool]:
-        """``{vid: clear}`` for the granted RVs waiting at an internal stop: whether each could clear the junction
-        before any vehicle approaching on the lanes that internal junction lets go first (SUMO's ``incLanes``) on a
-        conflicting link reaches its line at its present speed, ``_WAIT_MARGIN_S`` apart (the first window may have
-        passed while it waited). Ungranted RVs are held by the controller and do not count; vehicles inside are
-        ``_blocked``'s."""
+    def _check_waiting(self, step: "PhaseStep", at_stop: np.ndarray) -> dict[int, bool]:
+        """``{vid: clear}`` for the granted RVs waiting at an internal stop (``at_stop``: ``(R,) bool`` rows the
+        controller slowed last step): whether each could clear the junction before any vehicle approaching on the
+        lanes that internal junction lets go first (SUMO's ``incLanes``) on a conflicting link reaches its line
+        at its present speed, ``_WAIT_MARGIN_S`` apart (the first window may have passed while it waited).
+        Ungranted RVs are held by the controller and do not count; vehicles inside are ``_blocked``'s."""
         snap, rows = step.snap, step.rows
-        waiting = np.flatnonzero(~step.approaching & step.granted & np.isin(snap.vid[rows], list(self._at_stop)))
+        waiting = np.flatnonzero(~step.approaching & step.granted & at_stop)
         if waiting.size == 0:
             return {}
-        cfg = self.config.reservation
+        # the reservation's bound for a granted RV: ego_accel up to max(ego_v_floor, v), no approach cap here
+        length = self._length_np[step.jn[waiting], step.grp[waiting]]
+        t_clear = np.asarray(rs.clear_time_max(step.dist[waiting], step.speed[waiting], length, np.inf,
+                                               self.config.reservation, ego=True, halted_inside_never=False))
         coming = np.flatnonzero(step.approaching & (~step.is_rv | step.granted))
         out = {}
-        for r in waiting.tolist():
-            lane = int(snap.internal_lane[rows[r]])
-            segs = self._stops.approaches[lane]
+        for r, t in zip(waiting.tolist(), t_clear.tolist()):
+            segs = self._stops.approaches[int(snap.internal_lane[rows[r]])]
             x = coming[(step.jn[coming] == step.jn[r]) & np.isin(snap.segment[rows[coming]], segs[segs >= 0])]
             x = x[self._foe_np[step.jn[r], step.grp[x], step.grp[r]]]
-            if x.size == 0:
-                out[int(snap.vid[rows[r]])] = True
-                continue
-            remaining = float(self._length_np[step.jn[r], step.grp[r]] + step.dist[r] + cfg.vehicle_m)
-            v0 = float(step.speed[r])
-            t_clear = _cover_s(remaining, v0, max(cfg.ego_v_floor, v0), cfg.ego_accel)
             t_in = step.dist[x] / np.maximum(step.speed[x], 1.0)
-            out[int(snap.vid[rows[r]])] = bool((t_in >= t_clear + _WAIT_MARGIN_S).all())
+            out[int(snap.vid[rows[r]])] = bool((t_in >= t + _WAIT_MARGIN_S).all())
         return out
 
     def _blocked(self, step: "PhaseStep", ego: int, others: np.ndarray, moving: np.ndarray) -> bool:
@@ -574,17 +571,6 @@ _STOP_TOL_M = 0.05  # m: an RV this far past its halting point still counts as h
 _BIND_ACCEL = 2.6  # m/s^2: a speed command above speed + this * dt would not slow the RV
 
 
-def _cover_s(dist: float, v0: float, vcap: float, accel: float) -> float:
-    """Seconds to drive ``dist`` m from ``v0`` accelerating at ``accel`` up to ``vcap`` m/s (host-side scalar)."""
-    if dist <= 0.0:
-        return 0.0
-    t1 = max(vcap - v0, 0.0) / accel
-    d1 = v0 * t1 + 0.5 * accel * t1 * t1
-    if dist <= d1:
-        return (math.sqrt(v0 * v0 + 2.0 * accel * dist) - v0) / accel
-    return t1 + (dist - d1) / max(vcap, 1e-3)
-
-
 class _InternalStops:
     """Static lookups of the internal stop lines (``JunctionTables.stop_m`` / ``stop_foes``) by link group."""
 
@@ -593,8 +579,6 @@ class _InternalStops:
         self.stop_m = tables.stop_m
         self.foes = np.where(tables.stop_foes >= 0, tables.stop_foes, self.n_lanes)  # padding -> a spare empty lane
         self.approaches = tables.stop_approaches  # (L, A) segments, -1 padded
-        self._first: dict[tuple[int, int], np.ndarray] = {}
-        self._ahead: dict[tuple[int, int], tuple[float, np.ndarray]] = {}
         first: dict[tuple[int, int], list[int]] = {}
         ahead: dict[tuple[int, int], list[tuple[float, np.ndarray]]] = {}
         for lane, (k, g, offset, _) in tables.internal.items():
@@ -606,8 +590,8 @@ class _InternalStops:
             if self.stop_m[i] >= 0:
                 ahead.setdefault((k, g), []).append((float(offset + self.stop_m[i]), self.foes[i]))
         self._first = {key: np.asarray(v, np.int64) for key, v in first.items()}
-        for key, items in ahead.items():
-            self._ahead[key] = (min(d for d, _ in items), np.unique(np.concatenate([f for _, f in items])))
+        self._ahead = {key: (min(d for d, _ in items), np.unique(np.concatenate([f for _, f in items])))
+                       for key, items in ahead.items()}
         self._none = np.zeros(0, np.int64)
 
     def first_lanes(self, junction: int, group: int) -> np.ndarray:

@@ -287,7 +287,7 @@ def test_phase_controller__rv_waiting_at_an_internal_stop_leaves_only_before_a_p
         snap = _snap([lane, -1], [4.0, 50.0], [0.0, hv_speed], [True, False])
         snap = snap._replace(segment=np.array([-1, segs[0]], np.int32))
         step = _step(ctrl, snap, [k, k], [g, h], [-(off + 4.0), hv_dist], [False, True])
-        return ctrl._check_waiting(step)[0]
+        return ctrl._check_waiting(step, np.array([True, False]))[0]
 
     assert not clear(40.0, 13.9)  # arrives in about 3 s: the halted RV could not clear before it
     assert clear(400.0, 13.9)  # about 29 s away: it can go
