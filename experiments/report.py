@@ -218,6 +218,7 @@ def route_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) -> list
                     fmt(*mean_ci(red)[:2], digits=1, pct=True), fmt(*mean_ci(common)[:2], digits=1, pct=True),
                     " / ".join(heads), fmt(*mean_ci(rer)[:2], digits=0)]  # fmt: skip
             out.append("| " + " | ".join(row) + " |")
+        out += [""] + _definition_table(cells, net_path, keys, [m for m in ("paper", "ours", "aimed", "floor") if m in methods])
         figs = []
         p = grouped_bars(groups, bars, fig_dir / f"rs_avg_si_{name}.png", ylabel="average shortage index",
                          title=f"{name}: average shortage index, mean ± 95 % CI over seeds")  # fmt: skip
@@ -240,6 +241,52 @@ def route_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) -> list
             out += [f"![{caption}]({rel}/{Path(p).name})", f"*{caption}; {made_by}.*", ""]
     out += ["Paper: the average shortage index falls with our method, by up to 69.4 % (scenario 3, 50 % RV rate).", ""]
     return out
+
+
+# crowdsensed (the coordinator's own estimates) is left out: the shortest-route baseline runs no coordinator
+_DEFINITION_COLUMNS = ("vehicle_weighted", "fixed_set", "segment_time_mean", "common_segments", "pair_mean", "cumulative")
+
+
+def _definition_si(result: dict, base: dict, definition: str) -> float | None:
+    """One run's shortage index under ``definition``, the set-based ones against its seed's ``base`` run:
+    ``fixed_set`` over the segments that held vehicles in the baseline (a segment empty in this run counts 0),
+    ``common_segments`` over those that held vehicles in both."""
+    from experiments.figures import as_array
+
+    if definition in ("fixed_set", "common_segments"):
+        b, v = as_array(base["per_segment_si"]), as_array(result["per_segment_si"])
+        keep = np.isfinite(b) if definition == "fixed_set" else np.isfinite(b) & np.isfinite(v)
+        return float(np.where(np.isfinite(v), v, 0.0)[keep].mean()) if keep.any() else None
+    return result["shortage"].get(definition)
+
+
+def _definition_table(cells: dict, net_path: str, keys: list, methods: list[str]) -> list[str]:
+    """Markdown: each method's paired reduction against the baseline (``1 - SI_m / SI_baseline``, mean ± 95 % CI
+    over seeds) under every shortage definition; ``–`` where runs from before a definition lack it."""
+    if not methods:
+        return []
+    out = ["Reduction against the shortest-route baseline under every shortage definition (paired per seed; "
+           "positive: less shortage). *fixed set*: the segments that held vehicles in the seed's baseline run, a "
+           "segment the method's run left empty counting 0; *common segments*: those that held vehicles in both "
+           "runs; *cumulative*: per segment RV-steps over vehicle-steps of the run, then the index.", "",
+           "| scenario | target | method | seeds | " + " | ".join(d.replace("_", " ") for d in _DEFINITION_COLUMNS) + " |",
+           "|---|---|---|---|" + "---|" * len(_DEFINITION_COLUMNS)]  # fmt: skip
+    for scen, target in keys:
+        base = cells.get((net_path, scen, target, "baseline"), {})
+        for m in methods:
+            runs = {sd: r for sd, r in cells.get((net_path, scen, target, m), {}).items() if sd in base}
+            if not runs:
+                continue
+            row = [scen, f"{target:.0%}", m, str(len(runs))]
+            for d in _DEFINITION_COLUMNS:
+                red = []
+                for sd, r in runs.items():
+                    b, v = _definition_si(base[sd], base[sd], d), _definition_si(r, base[sd], d)
+                    if b and v is not None:
+                        red.append(1 - v / b)
+                row.append(fmt(*mean_ci(red)[:2], digits=1, pct=True) if red else "–")
+            out.append("| " + " | ".join(row) + " |")
+    return out + [""]
 
 
 # ------------------------------------------------------------- coordination

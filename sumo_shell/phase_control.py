@@ -12,7 +12,10 @@ Per step (``on_step``), host side:
 4. actions: a granted RV gets speed mode 7 (it ignores approaching foes'
    right-of-way, still brakes for vehicles inside the junction) and drives;
    a refused RV that can still stop is held with a braking speed command; one
-   that cannot is handed back to SUMO's rules. A granted RV's reservation
+   that cannot is handed back to SUMO's rules. An RV behind another vehicle in
+   its zone is kept on the braking curve to its line, so it can still stop once
+   it leads. A re-checked reservation that clashes is revoked while the RV can
+   still stop (always, when it is halted at its line). A granted RV's reservation
    ends when it is on a segment past the junction (speed mode back to 31).
 
 The control zone of an approach is sized to its speed limit: ``v^2 / (2 b) +
@@ -36,15 +39,20 @@ import numpy as np
 from mtjax.intersection import phases as ph
 from mtjax.intersection import reservation as rs
 from sumo_shell.actions import RELEASE, SPEED_MODE_DEFAULT, SPEED_MODE_RIGHT_OF_WAY, ActionList, Actions
-from sumo_shell.junction_state import RouteLookahead, bucket_size, inner_vehicles, link_tables
+from sumo_shell.junction_state import RouteLookahead, bucket_size, inner_vehicles, lane_leaders, link_tables
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.state import Snapshot, StateView
 
 # bump when the controller's behaviour changes: jobs that ran it are keyed by it (their stored results stay valid)
 # 2, 3 (never shipped): first forms of 4; 4: granted RVs wait at internal stop lines for the vehicles SUMO's drivers
-# expect them to let pass. (5, measured and not shipped: a 2.0 s reservation margin.)
-CONTROLLER_VERSION = 4
+# expect them to let pass. (5, measured and not shipped: a 2.0 s reservation margin.) 6: an RV slowed for an internal
+# stop never clears the areas it reaches (it may halt there), and the reservation margin 1.5 s instead of 2.5 s
+# (measured, not shipped). 7 (not shipped): 6, and only RVs that lead their lane ask for a Go. 8 (measured, not
+# shipped): 7, an RV behind another in its zone is kept able to stop even on a served movement, and a granted RV halted
+# at its line loses its Go when a foe clashes. 9: 8 with the 2.5 s margin again (1.5 s let granted RVs brake hard at
+# their line for foes still inside, and the vehicles behind them collided outside the junction).
+CONTROLLER_VERSION = 9
 
 __all__ = ["CONTROLLER_VERSION", "PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m",
            "euler_brake_speed"]
@@ -120,7 +128,8 @@ class PhaseStep(NamedTuple):
     inside), ``move`` the movement (-1: a right or U-turn), ``wait`` halted seconds on the approach, ``served``
     by the phase, ``cand`` the rows that decide this step (zone RVs before their line), ``stop_m`` stopping
     distance, ``zone`` the control zone of each row's approach, m; ``served_set`` ``(J, 8) bool`` the movements
-    each junction's phase serves. ``agents``: the candidates a policy decides for (not yet granted, a movement the phase holds).
+    each junction's phase serves; ``leads`` ``(R,) bool`` False for a zone RV with another vehicle between it and its line
+    (None: all lead). ``agents``: the candidates a policy decides for (not yet granted, a movement the phase holds).
     """
 
     snap: Snapshot
@@ -146,6 +155,7 @@ class PhaseStep(NamedTuple):
     pad: int
     zone: np.ndarray
     served_set: np.ndarray
+    leads: np.ndarray | None = None
 
     @property
     def agents(self) -> np.ndarray:
@@ -278,6 +288,14 @@ class PhaseController:
         zone = np.maximum(zone, zone_length_m(speed, self.config.comfort_decel, self.config.min_zone_m))
         is_rv = snap.is_rv[rows]
         cand = np.flatnonzero(approaching & is_rv & (dist <= zone))
+        # a new Go only for an RV that leads its lane (one behind a vehicle waiting at the line cannot cross first)
+        fresh = cand[~granted[cand]]
+        leads = np.ones(n_rows, bool)
+        if fresh.size:
+            to_line = np.full(snap.vid.size, np.inf)
+            to_line[rows[fresh]] = dist[fresh]
+            leads[fresh] = lane_leaders(state, snap, to_line, rows[fresh])
+            cand = np.union1d(cand[granted[cand]], fresh[leads[fresh]])
         served = served | (move < 0)  # right and U-turns: never held by the phase, still reserved
         # can it still stop at the line? a held RV may brake up to its vType's decel, a new hold only up to hold_decel
         held_now = np.fromiter((int(v) in self._held for v in vids), bool, count=vids.size)
@@ -285,7 +303,7 @@ class PhaseController:
         stop_m = euler_stop_m(speed, decel, dt) + self.config.stop_slack_m
         self.decide_s += time.perf_counter() - t0
         return PhaseStep(snap, dt, appr, inner, present, out, near, rows, jn, grp, dist, speed, granted, move, wait,
-                         served, approaching, is_rv, cand, stop_m, pad, zone, served_set)  # fmt: skip
+                         served, approaching, is_rv, cand, stop_m, pad, zone, served_set, leads)  # fmt: skip
 
     def act(self, step: "PhaseStep", go: np.ndarray | None = None, *, halt: bool = True) -> Actions:
         """The step's actions: each candidate asks for a reservation, by the phase rule or by ``go``.
@@ -313,7 +331,9 @@ class PhaseController:
             self.counts["policy_stop"] = self.counts.get("policy_stop", 0) + int((~go).sum())
         # an ungranted RV that can still stop is held at its line; beyond its zone the hold is only the braking
         # curve's speed cap (it binds only for a vehicle faster than the zone assumes), so it can stop once there
-        holdable = step.approaching & step.is_rv & ~granted & (dist >= step.stop_m) & ~served
+        # (and one behind another vehicle in its zone, even on a served movement, so it can still stop once it leads)
+        leads = np.ones(rows.size, bool) if step.leads is None else step.leads
+        holdable = step.approaching & step.is_rv & ~granted & (dist >= step.stop_m) & (~served | ~leads)
         order = np.lexsort((dist[cand], ~served[cand], ~granted[cand])) if cand.size else np.zeros(0, np.int64)
         cand = cand[order]
         n_rows = rows.size
@@ -347,7 +367,7 @@ class PhaseController:
         for k, r in enumerate(cand.tolist()):
             vid = int(snap.vid[rows[r]])
             if granted[r]:  # a reservation checked again: kept, or revoked while the RV can still stop
-                if ok[k] or dist[r] < stop_m[r]:
+                if ok[k] or (dist[r] < stop_m[r] and snap.speed[rows[r]] >= _HALTED):  # a halted RV can always stay
                     continue
                 del self._granted[vid]
                 revoked.append(vid)
@@ -564,6 +584,7 @@ class PhaseController:
         return {**self.counts, "controlled_junctions": self.tables.n, "decide_s": round(self.decide_s, 3)}
 
 
+_HALTED = 0.5  # m/s: a granted RV slower than this at its line can still keep from entering (its Go is revoked)
 _WAIT_MARGIN_S = 1.0  # s: an RV leaving an internal stop clears before an approaching foe arrives, this far apart
 _READY_M = 8.0  # m: a human driver this close to its line ...
 _READY_SPEED = 3.0  # m/s: ... and this slow may enter as soon as the RV it yielded to is inside

@@ -76,7 +76,11 @@ def reference_grant(t, veh, cand, cmask, exit_free):
             e_in = _arrive(veh["dist"][e] + ea, veh["speed"][e], veh["vmax"][e])
             e_out = _clear(veh["dist"][e] + ea, veh["speed"][e], eb - ea, veh["vmax"][e], True)
             f_in = _arrive(veh["dist"][f] + fa, veh["speed"][f], veh["vmax"][f])
-            f_out = _clear(veh["dist"][f] + fa, veh["speed"][f], fb - fa, veh["vmax"][f], granted[f] and veh["dist"][f] > 0)
+            slowed = bool(veh.get("slowed", [False] * n)[f])
+            f_out = _clear(veh["dist"][f] + fa, veh["speed"][f], fb - fa, veh["vmax"][f],
+                           granted[f] and veh["dist"][f] > 0 and not slowed)
+            if slowed:
+                f_out = 1e9  # braked towards a halt: it may stay in the area
             if not (e_out + P.margin_s <= f_in or f_out + P.margin_s <= e_in):
                 ok = False
         granted[e] = granted[e] or ok
@@ -103,6 +107,7 @@ def vehicles(**cols):
         jnp.asarray(base["dist"], jnp.float32), jnp.asarray(base["speed"], jnp.float32),
         jnp.asarray(base["vmax"], jnp.float32), jnp.asarray(base["granted"], bool),
         jnp.asarray(base["holdable"], bool), jnp.asarray(base["mask"], bool),
+        jnp.asarray(base["slowed"], bool) if "slowed" in base else None,
     )  # fmt: skip
 
 
@@ -188,6 +193,19 @@ def test_reservation__a_granted_rv_the_controller_slows_is_bounded_as_a_foe():
     assert _grant(t, slowed._replace(slowed=jnp.asarray([False, False])), [0]) == ([True], [-1])
 
 
+def test_reservation__a_slowed_rv_may_halt_in_a_shared_area_so_its_window_never_ends():
+    # Traced at evening 60 % (seed 1, margin 1.5 s): a granted major-road RV (group 0), 23 m out at 19.5 m/s, is
+    # braked towards an internal stop 23 m inside, past the area it shares with a minor-road RV halted at its line
+    # (group 1), whose own part of that area lies 35 m into its path. Bounded as a foe keeping its speed, it
+    # "clears" in about 2.4 s, before the ego gets there; braked to a halt with its tail in the area, it never does.
+    t = tables(length=[[50.0, 50.0]], foe=CROSS["foe"], yields=CROSS["yields"],
+               span_from=[[[0.0, 4.8], [35.0, 0.0]]], span_to=[[[0.0, 15.8], [44.0, 0.0]]])  # fmt: skip
+    planned = vehicles(group=[1, 0], dist=[1.0, 23.0], speed=[0.0, 19.5], vmax=[15.0, 25.0], granted=[False, True])
+    assert _grant(t, planned, [0]) == ([True], [-1])  # driving on as planned it is through in time
+    slowed = planned._replace(slowed=jnp.asarray([False, True]))
+    assert _grant(t, slowed, [0]) == ([False], [1])
+
+
 def test_reservation__exit_room_and_horizon_refuse_without_a_blocker():
     t = tables(**CROSS)
     v = vehicles(group=[0, 1], dist=[2.0, 300.0], speed=[5.0, 5.0])
@@ -218,6 +236,7 @@ def _random_case(rng, n_j=2, g=4, n=12):
         speed=rng.uniform(0, 20, n) * (rng.random(n) < 0.8), vmax=rng.uniform(10, 30, n),
         granted=rng.random(n) < 0.2, holdable=rng.random(n) < 0.3, mask=rng.random(n) < 0.9,
     )  # fmt: skip
+    veh["slowed"] = veh["granted"] & (rng.random(n) < 0.4)
     t = dict(length=length, foe=foe, yields=yields, **{"from": a.astype(np.float32), "to": b.astype(np.float32)})
     cand = rng.permutation(n)[: n // 2]
     exit_free = rng.random(n) < 0.9
@@ -230,7 +249,8 @@ def test_reservation__matches_the_python_reference_on_random_cases(seed):
     rng = np.random.default_rng(seed)
     t, veh, cand, exit_free, cmask = _random_case(rng)
     jt = rs.LinkTables(*(jnp.asarray(t[k]) for k in ("length", "foe", "yields", "from", "to")))
-    jv = vehicles(**{k: veh[k] for k in ("junction", "group", "speed", "vmax", "granted", "holdable", "mask")}, dist=veh["dist"])
+    jv = vehicles(**{k: veh[k] for k in ("junction", "group", "speed", "vmax", "granted", "holdable", "mask", "slowed")},
+                  dist=veh["dist"])
     ok, blocker = rs.grant(jt, jv, jnp.asarray(cand, jnp.int32), jnp.asarray(cmask), jnp.asarray(exit_free), P)
     ref = reference_grant(
         {"length": t["length"].tolist(), "foe": t["foe"].tolist(), "yields": t["yields"].tolist(),

@@ -79,3 +79,25 @@ def test_forecast_section__says_which_dcrnn_size_ran_and_whether_the_cache_was_o
     assert "DCRNN size: 2 layers x 64 units, K = 2" in text and "compilation cache" in text
     b.write_text(json.dumps(doc(["dcrnn"], {"dcrnn": {}}, False)))
     assert "not recorded" in "\n".join(forecast_section([b]))
+
+
+def test_definition_table__each_definition_paired_against_its_seeds_baseline():
+    from experiments.report import _definition_si, _definition_table
+
+    def run(per_segment, **shortage):
+        return {"per_segment_si": per_segment, "shortage": shortage}
+
+    base = run([0.2, 0.1, None], vehicle_weighted=0.10, segment_time_mean=0.15)
+    # re-routed RVs put vehicles on the third segment (index 0) and left the second one empty
+    ours = run([0.2, None, 0.0], vehicle_weighted=0.12, segment_time_mean=0.10)
+    assert _definition_si(ours, base, "fixed_set") == pytest.approx(0.1)  # the baseline's two segments, empty = 0
+    assert _definition_si(ours, base, "common_segments") == pytest.approx(0.2)  # only the first is in both
+    cells = {("net", "night", 0.5, "baseline"): {0: base}, ("net", "night", 0.5, "ours"): {0: ours, 1: ours}}
+    lines = _definition_table(cells, "net", [("night", 0.5)], ["ours", "paper"])
+    row = next(line for line in lines if line.startswith("| night"))
+    cols = [c.strip() for c in row.strip("|").split("|")]
+    assert cols[:4] == ["night", "50%", "ours", "1"]  # seed 1 has no baseline: not paired
+    assert cols[4] == "-20.0 %"  # vehicle-weighted: 1 - 0.12 / 0.10
+    assert cols[6] == "33.3 %"  # segment time-mean: the denominator effect
+    assert cols[8] == "–"  # pair_mean: not in these runs
+    assert not any(line.startswith("| night | 50% | paper") for line in lines)

@@ -24,8 +24,9 @@ ungranted RV that the controller can still hold is skipped (``holdable``), and
 so is a vehicle whose link must yield to the ego's by SUMO's rules while it
 can still stop at its line (``stop distance = v^2 / (2 decel) + v * reaction``)
 or, inside the junction, waits halted before the shared area. A granted RV
-still before its line is bounded as it drives (``ego_*``); once inside, or
-when the controller slows it (``slowed``), as a foe.
+still before its line is bounded as it drives (``ego_*``); once inside, as a
+foe; while the controller slows it (``slowed``: braked towards a halt at an
+internal stop) it may stay in any area it reaches (its window there never ends).
 A counted foe blocks the Go unless one window ends ``margin_s`` before the
 other begins, and an ego is granted only once it clears within ``horizon_s``
 (the host tracks foes over ``foe_reach_m``). Candidates are taken in the order given (``lax.scan``), each
@@ -111,8 +112,8 @@ class Vehicles(NamedTuple):
       granted: ``(N,) bool`` holds a reservation (a granted Go not yet through).
       holdable: ``(N,) bool`` an RV the controller holds unless it grants it.
       mask: ``(N,) bool`` real rows.
-      slowed: ``(N,) bool`` or None: a granted RV the controller slows before its line (for an internal stop), so
-        it is bounded as a foe, not as a granted RV driving as planned.
+      slowed: ``(N,) bool`` or None: a granted RV the controller brakes towards a halt at an internal stop;
+        its window in any area it reaches never ends (it may halt there).
     """
 
     junction: jax.Array
@@ -211,6 +212,8 @@ def grant(tables: LinkTables, veh: Vehicles, cand_row, cand_mask, exit_free, par
         if veh.slowed is not None:
             as_planned = as_planned & ~veh.slowed
         f_out = jnp.where(as_planned, f_out_ego, f_out_foe)
+        if veh.slowed is not None:  # braked towards a halt (an internal stop): it may stay in any area it reaches
+            f_out = jnp.where(veh.slowed, INF, f_out)
         # yielding by SUMO's rules happens at the line (approaching) or halted before the area (inside)
         approaching = veh.dist_m > 0.0
         can_stop = jnp.where(
