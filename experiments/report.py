@@ -165,9 +165,10 @@ def route_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) -> list
         made_by = _made_by([r for r in rows if r.result["job"]["net"] == net_path], "route_selection", origin)
         keys = sorted({(k[1], k[2]) for k in cells if k[0] == net_path}, key=lambda x: (scenario_key(x[0]), x[1]))
         methods = [m for m in ("baseline", "paper", "ours", "aimed", "floor") if any((net_path, s, t, m) in cells for s, t in keys)]
-        seeds = sorted({sd for k, v in cells.items() if k[0] == net_path for sd in v})
         routed = [m for m in ("ours", "aimed") if m in methods]
-        out += [f"### {name}: shortage index ({len(seeds)} seeds per cell)", "",
+        counts = sorted({len(v) for k, v in cells.items() if k[0] == net_path})
+        n_seeds = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+        out += [f"### {name}: shortage index ({n_seeds} seeds per cell)", "",
                 "Primary definition ([3/6]): `vehicle_weighted`, the mean over vehicle-seconds of `max(0, P_target - P_e)` "
                 "of the segment each vehicle is on (an empty road weighs nothing; `–`: runs from before it was measured). "
                 "*Reduction* is `1 - SI_method / SI_baseline` paired per seed. Beside it the paper-era definition "
