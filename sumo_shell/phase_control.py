@@ -291,10 +291,8 @@ class PhaseController:
         # a new Go only for an RV that leads its lane (one behind a vehicle waiting at the line cannot cross first)
         fresh = cand[~granted[cand]]
         leads = np.ones(n_rows, bool)
-        if fresh.size:
-            to_line = np.full(snap.vid.size, np.inf)
-            to_line[rows[fresh]] = dist[fresh]
-            leads[fresh] = lane_leaders(state, snap, to_line, rows[fresh])
+        if fresh.size:  # candidates are approaching rows: their distance is the look-ahead's
+            leads[fresh] = lane_leaders(state, snap, appr.dist_m, rows[fresh])
             cand = np.union1d(cand[granted[cand]], fresh[leads[fresh]])
         served = served | (move < 0)  # right and U-turns: never held by the phase, still reserved
         # can it still stop at the line? a held RV may brake up to its vType's decel, a new hold only up to hold_decel

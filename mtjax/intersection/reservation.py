@@ -208,10 +208,7 @@ def grant(tables: LinkTables, veh: Vehicles, cand_row, cand_mask, exit_free, par
         f_in, f_out_foe = _area_window(veh.dist_m, veh.speed, veh.vmax, f_from, f_to, params, False)
         _, f_out_ego = _area_window(veh.dist_m, veh.speed, veh.vmax, f_from, f_to, params, True)
         # a granted RV still before its line drives as planned; once inside it may be slowed: a foe's bound
-        as_planned = granted_now & (veh.dist_m > 0.0)
-        if veh.slowed is not None:
-            as_planned = as_planned & ~veh.slowed
-        f_out = jnp.where(as_planned, f_out_ego, f_out_foe)
+        f_out = jnp.where(granted_now & (veh.dist_m > 0.0), f_out_ego, f_out_foe)
         if veh.slowed is not None:  # braked towards a halt (an internal stop): it may stay in any area it reaches
             f_out = jnp.where(veh.slowed, INF, f_out)
         # yielding by SUMO's rules happens at the line (approaching) or halted before the area (inside)
