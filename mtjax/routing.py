@@ -177,9 +177,20 @@ def _chunk_for(n: int) -> int:
     return 16 if n <= 4096 else 64
 
 
-@functools.partial(jax.jit, static_argnames=("chunk",))
+def _early_exit_for(n: int) -> bool:
+    """Whether the sweeps stop at the first sweep that lowers nothing (static, from the graph size).
+
+    Measured with 64 sources (``benchmarks.kernels``' scoring inputs): on a 14k-segment grid it
+    cuts the confirming schedule from 4 sweeps to 1-2 (scoring 104 -> 96 ms); on Colorado Springs
+    (611 segments, cheap sweeps) the per-sweep comparisons cost more than they save (6.8 -> 8.0 ms).
+    """
+    return n > 4096
+
+
+@functools.partial(jax.jit, static_argnames=("chunk", "early_exit"))
 def _sweep_solve(
-    table: jnp.ndarray, w: jnp.ndarray, d0: jnp.ndarray, order: jnp.ndarray, *, chunk: int | None = None
+    table: jnp.ndarray, w: jnp.ndarray, d0: jnp.ndarray, order: jnp.ndarray, *, chunk: int | None = None,
+    early_exit: bool | None = None,
 ) -> jnp.ndarray:
     """Relaxes ``d0`` of shape ``(n, S)`` int32 to the exact fixpoint by block Gauss-Seidel sweeps.
 
@@ -189,12 +200,16 @@ def _sweep_solve(
     forwards, then backwards. One such schedule settles every path that is
     monotone in one of the orders; schedules repeat until nothing changes, so
     the result is exact whatever the order (a bad order only costs time).
+    With ``early_exit`` (static; default :func:`_early_exit_for`) the loop
+    stops at the first sweep that lowers nothing: every segment then already
+    satisfies its relaxation, which is the fixpoint, so the result is the same.
     Jitted at module level so eager callers reuse one compiled loop per shape.
     """
     n, width = table.shape
     s = d0.shape[1]
     k_ord = order.shape[0]
     chunk = _chunk_for(n) if chunk is None else int(chunk)
+    early_exit = _early_exit_for(n) if early_exit is None else bool(early_exit)
     n_chunks = -(-n // chunk)
     n_pad = n_chunks * chunk
     inv = jnp.zeros_like(order).at[jnp.arange(k_ord)[:, None], order].set(jnp.arange(n, dtype=jnp.int32)[None])
@@ -225,8 +240,31 @@ def _sweep_solve(
             d = d.at[p].set(dp[:n], unique_indices=True)
         return d
 
+    def schedule_until_still(d):
+        """:func:`schedule`, skipping every sweep after the first one that lowered nothing; ``(d, lowered)``."""
+        moved = jnp.array(True)
+        for k in range(k_ord):
+            p = order[k]
+            dp = jnp.concatenate([d[p], jnp.full((n_pad - n, s), UNREACHABLE_MM, d.dtype)])
+
+            def pair(x, k=k):
+                # Whole-array comparisons per sweep: a change flag inside the sweep's scan (as output or
+                # carry) stopped XLA updating dp in place and measured 12x slower.
+                y = sweep(x, tabs[k], ws[k], False)
+                fwd = jnp.any(y != x)
+                z = jax.lax.cond(fwd, lambda v: sweep(v, tabs[k], ws[k], True), lambda v: v, y)
+                return z, fwd & jnp.any(z != y)
+
+            dp, lowered = jax.lax.cond(moved, pair, lambda x: (x, jnp.array(False)), dp)
+            moved = moved & lowered
+            d = d.at[p].set(dp[:n], unique_indices=True)
+        return d, moved
+
     def body(carry):
         d, _, it = carry
+        if early_exit:
+            new, moved = schedule_until_still(d)
+            return new, moved, it + 1
         new = schedule(d)
         return new, jnp.any(new != d), it + 1
 

@@ -393,6 +393,35 @@ def test_distances__exact_on_a_long_grid_and_a_disconnected_part():
     np.testing.assert_array_equal(mine[np.isfinite(ref)], np.round(ref[np.isfinite(ref)] * 1000) / 1000)
 
 
+def _solve_mm(graph: RoadGraph, sources, *, reverse: bool, early_exit: bool) -> np.ndarray:
+    """``(n, S)`` int32 mm from the sweep solver itself, with its early exit forced on or off."""
+    width = max(routing.max_degree(graph), routing.max_degree(graph, reverse=True))
+    table, w, _ = routing._relax_table(graph, width, reverse)
+    order = routing.sweep_order(graph, width=width)
+    d0 = routing._init(graph.n_segments, jnp.asarray(sources, jnp.int32))
+    return np.asarray(routing._sweep_solve(table, w, d0, order, early_exit=early_exit))
+
+
+@pytest.mark.parametrize("case", ["random0", "random1", "colorado"])
+def test_distances__early_exit_gives_the_same_exact_distances(case, colorado_network):
+    # The early exit (on by default for graphs above 4096 segments only) stops at the first sweep that
+    # lowers nothing; the integer distances must be identical to the full schedules' and to networkx's.
+    graph = colorado_network.graph if case == "colorado" else random_graph(int(case[-1]))
+    rng = np.random.default_rng(3)
+    sources = rng.choice(graph.n_segments, min(16, graph.n_segments), replace=False)
+    ref = ref_rows(reference_graph(graph), sources)
+    for reverse in (False, True):
+        on = _solve_mm(graph, sources, reverse=reverse, early_exit=True)
+        off = _solve_mm(graph, sources, reverse=reverse, early_exit=False)
+        np.testing.assert_array_equal(on, off)
+        mine = np.where(on >= routing.UNREACHABLE_MM, np.inf, on / 1000.0).T
+        if reverse:
+            full = ref_rows(reference_graph(graph), range(graph.n_segments))[:, sources].T
+            assert_dist_close(mine, full)
+        else:
+            assert_dist_close(mine, ref)
+
+
 def test_score_tasks__cached_order_gives_identical_scores(colorado_network):
     graph = colorado_network.graph
     cur, sh, dst = _pairs(graph, 11)
