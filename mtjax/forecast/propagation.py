@@ -105,8 +105,11 @@ def degree_buckets(graph: RoadGraph, width: int | None = None) -> tuple[int, ...
 
 
 def _upper_pairs(k: int) -> list[tuple[int, int]]:
-    """Index pairs ``(a, b)``, ``a <= b``, of the upper triangle of a ``(k+1, k+1)`` moment matrix of ``[z, y]``."""
-    return [(a, b) for a in range(k + 1) for b in range(a, k + 1)]
+    """Index pairs ``(a, b)``, ``a <= b``, of the upper triangle of a ``(k+1, k+1)`` moment matrix of ``[z, y]``.
+
+    The target's own square ``(k, k)`` is left out: the solve never reads it.
+    """
+    return [(a, b) for a in range(k + 1) for b in range(a, k + 1) if a < k]
 
 
 class _Bucket(NamedTuple):
@@ -328,6 +331,7 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
         """``coef (m, F, k)`` and shifted ``icpt (m, F)`` from one bucket's sums."""
         mseg, k = g.nb.shape
         full = [[None] * (k + 1) for _ in range(k + 1)]
+        full[k][k] = jnp.zeros_like(s2[0])  # the target's square (not summed, never read)
         for p, (a, b) in enumerate(_upper_pairs(k)):
             full[a][b] = full[b][a] = s2[p]
         s2 = jnp.transpose(jnp.stack([jnp.stack(row) for row in full]).reshape(k + 1, k + 1, f, mseg), (3, 2, 0, 1))
