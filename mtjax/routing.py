@@ -232,41 +232,35 @@ def _sweep_solve(
         idx = jnp.arange(n_chunks - 1, -1, -1) if backwards else jnp.arange(n_chunks)
         return jax.lax.scan(step, dp, idx)[0]
 
-    def schedule(d):
-        for k in range(k_ord):
-            p = order[k]
-            dp = jnp.concatenate([d[p], jnp.full((n_pad - n, s), UNREACHABLE_MM, d.dtype)])
-            dp = sweep(sweep(dp, tabs[k], ws[k], False), tabs[k], ws[k], True)
-            d = d.at[p].set(dp[:n], unique_indices=True)
-        return d
+    def pair_until_still(x, k):
+        """Order ``k``'s forward then backward sweep, skipping the backward one if the forward lowered nothing;
+        ``(x, both lowered something)``. Whole-array comparisons: a change flag inside the sweep's scan (as output
+        or carry) stopped XLA updating dp in place and measured 12x slower."""
+        y = sweep(x, tabs[k], ws[k], False)
+        fwd = jnp.any(y != x)
+        z = jax.lax.cond(fwd, lambda v: sweep(v, tabs[k], ws[k], True), lambda v: v, y)
+        return z, fwd & jnp.any(z != y)
 
-    def schedule_until_still(d):
-        """:func:`schedule`, skipping every sweep after the first one that lowered nothing; ``(d, lowered)``."""
+    def schedule(d):
+        """Every order's sweeps; ``(d, moved)``. With ``early_exit`` the sweeps after the first one that lowered
+        nothing are skipped and ``moved`` says whether every sweep lowered something (else it is unused)."""
         moved = jnp.array(True)
         for k in range(k_ord):
             p = order[k]
             dp = jnp.concatenate([d[p], jnp.full((n_pad - n, s), UNREACHABLE_MM, d.dtype)])
-
-            def pair(x, k=k):
-                # Whole-array comparisons per sweep: a change flag inside the sweep's scan (as output or
-                # carry) stopped XLA updating dp in place and measured 12x slower.
-                y = sweep(x, tabs[k], ws[k], False)
-                fwd = jnp.any(y != x)
-                z = jax.lax.cond(fwd, lambda v: sweep(v, tabs[k], ws[k], True), lambda v: v, y)
-                return z, fwd & jnp.any(z != y)
-
-            dp, lowered = jax.lax.cond(moved, pair, lambda x: (x, jnp.array(False)), dp)
-            moved = moved & lowered
+            if early_exit:
+                dp, lowered = jax.lax.cond(moved, functools.partial(pair_until_still, k=k),
+                                           lambda x: (x, jnp.array(False)), dp)
+                moved = moved & lowered
+            else:
+                dp = sweep(sweep(dp, tabs[k], ws[k], False), tabs[k], ws[k], True)
             d = d.at[p].set(dp[:n], unique_indices=True)
         return d, moved
 
     def body(carry):
         d, _, it = carry
-        if early_exit:
-            new, moved = schedule_until_still(d)
-            return new, moved, it + 1
-        new = schedule(d)
-        return new, jnp.any(new != d), it + 1
+        new, moved = schedule(d)
+        return new, moved if early_exit else jnp.any(new != d), it + 1
 
     # Each schedule includes a full Jacobi round, so n schedules always suffice.
     d, _, _ = jax.lax.while_loop(lambda c: c[1] & (c[2] < n), body, (d0, jnp.array(True), jnp.array(0, jnp.int32)))

@@ -409,17 +409,14 @@ def test_distances__early_exit_gives_the_same_exact_distances(case, colorado_net
     graph = colorado_network.graph if case == "colorado" else random_graph(int(case[-1]))
     rng = np.random.default_rng(3)
     sources = rng.choice(graph.n_segments, min(16, graph.n_segments), replace=False)
-    ref = ref_rows(reference_graph(graph), sources)
+    ref = reference_graph(graph)
     for reverse in (False, True):
         on = _solve_mm(graph, sources, reverse=reverse, early_exit=True)
         off = _solve_mm(graph, sources, reverse=reverse, early_exit=False)
         np.testing.assert_array_equal(on, off)
         mine = np.where(on >= routing.UNREACHABLE_MM, np.inf, on / 1000.0).T
-        if reverse:
-            full = ref_rows(reference_graph(graph), range(graph.n_segments))[:, sources].T
-            assert_dist_close(mine, full)
-        else:
-            assert_dist_close(mine, ref)
+        # distances *to* the sources are networkx's from them on the reversed graph (arc weights unchanged)
+        assert_dist_close(mine, ref_rows(ref.reverse(copy=True) if reverse else ref, sources))
 
 
 def test_score_tasks__cached_order_gives_identical_scores(colorado_network):
