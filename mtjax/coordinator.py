@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -88,6 +89,63 @@ class Estimate(dict):
     """``p_e``, ``n_e`` ``(n,) float32`` and ``observed`` ``(n,) bool`` (numpy)."""
 
 
+class _Sensing(NamedTuple):
+    """The coordinator's crowdsensing state, on the device between steps (``W`` window steps, ``n`` segments).
+
+    ``sums``, ``counts``, ``own``: ``(W, n) float32`` per-step report sums, report counts and reports
+    from RVs on the segment, in ring slots; ``filled``: ``(n,) float32`` the last observed ``P_e`` of
+    each segment (``target`` before any); ``p_e``, ``n_e``, ``observed``: the window's estimate;
+    ``bad_segment`` / ``has_bad_segment``: the first report from outside the graph; ``bad_rate``: a
+    report with a non-finite rate arrived. Bad rows are dropped from the sums.
+    """
+
+    sums: jnp.ndarray
+    counts: jnp.ndarray
+    own: jnp.ndarray
+    filled: jnp.ndarray
+    p_e: jnp.ndarray
+    n_e: jnp.ndarray
+    observed: jnp.ndarray
+    bad_segment: jnp.ndarray
+    has_bad_segment: jnp.ndarray
+    bad_rate: jnp.ndarray
+
+
+def _in_order_sum(a: jnp.ndarray) -> jnp.ndarray:
+    """``(W, n) -> (n,)`` row after row, the order numpy's ``sum(axis=0)`` adds in (same bits)."""
+    out = a[0]
+    for i in range(1, a.shape[0]):
+        out = out + a[i]
+    return out
+
+
+@partial(jax.jit, donate_argnums=(0,))
+def _ingest(state: _Sensing, segment, rate, own, valid, slot, k, fallback) -> _Sensing:
+    """One step's reports into ring slot ``slot``, then the estimate over the last ``k`` steps.
+
+    ``segment``/``rate``/``own``/``valid``: ``(R,)`` a ``RateReports``' arrays; ``slot``, ``k``: ``()``
+    int32; ``fallback``: ``(n,) float32`` vehicles assumed on a segment seen only from a neighbour.
+    """
+    n = state.filled.shape[0]
+    in_graph = (segment >= 0) & (segment < n)
+    finite = jnp.isfinite(rate)
+    ok = valid & in_graph & finite
+    total, count, own_count = aggregate_reports(jnp.where(ok, segment, 0), jnp.where(ok, rate, 0.0), own, ok, n=n)
+    sums, counts, owns = (a.at[slot].set(b) for a, b in ((state.sums, total), (state.counts, count), (state.own, own_count)))
+    sum_w, count_w, own_w = _in_order_sum(sums), _in_order_sum(counts), _in_order_sum(owns)
+    observed = count_w > 0
+    p_e = jnp.where(observed, sum_w / jnp.maximum(count_w, 1.0), 0.0)
+    n_rv = own_w / k.astype(jnp.float32)  # reports per step from RVs on the segment: |RV_e|
+    n_e = jnp.where((n_rv > 0) & (p_e > 0), n_rv / jnp.where(p_e > 0, p_e, 1.0), 0.0)
+    n_e = jnp.where(observed & (n_e <= 0), fallback, n_e)
+    off = valid & ~in_graph
+    first = jnp.where(state.has_bad_segment, state.bad_segment, segment[jnp.argmax(off)])
+    return _Sensing(
+        sums, counts, owns, jnp.where(observed, p_e, state.filled), p_e, n_e, observed,
+        first, state.has_bad_segment | off.any(), state.bad_rate | (valid & ~finite).any(),
+    )  # fmt: skip
+
+
 @partial(jax.jit, static_argnames=("n",))
 def aggregate_reports(
     segment: jnp.ndarray, rate: jnp.ndarray, own: jnp.ndarray, valid: jnp.ndarray, *, n: int
@@ -125,11 +183,13 @@ def _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, deman
     return det._replace(demand=demand, surplus=surplus)
 
 
-@partial(jax.jit, static_argnames=("max_tasks", "hops", "width", "horizon", "donor_rule"))
-def _plan_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported, *, max_tasks, hops, width, horizon, donor_rule):
+@partial(jax.jit, static_argnames=("max_tasks", "horizon", "donor_rule"))
+def _plan_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported, upstream, *,
+                 max_tasks, horizon, donor_rule):  # fmt: skip
+    """Detection, then tasks to the upstream donors of the coordinator's precomputed ``upstream`` table."""
     det = _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported,
                          horizon=horizon, donor_rule=donor_rule)  # fmt: skip
-    return det, shortage.make_tasks(graph, det, max_tasks=max_tasks, hops=hops, width=width)
+    return det, shortage.make_tasks(graph, det, max_tasks=max_tasks, upstream=upstream)
 
 
 @partial(jax.jit, static_argnames=("max_tasks", "horizon", "donor_rule"))
@@ -183,10 +243,15 @@ class Coordinator:
             self._distance_m = jnp.asarray(np.where(mm >= routing.UNREACHABLE_MM, np.inf, mm / 1000.0).astype(np.float32))
             self._reach = jnp.asarray((mm > 0) & (mm <= config.detour_budget_m * 1000.0))
         self._width = max_degree(graph)
-        self._sums = np.zeros((config.window, n), np.float32)
-        self._counts = np.zeros((config.window, n), np.float32)
-        self._own = np.zeros((config.window, n), np.float32)
-        self._filled = np.full(n, config.target, np.float32)
+        # The donors' table depends on the topology only: built once here, not on every plan.
+        self._upstream = shortage.upstream_table(graph, hops=config.hops, width=self._width) if config.donors == "upstream" else None
+        ring = lambda: np.zeros((config.window, n), np.float32)  # noqa: E731  (separate buffers: donated)
+        self._sensing = jax.device_put(_Sensing(
+            ring(), ring(), ring(), np.full(n, config.target, np.float32), np.zeros(n, np.float32),
+            np.zeros(n, np.float32), np.zeros(n, bool), np.int32(0), np.False_, np.False_,
+        ))  # fmt: skip
+        self._fallback = jnp.asarray(np.maximum(1.0, self._prior) if self._prior is not None else np.ones(n, np.float32))
+        self._filled = np.full(n, config.target, np.float32)  # host copy, refreshed with the estimate
         self._steps = 0
         self._estimate: Estimate | None = None
         self.round = 0
@@ -198,56 +263,45 @@ class Coordinator:
 
     # crowdsensing --------------------------------------------------------------
     def receive_reports(self, reports: RateReports) -> None:
-        """One step's rate reports. Raises ValueError for a segment outside the graph."""
+        """One step's rate reports, aggregated on the device (nothing waits for them here).
+
+        Raises ValueError for a segment outside the graph: at once for host arrays; for the
+        device arrays of the RV side's jitted reports at the next :meth:`estimate` (those rows
+        are dropped from the sums meanwhile), as for a non-finite rate.
+        """
         check_message(reports, RateReports)
-        seg = reports.segment
-        if seg.size and (seg.min() < 0 or seg.max() >= self._n):
-            bad = int(seg[(seg < 0) | (seg >= self._n)][0])
-            raise ValueError(f"rate report from segment {bad}, outside the graph (0..{self._n - 1})")
-        size = max(256, -(-seg.size // 256) * 256)
-        pad = size - seg.size
-        total, count, own = aggregate_reports(
-            jnp.asarray(np.pad(seg, (0, pad))),
-            jnp.asarray(np.pad(reports.rate, (0, pad))),
-            jnp.asarray(np.pad(reports.own, (0, pad))),
-            jnp.asarray(np.arange(size) < seg.size),
-            n=self._n,
-        )
-        slot = self._steps % self.config.window
-        self._sums[slot] = np.asarray(total)
-        self._counts[slot] = np.asarray(count)
-        self._own[slot] = np.asarray(own)
+        seg, rate, own, valid = reports.segment, reports.rate, reports.own, reports.valid
+        if not reports.on_device:
+            bad = valid & ((seg < 0) | (seg >= self._n))
+            if bad.any():
+                raise ValueError(f"rate report from segment {int(seg[bad][0])}, outside the graph (0..{self._n - 1})")
+            pad = max(256, -(-seg.size // 256) * 256) - seg.size  # few shapes: few compiles
+            seg, rate, own, valid = (np.pad(a, (0, pad)) for a in (seg, rate, own, valid))
+        slot = np.int32(self._steps % self.config.window)
         self._steps += 1
+        k = np.int32(min(self._steps, self.config.window))
+        self._sensing = _ingest(self._sensing, seg, rate, own, valid, slot, k, self._fallback)
         self._estimate = None
-        est = self.estimate()
-        self._filled = np.where(est["observed"], est["p_e"], self._filled)
 
     def estimate(self) -> Estimate:
         """``P_e`` (mean reported rate over the window), ``N_e = |RV_e| / P_e`` and the mask.
 
         ``|RV_e|`` counts reports from RVs on ``e`` per step. A segment seen only
         from a neighbouring segment (no RV on it: ``P_e`` is 0 or from others'
-        views) gets ``N_e`` = its occupancy prior, at least 1 vehicle.
+        views) gets ``N_e`` = its occupancy prior, at least 1 vehicle. Before any
+        report: zeros, nothing observed. Copies the device estimate to the host once
+        per step of reports, however often asked.
         """
-        if self._estimate is not None:  # computed once per step of reports, however often asked
+        if self._estimate is not None:
             return self._estimate
-        self._estimate = self._compute_estimate()
+        st = jax.device_get(self._sensing)
+        if st.has_bad_segment:
+            raise ValueError(f"rate report from segment {int(st.bad_segment)}, outside the graph (0..{self._n - 1})")
+        if st.bad_rate:
+            raise ValueError("a rate report holds a NaN or infinite rate")
+        self._filled = st.filled
+        self._estimate = Estimate(p_e=st.p_e, n_e=st.n_e, observed=st.observed)
         return self._estimate
-
-    def _compute_estimate(self) -> Estimate:
-        k = min(self._steps, self.config.window)
-        if k == 0:
-            z = np.zeros(self._n, np.float32)
-            return Estimate(p_e=z, n_e=z, observed=np.zeros(self._n, bool))
-        sums, counts, own = self._sums.sum(0), self._counts.sum(0), self._own.sum(0)
-        observed = counts > 0
-        p_e = np.where(observed, sums / np.maximum(counts, 1), 0.0).astype(np.float32)
-        n_rv = own / k  # reports per step from RVs on the segment: |RV_e|
-        n_e = np.where((n_rv > 0) & (p_e > 0), n_rv / np.where(p_e > 0, p_e, 1.0), 0.0)
-        seen_only = observed & (n_e <= 0)
-        fallback = np.maximum(1.0, self._prior) if self._prior is not None else 1.0
-        n_e = np.where(seen_only, fallback, n_e).astype(np.float32)
-        return Estimate(p_e=p_e, n_e=n_e, observed=observed)
 
     # route selection -----------------------------------------------------------
     def plan(self) -> RerouteTasks:
@@ -276,8 +330,7 @@ class Coordinator:
             )  # fmt: skip
         else:
             det, tasks = _plan_kernel(
-                *args, max_tasks=cfg.max_tasks, hops=cfg.hops, width=self._width, horizon=cfg.horizon,
-                donor_rule=cfg.donor_rule,
+                *args, self._upstream, max_tasks=cfg.max_tasks, horizon=cfg.horizon, donor_rule=cfg.donor_rule
             )  # fmt: skip
         valid = np.asarray(tasks.valid)
         sh = np.asarray(tasks.shortage)[valid]

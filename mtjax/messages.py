@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any
 
+import jax
 import numpy as np
 
 __all__ = ["RateReports", "RerouteTasks", "ScoreResponses", "Assignments", "ALLOWED_MESSAGES", "check_message", "CHANGE_ROUTE"]
@@ -26,34 +27,60 @@ def _frozen(a: Any, dtype) -> np.ndarray:
     return out
 
 
+def _frozen_device(a: jax.Array, dtype) -> jax.Array:
+    """Device arrays are immutable already: kept where they are (no copy, no wait for the kernel)."""
+    if not isinstance(a, jax.Array):
+        raise TypeError(f"RateReports: mixes device and host arrays ({type(a).__name__})")
+    return (a if a.dtype == dtype else a.astype(dtype)).reshape(-1)
+
+
 @dataclass(frozen=True, eq=False)
 class RateReports:
-    """One step's crowdsensing reports, one row per reporting RV (no sender).
+    """One step's crowdsensing reports, one row per report (no sender).
 
     Attributes:
-      segment: ``(R,) int32`` segment the reporting RV is on.
+      segment: ``(R,) int32`` segment the report is about.
       rate: ``(R,) float32`` observed RV share within the sensing radius, [0, 1].
       own: ``(R,) bool`` the reporter is on ``segment`` (always True in the
         paper's mode; False for a neighbouring segment the RV can see).
+      valid: ``(R,) bool`` real rows (default: all). The RV side sends fixed-shape
+        batches: every RV's report slots, the unused ones masked.
       epsilon: local differential privacy budget per report (``None``: exact rates).
+
+    Host arrays are copied read-only and checked here (equal lengths, finite rates).
+    Device arrays (``jax.Array``, the RV side's jitted reports) stay on the device and are
+    checked for their lengths only, so sending never waits for the kernel; the coordinator
+    drops and counts valid rows with a segment outside the graph or a non-finite rate, and
+    its next ``estimate`` raises ``ValueError`` naming them.
     """
 
     segment: np.ndarray
     rate: np.ndarray
     own: np.ndarray | None = None
+    valid: np.ndarray | None = None
     epsilon: float | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "segment", _frozen(self.segment, np.int32))
-        object.__setattr__(self, "rate", _frozen(self.rate, np.float32))
-        own = np.ones(self.segment.shape, bool) if self.own is None else self.own
-        object.__setattr__(self, "own", _frozen(own, bool))
-        if self.own.shape != self.segment.shape:
-            raise ValueError("RateReports: own and segment differ in length")
-        if self.segment.shape != self.rate.shape:
-            raise ValueError(f"RateReports: {self.segment.shape[0]} segments but {self.rate.shape[0]} rates")
-        if not np.all(np.isfinite(self.rate)):
+        device = isinstance(self.segment, jax.Array)
+        freeze = _frozen_device if device else _frozen
+        object.__setattr__(self, "segment", freeze(self.segment, np.int32))
+        n = self.segment.shape[0]
+        for name in ("own", "valid"):
+            value = getattr(self, name)
+            if value is None:
+                value = jax.numpy.ones(n, bool) if device else np.ones(n, bool)
+            object.__setattr__(self, name, freeze(value, bool))
+        object.__setattr__(self, "rate", freeze(self.rate, np.float32))
+        for name in ("own", "valid", "rate"):
+            if getattr(self, name).shape[0] != n:
+                raise ValueError(f"RateReports: {n} segments but {getattr(self, name).shape[0]} {name} values")
+        if not device and not np.all(np.isfinite(self.rate[self.valid])):
             raise ValueError("RateReports: a rate is NaN or infinite")
+
+    @property
+    def on_device(self) -> bool:
+        """The arrays are device arrays (checked by the coordinator, not here)."""
+        return isinstance(self.segment, jax.Array)
 
 
 @dataclass(frozen=True, eq=False)

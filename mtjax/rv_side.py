@@ -66,14 +66,38 @@ class RVPrivate(NamedTuple):
     on_route: np.ndarray | None = None
 
 
-@jax.jit
-def _local_rates(vehicles: sensing.Vehicles, radius: jnp.ndarray) -> sensing.LocalRates:
-    return sensing.local_rates(vehicles, radius)
+def _fixed_reports(
+    vehicles: sensing.Vehicles, radius: jnp.ndarray, key: jax.Array, epsilon: jnp.ndarray, count: jnp.ndarray, *,
+    neighbour_segments: int, noisy: bool,
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """One step's rate reports as fixed-shape arrays: every RV's, ``R = V * (1 + neighbour_segments)`` slots.
+
+    Returns ``(segment, rate, own, valid, count)``: ``(R,) int32`` (0 where not valid), ``(R,) float32``,
+    ``(R,) bool`` the reporter is on the segment, ``(R,) bool`` a real report (row-major over
+    vehicles, then their segments: the order of the host-packed reports), and ``count`` plus the
+    valid reports (a running total kept on the device).
+    """
+    on_seg = jnp.asarray(vehicles.segment, jnp.int32) >= 0
+    if neighbour_segments > 0:
+        views = sensing.segment_views(vehicles, radius, max_segments=1 + neighbour_segments)
+        is_rv = jnp.asarray(vehicles.is_rv, bool) & jnp.asarray(vehicles.valid, bool)
+        valid = views.valid & (is_rv & on_seg)[:, None]
+        rate = views.rv_count.astype(jnp.float32) / jnp.maximum(views.count, 1).astype(jnp.float32)
+        own = jnp.zeros(valid.shape, bool).at[:, 0].set(True)
+        segment = views.segment
+    else:
+        local = sensing.local_rates(vehicles, radius)
+        valid, rate, own = local.reports & on_seg, local.p_v, jnp.ones(on_seg.shape, bool)
+        segment = jnp.asarray(vehicles.segment, jnp.int32)
+    valid, rate, own = valid.reshape(-1), rate.reshape(-1), own.reshape(-1)
+    if noisy:
+        rate = ldp.laplace_rates(key, rate, epsilon)
+    segment = jnp.where(valid, segment.reshape(-1), 0)
+    return segment, jnp.where(valid, rate, 0.0), own & valid, valid, count + valid.sum(dtype=jnp.int32)
 
 
-_laplace = jax.jit(ldp.laplace_rates)
+_reports_kernel = jax.jit(_fixed_reports, static_argnames=("neighbour_segments", "noisy"))
 _keep_best = jax.jit(routing.keep_best_task)
-_segment_views = jax.jit(sensing.segment_views, static_argnames=("window", "max_segments"))
 
 
 class RVFleet:
@@ -98,7 +122,8 @@ class RVFleet:
         self._score = jax.jit(routing.score_tasks, static_argnames=("width", "max_sources"))
         self._pseudonyms: dict[int, tuple[int, int]] = {}  # pseudonym -> (row, shortage)
         self._used: set[int] = set()
-        self.stats = {"reports": 0, "responses": 0, "declined_on_route": 0}
+        self._report_count = jnp.zeros((), jnp.int32)  # on the device: read when stats are asked for
+        self._counts = {"responses": 0, "declined_on_route": 0}
 
     # sensing ---------------------------------------------------------------
     def reports(self, vehicles: sensing.Vehicles) -> RateReports:
@@ -106,35 +131,26 @@ class RVFleet:
 
         With ``neighbour_segments > 0`` an RV sends one report per segment it
         sees (its own first), each the RV share among the vehicles it sees there.
-        """
-        if self.config.neighbour_segments > 0:
-            return self._view_reports(vehicles)
-        local = _local_rates(vehicles, jnp.float32(self.config.radius_m))
-        send = np.asarray(local.reports) & (np.asarray(vehicles.segment) >= 0)
-        rate = np.asarray(local.p_v)
-        eps = self.config.ldp_epsilon
-        if eps is not None:
-            self._key, sub = jax.random.split(self._key)
-            rate = np.asarray(_laplace(sub, jnp.asarray(rate), jnp.float32(eps)))
-        self.stats["reports"] += int(send.sum())
-        return RateReports(segment=np.asarray(vehicles.segment)[send], rate=rate[send], epsilon=eps)
 
-    def _view_reports(self, vehicles: sensing.Vehicles) -> RateReports:
-        views = _segment_views(vehicles, jnp.float32(self.config.radius_m), max_segments=1 + self.config.neighbour_segments)
-        is_rv = np.asarray(vehicles.is_rv) & np.asarray(vehicles.valid)
-        on_seg = np.asarray(vehicles.segment) >= 0
-        ok = np.asarray(views.valid) & (is_rv & on_seg)[:, None]
-        seg = np.asarray(views.segment)[ok]
-        rate = (np.asarray(views.rv_count)[ok] / np.maximum(np.asarray(views.count)[ok], 1)).astype(np.float32)
-        own = np.zeros(ok.shape, bool)
-        own[:, 0] = True
-        own = own[ok]
+        One jitted call; the message holds fixed-shape device arrays with a ``valid``
+        mask (``RateReports``), so nothing waits for the kernel here: the
+        coordinator's aggregation is queued behind it and the simulation steps on.
+        With ``ldp_epsilon`` set, every report slot gets its own Laplace draw.
+        """
         eps = self.config.ldp_epsilon
+        sub = self._key
         if eps is not None:
             self._key, sub = jax.random.split(self._key)
-            rate = np.asarray(_laplace(sub, jnp.asarray(rate), jnp.float32(eps)))
-        self.stats["reports"] += int(ok.sum())
-        return RateReports(segment=seg, rate=rate, own=own, epsilon=eps)
+        segment, rate, own, valid, self._report_count = _reports_kernel(
+            vehicles, np.float32(self.config.radius_m), sub, np.float32(eps if eps is not None else 1.0),
+            self._report_count, neighbour_segments=self.config.neighbour_segments, noisy=eps is not None,
+        )  # fmt: skip
+        return RateReports(segment=segment, rate=rate, own=own, valid=valid, epsilon=eps)
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counts: rate reports sent, score responses, tasks declined as already on the route."""
+        return {"reports": int(self._report_count), **self._counts}
 
     # route selection -------------------------------------------------------
     def candidates(self, tasks: RerouteTasks, rv_segment: np.ndarray) -> np.ndarray:
@@ -172,7 +188,7 @@ class RVFleet:
         valid = np.ones(p, bool)
         if self.config.skip_on_route and private.on_route is not None:
             on = private.on_route[pairs_rv, sh]
-            self.stats["declined_on_route"] += int(on.sum())
+            self._counts["declined_on_route"] += int(on.sum())
             valid &= ~on
         score = self._score(
             self.graph, padded(private.segment[pairs_rv], np.int32), padded(sh, np.int32),
@@ -192,7 +208,7 @@ class RVFleet:
             if np.isfinite(best[i, best_slot[i]]):
                 self._pseudonyms[int(pseud[i])] = (int(private.row[i]), int(tasks.shortage[slots[i, best_slot[i]]]))
         out_scores = best[pairs_rv, pairs_slot]
-        self.stats["responses"] += p
+        self._counts["responses"] += p
         return ScoreResponses(round=tasks.round, task_id=tasks.task_id[task_rows], pseudonym=pseud[pairs_rv], score=out_scores)
 
     def resolve(self, assignments: Assignments) -> list[tuple[int, int]]:

@@ -68,8 +68,10 @@ class Vehicles(NamedTuple):
     ) -> "Vehicles":
         """Host helper: pads host arrays to ``size`` (default: next multiple of ``multiple``).
 
-        Not jittable (the padded size depends on the data). Raises
-        ``ValueError`` if ``size`` is smaller than the number of vehicles.
+        The fields are host numpy arrays: a jitted kernel takes them as they are (copying
+        them in with its call, cheaper than one device transfer per field). Not jittable
+        (the padded size depends on the data). Raises ``ValueError`` if ``size`` is
+        smaller than the number of vehicles.
         """
         x = np.asarray(x, np.float32).reshape(-1)
         v = x.shape[0]
@@ -80,7 +82,7 @@ class Vehicles(NamedTuple):
         def fill(a, dtype, value):
             out = np.full(size, value, dtype)
             out[:v] = np.asarray(a, dtype).reshape(-1)
-            return jnp.asarray(out)
+            return out
 
         return cls(
             x=fill(x, np.float32, 0.0),

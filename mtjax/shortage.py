@@ -16,10 +16,11 @@ from __future__ import annotations
 from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from mtjax.graph import RoadGraph, max_degree, padded_neighbours
 
-__all__ = ["Detection", "Tasks", "shortage_index", "detect", "detect_horizon", "make_tasks", "make_tasks_within",
+__all__ = ["Detection", "Tasks", "Upstream", "upstream_table", "shortage_index", "detect", "detect_horizon", "make_tasks", "make_tasks_within",
            "feed_weight", "tasks_per_rv"]
 
 DEMAND_TOLERANCE = 1e-4  # vehicles: float32 rounding must not turn an exact 2 into ceil(2.0000002) = 3
@@ -176,7 +177,48 @@ def _upstream(graph: RoadGraph, hops: int, width: int) -> tuple[jnp.ndarray, jnp
     return up, hop, ok
 
 
-def make_tasks(graph: RoadGraph, detection: Detection, *, max_tasks: int, hops: int = 1, width: int | None = None) -> Tasks:
+class Upstream(NamedTuple):
+    """The segments within ``hops`` arcs upstream of every segment: topology only, built once per network.
+
+    Attributes:
+      segment: ``(n, C) int32`` upstream segment (each listed once, at its smallest hop count).
+      hop: ``(n, C) int32`` its hop count.
+      valid: ``(n, C) bool``.
+    """
+
+    segment: jnp.ndarray
+    hop: jnp.ndarray
+    valid: jnp.ndarray
+
+
+def upstream_table(graph: RoadGraph, *, hops: int = 1, width: int | None = None) -> Upstream:
+    """Host helper: :class:`Upstream` for ``graph``, columns cut to the largest row's count.
+
+    The in-kernel table of :func:`make_tasks` has ``w + w^2 + ... + w^hops`` columns (``w`` the
+    largest in-degree), most of them repeats; this one keeps ``C`` = the most distinct upstream
+    segments any segment has (at least 1), valid entries first in each row. Pass it to
+    :func:`make_tasks` as ``upstream`` to skip rebuilding and sorting the table on every call:
+    the tasks are the same. Not jittable (``C`` depends on the topology).
+    """
+    if hops < 1:
+        raise ValueError(f"hops must be >= 1, got {hops}")
+    w = max_degree(graph) if width is None else int(width)
+    up, hop, ok = (np.asarray(a) for a in _upstream(graph, hops, w))
+    order = np.argsort(~ok, axis=1, kind="stable")  # valid first, row by row
+    c = max(1, int(ok.sum(axis=1).max(initial=0)))
+    take = lambda a: np.ascontiguousarray(np.take_along_axis(a, order, axis=1)[:, :c])  # noqa: E731
+    return Upstream(jnp.asarray(take(up), jnp.int32), jnp.asarray(take(hop), jnp.int32), jnp.asarray(take(ok)))
+
+
+def make_tasks(
+    graph: RoadGraph,
+    detection: Detection,
+    *,
+    max_tasks: int,
+    hops: int = 1,
+    width: int | None = None,
+    upstream: Upstream | None = None,
+) -> Tasks:
     """Re-routing tasks: every shortage segment ``e`` paired with its surplus upstream segments.
 
     With ``hops=1`` (the paper) the sources are the direct predecessors ``p``
@@ -190,15 +232,19 @@ def make_tasks(graph: RoadGraph, detection: Detection, *, max_tasks: int, hops: 
       hops: static upstream depth ``k >= 1``.
       width: static predecessor-table width (default: largest in-degree;
         required under ``jit`` with a traced graph).
+      upstream: the table from :func:`upstream_table` for this graph and ``hops`` (then ``hops``
+        and ``width`` are not used); without it the table is built in the kernel.
 
     Returns:
       :class:`Tasks` with ``M`` rows, largest shortage index first.
     """
-    if hops < 1:
-        raise ValueError(f"hops must be >= 1, got {hops}")
-    n = graph.n_segments
-    w = max_degree(graph) if width is None else int(width)
-    up, hop, ok = _upstream(graph, hops, w)
+    if upstream is None:
+        if hops < 1:
+            raise ValueError(f"hops must be >= 1, got {hops}")
+        up, hop, ok = _upstream(graph, hops, max_degree(graph) if width is None else int(width))
+    else:
+        up, hop, ok = upstream
+    n = detection.index.shape[0]
     e = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], up.shape)
     ok = ok & detection.is_shortage[:, None] & (detection.demand[:, None] > 0) & detection.surplus[up]
     flat = lambda a: a.reshape(-1)  # noqa: E731

@@ -74,6 +74,44 @@ def test_coordinator__rejects_other_types_and_bad_segments():
         RateReports(segment=[1], rate=[float("nan")])
 
 
+def test_coordinator__device_reports_are_checked_at_the_next_estimate():
+    import jax.numpy as jnp
+
+    c = _coordinator()
+    msg = RateReports(segment=jnp.array([1, 99, 5]), rate=jnp.array([0.5, 0.5, 0.2]), valid=jnp.array([True, True, False]))
+    assert msg.on_device
+    c.receive_reports(msg)  # sending does not wait for the device
+    with pytest.raises(ValueError, match="segment 99, outside the graph"):
+        c.estimate()
+    c = _coordinator()
+    c.receive_reports(RateReports(segment=jnp.array([1, 2]), rate=jnp.array([0.5, jnp.nan]), valid=jnp.array([True, False])))
+    assert c.estimate()["observed"].tolist() == [False, True] + [False] * 5  # a masked NaN is never read
+    c.receive_reports(RateReports(segment=jnp.array([1, 2]), rate=jnp.array([0.5, jnp.nan])))
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        c.estimate()
+    with pytest.raises(TypeError, match="mixes device and host"):
+        RateReports(segment=jnp.array([1]), rate=np.array([0.5]))
+    with pytest.raises(ValueError, match="1 segments but 2 rate"):
+        RateReports(segment=jnp.array([1]), rate=jnp.array([0.5, 0.1]))
+
+
+def test_coordinator__device_and_host_reports_give_the_same_estimate_bits():
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(4)
+    host, dev = _coordinator(window=4), _coordinator(window=4)
+    for step in range(9):
+        r = int(rng.integers(1, 40))
+        seg, rate = rng.integers(0, 7, r).astype(np.int32), rng.random(r).astype(np.float32)
+        own, valid = rng.random(r) < 0.7, rng.random(r) < 0.8
+        host.receive_reports(RateReports(segment=seg[valid], rate=rate[valid], own=own[valid]))
+        dev.receive_reports(RateReports(segment=jnp.asarray(seg), rate=jnp.asarray(rate), own=jnp.asarray(own), valid=jnp.asarray(valid)))
+        a, b = host.estimate(), dev.estimate()
+        for k in ("p_e", "n_e", "observed"):
+            assert a[k].tobytes() == b[k].tobytes(), (step, k)
+    assert host.estimate()["observed"].any() and np.isfinite(host.estimate()["n_e"]).all()
+
+
 def test_coordinator__constructed_without_private_data():
     params = set(inspect.signature(Coordinator.__init__).parameters) - {"self"}
     # approach: a (n_segments,) bool mask of which roads end at an RV-controlled junction, public map data

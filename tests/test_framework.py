@@ -6,6 +6,7 @@ import ast
 import dataclasses
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -18,7 +19,7 @@ from sumo_shell.scenarios import build_scenario, scenario_config
 from sumo_shell.session import SessionConfig, SumoSession
 
 ALLOWED_FIELDS = {
-    RateReports: {"segment", "rate", "own", "epsilon"},
+    RateReports: {"segment", "rate", "own", "valid", "epsilon"},
     RerouteTasks: {"round", "task_id", "shortage", "donor"},
     ScoreResponses: {"round", "task_id", "pseudonym", "score"},
     Assignments: {"round", "pseudonym", "action"},
@@ -51,12 +52,17 @@ def test_privacy__only_allowed_messages_reach_the_coordinator(audited_run):
         assert names == ALLOWED_FIELDS[type(m)]
         for name in names:
             v = getattr(m, name)
-            if isinstance(v, np.ndarray):
-                assert v.dtype.kind in "ifb", f"{type(m).__name__}.{name} holds {v.dtype}"
+            if isinstance(v, (np.ndarray, jax.Array)):
+                assert v.dtype.kind in "ifb" and v.ndim == 1, f"{type(m).__name__}.{name} holds {v.dtype}"
+            else:
+                assert v is None or isinstance(v, (int, float, str)), f"{type(m).__name__}.{name} holds {type(v)}"
             assert not (isinstance(v, str) and v in sumo_ids)
         if isinstance(m, RateReports):
-            assert m.segment.min(initial=0) >= 0 and m.segment.max(initial=0) < net.n_segments
-            assert np.all((m.rate >= 0) & (m.rate <= 1))  # a rate, not a coordinate
+            assert m.on_device  # the RV side's jitted reports: fixed shape, masked
+            ok = np.asarray(m.valid)
+            seg, rate = np.asarray(m.segment)[ok], np.asarray(m.rate)[ok]
+            assert seg.min(initial=0) >= 0 and seg.max(initial=0) < net.n_segments
+            assert np.all((rate >= 0) & (rate <= 1))  # a rate, not a coordinate
 
 
 @pytest.mark.slow
@@ -91,7 +97,7 @@ def test_privacy__coordinator_imports_only_kernels_and_messages():
             mods.add(node.module)
         elif isinstance(node, ast.Import):
             mods.update(a.name for a in node.names)
-    allowed = {"__future__", "dataclasses", "functools", "jax", "jax.numpy", "numpy", "mtjax", "mtjax.forecast",
+    allowed = {"__future__", "dataclasses", "functools", "typing", "jax", "jax.numpy", "numpy", "mtjax", "mtjax.forecast",
                "mtjax.graph", "mtjax.messages"}  # fmt: skip
     assert mods <= allowed, mods - allowed
 

@@ -113,6 +113,28 @@ def test_make_tasks__on_colorado_matches_reference(colorado_network):
     assert got == ref_tasks(graph, p, n_e, obs, 0.5, 0.05, 1)
 
 
+@pytest.mark.parametrize("hops", [1, 3])
+@pytest.mark.parametrize("which", ["random", "colorado"])
+def test_make_tasks__precomputed_upstream_table_gives_the_same_tasks(which, hops, request):
+    graph = random_graph(2) if which == "random" else request.getfixturevalue("colorado_network").graph
+    width = shortage.max_degree(graph)
+    table = shortage.upstream_table(graph, hops=hops, width=width)
+    ref_up = nx.reverse(graph.to_networkx(), copy=False)
+    for e in range(0, graph.n_segments, max(1, graph.n_segments // 40)):  # the table against networkx
+        want = {q: h for q, h in nx.single_source_shortest_path_length(ref_up, e, cutoff=hops).items() if q != e}
+        ok = np.asarray(table.valid[e])
+        assert dict(zip(np.asarray(table.segment[e])[ok].tolist(), np.asarray(table.hop[e])[ok].tolist())) == want
+    for seed in range(3):
+        p, n_e, obs = state(20 + seed, graph.n_segments)
+        det = detect(p, n_e, obs, 0.5, 0.05)
+        built = make_tasks(graph, det, max_tasks=512, hops=hops, width=width)
+        given = jax.jit(functools.partial(shortage.make_tasks, max_tasks=512))(graph, det, upstream=table)
+        for a, b in zip(built, given):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert int(given.valid.sum()) > 0
+    assert table.segment.shape[1] < width + width**2 + width**3 or hops == 1
+
+
 def test_tasks_per_rv__brute_force():
     graph = random_graph(1)
     p, n_e, obs = state(11, graph.n_segments)
