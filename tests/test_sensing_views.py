@@ -56,3 +56,36 @@ def test_ldp__vmaps_over_seeds():
     keys = jax.random.split(jax.random.PRNGKey(1), 4)
     out = jax.vmap(lambda k: ldp.laplace_rates(k, jnp.full((8,), 0.3), 1.0))(keys)
     assert out.shape == (4, 8) and not np.allclose(out[0], out[1])
+
+
+def _road_traffic(seed: int, n: int, spread_m: float, queue: int = 0):
+    """Vehicles along a few roads, the first ``queue`` of them in one 20 m queue; a share on internal lanes."""
+    rng = np.random.default_rng(seed)
+    road = np.where(np.arange(n) < queue, 0, rng.integers(0, 6, n))
+    along = np.concatenate([rng.uniform(0, 20, queue), rng.uniform(0, spread_m, n - queue)])
+    x = np.where(road % 2 == 0, along, road * 40.0) + rng.normal(0, 2, n)
+    y = np.where(road % 2 == 0, road * 40.0, along) + rng.normal(0, 2, n)
+    return x, y, np.where(rng.random(n) < 0.1, -1, road * 3 + (along // 60).astype(int)), rng.random(n) < 0.5
+
+
+# sparse (the first tier only), a queue (all three tiers), a jam (the full pass)
+@pytest.mark.parametrize("spread_m, queue", [(4000.0, 0), (1500.0, 40), (40.0, 0)])
+def test_sensing__tiered_windows_give_the_bits_of_one_full_window_pass(spread_m, queue, monkeypatch):
+    from mtjax import sensing
+
+    x, y, seg, rv = _road_traffic(3, 900, spread_m, queue)
+    veh = Vehicles.pad(x, y, seg, rv, size=1024)
+    cells = sensing._cells(veh, jnp.float32(30.0))
+    run = np.asarray(jnp.where(cells.valid, jnp.max(cells.hi - cells.lo, axis=1), 0))
+    fns = lambda: (jax.jit(sensing.segment_views, static_argnames=("window", "max_segments")),  # noqa: E731
+                   jax.jit(sensing.local_rates, static_argnames=("window",)))  # fmt: skip
+    tiered = [f(veh, 30.0, window=64) for f in fns()]
+    monkeypatch.setattr(sensing, "TIER_WINDOWS", ())
+    one_pass = [f(veh, 30.0, window=64) for f in fns()]
+    for a, b in zip(tiered, one_pass):
+        for p, q in zip(a, b):
+            np.testing.assert_array_equal(np.asarray(p), np.asarray(q))
+    if queue:
+        assert 0 < (run > 16).sum() <= 1024 // 4 and 0 < (run > 32).sum() <= 64  # every tier was used
+    if spread_m == 40.0:
+        assert (run > 16).sum() > 1024 // 4  # and the jam the full pass
