@@ -49,6 +49,7 @@ __all__ = [
     "shortest_path_tree",
     "path_from_tree",
     "route_via",
+    "routes_via",
     "score_tasks",
     "score_tasks_mm",
     "keep_best_task",
@@ -421,24 +422,60 @@ def path_from_tree(parent: np.ndarray, root: int, other: int, *, reverse: bool =
     raise ValueError("parent pointers form a cycle (zero-length segments?)")
 
 
-def route_via(graph: RoadGraph, current: int, via: int, destination: int, *, width: int | None = None) -> list[int] | None:
-    """Host helper: the new route ``current -> via -> destination`` as segment indices.
+def routes_via(
+    graph: RoadGraph,
+    current: np.ndarray,
+    via: np.ndarray,
+    destination: np.ndarray,
+    *,
+    width: int | None = None,
+    order: jnp.ndarray | None = None,
+) -> list[list[int] | None]:
+    """Host helper: the new routes ``current[i] -> via[i] -> destination[i]`` of a whole round.
 
-    Not jittable (the output length depends on the data). Both legs are
-    shortest paths under the module's distance convention, so the route's
-    length after ``current`` equals ``Len(new_route)`` in :func:`score_tasks`.
+    One batched tree solve for all of them (roots: every ``current`` and ``via``, padded to a
+    power of two, so a few shapes compile); the paths are then read off on the host. Not
+    jittable (the output lengths depend on the data). Both legs are shortest paths under the
+    module's distance convention, so a route's length after ``current`` equals
+    ``Len(new_route)`` in :func:`score_tasks`.
+
+    Args:
+      graph: the road graph.
+      current, via, destination: ``(R,)`` segment indices.
+      width: static in-degree table width (default: the graph's).
+      order: optional cached :func:`sweep_order`.
+
+    Returns:
+      ``R`` segment lists, each starting with ``current[i]`` and ending with
+      ``destination[i]``, or ``None`` where a leg is unreachable.
+    """
+    current, via, destination = (np.asarray(a, np.int64).reshape(-1) for a in (current, via, destination))
+    r = current.size
+    if r == 0:
+        return []
+    roots = np.concatenate([current, via])
+    size = max(8, 1 << int(roots.size - 1).bit_length())
+    padded = np.full(size, -1, np.int32)
+    padded[: roots.size] = roots
+    tree = _tree_jit(graph, padded, width=_width(graph, width, False), order=order)
+    parent = np.asarray(tree.parent)
+    out: list[list[int] | None] = []
+    for i in range(r):
+        first = path_from_tree(parent[i], int(current[i]), int(via[i]))
+        second = path_from_tree(parent[r + i], int(via[i]), int(destination[i]))
+        out.append(None if first is None or second is None else first + second[1:])
+    return out
+
+
+def route_via(graph: RoadGraph, current: int, via: int, destination: int, *, width: int | None = None) -> list[int] | None:
+    """Host helper: the new route ``current -> via -> destination`` as segment indices
+    (:func:`routes_via` for one RV).
 
     Returns:
       The segment list starting with ``current`` and ending with
       ``destination``, or ``None`` if a leg is unreachable.
     """
-    tree = _tree_jit(graph, jnp.array([current, via], jnp.int32), width=_width(graph, width, False))
-    parent = np.asarray(tree.parent)
-    first = path_from_tree(parent[0], current, via)
-    second = path_from_tree(parent[1], via, destination)
-    if first is None or second is None:
-        return None
-    return first + second[1:]
+    return routes_via(graph, [current], [via], [destination], width=width)[0]
 
 
 _tree_jit = jax.jit(shortest_path_tree, static_argnames=("width", "reverse"))

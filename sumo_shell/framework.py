@@ -18,6 +18,7 @@ import numpy as np
 from mtjax import routing
 from mtjax.coordinator import Coordinator, CoordinatorConfig
 from mtjax.forecast import propagation
+from mtjax.graph import max_degree
 from mtjax.messages import ALLOWED_MESSAGES
 from mtjax.rv_side import RVFleet, RVPrivate, RVSideConfig
 from sumo_shell.actions import NO_ACTIONS, ActionList, Actions, ApplyResult
@@ -128,6 +129,8 @@ class FrameworkController:
         self._audit = audit
         self._on_estimate = on_estimate
         self._length = np.asarray(network.graph.length, np.float64)
+        self._width = max_degree(network.graph)  # the reroutes' tree solve: topology, once per network
+        self._order = routing.sweep_order(network.graph, width=self._width)
         self._step = 0
         self.counts = {"reroutes": 0, "reroute_failed": 0, "reroute_no_path": 0, "rounds": 0}
         self.round_s = 0.0
@@ -179,9 +182,13 @@ class FrameworkController:
         self.part_s["private"] += t2 - t1
         self.part_s["scoring"] += t3 - t2
         out = ActionList()
-        for row, via in self.fleet.resolve(assignments):
-            k = int(np.flatnonzero(private.row == row)[0])
-            route = routing.route_via(self.network.graph, int(private.segment[k]), via, int(private.destination[k]))
+        told = self.fleet.resolve(assignments)
+        ks = [int(np.flatnonzero(private.row == row)[0]) for row, _ in told]
+        routes = routing.routes_via(  # the round's reroutes in one tree solve
+            self.network.graph, private.segment[ks], [via for _, via in told], private.destination[ks],
+            width=self._width, order=self._order,
+        )  # fmt: skip
+        for (row, _), route in zip(told, routes):
             if route is None:
                 self.counts["reroute_no_path"] += 1
                 continue

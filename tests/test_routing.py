@@ -162,6 +162,29 @@ def test_route_via__goes_through_the_shortage_segment(colorado_network):
     assert found > 3
 
 
+@pytest.mark.parametrize("which", ["random", "colorado"])
+def test_routes_via__one_batched_solve_gives_each_rvs_route(which, request):
+    graph = random_graph(5) if which == "random" else request.getfixturevalue("colorado_network").graph
+    g = reference_graph(graph)
+    rng = np.random.default_rng(7)
+    cur, via, dst = (rng.integers(0, graph.n_segments, 13) for _ in range(3))
+    order = routing.sweep_order(graph)
+    batched = routing.routes_via(graph, cur, via, dst, order=order)
+    assert routing.routes_via(graph, [], [], []) == []
+    length = np.round(np.asarray(graph.length, np.float64) * 1000) / 1000
+    found = 0
+    for i, route in enumerate(batched):
+        assert route == routing.route_via(graph, int(cur[i]), int(via[i]), int(dst[i]))  # same as one at a time
+        want = ref_dist(g, int(cur[i]), int(via[i])) + ref_dist(g, int(via[i]), int(dst[i]))
+        if not np.isfinite(want):
+            assert route is None
+            continue
+        found += 1
+        assert route[0] == cur[i] and route[-1] == dst[i] and via[i] in route
+        assert sum(length[v] for v in route[1:]) == pytest.approx(want, abs=2e-3)
+    assert found > 3
+
+
 def _pairs(graph, seed, p=48):
     rng = np.random.default_rng(seed)
     n = graph.n_segments
