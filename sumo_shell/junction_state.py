@@ -235,12 +235,17 @@ class RouteLookahead:
             self._ptr[vid] = max(int(idx), 0)
         segs, nj, nd, extra, _ = cached
         start = self._ptr.get(vid, 0)
-        hits = np.flatnonzero(segs[start:] == seg)
         self._seg[vid] = seg
-        if hits.size == 0:
-            self._j[vid], self._d[vid], self._extra[vid] = -1, -1, _FAR
-            return
-        p = start + int(hits[0])
+        if start < segs.size and segs[start] == seg:  # the first match at or after ``start``: usually here
+            p = start
+        elif start + 1 < segs.size and segs[start + 1] == seg:  # or the next one
+            p = start + 1
+        else:
+            hits = np.flatnonzero(segs[start:] == seg)
+            if hits.size == 0:
+                self._j[vid], self._d[vid], self._extra[vid] = -1, -1, _FAR
+                return
+            p = start + int(hits[0])
         self._ptr[vid] = p
         self._j[vid], self._d[vid], self._extra[vid] = nj[p], nd[p], extra[p]
 

@@ -13,7 +13,6 @@ priority rules. Transitions for learning are kept only when ``learn=True``.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -132,7 +131,7 @@ class StopGoController:
         occupied = np.zeros((self.tables.n, 8), bool)
         holding = np.ones(inner.row.size, bool) if self.config.halted_inside_blocks else snap.speed[inner.row] >= WAITING_SPEED
         occupied[inner.junction[holding], inner.direction[holding]] = True
-        committed = np.fromiter((int(v) in self._committed for v in snap.vid), bool, count=snap.vid.size)
+        committed = np.isin(snap.vid, np.fromiter(self._committed, np.int64, count=len(self._committed)))
         near = committed & (appr.dist_m <= self.config.commit_block_m)
         occupied[appr.junction[near], appr.direction[near]] = True
 
@@ -178,36 +177,40 @@ class StopGoController:
         c["stop"] += int((action == rw.STOP).sum())
         c["overridden"] += int(conflicted.sum())
         c["granted"] += int((executed == rw.GO).sum())
-        decided = set()
-        for k, row in enumerate(rows.tolist()):
-            vid = int(snap.vid[row])
-            decided.add(vid)
-            if self.learn:
+        vids = snap.vid[rows].tolist()
+        decided = set(vids)
+        go = executed == rw.GO
+        if self.learn:  # transitions in row order: the one a decision ends, then the new one
+            for k, vid in enumerate(vids):
                 prev = self._pending.pop(vid, None)
                 if prev is not None:
                     self._emit(prev[0], prev[1], prev[2], obs[k], False)
-            if executed[k] == rw.GO:
-                self._committed[vid] = (int(ej[k]), int(ed[k]), snap.time_s)
-                if self.learn:
+                if go[k]:
                     self._emit(obs[k], int(action[k]), float(reward[k]), obs[k], True)
-                if vid in self._held:
-                    self._release(out, vid)
-                decided.discard(vid)
-                continue
-            if self.learn:
-                self._pending[vid] = (obs[k], int(action[k]), float(reward[k]))
-            out.speed([vid], [self._stop_speed(float(dist[k]), dt)])
-            self._held.add(vid)
+                else:
+                    self._pending[vid] = (obs[k], int(action[k]), float(reward[k]))
+        for k in np.flatnonzero(go).tolist():
+            vid = vids[k]
+            self._committed[vid] = (int(ej[k]), int(ed[k]), snap.time_s)
+            if vid in self._held:
+                self._release(out, vid)
+            decided.discard(vid)
+        stop = np.flatnonzero(~go)
+        if stop.size:
+            stopped = [vids[k] for k in stop.tolist()]
+            out.speed(stopped, self._stop_speeds(dist[stop], dt))
+            self._held.update(stopped)
         return decided
 
-    def _stop_speed(self, dist_m: float, dt: float) -> float:
-        """Speed for the next step that halts at ``stop_margin_m`` before the line.
+    def _stop_speeds(self, dist_m: np.ndarray, dt: float) -> np.ndarray:
+        """Speeds for the next step that halt each RV ``stop_margin_m`` before its line (``(R,)`` m -> m/s).
 
         ``sqrt(2 b room)`` is the comfortable braking curve; SUMO moves a vehicle
         ``v * dt`` per step (Euler update), so the command is also capped at ``room / dt``.
         """
-        room = max(dist_m - self.config.stop_margin_m, 0.0)
-        return 0.0 if room < 0.1 else min(math.sqrt(2.0 * self.config.comfort_decel * room), room / dt)
+        room = np.maximum(dist_m.astype(np.float64) - self.config.stop_margin_m, 0.0)
+        curve = np.sqrt(2.0 * self.config.comfort_decel * room)
+        return np.where(room < 0.1, 0.0, np.minimum(curve, room / dt))
 
     def _release(self, out: ActionList, vid: int, present: set[int] | None = None) -> None:
         """Hands a held RV back to SUMO's driving (``present``: vehicles in the network, if known)."""
