@@ -11,9 +11,12 @@ compilation cache:
 - ``rv``: the network unsignalized at its RV-controllable junctions, RVs uncontrolled;
 - ``wang``: the same with the shipped Stop/Go policy deciding (``sumo_shell.stopgo``).
 
-Prints medians of the wall times and ``ours_over_baseline``, ``stopgo_over_rv``, and the
-framework's parts in ms per step (sensing, coordinator reports, plan, private route reads,
-scoring, reroutes; Stop/Go decisions). ``--json`` ends with one JSON line.
+Prints medians of the wall times and ``ours_over_baseline``, ``stopgo_over_rv``, the time
+inside SUMO's own step per method (``sumo_s``: a controller that holds vehicles changes the
+traffic SUMO simulates, and work between steps slows SUMO's next step on a busy machine) and
+everything outside it in ms per step (``outside_sumo_ms_per_step``), and the framework's parts
+in ms per step (sensing, coordinator reports, plan, private route reads, scoring, reroutes;
+Stop/Go decisions). ``--json`` ends with one JSON line.
 """
 
 from __future__ import annotations
@@ -58,12 +61,13 @@ def _run(method: str, net, unet, layout, steps: int, seed: int, params, prior) -
         t0 = time.perf_counter()
         with SumoSession(cfg, run_net) as session:
             res = run_loop(session, steps, ctrl, stop_when_empty=False)
+            sumo_s = session.sumo_step_s
         wall = time.perf_counter() - t0
     stats = res.controller
     parts = dict(stats.get("part_s", {}))
     if "decide_s" in stats:
         parts["stopgo_decide"] = stats["decide_s"]
-    return {"wall_s": wall, "controller_s": res.controller_s, "parts_s": parts, "steps": res.metrics["steps"]}
+    return {"wall_s": wall, "sumo_s": sumo_s, "controller_s": res.controller_s, "parts_s": parts, "steps": res.metrics["steps"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
             runs[m].append(_run(m, net, unet, layout, args.steps, args.seed, params, prior))
             print(f"repeat {r + 1}/{args.repeats} {m:8} {runs[m][-1]['wall_s']:6.1f} s", file=sys.stderr, flush=True)
     med = {m: float(np.median([x["wall_s"] for x in v])) for m, v in runs.items()}
+    sumo = {m: float(np.median([x["sumo_s"] for x in v])) for m, v in runs.items()}
+    # what is not SUMO's own step, per step: the shell's reads and actions plus the controller
+    outside = {m: float(np.median([(x["wall_s"] - x["sumo_s"]) for x in v])) * 1000 / args.steps for m, v in runs.items()}
     parts: dict[str, float] = {}
     for m in ("ours", "wang"):
         keys = set().union(*(x["parts_s"] for x in runs[m]))
@@ -122,11 +129,15 @@ def main(argv: list[str] | None = None) -> int:
         "ours_over_baseline": round(med["ours"] / med["baseline"], 3),
         "stopgo_over_rv": round(med["wang"] / med["rv"], 3),
         "framework_ms_per_step": round(1000 * (med["ours"] - med["baseline"]) / args.steps, 3),
+        "sumo_s": {m: round(v, 2) for m, v in sumo.items()},
+        "outside_sumo_ms_per_step": {m: round(v, 3) for m, v in outside.items()},
         "parts_ms_per_step": parts,
         "forecaster": bool(params is not None),
     }  # fmt: skip
     print(f"{net.path.name}, {args.steps} steps, median of {args.repeats}: baseline {out['baseline_s']} s, ours {out['ours_s']} s "
           f"({out['ours_over_baseline']}x), rv {out['rv_s']} s, wang {out['wang_s']} s ({out['stopgo_over_rv']}x)")  # fmt: skip
+    print("SUMO's own step, s: " + ", ".join(f"{m} {v}" for m, v in out["sumo_s"].items())
+          + "; outside it, ms per step: " + ", ".join(f"{m} {v}" for m, v in out["outside_sumo_ms_per_step"].items()))
     print("parts, ms per step: " + ", ".join(f"{k} {v}" for k, v in parts.items()))
     if args.json:
         print(json.dumps(out))

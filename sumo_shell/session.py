@@ -13,6 +13,7 @@ ignored by SUMO (``ignore-route-errors``) and counted by us in ``apply``.
 from __future__ import annotations
 
 import contextlib
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, Sequence
@@ -117,6 +118,7 @@ class SumoSession:
         self._draw_type: dict[str, str | None] = {}  # original type -> its RV type (None: not a passenger car)
         self._sumo = None
         self._state: SimState | None = None
+        self.sumo_step_s = 0.0  # wall seconds inside SUMO's own step (the rest of a run is ours)
         self.applied = ApplyResult()  # totals over the run
 
     # lifecycle -----------------------------------------------------------
@@ -169,7 +171,9 @@ class SumoSession:
     def step(self) -> StepCounts:
         """Advances one step and returns its events."""
         sim = self._api.simulation
+        t0 = time.perf_counter()
         sim.step()
+        self.sumo_step_s += time.perf_counter() - t0
         if self.rv_rule.share:
             self._draw_rvs(sim.getDepartedIDList())
         arrived = sim.getArrivedNumber()
