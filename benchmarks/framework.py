@@ -1,6 +1,6 @@
 """What the framework costs on top of SUMO: the same seed and demand as the baseline, as ``ours`` and as Stop/Go.
 
-Four runs of one generated evening scenario (target 50 %, spawn RV rate 0.55,
+Five runs of one generated evening scenario (target 50 %, spawn RV rate 0.55,
 seed 0) on Colorado Springs (or ``--net``), in this process one after the
 other, repeated and interleaved, after one warm-up run that fills JAX's
 compilation cache:
@@ -9,14 +9,17 @@ compilation cache:
 - ``ours``: crowdsensing + the coordinator's route selection (``sumo_shell.framework.OURS``;
   the shipped Colorado forecaster when the network is Colorado Springs);
 - ``rv``: the network unsignalized at its RV-controllable junctions, RVs uncontrolled;
-- ``wang``: the same with the shipped Stop/Go policy deciding (``sumo_shell.stopgo``).
+- ``wang``: the same with the shipped Stop/Go policy deciding (``sumo_shell.stopgo``);
+- ``phase``: the same with the phase rule and the reservation of [1/6] (``sumo_shell.phase_control``).
 
-Prints medians of the wall times and ``ours_over_baseline``, ``stopgo_over_rv``, the time
+Every run checks junction collisions (``priority`` physics' SUMO options, recorded as ``physics``).
+
+Prints medians of the wall times and ``ours_over_baseline``, ``stopgo_over_rv``, ``phase_over_rv``, the time
 inside SUMO's own step per method (``sumo_s``: a controller that holds vehicles changes the
 traffic SUMO simulates, and work between steps slows SUMO's next step on a busy machine) and
 everything outside it in ms per step (``outside_sumo_ms_per_step``), and the framework's parts
 in ms per step (sensing, coordinator reports, plan, private route reads, scoring, reroutes;
-Stop/Go decisions). ``--json`` ends with one JSON line.
+Stop/Go decisions; the phase controller's whole step). ``--json`` ends with one JSON line.
 """
 
 from __future__ import annotations
@@ -34,7 +37,8 @@ REPO = Path(__file__).resolve().parents[1]
 COLORADO = REPO.parent / "shared" / "data" / "colorado_springs" / "colorado_springs.net.xml.gz"
 FORECASTER = REPO / "experiments" / "models" / "colorado_prop.npz"
 CHECKPOINT = REPO / "experiments" / "checkpoints" / "stopgo_colorado"
-METHODS = ("baseline", "ours", "rv", "wang")
+METHODS = ("baseline", "ours", "rv", "wang", "phase")
+PHYSICS = "priority"  # every run: junction collisions checked (sumo_shell.physics)
 
 
 def _run(method: str, net, unet, layout, steps: int, seed: int, params, prior) -> dict:
@@ -43,6 +47,8 @@ def _run(method: str, net, unet, layout, steps: int, seed: int, params, prior) -
     from mtjax.intersection.dqn import QNetwork
     from sumo_shell.framework import OURS, FrameworkController
     from sumo_shell.loop import ShortestRouteBaseline, run_loop
+    from sumo_shell.phase_control import PhaseController
+    from sumo_shell.physics import Physics
     from sumo_shell.scenarios import build_scenario, scenario_config
     from sumo_shell.session import SessionConfig, SumoSession
     from sumo_shell.stopgo import StopGoController
@@ -53,11 +59,14 @@ def _run(method: str, net, unet, layout, steps: int, seed: int, params, prior) -
     elif method == "wang":
         cp = ckpt.load(CHECKPOINT)
         ctrl = StopGoController(unet, layout, cp.params, QNetwork(hidden=cp.dqn.hidden), obs_config=cp.obs, seed=seed)
+    elif method == "phase":
+        ctrl = PhaseController(unet, layout, yields_by_rules=Physics(PHYSICS).unsignalizes)
     else:
         ctrl = ShortestRouteBaseline()
     with tempfile.TemporaryDirectory(prefix="mtjax_bench_") as tmp:
         built = build_scenario(run_net, scenario_config("evening", spawn_rv_rate=0.55, seed=seed), tmp, end_s=steps + 1)
-        cfg = SessionConfig(sumocfg=built.sumocfg, seed=seed, lane_positions=method == "wang")
+        cfg = SessionConfig(sumocfg=built.sumocfg, seed=seed, lane_positions=method in ("wang", "phase"),
+                            extra_args=Physics(PHYSICS).sumo_args())  # fmt: skip
         t0 = time.perf_counter()
         with SumoSession(cfg, run_net) as session:
             res = run_loop(session, steps, ctrl, stop_when_empty=False)
@@ -67,6 +76,8 @@ def _run(method: str, net, unet, layout, steps: int, seed: int, params, prior) -
     parts = dict(stats.get("part_s", {}))
     if "decide_s" in stats:
         parts["stopgo_decide"] = stats["decide_s"]
+    if method == "phase":
+        parts["phase_step"] = res.controller_s
     return {"wall_s": wall, "sumo_s": sumo_s, "controller_s": res.controller_s, "parts_s": parts, "steps": res.metrics["steps"]}
 
 
@@ -108,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"warming up (compilation cache) on {net.path.name} ...", file=sys.stderr, flush=True)
     _run("ours", net, unet, layout, min(args.steps, 60), args.seed, params, prior)
     _run("wang", net, unet, layout, min(args.steps, 60), args.seed, params, prior)
+    _run("phase", net, unet, layout, min(args.steps, 60), args.seed, params, prior)
     runs: dict[str, list[dict]] = {m: [] for m in METHODS}
     for r in range(args.repeats):
         for m in METHODS:  # interleaved: load drifts hit every method alike
@@ -118,16 +130,17 @@ def main(argv: list[str] | None = None) -> int:
     # what is not SUMO's own step, per step: the shell's reads and actions plus the controller
     outside = {m: float(np.median([(x["wall_s"] - x["sumo_s"]) for x in v])) * 1000 / args.steps for m, v in runs.items()}
     parts: dict[str, float] = {}
-    for m in ("ours", "wang"):
+    for m in ("ours", "wang", "phase"):
         keys = set().union(*(x["parts_s"] for x in runs[m]))
         for k in sorted(keys):
             parts[k] = round(1000 * float(np.median([x["parts_s"].get(k, 0.0) for x in runs[m]])) / args.steps, 3)
     out = {
         "net": net.path.name, "steps": args.steps, "repeats": args.repeats, "seed": args.seed,
         "baseline_s": round(med["baseline"], 2), "ours_s": round(med["ours"], 2), "rv_s": round(med["rv"], 2),
-        "wang_s": round(med["wang"], 2),
+        "wang_s": round(med["wang"], 2), "phase_s": round(med["phase"], 2), "physics": PHYSICS,
         "ours_over_baseline": round(med["ours"] / med["baseline"], 3),
         "stopgo_over_rv": round(med["wang"] / med["rv"], 3),
+        "phase_over_rv": round(med["phase"] / med["rv"], 3),
         "framework_ms_per_step": round(1000 * (med["ours"] - med["baseline"]) / args.steps, 3),
         "sumo_s": {m: round(v, 2) for m, v in sumo.items()},
         "outside_sumo_ms_per_step": {m: round(v, 3) for m, v in outside.items()},
@@ -135,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
         "forecaster": bool(params is not None),
     }  # fmt: skip
     print(f"{net.path.name}, {args.steps} steps, median of {args.repeats}: baseline {out['baseline_s']} s, ours {out['ours_s']} s "
-          f"({out['ours_over_baseline']}x), rv {out['rv_s']} s, wang {out['wang_s']} s ({out['stopgo_over_rv']}x)")  # fmt: skip
+          f"({out['ours_over_baseline']}x), rv {out['rv_s']} s, wang {out['wang_s']} s ({out['stopgo_over_rv']}x), "
+          f"phase {out['phase_s']} s ({out['phase_over_rv']}x)")  # fmt: skip
     print("SUMO's own step, s: " + ", ".join(f"{m} {v}" for m, v in out["sumo_s"].items())
           + "; outside it, ms per step: " + ", ".join(f"{m} {v}" for m, v in out["outside_sumo_ms_per_step"].items()))
     print("parts, ms per step: " + ", ".join(f"{k} {v}" for k, v in parts.items()))

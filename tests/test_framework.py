@@ -116,9 +116,10 @@ def test_benchmark_framework__quick_run_reports_every_key(capsys):
 
     assert bench(["--net", "default", "--steps", "40", "--repeats", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    for k in ("baseline_s", "ours_s", "ours_over_baseline", "stopgo_over_rv", "framework_ms_per_step"):
+    for k in ("baseline_s", "ours_s", "ours_over_baseline", "stopgo_over_rv", "phase_over_rv", "framework_ms_per_step"):
         assert out[k] > 0, k
     for k in ("sumo_s", "outside_sumo_ms_per_step"):
-        assert set(out[k]) == {"baseline", "ours", "rv", "wang"} and min(out[k].values()) > 0, k
-    assert {"sensing", "plan", "scoring", "reroutes", "stopgo_decide"} <= set(out["parts_ms_per_step"])
+        assert set(out[k]) == {"baseline", "ours", "rv", "wang", "phase"} and min(out[k].values()) > 0, k
+    assert {"sensing", "plan", "scoring", "reroutes", "stopgo_decide", "phase_step"} <= set(out["parts_ms_per_step"])
+    assert out["physics"] == "priority"
     assert bench(["--steps", "0"]) == 2
