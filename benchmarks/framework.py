@@ -74,7 +74,7 @@ def _run(method: str, net, unet, layout, steps: int, seed: int, params, prior) -
         wall = time.perf_counter() - t0
     stats = res.controller
     parts = dict(stats.get("part_s", {}))
-    if "decide_s" in stats:
+    if "decide_s" in stats and method == "wang":
         parts["stopgo_decide"] = stats["decide_s"]
     if method == "phase":
         parts["phase_step"] = res.controller_s
