@@ -27,7 +27,6 @@ phase); that is the reservation without a rule.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -163,6 +162,11 @@ class PhaseStep(NamedTuple):
         return self.cand[~self.granted[self.cand] & (self.move[self.cand] >= 0)]
 
 
+def _member(vids: np.ndarray, ids) -> np.ndarray:
+    """``(R,) bool``: each of ``vids`` is one of ``ids`` (a dict's keys or a set of ints)."""
+    return np.isin(vids, np.fromiter(ids, np.int64, count=len(ids)))
+
+
 class PhaseController:
     """A ``sumo_shell.loop.Controller`` running the phase rule with reservations at ``layout``'s junctions."""
 
@@ -261,7 +265,7 @@ class PhaseController:
         dist = np.concatenate([appr.dist_m[near], -np.maximum(inner.progress_m, 0.01)]).astype(np.float32)
         speed = snap.speed[rows].astype(np.float32)
         vids = snap.vid[rows]
-        granted = np.fromiter((int(v) in self._granted for v in vids), bool, count=vids.size)
+        granted = _member(vids, self._granted)
         move = self.movement[jn, grp] if jn.size else np.zeros(0, np.int32)
 
         # the phase of each junction from the queued vehicles' pressure
@@ -296,7 +300,7 @@ class PhaseController:
             cand = np.union1d(cand[granted[cand]], fresh[leads[fresh]])
         served = served | (move < 0)  # right and U-turns: never held by the phase, still reserved
         # can it still stop at the line? a held RV may brake up to its vType's decel, a new hold only up to hold_decel
-        held_now = np.fromiter((int(v) in self._held for v in vids), bool, count=vids.size)
+        held_now = _member(vids, self._held)
         decel = np.where(held_now, self.config.max_decel, self.config.hold_decel)
         stop_m = euler_stop_m(speed, decel, dt) + self.config.stop_slack_m
         self.decide_s += time.perf_counter() - t0
@@ -361,7 +365,7 @@ class PhaseController:
 
     def _act(self, out: ActionList, dt: float, snap, rows, jn, grp, dist, served, granted, cand, ok, stop_m, present, beyond) -> None:
         c = self.counts
-        go_vids, hold_vids, hold_speeds, free_vids, revoked = [], [], [], [], []
+        go_vids, hold_vids, hold_rows, free_vids, revoked = [], [], [], [], []
         for k, r in enumerate(cand.tolist()):
             vid = int(snap.vid[rows[r]])
             if granted[r]:  # a reservation checked again: kept, or revoked while the RV can still stop
@@ -382,7 +386,7 @@ class PhaseController:
                 c["refused"] += 1
             if dist[r] >= stop_m[r]:
                 hold_vids.append(vid)
-                hold_speeds.append(self._stop_speed(float(dist[r]), float(snap.speed[rows[r]]), dt))
+                hold_rows.append(r)
                 self._held.add(vid)
                 c["held"] += 1
             elif vid in self._held:
@@ -393,8 +397,10 @@ class PhaseController:
         for r in beyond.tolist():  # holdable RVs before their zone: the braking curve as a speed cap
             vid = int(snap.vid[rows[r]])
             hold_vids.append(vid)
-            hold_speeds.append(self._stop_speed(float(dist[r]), float(snap.speed[rows[r]]), dt))
+            hold_rows.append(r)
             self._held.add(vid)
+        hold = np.asarray(hold_rows, np.int64)
+        hold_speeds = self._stop_speeds(dist[hold], snap.speed[rows[hold]], dt)
         decided = {int(snap.vid[rows[r]]) for r in np.concatenate([cand, beyond]).tolist()}
         for v in [v for v in self._held if v not in decided]:  # left the zone
             self._held.discard(v)
@@ -428,7 +434,7 @@ class PhaseController:
         for r in np.flatnonzero(ready).tolist():
             ready_lanes[stops.first_lanes(int(step.jn[r]), int(step.grp[r]))] = True
         ready_lanes[-1] = False
-        row_of = {int(snap.vid[rows[r]]): r for r in range(rows.size)}
+        row_of = dict(zip(snap.vid[rows].tolist(), range(rows.size)))
         moving = step.speed >= 0.5
         slowed, speeds = [], []
         for vid in sorted(self._granted):
@@ -524,19 +530,21 @@ class PhaseController:
             why = ("served:" if served[c] else "unserved:") + why
             tally[why] = tally.get(why, 0) + 1
 
-    def _stop_speed(self, dist_m: float, speed: float, dt: float) -> float:
-        """Speed for the next step that halts ``stop_margin_m`` before the line.
+    def _stop_speeds(self, dist_m: np.ndarray, speed: np.ndarray, dt: float) -> np.ndarray:
+        """Speeds for the next step that halt each vehicle ``stop_margin_m`` before its line (``(H,)`` m, m/s -> m/s).
 
         On the comfortable braking curve ``sqrt(2 b room)`` (capped at ``room / dt``: SUMO moves
         ``v * dt`` per step); above it, the constant deceleration that still stops in ``room``.
+        Float64 throughout, the arithmetic of a per-vehicle Python loop.
         """
-        room = max(dist_m - self.config.stop_margin_m, 0.0)
-        if room < 0.1:
-            return 0.0
-        needed = speed * speed / (2.0 * room)
-        if needed <= self.config.comfort_decel:
-            return min(math.sqrt(2.0 * self.config.comfort_decel * room), room / dt)
-        return max(speed - needed * dt, 0.0)
+        room = np.maximum(np.asarray(dist_m, np.float64) - self.config.stop_margin_m, 0.0)
+        speed = np.asarray(speed, np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            needed = speed * speed / (2.0 * room)
+        b = self.config.comfort_decel
+        curve = np.minimum(np.sqrt(2.0 * b * room), room / dt)
+        braking = np.maximum(speed - needed * dt, 0.0)
+        return np.where(room < 0.1, 0.0, np.where(needed <= b, curve, braking))
 
     def _exit_free(self, snap: Snapshot, jn: np.ndarray, grp: np.ndarray) -> np.ndarray:
         """Per row: the exit segment's last vehicle leaves room for one more (or is moving)."""
@@ -557,7 +565,7 @@ class PhaseController:
         """Ends the reservations of granted RVs that crossed (or left, or timed out)."""
         if not self._granted:
             return
-        row_of = {int(v): k for k, v in enumerate(snap.vid.tolist())}
+        row_of = dict(zip(snap.vid.tolist(), range(snap.vid.size)))
         inside = {int(snap.vid[r]): (int(j), int(g)) for r, j, g in zip(inner.row.tolist(), inner.junction, inner.direction)}
         done = []
         for vid, (j, g, since) in self._granted.items():
