@@ -110,100 +110,102 @@ def train_policy(net, config: PolicyTrainConfig, *, progress: bool = True) -> di
     curve: list[dict] = []
     t0 = time.perf_counter()
     total = config.imitation_episodes * config.episode_steps + config.steps
-    with Progress(total, "training", enabled=progress) as bar:
-        # 1. imitation of the phase rule
-        xs, ys = [], []
-        for k in range(config.imitation_episodes):
-            scen, rate, seed = _episode_settings(config, k)
-            env = env_for(scen, rate, config.episode_steps)
-            obs, infos = env.reset(seed=seed)
-            while env.agents:
-                xs.append(_stack(obs, env.agents, dim))
-                label = np.array([int(infos[a]["phase_go"]) for a in env.agents], np.int32)
-                ys.append(label)
-                obs, _, _, _, infos = env.step(dict(zip(env.agents, label.tolist())))
-            bar.update((k + 1) * config.episode_steps, f"imitation episode {k}")
-        done_steps = config.imitation_episodes * config.episode_steps
-        if xs:
-            x, y = np.concatenate(xs), np.concatenate(ys)
-            tx = optax.adam(1e-3)
-            opt = tx.init(state.params)
+    try:
+        with Progress(total, "training", enabled=progress) as bar:
+            # 1. imitation of the phase rule
+            xs, ys = [], []
+            for k in range(config.imitation_episodes):
+                scen, rate, seed = _episode_settings(config, k)
+                env = env_for(scen, rate, config.episode_steps)
+                obs, infos = env.reset(seed=seed)
+                while env.agents:
+                    xs.append(_stack(obs, env.agents, dim))
+                    label = np.array([int(infos[a]["phase_go"]) for a in env.agents], np.int32)
+                    ys.append(label)
+                    obs, _, _, _, infos = env.step(dict(zip(env.agents, label.tolist())))
+                bar.update((k + 1) * config.episode_steps, f"imitation episode {k}")
+            done_steps = config.imitation_episodes * config.episode_steps
+            if xs:
+                x, y = np.concatenate(xs), np.concatenate(ys)
+                tx = optax.adam(1e-3)
+                opt = tx.init(state.params)
 
-            @jax.jit
-            def bc_step(params, opt, xb, yb):
-                def loss(p):
-                    logits = dqn.network.apply(p, xb)
-                    return optax.softmax_cross_entropy_with_integer_labels(logits, yb).mean()
+                @jax.jit
+                def bc_step(params, opt, xb, yb):
+                    def loss(p):
+                        logits = dqn.network.apply(p, xb)
+                        return optax.softmax_cross_entropy_with_integer_labels(logits, yb).mean()
 
-                val, grads = jax.value_and_grad(loss)(params)
-                updates, opt = tx.update(grads, opt, params)
-                return optax.apply_updates(params, updates), opt, val
+                    val, grads = jax.value_and_grad(loss)(params)
+                    updates, opt = tx.update(grads, opt, params)
+                    return optax.apply_updates(params, updates), opt, val
 
-            rng = np.random.default_rng(config.seed)
-            params = state.params
-            for epoch in range(30):
-                order = rng.permutation(len(y))
-                losses = []
-                for s in range(0, len(y), 256):
-                    idx = order[s : s + 256]
-                    params, opt, val = bc_step(params, opt, jnp.asarray(x[idx]), jnp.asarray(y[idx]))
-                    losses.append(float(val))
-            agree = float((np.asarray(dqn.greedy(params, jnp.asarray(x))) == y).mean())
-            state = state._replace(params=params, target_params=params)
-            curve.append({"stage": "imitation", "end_step": done_steps, "decisions": int(len(y)),
-                          "go_share": round(float(y.mean()), 4), "bc_loss": round(float(np.mean(losses)), 5),
-                          "agreement": round(agree, 4)})  # fmt: skip
-        best_params, best_wait = state.params, validate(state.params)
-        if curve:
-            curve[-1]["val_waiting_s"] = round(best_wait, 3)
-        else:
-            curve.append({"stage": "init", "end_step": 0, "val_waiting_s": round(best_wait, 3)})
-        bar.update(done_steps, f"imitation: validation waiting {best_wait:.2f} s")
+                rng = np.random.default_rng(config.seed)
+                params = state.params
+                for epoch in range(30):
+                    order = rng.permutation(len(y))
+                    losses = []
+                    for s in range(0, len(y), 256):
+                        idx = order[s : s + 256]
+                        params, opt, val = bc_step(params, opt, jnp.asarray(x[idx]), jnp.asarray(y[idx]))
+                        losses.append(float(val))
+                agree = float((np.asarray(dqn.greedy(params, jnp.asarray(x))) == y).mean())
+                state = state._replace(params=params, target_params=params)
+                curve.append({"stage": "imitation", "end_step": done_steps, "decisions": int(len(y)),
+                              "go_share": round(float(y.mean()), 4), "bc_loss": round(float(np.mean(losses)), 5),
+                              "agreement": round(agree, 4)})  # fmt: skip
+            best_params, best_wait = state.params, validate(state.params)
+            if curve:
+                curve[-1]["val_waiting_s"] = round(best_wait, 3)
+            else:
+                curve.append({"stage": "init", "end_step": 0, "val_waiting_s": round(best_wait, 3)})
+            bar.update(done_steps, f"imitation: validation waiting {best_wait:.2f} s")
 
-        # 2. double DQN through the environment
-        buffer = replay_init(50_000, dim)
-        add = jax.jit(replay_add, donate_argnums=0)
-        episode = 0
-        while done_steps < total:
-            scen, rate, seed = _episode_settings(config, config.imitation_episodes + episode)
-            env = env_for(scen, rate, config.episode_steps)
-            obs, _ = env.reset(seed=seed)
-            rewards, losses = [], []
-            while env.agents:
-                live = list(env.agents)
-                o = _stack(obs, live, dim)
-                key, k_act, k_train = jax.random.split(key, 3)
-                act = np.asarray(dqn.act(state.params, k_act, jnp.asarray(o), config.epsilon))
-                obs, rew, term, trunc, _ = env.step(dict(zip(live, act.tolist())))
-                still = set(env.agents)
-                nxt = np.stack([obs[a] if a in still else o[i] for i, a in enumerate(live)])
-                done = np.array([term[a] or trunc[a] for a in live], bool)
-                r = np.array([rew[a] for a in live], np.float32)
-                rewards.extend(r.tolist())
-                size = max(16, 1 << (len(live) - 1).bit_length())
-                pad = size - len(live)
-                batch = Transitions(*(np.concatenate([v, np.zeros((pad, *v.shape[1:]), v.dtype)]) for v in
-                                      (o, act.astype(np.int32), r, nxt.astype(np.float32), done)))  # fmt: skip
-                buffer = add(buffer, batch, jnp.asarray(np.arange(size) < len(live)))
-                if int(buffer.size) >= config.batch_size:
-                    state, info = dqn.train_step(state, buffer, k_train)
-                    losses.append(float(info["loss"]))
-            done_steps += config.episode_steps
-            episode += 1
-            row = {"stage": "dqn", "episode": episode, "scenario": scen, "rv_rate": rate, "end_step": done_steps,
-                   "mean_reward": round(float(np.mean(rewards)), 5) if rewards else None,
-                   "loss": round(float(np.mean(losses)), 6) if losses else None,
-                   "avg_waiting_s": env.stats()["metrics"]["avg_waiting_s"]}  # fmt: skip
-            if episode % config.val_every == 0 or done_steps >= total:
-                wait = validate(state.params)
-                row["val_waiting_s"] = round(wait, 3)
-                if wait < best_wait:
-                    best_params, best_wait = state.params, wait
-                    row["kept"] = True
-            curve.append(row)
-            bar.update(min(done_steps, total), f"episode {episode} reward {row['mean_reward']} val {row.get('val_waiting_s')}")
-    for env in envs.values():
-        env.close()
+            # 2. double DQN through the environment
+            buffer = replay_init(50_000, dim)
+            add = jax.jit(replay_add, donate_argnums=0)
+            episode = 0
+            while done_steps < total:
+                scen, rate, seed = _episode_settings(config, config.imitation_episodes + episode)
+                env = env_for(scen, rate, config.episode_steps)
+                obs, _ = env.reset(seed=seed)
+                rewards, losses = [], []
+                while env.agents:
+                    live = list(env.agents)
+                    o = _stack(obs, live, dim)
+                    key, k_act, k_train = jax.random.split(key, 3)
+                    act = np.asarray(dqn.act(state.params, k_act, jnp.asarray(o), config.epsilon))
+                    obs, rew, term, trunc, _ = env.step(dict(zip(live, act.tolist())))
+                    still = set(env.agents)
+                    nxt = np.stack([obs[a] if a in still else o[i] for i, a in enumerate(live)])
+                    done = np.array([term[a] or trunc[a] for a in live], bool)
+                    r = np.array([rew[a] for a in live], np.float32)
+                    rewards.extend(r.tolist())
+                    size = max(16, 1 << (len(live) - 1).bit_length())
+                    pad = size - len(live)
+                    batch = Transitions(*(np.concatenate([v, np.zeros((pad, *v.shape[1:]), v.dtype)]) for v in
+                                          (o, act.astype(np.int32), r, nxt.astype(np.float32), done)))  # fmt: skip
+                    buffer = add(buffer, batch, jnp.asarray(np.arange(size) < len(live)))
+                    if int(buffer.size) >= config.batch_size:
+                        state, info = dqn.train_step(state, buffer, k_train)
+                        losses.append(float(info["loss"]))
+                done_steps += config.episode_steps
+                episode += 1
+                row = {"stage": "dqn", "episode": episode, "scenario": scen, "rv_rate": rate, "end_step": done_steps,
+                       "mean_reward": round(float(np.mean(rewards)), 5) if rewards else None,
+                       "loss": round(float(np.mean(losses)), 6) if losses else None,
+                       "avg_waiting_s": env.stats()["metrics"]["avg_waiting_s"]}  # fmt: skip
+                if episode % config.val_every == 0 or done_steps >= total:
+                    wait = validate(state.params)
+                    row["val_waiting_s"] = round(wait, 3)
+                    if wait < best_wait:
+                        best_params, best_wait = state.params, wait
+                        row["kept"] = True
+                curve.append(row)
+                bar.update(min(done_steps, total), f"episode {episode} reward {row['mean_reward']} val {row.get('val_waiting_s')}")
+    finally:  # a failed episode must not leave libsumo's one simulation running
+        for env in envs.values():
+            env.close()
     return {"params": best_params, "dqn": dqn_cfg, "obs": obs_cfg, "curve": curve, "best_val_waiting_s": round(best_wait, 3),
             "wall_s": round(time.perf_counter() - t0, 1), "controlled_junctions": [j.id for j in next(iter(envs.values())).layout.controlled]}  # fmt: skip
 

@@ -29,6 +29,14 @@ class OneLineParser(argparse.ArgumentParser):
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)
 
+    def parse_known_args(self, args=None, namespace=None):
+        """As argparse's, but ``--flag=--`` is refused: Python 3.11's argparse drops the ``--`` and stores
+        an empty list without calling the flag's type, so no rule would ever see the value."""
+        for a in sys.argv[1:] if args is None else args:
+            if isinstance(a, str) and a.startswith("--") and a.partition("=")[1] and a.partition("=")[2] == "--":
+                self.error(f"argument {a.partition('=')[0]}: expected one value, got '--'")
+        return super().parse_known_args(args, namespace)
+
 
 class InvalidValue(ValueError):
     """A value outside what its flag or key allows; the message names the rule and the value."""

@@ -492,3 +492,11 @@ def test_sweep_keys_follow_the_forecaster_content(tmp_path):
         propagation.save(path, propagation.fit(net.graph, rng.random((1, 20, n, 1)).astype(np.float32)))
         keys.append(expand(load_sweep(f))[0].key())
     assert keys[0] != keys[1]  # same path, other content: another job
+
+
+def test_flags__an_explicit_double_dash_value_is_refused_by_every_flag(capsys, tmp_path, monkeypatch):
+    """``--flag=--``: Python 3.11's argparse would store an empty list without calling the flag's rule."""
+    monkeypatch.chdir(tmp_path)
+    for path, flag, _ in CASES:
+        rc = main([*path, *REQUIRED[path], f"{flag}=--"])
+        _assert_refused(capsys, rc, tmp_path)
