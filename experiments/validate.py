@@ -33,8 +33,9 @@ class OneLineParser(argparse.ArgumentParser):
         """As argparse's, but ``--flag=--`` is refused: Python 3.11's argparse drops the ``--`` and stores
         an empty list without calling the flag's type, so no rule would ever see the value."""
         for a in sys.argv[1:] if args is None else args:
-            if isinstance(a, str) and a.startswith("--") and a.partition("=")[1] and a.partition("=")[2] == "--":
-                self.error(f"argument {a.partition('=')[0]}: expected one value, got '--'")
+            flag, eq, value = a.partition("=") if isinstance(a, str) else ("", "", "")
+            if flag.startswith("--") and eq and value == "--":
+                self.error(f"argument {flag}: expected one value, got '--'")
         return super().parse_known_args(args, namespace)
 
 

@@ -130,7 +130,7 @@ def _ingest(state: _Sensing, segment, rate, own, valid, slot, k, fallback) -> _S
     in_graph = (segment >= 0) & (segment < n)
     finite = jnp.isfinite(rate)
     ok = valid & in_graph & finite
-    total, count, own_count = aggregate_reports(jnp.where(ok, segment, 0), jnp.where(ok, rate, 0.0), own, ok, n=n)
+    total, count, own_count = aggregate_reports(segment, rate, own, ok, n=n)  # rows not ``ok`` are masked there
     sums, counts, owns = (a.at[slot].set(b) for a, b in ((state.sums, total), (state.counts, count), (state.own, own_count)))
     sum_w, count_w, own_w = _in_order_sum(sums), _in_order_sum(counts), _in_order_sum(owns)
     observed = count_w > 0
@@ -251,7 +251,6 @@ class Coordinator:
             np.zeros(n, np.float32), np.zeros(n, bool), np.int32(0), np.False_, np.False_,
         ))  # fmt: skip
         self._fallback = jnp.asarray(np.maximum(1.0, self._prior) if self._prior is not None else np.ones(n, np.float32))
-        self._filled = np.full(n, config.target, np.float32)  # host copy, refreshed with the estimate
         self._steps = 0
         self._estimate: Estimate | None = None
         self.round = 0
@@ -294,13 +293,15 @@ class Coordinator:
         """
         if self._estimate is not None:
             return self._estimate
-        st = jax.device_get(self._sensing)
-        if st.has_bad_segment:
-            raise ValueError(f"rate report from segment {int(st.bad_segment)}, outside the graph (0..{self._n - 1})")
-        if st.bad_rate:
+        s = self._sensing  # the estimate and the checks; the window's rings stay on the device
+        p_e, n_e, observed, filled, bad, has_bad, bad_rate = jax.device_get(
+            (s.p_e, s.n_e, s.observed, s.filled, s.bad_segment, s.has_bad_segment, s.bad_rate))
+        if has_bad:
+            raise ValueError(f"rate report from segment {int(bad)}, outside the graph (0..{self._n - 1})")
+        if bad_rate:
             raise ValueError("a rate report holds a NaN or infinite rate")
-        self._filled = st.filled
-        self._estimate = Estimate(p_e=st.p_e, n_e=st.n_e, observed=st.observed)
+        self._filled = filled  # the last observed P_e of each segment, for the plan's forecast
+        self._estimate = Estimate(p_e=p_e, n_e=n_e, observed=observed)
         return self._estimate
 
     # route selection -----------------------------------------------------------

@@ -136,12 +136,11 @@ class SegmentRates(NamedTuple):
 
 
 class _Cells(NamedTuple):
-    """Vehicles in cell order: ``order`` ``(V,)`` the permutation; ``key`` sorted cell keys; ``x``, ``y``
-    metres from the grid origin, ``valid``, ``cx``, ``cy`` (cell column/row), all ``(V,)`` in cell order;
-    ``lo``, ``hi``: ``(V, 3)`` each vehicle's candidate run ``[lo, hi)`` in the columns ``cx-1..cx+1``."""
+    """Vehicles in cell order: ``order`` ``(V,)`` the permutation; ``x``, ``y`` metres from the grid origin
+    and ``valid``, ``(V,)`` in cell order; ``lo``, ``hi``: ``(V, 3)`` each vehicle's candidate run
+    ``[lo, hi)`` of the sorted array in its own grid column and the two beside it."""
 
     order: jnp.ndarray
-    key: jnp.ndarray
     x: jnp.ndarray
     y: jnp.ndarray
     valid: jnp.ndarray
@@ -173,7 +172,7 @@ def _cells(vehicles: Vehicles, radius: jnp.ndarray) -> _Cells:
         col = (cxs + dx) * stride
         los.append(jnp.searchsorted(sorted_key, col + cys - 1, side="left").astype(jnp.int32))
         his.append(jnp.searchsorted(sorted_key, col + cys + 1, side="right").astype(jnp.int32))
-    return _Cells(order, sorted_key, xr[order], yr[order], valid[order], jnp.stack(los, 1), jnp.stack(his, 1))
+    return _Cells(order, xr[order], yr[order], valid[order], jnp.stack(los, 1), jnp.stack(his, 1))
 
 
 def _candidates(cells: _Cells, rows: jnp.ndarray, radius: jnp.ndarray, window: int) -> tuple[jnp.ndarray, jnp.ndarray]:

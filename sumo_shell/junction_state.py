@@ -288,6 +288,28 @@ class RouteLookahead:
             self._ptr.pop(v, None)
 
 
+def ids_in(vids: np.ndarray, ids) -> np.ndarray:
+    """``(R,) bool``: each of ``vids`` is one of ``ids`` (a dict's keys or a set of vehicle indices)."""
+    return np.isin(vids, np.fromiter(ids, np.int64, count=len(ids)))
+
+
+def hold_speeds(dist_m: np.ndarray, dt: float, *, margin_m: float, comfort_decel: float, speed: np.ndarray | None = None) -> np.ndarray:
+    """Speeds for the next step that halt each vehicle ``margin_m`` before its line (``(H,)`` m -> m/s, float64).
+
+    On the comfortable braking curve ``sqrt(2 b room)``, capped at ``room / dt`` (SUMO moves ``v * dt`` per
+    step); 0 within 0.1 m. With ``speed`` (m/s), a vehicle above the curve instead brakes at the constant
+    deceleration that still stops in ``room`` (the phase controller); without, every vehicle gets the curve.
+    """
+    room = np.maximum(np.asarray(dist_m, np.float64) - margin_m, 0.0)
+    out = np.minimum(np.sqrt(2.0 * comfort_decel * room), room / dt)
+    if speed is not None:
+        v = np.asarray(speed, np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            needed = v * v / (2.0 * room)
+        out = np.where(needed <= comfort_decel, out, np.maximum(v - needed * dt, 0.0))
+    return np.where(room < 0.1, 0.0, out)
+
+
 class InnerVehicles(NamedTuple):
     """Vehicles inside controlled junctions: snapshot ``row``, ``junction``, ``direction``, ``frac`` along the path,
     ``progress_m`` metres driven along it."""

@@ -38,7 +38,7 @@ import numpy as np
 from mtjax.intersection import phases as ph
 from mtjax.intersection import reservation as rs
 from sumo_shell.actions import RELEASE, SPEED_MODE_DEFAULT, SPEED_MODE_RIGHT_OF_WAY, ActionList, Actions
-from sumo_shell.junction_state import RouteLookahead, bucket_size, inner_vehicles, lane_leaders, link_tables
+from sumo_shell.junction_state import RouteLookahead, bucket_size, hold_speeds, ids_in, inner_vehicles, lane_leaders, link_tables
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.state import Snapshot, StateView
@@ -162,11 +162,6 @@ class PhaseStep(NamedTuple):
         return self.cand[~self.granted[self.cand] & (self.move[self.cand] >= 0)]
 
 
-def _member(vids: np.ndarray, ids) -> np.ndarray:
-    """``(R,) bool``: each of ``vids`` is one of ``ids`` (a dict's keys or a set of ints)."""
-    return np.isin(vids, np.fromiter(ids, np.int64, count=len(ids)))
-
-
 class PhaseController:
     """A ``sumo_shell.loop.Controller`` running the phase rule with reservations at ``layout``'s junctions."""
 
@@ -265,7 +260,7 @@ class PhaseController:
         dist = np.concatenate([appr.dist_m[near], -np.maximum(inner.progress_m, 0.01)]).astype(np.float32)
         speed = snap.speed[rows].astype(np.float32)
         vids = snap.vid[rows]
-        granted = _member(vids, self._granted)
+        granted = ids_in(vids, self._granted)
         move = self.movement[jn, grp] if jn.size else np.zeros(0, np.int32)
 
         # the phase of each junction from the queued vehicles' pressure
@@ -300,7 +295,7 @@ class PhaseController:
             cand = np.union1d(cand[granted[cand]], fresh[leads[fresh]])
         served = served | (move < 0)  # right and U-turns: never held by the phase, still reserved
         # can it still stop at the line? a held RV may brake up to its vType's decel, a new hold only up to hold_decel
-        held_now = _member(vids, self._held)
+        held_now = ids_in(vids, self._held)
         decel = np.where(held_now, self.config.max_decel, self.config.hold_decel)
         stop_m = euler_stop_m(speed, decel, dt) + self.config.stop_slack_m
         self.decide_s += time.perf_counter() - t0
@@ -400,7 +395,8 @@ class PhaseController:
             hold_rows.append(r)
             self._held.add(vid)
         hold = np.asarray(hold_rows, np.int64)
-        hold_speeds = self._stop_speeds(dist[hold], snap.speed[rows[hold]], dt)
+        cfg = self.config  # the braking curve, or the constant deceleration that still stops above it
+        speeds = hold_speeds(dist[hold], dt, margin_m=cfg.stop_margin_m, comfort_decel=cfg.comfort_decel, speed=snap.speed[rows[hold]])
         decided = {int(snap.vid[rows[r]]) for r in np.concatenate([cand, beyond]).tolist()}
         for v in [v for v in self._held if v not in decided]:  # left the zone
             self._held.discard(v)
@@ -408,7 +404,7 @@ class PhaseController:
                 free_vids.append(v)
         out.mode(go_vids, SPEED_MODE_RIGHT_OF_WAY)
         out.speed(go_vids, RELEASE)
-        out.speed(hold_vids, hold_speeds)
+        out.speed(hold_vids, speeds)
         out.speed(free_vids, RELEASE)
 
     def _yield_inside(self, out: ActionList, step: "PhaseStep") -> None:
@@ -529,22 +525,6 @@ class PhaseController:
                 why = ("rv" if is_rv[b] else "hv") + ("_served" if served[b] else "") + "_approaching"
             why = ("served:" if served[c] else "unserved:") + why
             tally[why] = tally.get(why, 0) + 1
-
-    def _stop_speeds(self, dist_m: np.ndarray, speed: np.ndarray, dt: float) -> np.ndarray:
-        """Speeds for the next step that halt each vehicle ``stop_margin_m`` before its line (``(H,)`` m, m/s -> m/s).
-
-        On the comfortable braking curve ``sqrt(2 b room)`` (capped at ``room / dt``: SUMO moves
-        ``v * dt`` per step); above it, the constant deceleration that still stops in ``room``.
-        Float64 throughout, the arithmetic of a per-vehicle Python loop.
-        """
-        room = np.maximum(np.asarray(dist_m, np.float64) - self.config.stop_margin_m, 0.0)
-        speed = np.asarray(speed, np.float64)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            needed = speed * speed / (2.0 * room)
-        b = self.config.comfort_decel
-        curve = np.minimum(np.sqrt(2.0 * b * room), room / dt)
-        braking = np.maximum(speed - needed * dt, 0.0)
-        return np.where(room < 0.1, 0.0, np.where(needed <= b, curve, braking))
 
     def _exit_free(self, snap: Snapshot, jn: np.ndarray, grp: np.ndarray) -> np.ndarray:
         """Per row: the exit segment's last vehicle leaves room for one more (or is moving)."""

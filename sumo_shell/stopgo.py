@@ -25,7 +25,8 @@ from mtjax.intersection.dqn import QNetwork, Transitions
 from mtjax.intersection.obs import JunctionTraffic, ObsConfig
 from mtjax.intersection.policy import make_policy
 from sumo_shell.actions import RELEASE, ActionList, Actions
-from sumo_shell.junction_state import RouteLookahead, inner_vehicles, junction_tables, lane_leaders, traffic_arrays
+from sumo_shell.junction_state import (RouteLookahead, hold_speeds, ids_in, inner_vehicles, junction_tables, lane_leaders,
+                                      traffic_arrays)
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.state import WAITING_SPEED, Snapshot, StateView
@@ -131,7 +132,7 @@ class StopGoController:
         occupied = np.zeros((self.tables.n, 8), bool)
         holding = np.ones(inner.row.size, bool) if self.config.halted_inside_blocks else snap.speed[inner.row] >= WAITING_SPEED
         occupied[inner.junction[holding], inner.direction[holding]] = True
-        committed = np.isin(snap.vid, np.fromiter(self._committed, np.int64, count=len(self._committed)))
+        committed = ids_in(snap.vid, self._committed)
         near = committed & (appr.dist_m <= self.config.commit_block_m)
         occupied[appr.junction[near], appr.direction[near]] = True
 
@@ -198,19 +199,10 @@ class StopGoController:
         stop = np.flatnonzero(~go)
         if stop.size:
             stopped = [vids[k] for k in stop.tolist()]
-            out.speed(stopped, self._stop_speeds(dist[stop], dt))
+            cfg = self.config  # Stop: the braking curve to the line
+            out.speed(stopped, hold_speeds(dist[stop], dt, margin_m=cfg.stop_margin_m, comfort_decel=cfg.comfort_decel))
             self._held.update(stopped)
         return decided
-
-    def _stop_speeds(self, dist_m: np.ndarray, dt: float) -> np.ndarray:
-        """Speeds for the next step that halt each RV ``stop_margin_m`` before its line (``(R,)`` m -> m/s).
-
-        ``sqrt(2 b room)`` is the comfortable braking curve; SUMO moves a vehicle
-        ``v * dt`` per step (Euler update), so the command is also capped at ``room / dt``.
-        """
-        room = np.maximum(dist_m.astype(np.float64) - self.config.stop_margin_m, 0.0)
-        curve = np.sqrt(2.0 * self.config.comfort_decel * room)
-        return np.where(room < 0.1, 0.0, np.minimum(curve, room / dt))
 
     def _release(self, out: ActionList, vid: int, present: set[int] | None = None) -> None:
         """Hands a held RV back to SUMO's driving (``present``: vehicles in the network, if known)."""
