@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from experiments.progress import Progress
-from experiments.sweep.pool import run_pool
+from experiments.sweep.pool import cpu_slots, run_pool
 from experiments.sweep.runner import worker_env
 from mtjax.files import remove_stale_parts
 
@@ -21,9 +21,9 @@ def run_parallel(
 ) -> list[str]:
     """Runs ``fn(*args)`` for each ``(name, fn, args)`` in spawned worker processes.
 
-    Uses the sweep runner's pool (``experiments.sweep.pool``): one XLA thread per
-    worker, and a worker that dies is pinned on exactly its task. A failing
-    task does not stop the others.
+    Uses the sweep runner's pool (``experiments.sweep.pool``): each worker on its
+    own share of the CPUs (``cpu_slots``), and a worker that dies is blamed for
+    exactly its task. A failing task does not stop the others.
 
     Returns:
       One ``"name: Error: message"`` line per failed task.
@@ -44,7 +44,8 @@ def run_parallel(
             bar.update(state["done"], f"({len(failed)} failed)")
             return []
 
-        run_pool(list(tasks), max(1, workers), _call, lambda t: (t[1], t[2]), on_result, env=worker_env())
+        run_pool(list(tasks), max(1, workers), _call, lambda t: (t[1], t[2]), on_result, env=worker_env(),
+                 cpu_sets=cpu_slots(max(1, workers)))  # fmt: skip
     return failed
 
 

@@ -17,7 +17,8 @@ class FakeJob:
     ``behaviour``: ``ok``; ``raise`` (a ValueError while ``flag`` exists);
     ``kill_once`` (SIGKILLs its worker the first time, marked by ``flag``);
     ``kill`` (always SIGKILLs its worker); ``files`` (writes an artefact); ``sleep``
-    (writes a temp file into the job's scratch folder, then sleeps ``flag`` seconds).
+    (writes a temp file into the job's scratch folder, then sleeps ``flag`` seconds); ``cpus``
+    (records the CPUs its worker may run on, after sleeping ``flag`` seconds, so that jobs overlap).
     """
 
     name: str
@@ -46,6 +47,11 @@ class FakeJob:
             with tempfile.NamedTemporaryFile(delete=False) as fh:  # lands in the job's scratch folder
                 fh.write(b"half")
             time.sleep(float(self.flag))
+        if self.behaviour == "cpus":
+            import time
+
+            time.sleep(float(self.flag or 0))
+            return {"job": asdict(self), "cpus": sorted(os.sched_getaffinity(0))}, []
         files = []
         if self.behaviour == "files":
             folder.mkdir(parents=True, exist_ok=True)

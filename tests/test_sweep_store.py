@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sqlite3
 import subprocess
@@ -116,3 +117,29 @@ def test_runner__sigkilled_worker_is_survived(tmp_path):
         assert dead.status == "failed" and dead.error.startswith("WorkerDied")
         assert json.loads(json.dumps(dead.config)) == {"name": "always", "behaviour": "kill"}
         assert s.integrity_ok()
+
+
+def test_cpu_slots__disjoint_contiguous_shares_or_none():
+    from experiments.sweep.pool import cpu_slots
+
+    assert cpu_slots(2, [0, 1]) == [frozenset({0}), frozenset({1})]
+    assert cpu_slots(2, [4, 5, 6, 7, 8]) == [frozenset({4, 5, 6}), frozenset({7, 8})]
+    assert cpu_slots(3, range(16)) == [frozenset(range(0, 6)), frozenset(range(6, 11)), frozenset(range(11, 16))]
+    assert cpu_slots(1, [0, 1]) is None  # one worker keeps every CPU
+    assert cpu_slots(3, [0, 1]) is None  # more workers than CPUs: nothing to separate
+
+
+@pytest.mark.skipif(len(getattr(os, "sched_getaffinity", lambda _: ())(0)) < 2, reason="needs 2 CPUs and affinity control")
+def test_runner__each_worker_runs_on_its_own_cpus_and_a_replacement_takes_the_freed_ones(tmp_path):
+    from experiments.sweep.pool import cpu_slots
+
+    slots = [sorted(c) for c in cpu_slots(2)]
+    jobs = [FakeJob("once", "kill_once", str(tmp_path / "killed"))] + [FakeJob(f"c{i}", "cpus", "0.3") for i in range(4)]
+    rep = run_jobs(jobs, tmp_path / "pinned.sqlite", workers=2, label="fake", max_crashes=1)
+    assert (rep.done, rep.failed) == (5, 0)
+    with SweepStore(tmp_path / "pinned.sqlite") as s:
+        seen = [s.get(j.key()).result["cpus"] for j in jobs[1:]]
+    assert all(c in slots for c in seen) and {tuple(c) for c in seen} == {tuple(c) for c in slots}
+    rep = run_jobs(jobs[1:], tmp_path / "free.sqlite", workers=2, label="fake", pin_cpus=False)
+    with SweepStore(tmp_path / "free.sqlite") as s:
+        assert all(s.get(j.key()).result["cpus"] == sorted(os.sched_getaffinity(0)) for j in jobs[1:])

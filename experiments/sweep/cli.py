@@ -137,6 +137,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--job-timeout", type=TIMEOUT_S, default=None, metavar="SECONDS",
                    help="stop a job that runs longer and record it as failed (default: the file's [sweep] timeout_s, "
                    "else none)")  # fmt: skip
+    p.add_argument("--no-cpu-pinning", dest="pin_cpus", action="store_false",
+                   help="let the OS place the workers (default: with 2+ workers and as many CPUs, each worker runs on "
+                   "its own share of the CPUs; wall time only, results are the same)")  # fmt: skip
     p.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run the jobs as Ray tasks on a cluster (needs the 'ray' extra); 'local' starts one here")  # fmt: skip
 
@@ -154,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
         except RayUnavailable as exc:
             raise CliError(str(exc)) from None
     else:
-        rep = run_jobs(jobs, config.store, workers=args.workers, label=config.name, timeout_s=timeout)
+        rep = run_jobs(jobs, config.store, workers=args.workers, label=config.name, timeout_s=timeout, pin_cpus=args.pin_cpus)
     rate = f", {rep.jobs_per_hour:.0f} jobs/hour" if rep.ran else ""
     print(f"{config.name}: {rep.done} done, {rep.failed} failed, {rep.pending} pending of {rep.total}; "
           f"ran {rep.ran} in {rep.wall_s:.1f} s{rate}; store {config.store}")  # fmt: skip

@@ -8,6 +8,11 @@ exactly its job is reported as crashed and a fresh worker takes its place.
 Workers are spawned, never forked (libsumo is one simulation per process; JAX
 is not fork-safe), and reused for further jobs (imports and JAX's compilation
 cache are paid once per worker).
+
+With ``cpu_sets`` each worker slot is pinned to its own CPUs (``cpu_slots``):
+on the 2-core machine, 2 workers pinned one per core ran a 16-job sweep in
+23.8-26.9 s against 24.5-32.3 s unpinned (XLA's threads of one worker no
+longer preempt the other worker's SUMO; docs/sweeps.md, Throughput).
 """
 
 from __future__ import annotations
@@ -19,14 +24,44 @@ import traceback
 from collections import deque
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Sequence
 
-__all__ = ["run_pool"]
+__all__ = ["run_pool", "cpu_slots"]
 
 
-def _serve(conn, fn: Callable, env: dict[str, str]) -> None:
+def cpu_slots(workers: int, cpus: Sequence[int] | None = None) -> list[frozenset[int]] | None:
+    """Disjoint CPU sets, one per worker slot: contiguous equal shares of ``cpus``.
+
+    Args:
+      workers: worker processes at once.
+      cpus: the CPUs to share out; default: those this process may run on.
+
+    Returns:
+      ``workers`` sets (the first ``len(cpus) % workers`` one CPU larger), or None
+      where there is nothing to separate: fewer than 2 workers, more workers than
+      CPUs, or no affinity control on this platform.
+    """
+    if cpus is None:
+        if not hasattr(os, "sched_getaffinity"):
+            return None
+        cpus = sorted(os.sched_getaffinity(0))
+    cpus = list(cpus)
+    if workers < 2 or workers > len(cpus):
+        return None
+    share, extra = divmod(len(cpus), workers)
+    out, start = [], 0
+    for k in range(workers):
+        size = share + (k < extra)
+        out.append(frozenset(cpus[start:start + size]))
+        start += size
+    return out
+
+
+def _serve(conn, fn: Callable, env: dict[str, str], cpus: frozenset[int] | None = None) -> None:
     """Worker loop: receive ``args``, send back ``("ok", value)`` or ``("error", text)``; ``None`` ends it."""
     os.environ.update(env)  # before any job's imports (JAX reads XLA_FLAGS once)
+    if cpus:  # before JAX starts its threads: they inherit the mask
+        os.sched_setaffinity(0, cpus)
     while True:
         try:
             args = conn.recv()
@@ -47,6 +82,7 @@ class _Worker:
     process: Any
     conn: Any
     item: Any = field(default=None)
+    slot: int = 0  # index into the pool's CPU sets
     started: float | None = None  # when the worker began the item (None: not yet)
 
 
@@ -74,7 +110,7 @@ def _stop(w: _Worker) -> None:
 def run_pool(
     items: Iterable, workers: int, fn: Callable, args_of: Callable[[Any], tuple],
     on_result: Callable[[Any, str, Any], Iterable], *, env: dict[str, str] | None = None, ctx=None,
-    timeout_s: float | None = None,
+    timeout_s: float | None = None, cpu_sets: Sequence[frozenset[int]] | None = None,
 ) -> None:  # fmt: skip
     """Runs ``fn(*args_of(item))`` for every item in at most ``workers`` spawned processes.
 
@@ -90,17 +126,25 @@ def run_pool(
         queue again (e.g. a crashed one to retry), usually none.
       env: environment variables set in each worker before its first job.
       timeout_s: seconds one item may take; None: no limit.
+      cpu_sets: one CPU set per worker slot (``cpu_slots``); a worker runs pinned to
+        its slot's set and a replacement takes the slot of the worker it replaces.
+        None: not pinned. Results do not depend on it, only wall time.
     """
+    if cpu_sets is not None and len(cpu_sets) < workers:
+        raise ValueError(f"{len(cpu_sets)} CPU sets for {workers} workers")
     ctx = ctx or mp.get_context("spawn")
     queue = deque(items)
     pool: list[_Worker] = []
 
     def start() -> _Worker:
+        taken = {w.slot for w in pool}
+        slot = min(k for k in range(workers) if k not in taken)
+        cpus = cpu_sets[slot] if cpu_sets is not None else None
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_serve, args=(child, fn, dict(env or {})), daemon=True)
+        proc = ctx.Process(target=_serve, args=(child, fn, dict(env or {}), cpus), daemon=True)
         proc.start()
         child.close()
-        return _Worker(proc, parent)
+        return _Worker(proc, parent, slot=slot)
 
     try:
         while queue or any(w.item is not None for w in pool):

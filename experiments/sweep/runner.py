@@ -29,7 +29,7 @@ from typing import Callable, Sequence
 
 from experiments.progress import Progress
 from experiments.sweep.schedule import longest_first
-from experiments.sweep.pool import run_pool
+from experiments.sweep.pool import cpu_slots, run_pool
 from experiments.sweep.store import SweepStore, files_dir
 from mtjax.files import part_path, remove_stale_parts
 
@@ -137,6 +137,7 @@ def _report(jobs: Sequence, store_path: Path, ran: int, t0: float) -> SweepRepor
 def run_jobs(
     jobs: Sequence, store_path: str | Path, *, workers: int, label: str = "sweep",
     job_fn: Callable[[str, object], str] = execute, max_crashes: int = 2, timeout_s: float | None = None,
+    pin_cpus: bool = True,
 ) -> SweepReport:  # fmt: skip
     """Runs the jobs without a ``done`` row in ``workers`` spawned processes, with a progress bar and ETA.
 
@@ -149,6 +150,8 @@ def run_jobs(
         retried in a fresh worker before it is recorded as failed.
       timeout_s: a job running longer is stopped (its worker killed, its temp folder removed)
         and recorded as failed with the reason; None: no limit.
+      pin_cpus: pin each worker to its own share of the CPUs (``pool.cpu_slots``; only
+        with 2 or more workers and at least as many CPUs). Wall time only, never results.
     """
     store_path = Path(store_path)
     t0 = time.perf_counter()
@@ -192,7 +195,8 @@ def run_jobs(
             return []
 
         try:
-            run_pool(todo, workers, job_fn, lambda j: (str(store_path), j), on_result, env=worker_env(), timeout_s=timeout_s)
+            run_pool(todo, workers, job_fn, lambda j: (str(store_path), j), on_result, env=worker_env(), timeout_s=timeout_s,
+                     cpu_sets=cpu_slots(workers) if pin_cpus else None)  # fmt: skip
         finally:
             remove_stale_parts(files_dir(store_path))  # temp folders of workers that died or were stopped
     return _report(jobs, store_path, tally["ran"], t0)
