@@ -159,7 +159,8 @@ def _sink_ids(net: RoadNetwork) -> list[str]:
 def _spawn_weights(net: RoadNetwork, tod: TimeOfDay, spawns: list[str], busy: set[str]) -> np.ndarray:
     """Relative inflow of each spawn: lanes x side-of-town weight x busy weight."""
     centre_x = np.median(np.concatenate([s[:, 0] for s in net.shapes if len(s)]))
-    w = np.array([float(net.graph.lanes[net.index[e]]) for e in spawns])
+    lanes = np.asarray(net.graph.lanes)  # one host copy, not one device slice per spawn
+    w = np.array([float(lanes[net.index[e]]) for e in spawns])
     for k, e in enumerate(spawns):
         shape = net.shapes[net.index[e]]
         x0 = shape[0, 0] if len(shape) else centre_x
