@@ -156,6 +156,28 @@ def test_rollout__matches_numpy_loop_and_vmap_matches_batched(fit):
         np.testing.assert_allclose(np.asarray(vm[i]), np.asarray(rollout(params, graph, starts[i], horizon=100)), atol=1e-5)
 
 
+@pytest.mark.parametrize("batch", [4, 32])  # the repeated and the broadcast coefficient layouts of rollout_many
+@pytest.mark.parametrize("features", [1, 2])
+def test_rollout_many__each_coefficient_layout_matches_rollout_and_numpy(fit, batch, features):
+    assert (batch >= propagation._BROADCAST_BATCH) == (batch == 32)
+    graph = random_graph(3)
+    x = simulate(graph, 3, features=features)
+    params = fit(graph, x, width=WIDTH)
+    starts = jnp.asarray(np.random.default_rng(batch).uniform(0, 1, (batch, graph.n_segments, features)), jnp.float32)
+    many = jax.jit(propagation.rollout_many, static_argnames=("horizon",))
+    out = many(params, graph, jnp.transpose(starts, (1, 2, 0)), horizon=60)  # (H, n, F, B)
+    assert out.shape == (60, graph.n_segments, features, batch)
+    vm = jax.jit(jax.vmap(functools.partial(propagation.rollout, horizon=60), in_axes=(None, None, 0)))(params, graph, starts)
+    np.testing.assert_allclose(np.asarray(jnp.transpose(out, (3, 0, 1, 2))), np.asarray(vm), atol=1e-5)
+    for f in range(features):  # each feature is its own propagation (no mixing across features)
+        one = propagation.PropagationParams(params.neighbours, params.weight[..., f:f + 1], params.self_weight[:, f:f + 1],
+                                            params.intercept[:, f:f + 1], params.n_obs)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(out[:, :, f, 0]), ref_rollout(one, graph, starts[0, :, f], 60), atol=1e-4)
+    if features == 1:  # the (n, B) form without a feature axis gives the same numbers
+        flat = many(params, graph, starts[..., 0].T, horizon=60)
+        np.testing.assert_array_equal(np.asarray(flat), np.asarray(out[:, :, 0, :]))
+
+
 def test_save_load__roundtrip(tmp_path, fit):
     graph = random_graph(0)
     params = fit(graph, simulate(graph, 0)[..., 0], width=WIDTH)

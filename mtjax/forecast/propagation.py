@@ -494,6 +494,9 @@ def rollout(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, horizo
     return ys[..., 0] if squeeze else ys
 
 
+_BROADCAST_BATCH = 24  # batch sizes from which rollout_many broadcasts its coefficients (measured, see there)
+
+
 def rollout_many(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, horizon: int) -> jnp.ndarray:
     """Batched :func:`rollout` with the batch on the **trailing** axis (in and out).
 
@@ -517,16 +520,29 @@ def rollout_many(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, h
     xb = x0[:, None, :] if squeeze else x0  # (n, F, B)
     n, _, b = xb.shape
     xt = xb.reshape(n, f * b)  # features major
-    wgt = jnp.repeat(params.weight, b, axis=2)  # (n, W, F*B), broadcast once outside the scan
-    sw = jnp.repeat(params.self_weight, b, axis=1)
-    c = jnp.repeat(params.intercept, b, axis=1)
     nb = params.neighbours
+    if b >= _BROADCAST_BATCH:
+        # Coefficients (n, W, F, 1) broadcast along the batch inside the step: each step reads
+        # them once instead of B copies. Measured on the 2-core CPU (Colorado, 100 steps): 1.4x
+        # faster at B = 64, 1.3-1.8x at 24-760, the same bits; slower at B = 16 and not
+        # bit-identical at B = 4 / 8, which keep the repeated form below.
+        wgt, sw, c = params.weight[..., None], params.self_weight[..., None], params.intercept[..., None]
 
-    def step(x):
-        y = sw * x + c
-        for j in range(nb.shape[1]):
-            y = y + wgt[:, j] * x.at[nb[:, j]].get(mode="promise_in_bounds")
-        return y
+        def step(x):
+            y = sw * x.reshape(n, f, b) + c
+            for j in range(nb.shape[1]):
+                y = y + wgt[:, j] * x.at[nb[:, j]].get(mode="promise_in_bounds").reshape(n, f, b)
+            return y.reshape(n, f * b)
+    else:
+        wgt = jnp.repeat(params.weight, b, axis=2)  # (n, W, F*B), broadcast once outside the loop
+        sw = jnp.repeat(params.self_weight, b, axis=1)
+        c = jnp.repeat(params.intercept, b, axis=1)
+
+        def step(x):
+            y = sw * x + c
+            for j in range(nb.shape[1]):
+                y = y + wgt[:, j] * x.at[nb[:, j]].get(mode="promise_in_bounds")
+            return y
 
     ys = _iterate(step, xt, int(horizon))  # (H, n, F*B)
     return ys.reshape(ys.shape[0], n, b) if squeeze else ys.reshape(ys.shape[0], n, f, b)
