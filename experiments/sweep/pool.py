@@ -11,8 +11,9 @@ cache are paid once per worker).
 
 With ``cpu_sets`` each worker slot is pinned to its own CPUs (``cpu_slots``):
 on the 2-core machine, 2 workers pinned one per core ran a 16-job sweep in
-23.8-26.9 s against 24.5-32.3 s unpinned (XLA's threads of one worker no
-longer preempt the other worker's SUMO; docs/sweeps.md, Throughput).
+23.3-27.0 s against 25.3-28.6 s unpinned, faster in every paired repeat
+(XLA's threads of one worker no longer preempt the other worker's SUMO;
+docs/sweeps.md, Throughput).
 """
 
 from __future__ import annotations
