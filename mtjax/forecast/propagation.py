@@ -525,24 +525,18 @@ def rollout_many(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, h
         # Coefficients (n, W, F, 1) broadcast along the batch inside the step: each step reads
         # them once instead of B copies. Measured on the 2-core CPU (Colorado, 100 steps): 1.4x
         # faster at B = 64, 1.3-1.8x at 24-760, the same bits; slower at B = 16 and not
-        # bit-identical at B = 4 / 8, which keep the repeated form below.
+        # bit-identical at B = 4 / 8, which keep the coefficients repeated B times (n, W, F*B).
+        shape = (n, f, b)
         wgt, sw, c = params.weight[..., None], params.self_weight[..., None], params.intercept[..., None]
-
-        def step(x):
-            y = sw * x.reshape(n, f, b) + c
-            for j in range(nb.shape[1]):
-                y = y + wgt[:, j] * x.at[nb[:, j]].get(mode="promise_in_bounds").reshape(n, f, b)
-            return y.reshape(n, f * b)
     else:
-        wgt = jnp.repeat(params.weight, b, axis=2)  # (n, W, F*B), broadcast once outside the loop
-        sw = jnp.repeat(params.self_weight, b, axis=1)
-        c = jnp.repeat(params.intercept, b, axis=1)
+        shape = (n, f * b)
+        wgt, sw, c = (jnp.repeat(a, b, axis=a.ndim - 1) for a in (params.weight, params.self_weight, params.intercept))
 
-        def step(x):
-            y = sw * x + c
-            for j in range(nb.shape[1]):
-                y = y + wgt[:, j] * x.at[nb[:, j]].get(mode="promise_in_bounds")
-            return y
+    def step(x):
+        y = sw * x.reshape(shape) + c
+        for j in range(nb.shape[1]):
+            y = y + wgt[:, j] * x.at[nb[:, j]].get(mode="promise_in_bounds").reshape(shape)
+        return y.reshape(n, f * b)
 
     ys = _iterate(step, xt, int(horizon))  # (H, n, F*B)
     return ys.reshape(ys.shape[0], n, b) if squeeze else ys.reshape(ys.shape[0], n, f, b)
