@@ -77,6 +77,9 @@ class ForecastBenchConfig:
       quick: tiny DCRNN and at most 8 windows, for smoke tests.
       expect_sha256: network hash the dataset must carry.
       save_models: directory for the fitted models, ``None``: not saved.
+      context: windows start where this many steps of history exist, at
+        least (``None``: the longest history any listed model reads). Runs of
+        separate model sets on the same windows give it equal.
     """
 
     data: str
@@ -94,6 +97,7 @@ class ForecastBenchConfig:
     dcrnn_epochs: int | None = None
     dcrnn_units: int | None = None
     dcrnn_batches: int | None = None
+    context: int | None = None
 
 
 class MetricSums(NamedTuple):
@@ -232,32 +236,42 @@ def run_benchmark(cfg: ForecastBenchConfig, progress: Progress | None = None) ->
     ds = fds.load_dataset(cfg.data, expect_sha256=cfg.expect_sha256)
     split = fds.split_by_run(ds)
     test_ds = split.test
-    need = cfg.history + max(cfg.horizons)
+    options = _model_options(cfg, progress)
+    forecasters = {name: fmodels.make_forecaster(name, options) for name in cfg.models}
+    room = test_ds.n_steps - max(cfg.horizons)  # history steps a test window can give
+    for name, f in forecasters.items():
+        if hasattr(f, "limited_to") and f.limited_to(max(room, cfg.history)) is not f:
+            say(f"{name}: test runs of {test_ds.n_steps} steps leave {room} steps of history: "
+                f"its {f.context_steps}-step candidate is left out")
+            forecasters[name] = f.limited_to(max(room, cfg.history))
+    # Every model is scored on the same windows: those with the longest history any model reads.
+    context = max([cfg.history, cfg.context or 1]
+                  + [int(getattr(f, "context_steps", cfg.history)) for f in forecasters.values()])
+    need = context + max(cfg.horizons)
     if test_ds.n_steps < need:
         raise BenchmarkInputError(
-            f"horizon {max(cfg.horizons)} with history {cfg.history} needs {need} steps per test run, "
+            f"horizon {max(cfg.horizons)} with {context} steps of history needs {need} steps per test run, "
             f"but the test part has {test_ds.n_steps} (split {split.mode})")
     train, val, test = (fds.target_series(p, target=cfg.target, truth=cfg.truth) for p in split[:3])
-    starts = _select_windows(test_ds.n_runs, test_ds.n_steps, cfg)
-    say(f"split {split.description}; {len(starts)} test windows")
-    options = _model_options(cfg, progress)
+    starts = _select_windows(test_ds.n_runs, test_ds.n_steps, dataclasses.replace(cfg, history=context))
+    say(f"split {split.description}; {len(starts)} test windows (history {context} steps, every model)")
     h_max = max(cfg.horizons)
     report: dict[str, Any] = {
         "command": "forecast", "data": str(cfg.data), "network": ds.network, "network_sha256": ds.network_sha256,
         "scenario": ds.scenario, "target": cfg.target, "truth": cfg.truth, "history": cfg.history,
-        "stride": cfg.stride, "seed": cfg.seed, "quick": cfg.quick, "split": split.description,
+        "context_steps": context, "stride": cfg.stride, "seed": cfg.seed, "quick": cfg.quick, "split": split.description,
         "windows": int(len(starts)), "horizons": list(cfg.horizons), "models": list(cfg.models),
         "results": {}, "fit_s": {}, "predict_s": {}, "errors": {}, "info": {},
     }
     for name in cfg.models:
         try:
-            forecaster = fmodels.make_forecaster(name, options)
+            forecaster = forecasters[name]
             say(f"{name}: fitting")
             t0 = time.perf_counter()
             fitted = forecaster.fit(train, val)
             fit_s = time.perf_counter() - t0
             say(f"{name}: fitted in {fit_s:.2f} s; predicting {len(starts)} windows x {h_max} steps")
-            sums, predict_s = evaluate(fitted, test, starts, history=cfg.history, horizon=h_max)
+            sums, predict_s = evaluate(fitted, test, starts, history=context, horizon=h_max)
             if cfg.save_models is not None:
                 fitted.save(Path(cfg.save_models) / f"{name}.npz")
         except Exception as e:  # a failing model must not stop the others
@@ -290,6 +304,7 @@ def format_table(report: dict[str, Any]) -> str:
         f"Forecast target: {report['target']} (truth {report['truth']}), data {report['data']}",
         f"Split: {report['split']}",
         f"Windows: {report['windows']} (stride {report['stride']}, history {report['history']}, "
+        f"starting where every model has its {report.get('context_steps', report['history'])} steps of input; "
         f"errors pooled over steps t+1..t+H)",
         head, "-" * len(head),
     ]
@@ -377,6 +392,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma-separated horizons in steps (default: 10,50,100)")
     p.add_argument("--history", type=COUNT, default=1, help="input steps K per forecast (default 1, as in the paper)")
     p.add_argument("--stride", type=COUNT, default=10, help="steps between test window starts (default 10)")
+    p.add_argument("--context", type=COUNT, default=None,
+                   help="windows start where at least this many steps of history exist (default: the longest "
+                        "history a listed model reads, 61 with propagation's context candidate); give the same "
+                        "value to score separate runs on the same windows")
     p.add_argument("--target", choices=("rv_rate", "count"), default="rv_rate",
                    help="what is forecast: RV penetration rate (default) or vehicle count")
     p.add_argument("--truth", choices=("est", "true"), default="est",
@@ -419,6 +438,7 @@ def main_from_args(args: argparse.Namespace) -> int:
         expect_sha256=args.expect_sha256,
         save_models=str(Path(args.out) / "models") if args.save_models else None,
         dcrnn_epochs=args.dcrnn_epochs, dcrnn_units=args.dcrnn_units, dcrnn_batches=args.dcrnn_batches,
+        context=args.context,
     )
 
     def progress(msg: str) -> None:

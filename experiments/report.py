@@ -114,8 +114,15 @@ def forecast_section(files: list[Path]) -> list[str]:
         models = [m for m in MODEL_ORDER if m in results]
         docs = meta[target]
         d0 = docs[0][1]
+        windows = {(d["windows"], d.get("context_steps", d.get("history", 1))) for _, d in docs}
+        if len(windows) == 1:
+            (n_win, ctx), = windows
+            where = f"{n_win} windows (each from step {ctx - 1} on, where every model has its {ctx} steps of input)"
+        else:  # files scored on different windows: say so rather than merge silently
+            where = "**different windows per file** (" + "; ".join(
+                f"`{n}`: {d['windows']} from step {d.get('context_steps', d.get('history', 1)) - 1}" for n, d in docs) + ")"
         out += [f"### Forecast target: `{target}`", "",
-                f"Data `{Path(d0['data']).name}` ({d0['split']}), {d0['windows']} windows, horizons {d0['horizons']}; "
+                f"Data `{Path(d0['data']).name}` ({d0['split']}), {where}, horizons {d0['horizons']}; "
                 f"from {', '.join(f'`{n}`' for n, _ in docs)}. Errors are pooled over the test runs' windows "
                 "(the benchmark's definition), so no seed interval is given. Best per row in **bold**.", ""]  # fmt: skip
         head = "| horizon | metric | " + " | ".join(m.upper() if m != "propagation" else "propagation (ours)" for m in models)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import networkx as nx
 import numpy as np
 
-__all__ = ["RoadGraph", "predecessor_table", "padded_neighbours", "max_degree"]
+__all__ = ["RoadGraph", "predecessor_table", "padded_neighbours", "max_degree", "junction_neighbourhood"]
 
 
 class RoadGraph(NamedTuple):
@@ -187,6 +187,45 @@ def predecessor_table(graph: RoadGraph, *, pad_to: int | None = None) -> tuple[n
     pred[r, slot] = s
     mask[r, slot] = True
     return pred, mask
+
+
+def junction_neighbourhood(graph: RoadGraph) -> tuple[np.ndarray, np.ndarray]:
+    """Each segment's junction neighbours: predecessors, successors, and the segments sharing a successor.
+
+    The segments whose state moves with ``e``'s at the two junctions it
+    touches: traffic arriving (predecessors), the queue it feeds
+    (successors) and the approaches it competes with for those successors.
+    Host only (the width depends on the data).
+
+    Returns:
+      ``(table, mask)``: ``(n_segments, width) int32`` neighbour indices in
+      ascending order, valid entries first, the segment itself where padded;
+      ``(n_segments, width) bool`` validity. ``width`` is the largest
+      neighbourhood (at least 1).
+    """
+    n = graph.n_segments
+    s = np.asarray(graph.senders, np.int64)
+    r = np.asarray(graph.receivers, np.int64)
+    pairs = [np.stack([r, s], 1), np.stack([s, r], 1)]  # (segment, neighbour): predecessors, successors
+    # Siblings: a and b both feed some segment v (arcs a -> v and b -> v).
+    order = np.argsort(r, kind="stable")
+    rs, ss = r[order], s[order]
+    bounds = np.flatnonzero(np.diff(rs)) + 1
+    for grp in np.split(ss, bounds):
+        if grp.size > 1:
+            a, b = np.meshgrid(grp, grp, indexing="ij")
+            pairs.append(np.stack([a.ravel(), b.ravel()], 1))
+    p = np.unique(np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64), axis=0)
+    p = p[p[:, 0] != p[:, 1]]
+    counts = np.bincount(p[:, 0], minlength=n)
+    width = max(1, int(counts.max()) if counts.size else 1)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(p)) - starts[p[:, 0]]
+    table = np.broadcast_to(np.arange(n, dtype=np.int32)[:, None], (n, width)).copy()
+    mask = np.zeros((n, width), bool)
+    table[p[:, 0], slot] = p[:, 1]
+    mask[p[:, 0], slot] = True
+    return table, mask
 
 
 def max_degree(graph: RoadGraph, *, reverse: bool = False) -> int:

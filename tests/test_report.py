@@ -79,6 +79,10 @@ def test_forecast_section__says_which_dcrnn_size_ran_and_whether_the_cache_was_o
     assert "DCRNN size: 2 layers x 64 units, K = 2" in text and "compilation cache" in text
     b.write_text(json.dumps(doc(["dcrnn"], {"dcrnn": {}}, False)))
     assert "not recorded" in "\n".join(forecast_section([b]))
+    assert "3 windows (each from step 0 on" in text
+    a.write_text(json.dumps(dict(doc(["var", "propagation"], {}, True), windows=2, context_steps=61)))
+    mixed = "\n".join(forecast_section([a, b]))  # scored on other windows: said, not merged silently
+    assert "**different windows per file** (`a.json`: 2 from step 60; `b.json`: 3 from step 0)" in mixed
 
 
 def test_definition_table__each_definition_paired_against_its_seeds_baseline():

@@ -104,25 +104,45 @@ def _jitted_fit(width: int, buckets: tuple[int, ...], huber: float | None, itera
     return jax.jit(f) if masked else jax.jit(lambda g, x, _m: f(g, x))
 
 
-def _predecessor_count(params: Any) -> np.ndarray:
-    """``(n,)`` predecessors per segment in the parameters' table (padding repeats the segment itself)."""
+def _coefficient_count(params: Any) -> np.ndarray:
+    """``(n,)`` fitted coefficients per segment besides the intercept (padding repeats the segment itself)."""
     nb = np.asarray(params.neighbours)
-    return (nb != np.arange(nb.shape[0])[:, None]).sum(1)
+    count = (nb != np.arange(nb.shape[0])[:, None]).sum(1) + 1  # neighbours and the self term
+    if hasattr(params, "lags"):
+        count = count + np.asarray(params.lags).shape[0] + 1  # lags and the network mean
+    return count
 
 
-def _validation_mae(params: Any, val: ForecastSeries, horizon: int, stride: int = 50) -> float:
-    """Masked MAE of ``horizon``-step rollouts from every ``stride``-th validation step."""
+def _validation_mae(fitted: "FittedPropagation", val: ForecastSeries, horizon: int, context: int,
+                    stride: int = 50) -> float:
+    """Masked MAE of ``horizon``-step rollouts from every ``stride``-th validation step.
+
+    Every candidate is scored from the same starts (from step ``context - 1``,
+    the longest history any candidate reads), through its own ``predict``.
+    """
     r, t, _ = val.inputs.shape
-    h = max(1, min(int(horizon), t - 1))
-    starts = np.arange(0, t - h, stride)
+    h = max(1, min(int(horizon), t - context))
+    starts = np.arange(context - 1, t - h, stride)
     if starts.size == 0:
         return float("inf")
-    x0 = val.inputs[:, starts].reshape(-1, val.inputs.shape[-1])  # (R*S, E)
-    pred = np.asarray(_jitted_rollouts()(params, val.graph, jnp.asarray(x0), h))  # (R*S, h, E)
+    past = starts[:, None] + np.arange(-context + 1, 1)[None]  # (S, context)
+    hist = val.inputs[:, past].reshape(-1, context, val.inputs.shape[-1])  # (R*S, context, E)
+    pred = fitted.predict(hist, h)  # (R*S, h, E)
     idx = starts[:, None] + np.arange(1, h + 1)[None]  # (S, h)
     truth = val.targets[:, idx].reshape(pred.shape)
     mask = val.mask[:, idx].reshape(pred.shape)
     return float(np.abs(pred - truth)[mask].mean()) if mask.any() else float("inf")
+
+
+@functools.lru_cache(maxsize=1)
+def _jitted_context_rollouts() -> Callable:
+    """Jitted ``(params, history (B, H, E), horizon) -> (B, horizon, E)`` for the context variant."""
+    from mtjax.forecast import context
+
+    def many(params, hist, horizon):
+        return jnp.transpose(context.rollout_many(params, jnp.transpose(hist, (1, 2, 0)), horizon), (2, 0, 1))
+
+    return jax.jit(many, static_argnums=(2,))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -130,7 +150,9 @@ class FittedPropagation:
     """Adapter around fitted ``mtjax.forecast.propagation`` parameters.
 
     Attributes:
-      params: ``propagation.PropagationParams`` (``F = 1`` feature).
+      params: ``propagation.PropagationParams`` (``F = 1`` feature), or
+        ``context.ContextParams`` (the junction-neighbourhood variant with self
+        lags and the network mean, ``fit_info["fit_on"] == "context"``).
       graph: the segment graph they were fitted on.
     """
 
@@ -143,10 +165,26 @@ class FittedPropagation:
     def info(self) -> Mapping[str, Any]:
         return self.fit_info
 
+    @property
+    def context_steps(self) -> int:
+        """History steps the rollout reads (1, or ``max(lags) + 1`` for the context variant)."""
+        lags = getattr(self.params, "lags", None)
+        return 1 if lags is None else int(np.max(np.asarray(lags), initial=0)) + 1
+
     def predict(self, history: np.ndarray, horizon: int) -> np.ndarray:
-        """``(B, K, E)`` -> ``(B, horizon, E)``: ``propagation.rollout`` from the last history step."""
+        """``(B, K, E)`` -> ``(B, horizon, E)``: rolled out from the last history step(s).
+
+        The context variant reads the last :attr:`context_steps` steps; a
+        shorter history is padded at the front with its oldest step.
+        """
         h = check_history(history, n_segments=self.graph.n_segments, min_steps=1, horizon=horizon)
-        out = _jitted_rollouts()(self.params, self.graph, jnp.asarray(h[:, -1, :]), int(horizon))
+        if not hasattr(self.params, "lags"):
+            out = _jitted_rollouts()(self.params, self.graph, jnp.asarray(h[:, -1, :]), int(horizon))
+            return np.asarray(out, dtype=np.float32)
+        need = self.context_steps
+        if h.shape[1] < need:
+            h = np.concatenate([np.repeat(h[:, :1], need - h.shape[1], axis=1), h], axis=1)
+        out = _jitted_context_rollouts()(self.params, jnp.asarray(h[:, -need:]), int(horizon))
         return np.asarray(out, dtype=np.float32)
 
     def save(self, path: str | os.PathLike) -> None:
@@ -156,32 +194,48 @@ class FittedPropagation:
 
 @dataclasses.dataclass(frozen=True)
 class PropagationForecaster:
-    """Fits ``propagation.fit`` (self term on) where the target is observed.
+    """Fits the propagation model three (or four) ways and keeps the best on validation.
 
-    Regressors are the filled training inputs (what the model is fed when
-    forecasting); a transition counts only where its target was observed, the
-    points the benchmark scores (fitting the carried-forward gaps as if they
-    were data taught the model that nothing changes). The loss is Huber with
-    threshold ``huber_scale`` x the standard deviation of the observed
-    training targets (``None``: least squares), fitted by ``iterations``
-    reweighting passes: the crowdsensed estimate jumps (one RV entering a
-    segment of few vehicles), and least squares chases those jumps at the
-    expense of the typical point that MAE scores.
+    Candidates (``info["fit_on"]``):
 
-    With ``select_on_val`` both this fit and the paper's plain least squares
-    on the filled series (every transition, masked or not) are fitted, and the
-    one with the lower validation MAE over ``val_horizon``-step rollouts is
-    kept (``info["fit_on"]``): which is better depends on the target (RV rate
-    or vehicle count) and was measured, not assumed.
+    * ``filled``: the paper's least squares on the filled series (every
+      transition), predecessors and a self term (``propagation.fit``);
+    * ``observed``: the same model on only the transitions whose target was
+      observed (the points the benchmark scores), Huber loss with threshold
+      ``huber_scale`` x the spread of the observed targets, fitted by
+      ``iterations`` reweighting passes: the crowdsensed estimate jumps (one RV
+      entering a segment of few vehicles), and least squares chases those
+      jumps at the expense of the typical point that MAE scores;
+    * ``context``: ``mtjax.forecast.context`` on the filled series: the
+      junction neighbourhood (predecessors, successors, segments sharing a
+      successor), self lags ``context_lags`` and the network mean. It reads
+      ``max(context_lags) + 1`` steps of history (:attr:`context_steps`);
+    * ``context_huber`` (only with ``context_huber_scale``): the same model
+      refitted with a Huber loss (that scale x the spread, ``iterations``
+      passes).
+
+    With ``select_on_val`` every candidate is scored by its validation MAE
+    over ``val_horizon``-step rollouts from the same starts, and ``filled``
+    is kept unless another is lower by more than ``select_margin``: which is
+    better depends on the target (RV rate or vehicle count) and was measured,
+    not assumed.
 
     Attributes:
-      history: input window (only the last step is used).
+      history: input window of the paper's model (only the last step is used).
       huber_scale: Huber threshold relative to the target's spread.
       iterations: reweighting passes.
-      select_on_val: choose between the two fits on the validation runs.
+      select_on_val: choose among the candidates on the validation runs
+        (False: ``observed`` only).
       val_horizon: rollout length of that validation score.
-      select_margin: the observed-target fit replaces the plain one only if
-        its validation MAE is lower by more than this fraction.
+      select_margin: another candidate replaces ``filled`` only if its
+        validation MAE is lower by more than this fraction.
+      context_lags: self lags of the ``context`` candidates; ``()`` leaves
+        them out.
+      context_huber_scale: Huber threshold of the ``context_huber``
+        candidate, relative to the target's spread; ``None`` (default) leaves
+        it out. Measured: at 0.25 it won the 100-step MAE of a small test set
+        but lost on every validation set, so it was never the one kept, and
+        its passes cost more than the other candidates together.
     """
 
     history: int = 1
@@ -190,10 +244,25 @@ class PropagationForecaster:
     select_on_val: bool = True
     val_horizon: int = 100
     select_margin: float = 0.01
+    context_lags: tuple[int, ...] = (20, 60)
+    context_huber_scale: float | None = None
     name: str = PROPAGATION
 
+    @property
+    def context_steps(self) -> int:
+        """History steps the fitted model may read: ``max(context_lags) + 1`` with the context candidate."""
+        if not (self.select_on_val and self.context_lags):
+            return max(1, int(self.history))
+        from mtjax.forecast.context import context_steps
+
+        return max(int(self.history), context_steps(tuple(self.context_lags)))
+
+    def limited_to(self, steps: int) -> "PropagationForecaster":
+        """This forecaster, without the context candidate if it would read more than ``steps`` of history."""
+        return self if self.context_steps <= steps else dataclasses.replace(self, context_lags=())
+
     def fit(self, train: ForecastSeries, val: ForecastSeries) -> FittedPropagation:
-        from mtjax.graph import max_degree
+        from mtjax.graph import junction_neighbourhood, max_degree
 
         seen = train.mask
         spread = float(np.std(train.targets[seen])) if seen.any() else 1.0
@@ -201,6 +270,7 @@ class PropagationForecaster:
         width = max(1, int(max_degree(train.graph)))
         buckets = _propagation_module().degree_buckets(train.graph, width)
         x = jnp.asarray(train.inputs, dtype=jnp.float32)
+
         candidates = {
             # The paper's least squares on the filled series (every transition).
             "filled": lambda: _jitted_fit(width, buckets, None, 0, False)(train.graph, x, None),
@@ -208,35 +278,52 @@ class PropagationForecaster:
             "observed": lambda: _jitted_fit(width, buckets, huber, int(self.iterations), True)(
                 train.graph, x, jnp.asarray(seen)),
         }
+        c_huber = None if self.context_huber_scale is None else float(self.context_huber_scale * max(spread, 1e-6))
+        with_context = (self.select_on_val and bool(self.context_lags)
+                        and train.inputs.shape[1] >= self.context_steps + 1)
         if not self.select_on_val:
             candidates = {"observed": candidates["observed"]}
-        scores, fitted = {}, {}
-        for name, make in candidates.items():
-            fitted[name] = make()
-            scores[name] = _validation_mae(fitted[name], val, self.val_horizon) if len(candidates) > 1 else 0.0
-        # The paper's plain fit unless the other is clearly better on validation: with one or two
+        # All fits are dispatched before the first result is read, so XLA can run them side by side.
+        fitted = {name: FittedPropagation(make(), train.graph) for name, make in candidates.items()}
+        if with_context:  # least squares and its Huber refit from one call (the refit starts from it)
+            from mtjax.forecast import context as ctx
+
+            nb, nbm = junction_neighbourhood(train.graph)
+            for name, params in zip(("context", "context_huber"), ctx.fit_least_squares_and_huber(  # Huber: if set
+                    x, nb, nbm, lags=tuple(self.context_lags), huber=c_huber, iterations=int(self.iterations))):
+                fitted[name] = FittedPropagation(params, train.graph)
+        context = self.context_steps if with_context else max(int(self.history), 1)
+        scores = {name: (_validation_mae(f, val, self.val_horizon, context) if len(fitted) > 1 else 0.0)
+                  for name, f in fitted.items()}
+        # The paper's plain fit unless another is clearly better on validation: with one or two
         # validation runs a 0.3 % edge was measured to flip to a fit 2x worse on the test runs.
         best = min(scores, key=lambda k: scores[k])
         if "filled" in scores and scores[best] > (1.0 - self.select_margin) * scores["filled"]:
             best = "filled"
-        params = fitted[best]
+        params = fitted[best].params
         n_obs = np.asarray(params.n_obs)
-        return FittedPropagation(params, train.graph, {
-            "history_used": 1, "self_loop": True, "fit_on": best,
-            "huber": huber if best == "observed" else None,
-            "iterations": int(self.iterations) if best == "observed" and huber is not None else 0,
+        info = {
+            "history_used": fitted[best].context_steps, "self_loop": True, "fit_on": best,
+            "huber": huber if best == "observed" else (c_huber if best == "context_huber" else None),
+            "iterations": int(self.iterations) if best in ("observed", "context_huber") and huber is not None else 0,
             "val_mae": {k: float(v) for k, v in scores.items()},
             "segments_without_data": int(np.sum(n_obs == 0)),
             # fewer transitions than coefficients: these hold their value (CONST), see propagation.fit
-            "segments_held_constant": int(np.sum(n_obs < 2 + _predecessor_count(params)))})
+            "segments_held_constant": int(np.sum(n_obs < 1 + _coefficient_count(params)))}
+        if best.startswith("context"):
+            info.update(lags=[int(v) for v in np.asarray(params.lags)], neighbourhood="junction", network_mean=True)
+        return FittedPropagation(params, train.graph, info)
 
     def load(self, path: str | os.PathLike, graph: RoadGraph) -> FittedPropagation:
+        from mtjax.forecast import context
+
         prop = _propagation_module()
         meta, arrays = load_model_file(path, PROPAGATION)
-        missing = [k for k in prop.PropagationParams._fields if k not in arrays]
+        kind = context.ContextParams if "lag_weight" in arrays else prop.PropagationParams
+        missing = [k for k in kind._fields if k not in arrays]
         if missing:
             raise ModelFileError(f"{path}: propagation model lacks {missing}")
-        params = prop.PropagationParams(**{k: jnp.asarray(arrays[k]) for k in prop.PropagationParams._fields})
+        params = kind(**{k: jnp.asarray(arrays[k]) for k in kind._fields})
         if params.intercept.shape[0] != graph.n_segments:
             raise ModelFileError(f"{path}: parameters for {params.intercept.shape[0]} segments, "
                                  f"graph has {graph.n_segments}")

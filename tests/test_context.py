@@ -1,0 +1,227 @@
+"""Context propagation (junction neighbourhood, self lags, network mean) against numpy and networkx."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import networkx as nx
+import numpy as np
+import pytest
+
+from mtjax.forecast import context, models
+from mtjax.forecast import dataset as fds
+from mtjax.graph import RoadGraph, junction_neighbourhood
+from tests.graphs import random_graph
+
+
+def _reference_neighbourhood(graph: RoadGraph) -> list[set[int]]:
+    g = nx.DiGraph()
+    g.add_nodes_from(range(graph.n_segments))
+    g.add_edges_from(zip(np.asarray(graph.senders).tolist(), np.asarray(graph.receivers).tolist()))
+    out = []
+    for e in g.nodes:
+        near = set(g.predecessors(e)) | set(g.successors(e))
+        for v in g.successors(e):
+            near |= set(g.predecessors(v))
+        out.append(near - {e})
+    return out
+
+
+def _check_table(graph: RoadGraph) -> None:
+    table, mask = junction_neighbourhood(graph)
+    ref = _reference_neighbourhood(graph)
+    assert table.shape == mask.shape and table.shape[0] == graph.n_segments
+    assert table.shape[1] == max(1, max(len(s) for s in ref))
+    for e, want in enumerate(ref):
+        row = table[e][mask[e]]
+        assert set(row.tolist()) == want and np.all(np.diff(row) > 0)  # each once, ascending
+        assert mask[e, :len(want)].all() and not mask[e, len(want):].any()  # valid first
+        assert np.all(table[e][~mask[e]] == e)  # padding is the segment itself
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_junction_neighbourhood__matches_networkx_on_random_graphs(seed):
+    _check_table(random_graph(seed))
+
+
+def test_junction_neighbourhood__matches_networkx_on_colorado_springs(colorado_network):
+    _check_table(colorado_network.graph)
+
+
+def _table(graph: RoadGraph):
+    return junction_neighbourhood(graph)
+
+
+def _features(x_hist: np.ndarray, nb, nbm, lags, use_mean=True) -> np.ndarray:
+    """numpy reference regressors ``(n, K)`` for one step: self, neighbours, lags, mean, 1."""
+    x = x_hist[-1]
+    cols = [x[:, None], np.where(nbm, x[nb], 0.0)]
+    cols += [x_hist[-1 - lag][:, None] for lag in lags]
+    if use_mean:
+        cols.append(np.full((x.size, 1), x.mean()))
+    cols.append(np.ones((x.size, 1)))
+    return np.concatenate(cols, 1)
+
+
+def _graph(seed: int) -> RoadGraph:
+    """A road-like random graph: 40 segments, 56 arcs (junction neighbourhoods of a few segments)."""
+    return random_graph(seed, n=40, m=56)
+
+
+def _simulate(graph: RoadGraph, seed: int, runs: int = 3, steps: int = 120) -> np.ndarray:
+    """A stable context process with noise, so every coefficient is identifiable."""
+    rng = np.random.default_rng(seed)
+    nb, nbm = _table(graph)
+    n = graph.n_segments
+    x = np.zeros((runs, steps, n))
+    x[:, :6] = rng.uniform(0, 1, (runs, 6, n))
+    w = np.where(nbm, rng.uniform(0.02, 0.08, nbm.shape), 0.0)
+    for t in range(5, steps - 1):
+        cur = x[:, t]
+        nxt = 0.4 * cur + np.einsum("nw,rnw->rn", w, cur[:, nb]) + 0.1 * x[:, t - 5] + 0.2 * cur.mean(1, keepdims=True)
+        x[:, t + 1] = nxt + 0.1 + rng.normal(0, 0.3, cur.shape)  # noise enough to tell the regressors apart
+    return x.astype(np.float32)
+
+
+def _numpy_fit(x: np.ndarray, nb, nbm, lags, mask=None, ridge=0.0) -> np.ndarray:
+    """``(n, K)`` coefficients by per-segment lstsq over the usable transitions (ridge 0)."""
+    r, t, n = x.shape
+    lmax = max(lags)
+    rows_z, rows_y, rows_w = [], [], []
+    for run in range(r):
+        for s in range(lmax, t - 1):
+            rows_z.append(_features(x[run, :s + 1].astype(np.float64), nb, nbm, lags))
+            rows_y.append(x[run, s + 1])
+            rows_w.append(np.ones(n, bool) if mask is None else mask[run, s + 1])
+    z, y, w = np.stack(rows_z), np.stack(rows_y), np.stack(rows_w)  # (rows, n, K), (rows, n)
+    out = np.zeros(z.shape[1:])
+    for e in range(n):
+        cols = np.concatenate([[True], nbm[e], np.ones(len(lags) + 2, bool)])
+        ze, ye = z[w[:, e], e][:, cols], y[w[:, e], e]
+        out[e, cols] = np.linalg.lstsq(ze, ye, rcond=None)[0]
+    return out
+
+
+def _as_matrix(params: context.ContextParams) -> np.ndarray:
+    return np.concatenate([np.asarray(params.self_weight)[:, None], np.asarray(params.neighbour_weight),
+                           np.asarray(params.lag_weight), np.asarray(params.mean_weight)[:, None],
+                           np.asarray(params.intercept)[:, None]], 1)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+@pytest.mark.parametrize("masked", [False, True])
+def test_context_fit__matches_numpy_lstsq(seed, masked):
+    graph = _graph(seed)
+    nb, nbm = _table(graph)
+    x = _simulate(graph, seed)
+    mask = np.random.default_rng(seed + 7).random(x.shape) > 0.3 if masked else None
+    params = context.fit(x, nb, nbm, mask, lags=(5,), ridge=0.0, chunk=37)
+    want = _numpy_fit(x, nb, nbm, (5,), mask)
+    np.testing.assert_allclose(_as_matrix(params), want, atol=2e-3, rtol=2e-3)
+    n_obs = np.asarray(params.n_obs)
+    expect = (x.shape[1] - 6) * x.shape[0] if mask is None else mask[:, 6:].sum((0, 1))
+    np.testing.assert_array_equal(n_obs, expect)
+
+
+def test_context_fit__recovers_the_generating_process():
+    graph = _graph(4)
+    nb, nbm = _table(graph)
+    x = _simulate(graph, 4, runs=6, steps=300)
+    params = context.fit(x, nb, nbm, lags=(5,))
+    np.testing.assert_allclose(np.asarray(params.self_weight), 0.4, atol=0.08)
+    np.testing.assert_allclose(np.asarray(params.lag_weight)[:, 0], 0.1, atol=0.08)
+
+
+def test_context_fit__segment_without_data_holds_its_value():
+    graph = _graph(5)
+    nb, nbm = _table(graph)
+    x = _simulate(graph, 5)
+    mask = np.ones(x.shape, bool)
+    mask[..., 3] = False
+    params = context.fit(x, nb, nbm, mask, lags=(5,))
+    assert int(params.n_obs[3]) == 0 and float(params.self_weight[3]) == 1.0
+    row = _as_matrix(params)[3]
+    assert np.all(row[1:] == 0.0)
+
+
+def _numpy_rollout(params: context.ContextParams, hist: np.ndarray, horizon: int) -> np.ndarray:
+    nb = np.asarray(params.neighbours)
+    lags = np.asarray(params.lags).tolist()
+    buf = list(hist.astype(np.float64))
+    coef = _as_matrix(params).astype(np.float64)
+    for _ in range(horizon):
+        z = _features(np.stack(buf), nb, np.ones(nb.shape, bool), lags)  # padded slots weigh 0
+        buf.append(np.sum(z * coef, 1))
+    return np.stack(buf[len(hist):])
+
+
+def test_context_rollout__matches_numpy_and_vmaps_over_seeds():
+    graph = _graph(6)
+    nb, nbm = _table(graph)
+    x = _simulate(graph, 6)
+    params = context.fit(x, nb, nbm, lags=(2, 5))
+    hist = x[:, -8:]  # (R, H, n), H = 8 >= max lag + 1
+    roll = jax.jit(context.rollout, static_argnums=2)
+    single = np.asarray(roll(params, jnp.asarray(hist[0]), 12))
+    np.testing.assert_allclose(single, _numpy_rollout(params, hist[0], 12), rtol=1e-4, atol=1e-5)
+    batched = np.asarray(jax.jit(jax.vmap(context.rollout, in_axes=(None, 0, None)), static_argnums=2)(
+        params, jnp.asarray(hist), 12))
+    many = np.asarray(jax.jit(context.rollout_many, static_argnums=2)(params, jnp.asarray(np.moveaxis(hist, 0, -1)), 12))
+    np.testing.assert_allclose(batched[0], single, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.moveaxis(many, -1, 0), batched, rtol=1e-5, atol=1e-6)
+    one = np.asarray(context.predict(params, jnp.asarray(hist[1])))
+    np.testing.assert_allclose(one, batched[1, 0], rtol=1e-5, atol=1e-6)
+
+
+def test_context_fit__bad_input_is_a_clear_error():
+    graph = _graph(7)
+    nb, nbm = _table(graph)
+    x = _simulate(graph, 7)
+    with pytest.raises(ValueError, match="NaN"):
+        context.fit(np.where(np.arange(x.shape[-1]) == 2, np.nan, x), nb, nbm, lags=(5,))
+    with pytest.raises(ValueError, match="lags must be >= 1"):
+        context.fit(x, nb, nbm, lags=(0,))
+    with pytest.raises(ValueError, match="too short"):
+        context.fit(x[:, :6], nb, nbm, lags=(5,))
+    with pytest.raises(ValueError, match="valid neighbours first"):
+        context.fit(x, nb, nbm[:, ::-1], lags=(5,))
+    with pytest.raises(ValueError, match="do not fit"):
+        context.fit(x[..., :-1], nb, nbm, lags=(5,))
+
+
+def test_propagation_forecaster__context_candidate_saves_loads_and_pads_short_history(tmp_path):
+    split = fds.split_by_run(fds.tiny_synthetic_dataset(runs=5, steps=120))
+    train, val, test = (fds.target_series(p) for p in split[:3])
+    forecaster = models.PropagationForecaster(context_lags=(4,), context_huber_scale=0.25)
+    assert forecaster.context_steps == 5 and forecaster.limited_to(3).context_steps == 1
+    fitted = forecaster.fit(train, val)
+    assert set(fitted.info["val_mae"]) == {"filled", "observed", "context", "context_huber"}
+    nb, nbm = junction_neighbourhood(train.graph)
+    ctx = models.FittedPropagation(context.fit(train.inputs, nb, nbm, lags=(4,)), train.graph, {"fit_on": "context"})
+    path = tmp_path / "ctx.npz"
+    ctx.save(path)
+    loaded = models.load_fitted(path, train.graph)
+    hist = test.inputs[:, 20:25]  # (R, 5, E)
+    np.testing.assert_allclose(loaded.predict(hist, 6), ctx.predict(hist, 6), rtol=1e-6, atol=1e-7)
+    assert loaded.context_steps == 5
+    short = ctx.predict(hist[:, -2:], 3)  # padded at the front with the oldest step given
+    padded = ctx.predict(np.concatenate([np.repeat(hist[:, -2:-1], 3, axis=1), hist[:, -2:]], axis=1), 3)
+    np.testing.assert_allclose(short, padded, rtol=1e-6, atol=1e-7)
+
+
+def test_context_huber__resists_outliers_where_least_squares_does_not():
+    graph = _graph(8)
+    nb, nbm = _table(graph)
+    x = _simulate(graph, 8, runs=4, steps=200)
+    dirty = x.copy()
+    spikes = np.random.default_rng(1).random(x.shape) < 0.002
+    dirty[spikes] += 25.0  # rare large jumps, as a crowdsensed estimate has
+    ls, hub = context.fit_least_squares_and_huber(dirty, nb, nbm, lags=(5,), huber=0.3, iterations=4)
+    np.testing.assert_array_equal(_as_matrix(ls), _as_matrix(context.fit(dirty, nb, nbm, lags=(5,))))
+    # the generating self weight is 0.4 (the clean fit is within 0.03 of it); a jump is also a
+    # regressor (leverage), which Huber only bounds in the residual, so the gain is partial
+    err_ls = np.abs(np.asarray(ls.self_weight) - 0.4).mean()
+    err_hub = np.abs(np.asarray(hub.self_weight) - 0.4).mean()
+    assert err_hub < 0.75 * err_ls
+    with pytest.raises(TypeError, match="unknown option"):
+        context.fit_least_squares_and_huber(x, nb, nbm, lag=(5,))
