@@ -237,13 +237,22 @@ def run_benchmark(cfg: ForecastBenchConfig, progress: Progress | None = None) ->
     split = fds.split_by_run(ds)
     test_ds = split.test
     options = _model_options(cfg, progress)
-    forecasters = {name: fmodels.make_forecaster(name, options) for name in cfg.models}
+    forecasters, failed = {}, {}
+    for name in cfg.models:
+        try:
+            forecasters[name] = fmodels.make_forecaster(name, options)
+        except Exception as e:  # a failing model must not stop the others
+            failed[name] = f"{type(e).__name__}: {e}".splitlines()[0]
     room = test_ds.n_steps - max(cfg.horizons)  # history steps a test window can give
     for name, f in forecasters.items():
-        if hasattr(f, "limited_to") and f.limited_to(max(room, cfg.history)) is not f:
-            say(f"{name}: test runs of {test_ds.n_steps} steps leave {room} steps of history: "
-                f"its {f.context_steps}-step candidate is left out")
-            forecasters[name] = f.limited_to(max(room, cfg.history))
+        if not hasattr(f, "limited_to"):
+            continue
+        kept = f.limited_to(max(room, cfg.history), train_steps=split.train.n_steps, val_steps=split.val.n_steps)
+        if kept is not f:
+            say(f"{name}: its {f.context_steps}-step candidate is left out (test runs of {test_ds.n_steps} steps leave "
+                f"{room} steps of history; train / validation runs have {split.train.n_steps} / "
+                f"{split.val.n_steps} steps)")
+            forecasters[name] = kept
     # Every model is scored on the same windows: those with the longest history any model reads.
     context = max([cfg.history, cfg.context or 1]
                   + [int(getattr(f, "context_steps", cfg.history)) for f in forecasters.values()])
@@ -261,9 +270,11 @@ def run_benchmark(cfg: ForecastBenchConfig, progress: Progress | None = None) ->
         "scenario": ds.scenario, "target": cfg.target, "truth": cfg.truth, "history": cfg.history,
         "context_steps": context, "stride": cfg.stride, "seed": cfg.seed, "quick": cfg.quick, "split": split.description,
         "windows": int(len(starts)), "horizons": list(cfg.horizons), "models": list(cfg.models),
-        "results": {}, "fit_s": {}, "predict_s": {}, "errors": {}, "info": {},
+        "results": {}, "fit_s": {}, "predict_s": {}, "errors": dict(failed), "info": {},
     }
-    for name in cfg.models:
+    for name, msg in failed.items():
+        say(f"{name}: failed: {msg}")
+    for name in forecasters:
         try:
             forecaster = forecasters[name]
             say(f"{name}: fitting")

@@ -225,3 +225,24 @@ def test_context_huber__resists_outliers_where_least_squares_does_not():
     assert err_hub < 0.75 * err_ls
     with pytest.raises(TypeError, match="unknown option"):
         context.fit_least_squares_and_huber(x, nb, nbm, lag=(5,))
+
+
+def test_context_rollout__a_lag_past_the_history_reads_its_first_step():
+    # one segment, x_{t+1} = x_{t-4}, history [10, 20, 30] (shorter than the lag needs)
+    params = context.ContextParams(
+        neighbours=jnp.zeros((1, 1), jnp.int32), neighbour_weight=jnp.zeros((1, 1)), self_weight=jnp.zeros(1),
+        lags=jnp.array([4], jnp.int32), lag_weight=jnp.ones((1, 1)), mean_weight=jnp.zeros(1),
+        intercept=jnp.zeros(1), n_obs=jnp.ones(1, jnp.int32))
+    hist = jnp.array([[10.0], [20.0], [30.0]])
+    assert float(context.predict(params, hist)[0]) == 10.0
+    out = np.asarray(context.rollout(params, hist, 4))[:, 0]
+    np.testing.assert_array_equal(out, [10.0, 10.0, 10.0, 20.0])  # never the empty future slots
+
+
+def test_propagation_forecaster__short_validation_runs_leave_the_context_candidate_out():
+    split = fds.split_by_run(fds.tiny_synthetic_dataset(runs=2, steps=400))  # by time: validation 40 steps
+    train, val, _ = (fds.target_series(p) for p in split[:3])
+    fitted = models.PropagationForecaster().fit(train, val)
+    assert set(fitted.info["val_mae"]) == {"filled", "observed"}
+    assert all(np.isfinite(v) for v in fitted.info["val_mae"].values())
+    assert models.PropagationForecaster().limited_to(500, val_steps=val.inputs.shape[1]).context_steps == 1

@@ -136,19 +136,25 @@ def test_forecast_cli__console_entry_point_has_no_traceback(tmp_path):
                                                 f"{tmp_path / 'nope'}"]
 
 
-def test_forecast_cli__every_model_scored_on_the_windows_of_the_longest_history(data_dir, capsys):
-    # 70-step runs, horizon 5: propagation's 61-step context candidate fits (61 + 5 <= 70), so every
-    # model's windows start at step 60; CONST alone starts at 0 unless --context asks for the same.
-    def windows(*extra):
-        rc, out, err = _run(["--data", str(data_dir), "--horizons", "5", "--stride", "1", "--json", *extra], capsys)
+def test_forecast_cli__every_model_scored_on_the_windows_of_the_longest_history(data_dir, tmp_path, capsys):
+    # 170-step runs, horizon 5: propagation's 61-step context candidate fits (61 + 5 <= 170, validation
+    # 170 >= 61 + 100), so every model's windows start at step 60; CONST alone starts at 0 unless
+    # --context asks for the same.
+    longer = tmp_path / "longer"
+    fds.save_dataset(fds.tiny_synthetic_dataset(runs=5, steps=170), longer)
+
+    def windows(*extra, data=longer):
+        rc, out, err = _run(["--data", str(data), "--horizons", "5", "--stride", "1", "--json", *extra], capsys)
         assert rc == 0, err
         doc = json.loads(out.strip().splitlines()[-1])
         return doc["windows"], doc["context_steps"]
 
-    assert windows("--models", "const,propagation") == (5, 61)  # t = 60..64 in the one test run
-    assert windows("--models", "const") == (65, 1)
-    assert windows("--models", "const", "--context", "61") == (5, 61)
-    # with the 10-step horizon the context candidate does not fit: left out, windows from step 0
-    rc, out, err = _run(["--data", str(data_dir), "--models", "const,propagation", "--horizons", "10", "--json"],
+    assert windows("--models", "const,propagation") == (105, 61)  # t = 60..164 in the one test run
+    assert windows("--models", "const") == (165, 1)
+    assert windows("--models", "const", "--context", "61") == (105, 61)
+    # 70-step runs: the validation runs cannot score 100 steps after 61 of history, so the candidate
+    # is left out (said on stderr) and the windows start at step 0
+    rc, out, err = _run(["--data", str(data_dir), "--models", "const,propagation", "--horizons", "5", "--json"],
                         capsys)
     assert rc == 0 and "candidate is left out" in err
+    assert json.loads(out.strip().splitlines()[-1])["context_steps"] == 1

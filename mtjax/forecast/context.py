@@ -309,8 +309,8 @@ def _assemble(coefs, counts, shift, nb, nbm, gdefs, valid_columns, lags, use_mea
 def predict(params: ContextParams, history: jnp.ndarray) -> jnp.ndarray:
     """One step ``(H, n, ...) -> (n, ...)``: the next state after ``history[-1]``.
 
-    ``history[-1 - l]`` is the state ``l`` steps back; ``H >= max(lags) + 1``.
-    Trailing axes are a batch.
+    ``history[-1 - l]`` is the state ``l`` steps back; ``H >= max(lags) + 1``
+    (a lag reaching past the history reads ``history[0]``). Trailing axes are a batch.
     """
     return _next(params, history, history.shape[0] - 1)
 
@@ -323,7 +323,8 @@ def _next(params: ContextParams, buf: jnp.ndarray, p: jnp.ndarray | int) -> jnp.
     for j in range(params.neighbours.shape[1]):  # one row gather per slot: faster than (n, W, B) at once
         out = out + params.neighbour_weight[:, j][extra] * x[params.neighbours[:, j]]
     for j in range(params.lags.shape[0]):  # static count, traced steps back
-        back = jax.lax.dynamic_index_in_dim(buf, p - params.lags[j], keepdims=False)
+        # Clamped: a history shorter than the lag reads its first step (a negative index would wrap).
+        back = jax.lax.dynamic_index_in_dim(buf, jnp.maximum(p - params.lags[j], 0), keepdims=False)
         out = out + params.lag_weight[:, j][extra] * back
     return out + params.mean_weight[extra] * jnp.mean(x, axis=0, keepdims=True)
 
@@ -331,8 +332,8 @@ def _next(params: ContextParams, buf: jnp.ndarray, p: jnp.ndarray | int) -> jnp.
 def rollout_many(params: ContextParams, history: jnp.ndarray, horizon: int) -> jnp.ndarray:
     """``(H, n, B) -> (horizon, n, B)``: ``horizon`` steps after ``history[-1]``, batch on the trailing axis.
 
-    ``H`` (static) must be at least ``max(lags) + 1`` (:func:`context_steps`);
-    with fewer, the oldest lags read clipped indices (the first history step).
+    ``H`` (static) should be at least ``max(lags) + 1`` (:func:`context_steps`);
+    with fewer, a lag reaching past the history reads its first step.
     The states are written into one preallocated ``(H + horizon, n, B)``
     buffer in place.
     """

@@ -257,9 +257,20 @@ class PropagationForecaster:
 
         return max(int(self.history), context_steps(tuple(self.context_lags)))
 
-    def limited_to(self, steps: int) -> "PropagationForecaster":
-        """This forecaster, without the context candidate if it would read more than ``steps`` of history."""
-        return self if self.context_steps <= steps else dataclasses.replace(self, context_lags=())
+    def limited_to(self, steps: int, *, train_steps: int | None = None,
+                   val_steps: int | None = None) -> "PropagationForecaster":
+        """This forecaster, without the context candidates if they would read more than ``steps`` of
+        history, or if runs of ``train_steps`` / ``val_steps`` are too short to fit / score them."""
+        return self if self._context_fits(steps, train_steps, val_steps) else dataclasses.replace(self, context_lags=())
+
+    def _context_fits(self, steps: int | None, train_steps: int | None, val_steps: int | None) -> bool:
+        """The context candidates can run: history room, one transition past the lags to fit, and
+        validation runs long enough to score ``val_horizon`` steps from the same starts as the others."""
+        if not (self.select_on_val and self.context_lags):
+            return True  # nothing to leave out
+        need = self.context_steps
+        return ((steps is None or need <= steps) and (train_steps is None or train_steps >= need + 1)
+                and (val_steps is None or val_steps >= need + int(self.val_horizon)))
 
     def fit(self, train: ForecastSeries, val: ForecastSeries) -> FittedPropagation:
         from mtjax.graph import junction_neighbourhood, max_degree
@@ -280,7 +291,7 @@ class PropagationForecaster:
         }
         c_huber = None if self.context_huber_scale is None else float(self.context_huber_scale * max(spread, 1e-6))
         with_context = (self.select_on_val and bool(self.context_lags)
-                        and train.inputs.shape[1] >= self.context_steps + 1)
+                        and self._context_fits(None, train.inputs.shape[1], val.inputs.shape[1]))
         if not self.select_on_val:
             candidates = {"observed": candidates["observed"]}
         # All fits are dispatched before the first result is read, so XLA can run them side by side.
@@ -305,7 +316,8 @@ class PropagationForecaster:
         info = {
             "history_used": fitted[best].context_steps, "self_loop": True, "fit_on": best,
             "huber": huber if best == "observed" else (c_huber if best == "context_huber" else None),
-            "iterations": int(self.iterations) if best in ("observed", "context_huber") and huber is not None else 0,
+            "iterations": int(self.iterations) if ((best == "observed" and huber is not None)
+                                                   or (best == "context_huber" and c_huber is not None)) else 0,
             "val_mae": {k: float(v) for k, v in scores.items()},
             "segments_without_data": int(np.sum(n_obs == 0)),
             # fewer transitions than coefficients: these hold their value (CONST), see propagation.fit
