@@ -366,7 +366,8 @@ MODELS: Mapping[str, ModelSpec] = {
         ModelSpec("var", "VAR(p=history), statsmodels; constant segments dropped, ridge fallback",
                   lambda o: var.VarForecaster(var.VarConfig(history=o.history))),
         ModelSpec("dcrnn", "DCRNN (Li et al. 2018): DCGRU encoder-decoder, flax/optax", _dcrnn),
-        ModelSpec(PROPAGATION, "graph propagation (this paper), mtjax.forecast.propagation",
+        ModelSpec(PROPAGATION, "graph propagation (this paper), mtjax.forecast.propagation; candidates chosen on "
+                               "validation, one over the junction neighbourhood + lags + network mean (context)",
                   lambda o: PropagationForecaster(history=o.history)),
     )
 }
