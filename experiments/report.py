@@ -147,10 +147,20 @@ def forecast_section(files: list[Path]) -> list[str]:
         cached = any(d.get("compile_cache") for _, d in docs)
         note = (" (the JAX models' times include XLA compilation unless JAX's persistent compilation cache, on "
                 "in these runs, already held their shapes; see docs/forecasting.md)") if cached else ""
+        prop = next((d["info"]["propagation"] for _, d in docs if "propagation" in d.get("info", {})), None)
+        if prop and prop.get("val_mae"):
+            scores = ", ".join(f"{k} {v:.4g}" for k, v in prop["val_mae"].items())
+            out += ["", f"Propagation kept its `{prop.get('fit_on')}` fit (validation MAE: {scores}; see docs/forecasting.md)."]
         out += ["", "Fit seconds: " + ", ".join(f"{m} {fit[m]:.1f}" for m in models if fit.get(m) is not None)
                 + note, ""]
-    out.append("Commands: " + "; ".join(f"`{d['command'] if d['command'] != 'forecast' else 'mtjax-bench forecast'} --data {Path(d['data']).name} "
-                                       f"--models {','.join(d['models'])} --target {d['target']}`" for docs in meta.values() for _, d in docs))  # fmt: skip
+
+    def command(d: dict) -> str:
+        ctx = d.get("context_steps", d.get("history", 1))
+        forced = f" --context {ctx}" if ctx > d.get("history", 1) and "propagation" not in d["models"] else ""
+        return (f"`mtjax-bench forecast --data {Path(d['data']).name} --models {','.join(d['models'])} "
+                f"--target {d['target']}{forced}`")
+
+    out.append("Commands: " + "; ".join(command(d) for docs in meta.values() for _, d in docs))
     return out
 
 

@@ -83,6 +83,13 @@ def test_forecast_section__says_which_dcrnn_size_ran_and_whether_the_cache_was_o
     a.write_text(json.dumps(dict(doc(["var", "propagation"], {}, True), windows=2, context_steps=61)))
     mixed = "\n".join(forecast_section([a, b]))  # scored on other windows: said, not merged silently
     assert "**different windows per file** (`a.json`: 2 from step 60; `b.json`: 3 from step 0)" in mixed
+    b.write_text(json.dumps(dict(doc(["dcrnn"], {"dcrnn": {}}, False), windows=2, context_steps=61)))
+    a.write_text(json.dumps(dict(doc(["var", "propagation"], {"propagation": {
+        "fit_on": "context", "val_mae": {"filled": 1.69, "context": 1.57}}}, True), windows=2, context_steps=61)))
+    same = "\n".join(forecast_section([a, b]))
+    assert "Propagation kept its `context` fit (validation MAE: filled 1.69, context 1.57" in same
+    assert "--models dcrnn --target rv_rate --context 61`" in same  # the flag that gave the same windows
+    assert "--models var,propagation --target rv_rate`" in same
 
 
 def test_definition_table__each_definition_paired_against_its_seeds_baseline():
