@@ -315,8 +315,9 @@ def format_table(report: dict[str, Any]) -> str:
         f"Forecast target: {report['target']} (truth {report['truth']}), data {report['data']}",
         f"Split: {report['split']}",
         f"Windows: {report['windows']} (stride {report['stride']}, history {report['history']}, "
-        f"starting where every model has its {report.get('context_steps', report['history'])} steps of input; "
-        f"errors pooled over steps t+1..t+H)",
+        + (f"from step {ctx - 1} on, where every model has its {ctx} steps of input; "
+           if (ctx := int(report.get("context_steps", report["history"]))) > report["history"] else "")
+        + "errors pooled over steps t+1..t+H)",
         head, "-" * len(head),
     ]
     for h in report["horizons"]:
