@@ -246,3 +246,14 @@ def test_propagation_forecaster__short_validation_runs_leave_the_context_candida
     assert set(fitted.info["val_mae"]) == {"filled", "observed"}
     assert all(np.isfinite(v) for v in fitted.info["val_mae"].values())
     assert models.PropagationForecaster().limited_to(500, val_steps=val.inputs.shape[1]).context_steps == 1
+
+
+def test_validation_mae__a_rollout_that_blows_up_scores_inf_not_nan():
+    split = fds.split_by_run(fds.tiny_synthetic_dataset(runs=5, steps=120))
+    train, val, _ = (fds.target_series(p) for p in split[:3])
+    nb, nbm = junction_neighbourhood(train.graph)
+    params = context.fit(train.inputs, nb, nbm, lags=(4,))
+    exploding = params._replace(self_weight=jnp.full_like(params.self_weight, 1e4))
+    with np.errstate(all="ignore"):
+        score = models._validation_mae(models.FittedPropagation(exploding, train.graph), val, 100, 5)
+    assert score == float("inf")

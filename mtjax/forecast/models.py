@@ -131,7 +131,8 @@ def _validation_mae(fitted: "FittedPropagation", val: ForecastSeries, horizon: i
     idx = starts[:, None] + np.arange(1, h + 1)[None]  # (S, h)
     truth = val.targets[:, idx].reshape(pred.shape)
     mask = val.mask[:, idx].reshape(pred.shape)
-    return float(np.abs(pred - truth)[mask].mean()) if mask.any() else float("inf")
+    mae = float(np.abs(pred - truth)[mask].mean()) if mask.any() else float("inf")
+    return mae if np.isfinite(mae) else float("inf")  # a rollout that blows up is never the one kept
 
 
 @functools.lru_cache(maxsize=1)
