@@ -311,13 +311,13 @@ def format_table(report: dict[str, Any]) -> str:
     models = report["models"]
     width = max(12, *(len(m) + 2 for m in models))
     head = f"{'Horizon':<11}{'Metric':<8}" + "".join(f"{m.upper():>{width}}" for m in models)
+    ctx = int(report.get("context_steps", report["history"]))
+    start = f"from step {ctx - 1} on, where every model has its {ctx} steps of input; " if ctx > report["history"] else ""
     lines = [
         f"Forecast target: {report['target']} (truth {report['truth']}), data {report['data']}",
         f"Split: {report['split']}",
-        f"Windows: {report['windows']} (stride {report['stride']}, history {report['history']}, "
-        + (f"from step {ctx - 1} on, where every model has its {ctx} steps of input; "
-           if (ctx := int(report.get("context_steps", report["history"]))) > report["history"] else "")
-        + "errors pooled over steps t+1..t+H)",
+        f"Windows: {report['windows']} (stride {report['stride']}, history {report['history']}, {start}"
+        "errors pooled over steps t+1..t+H)",
         head, "-" * len(head),
     ]
     for h in report["horizons"]:

@@ -100,6 +100,11 @@ def _net_name(path: str) -> str:
 
 
 # ---------------------------------------------------------------- forecasting
+def _context_steps(doc: dict) -> int:
+    """History steps every model of a result file had (older files: their ``history``)."""
+    return int(doc.get("context_steps", doc.get("history", 1)))
+
+
 def forecast_section(files: list[Path]) -> list[str]:
     by_target: dict[str, dict] = defaultdict(dict)
     meta = {}
@@ -114,13 +119,13 @@ def forecast_section(files: list[Path]) -> list[str]:
         models = [m for m in MODEL_ORDER if m in results]
         docs = meta[target]
         d0 = docs[0][1]
-        windows = {(d["windows"], d.get("context_steps", d.get("history", 1))) for _, d in docs}
+        windows = {(d["windows"], _context_steps(d)) for _, d in docs}
         if len(windows) == 1:
             (n_win, ctx), = windows
             where = f"{n_win} windows (each from step {ctx - 1} on, where every model has its {ctx} steps of input)"
         else:  # files scored on different windows: say so rather than merge silently
             where = "**different windows per file** (" + "; ".join(
-                f"`{n}`: {d['windows']} from step {d.get('context_steps', d.get('history', 1)) - 1}" for n, d in docs) + ")"
+                f"`{n}`: {d['windows']} from step {_context_steps(d) - 1}" for n, d in docs) + ")"
         out += [f"### Forecast target: `{target}`", "",
                 f"Data `{Path(d0['data']).name}` ({d0['split']}), {where}, horizons {d0['horizons']}; "
                 f"from {', '.join(f'`{n}`' for n, _ in docs)}. Errors are pooled over the test runs' windows "
@@ -155,7 +160,7 @@ def forecast_section(files: list[Path]) -> list[str]:
                 + note, ""]
 
     def command(d: dict) -> str:
-        ctx = d.get("context_steps", d.get("history", 1))
+        ctx = _context_steps(d)
         forced = f" --context {ctx}" if ctx > d.get("history", 1) and "propagation" not in d["models"] else ""
         return (f"`mtjax-bench forecast --data {Path(d['data']).name} --models {','.join(d['models'])} "
                 f"--target {d['target']}{forced}`")

@@ -173,20 +173,25 @@ def predecessor_table(graph: RoadGraph, *, pad_to: int | None = None) -> tuple[n
     s = np.asarray(graph.senders)
     r = np.asarray(graph.receivers)
     order = np.lexsort((s, r))
-    s, r = s[order], r[order]
-    indeg = np.bincount(r, minlength=n)
-    width = max(1, int(indeg.max()) if indeg.size else 1)
+    width = max(1, int(np.bincount(r, minlength=n).max()) if r.size else 1)
     if pad_to is not None:
         if pad_to < width:
             raise ValueError(f"pad_to={pad_to} is below the largest in-degree {width}")
         width = pad_to
-    starts = np.concatenate([[0], np.cumsum(indeg)[:-1]])
-    slot = np.arange(r.size) - starts[r]
-    pred = np.zeros((n, width), dtype=np.int32)
+    return _pack_rows(r[order], s[order], n, width, np.zeros((n, width), dtype=np.int32))
+
+
+def _pack_rows(head: np.ndarray, tail: np.ndarray, n: int, width: int, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Writes ``tail`` into the rows ``head`` of ``table (n, width)``, valid entries first; returns ``(table, mask)``.
+
+    ``(head, tail)`` must be sorted by ``head`` (each row's entries keep their order).
+    """
+    counts = np.bincount(head, minlength=n)
+    slot = np.arange(head.size) - np.concatenate([[0], np.cumsum(counts)[:-1]])[head]
     mask = np.zeros((n, width), dtype=bool)
-    pred[r, slot] = s
-    mask[r, slot] = True
-    return pred, mask
+    table[head, slot] = tail
+    mask[head, slot] = True
+    return table, mask
 
 
 def junction_neighbourhood(graph: RoadGraph) -> tuple[np.ndarray, np.ndarray]:
@@ -215,17 +220,11 @@ def junction_neighbourhood(graph: RoadGraph) -> tuple[np.ndarray, np.ndarray]:
         if grp.size > 1:
             a, b = np.meshgrid(grp, grp, indexing="ij")
             pairs.append(np.stack([a.ravel(), b.ravel()], 1))
-    p = np.unique(np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64), axis=0)
+    p = np.unique(np.concatenate(pairs), axis=0)  # sorted by segment, then neighbour
     p = p[p[:, 0] != p[:, 1]]
-    counts = np.bincount(p[:, 0], minlength=n)
-    width = max(1, int(counts.max()) if counts.size else 1)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    slot = np.arange(len(p)) - starts[p[:, 0]]
-    table = np.broadcast_to(np.arange(n, dtype=np.int32)[:, None], (n, width)).copy()
-    mask = np.zeros((n, width), bool)
-    table[p[:, 0], slot] = p[:, 1]
-    mask[p[:, 0], slot] = True
-    return table, mask
+    width = max(1, int(np.bincount(p[:, 0], minlength=n).max()) if len(p) else 1)
+    own = np.broadcast_to(np.arange(n, dtype=np.int32)[:, None], (n, width)).copy()  # padding: the segment itself
+    return _pack_rows(p[:, 0], p[:, 1], n, width, own)
 
 
 def max_degree(graph: RoadGraph, *, reverse: bool = False) -> int:

@@ -216,15 +216,15 @@ def test_context_huber__resists_outliers_where_least_squares_does_not():
     dirty = x.copy()
     spikes = np.random.default_rng(1).random(x.shape) < 0.002
     dirty[spikes] += 25.0  # rare large jumps, as a crowdsensed estimate has
-    ls, hub = context.fit_least_squares_and_huber(dirty, nb, nbm, lags=(5,), huber=0.3, iterations=4)
-    np.testing.assert_array_equal(_as_matrix(ls), _as_matrix(context.fit(dirty, nb, nbm, lags=(5,))))
+    ls, hub = context.fit(dirty, nb, nbm, lags=(5,)), context.fit(dirty, nb, nbm, lags=(5,), huber=0.3, iterations=4)
+    np.testing.assert_array_equal(_as_matrix(ls), _as_matrix(context.fit(dirty, nb, nbm, lags=(5,))))  # same seed, same bits
     # the generating self weight is 0.4 (the clean fit is within 0.03 of it); a jump is also a
     # regressor (leverage), which Huber only bounds in the residual, so the gain is partial
     err_ls = np.abs(np.asarray(ls.self_weight) - 0.4).mean()
     err_hub = np.abs(np.asarray(hub.self_weight) - 0.4).mean()
     assert err_hub < 0.75 * err_ls
-    with pytest.raises(TypeError, match="unknown option"):
-        context.fit_least_squares_and_huber(x, nb, nbm, lag=(5,))
+    with pytest.raises(TypeError, match="unexpected keyword argument 'lag'"):
+        context.fit(x, nb, nbm, lag=(5,))
 
 
 def test_context_rollout__a_lag_past_the_history_reads_its_first_step():
@@ -255,5 +255,6 @@ def test_validation_mae__a_rollout_that_blows_up_scores_inf_not_nan():
     params = context.fit(train.inputs, nb, nbm, lags=(4,))
     exploding = params._replace(self_weight=jnp.full_like(params.self_weight, 1e4))
     with np.errstate(all="ignore"):
-        score = models._validation_mae(models.FittedPropagation(exploding, train.graph), val, 100, 5)
+        score = models._validation_mae(models.FittedPropagation(exploding, train.graph),
+                                       models._validation_windows(val, 100, 5))
     assert score == float("inf")

@@ -23,8 +23,8 @@ jitted call (each block transposed in cache, so the normal equations are one
 batched product along the contiguous axis), around a per-segment shift that
 keeps float32 accurate.
 
-Rollout: pure ``jit`` / ``vmap`` kernels over a ring buffer of the last
-``H >= max(lags) + 1`` states.
+Rollout: pure ``jit`` / ``vmap`` kernels that start from the last
+``H >= max(lags) + 1`` states and write into one time-major buffer.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["ContextParams", "fit", "fit_least_squares_and_huber", "predict", "rollout", "rollout_many", "context_steps"]
+__all__ = ["ContextParams", "fit", "predict", "rollout", "rollout_many", "context_steps"]
 
 
 class ContextParams(NamedTuple):
@@ -122,12 +122,15 @@ def fit(
       ValueError: on shapes that do not match, non-finite data, a lag < 1, or
         runs too short for the largest lag.
     """
-    return fit_least_squares_and_huber(series, neighbours, neighbour_mask, mask, lags=lags, use_mean=use_mean,
-                                       ridge=ridge, chunk=chunk, huber=huber, iterations=iterations)[-1]
+    x, m, nb, nbm, groups, lag_t = _checked(series, neighbours, neighbour_mask, mask, lags)
+    return _fit_compiled(x, m, nb, nbm, groups=groups, lags=lag_t, use_mean=bool(use_mean), ridge=float(ridge),
+                         chunk=int(chunk), huber=None if huber is None else float(huber), iterations=int(iterations))
 
 
 def _checked(series, neighbours, neighbour_mask, mask, lags):
     """Validated ``(x (R, T, n), mask or None, nb, nbm, static groups, sorted lags)`` for :func:`_fit_compiled`."""
+    if not np.isfinite(np.asarray(series)).all():  # on the host: an eager jnp check compiles per shape
+        raise ValueError("series holds NaN or inf: fill gaps first (e.g. dataset.fill_forward)")
     x = jnp.asarray(series, jnp.float32)
     if x.ndim == 2:
         x = x[None]
@@ -147,34 +150,9 @@ def _checked(series, neighbours, neighbour_mask, mask, lags):
     need = context_steps(lag_t) + 1
     if t < need:
         raise ValueError(f"runs of {t} steps are too short for lags {lag_t} (need {need})")
-    if not np.isfinite(np.asarray(x)).all():  # on the host: an eager jnp check compiles per shape
-        raise ValueError("series holds NaN or inf: fill gaps first (e.g. dataset.fill_forward)")
     m = None if mask is None else jnp.broadcast_to(jnp.asarray(mask, bool), x.shape)
     groups = tuple((tuple(int(i) for i in rows), w) for rows, w in _groups(counts))
     return x, m, jnp.asarray(nb), jnp.asarray(nbm), groups, lag_t
-
-
-def fit_least_squares_and_huber(series: np.ndarray | jnp.ndarray, neighbours: np.ndarray,
-                                neighbour_mask: np.ndarray, mask: np.ndarray | jnp.ndarray | None = None,
-                                **options) -> tuple[ContextParams, ...]:
-    """:func:`fit`'s least-squares fit and, with ``huber``, its Huber refit, from one call.
-
-    The Huber passes start from the least-squares solution, so both cost one
-    pass less than two separate fits. Same arguments and keyword options as :func:`fit`.
-
-    Returns:
-      ``(least_squares,)`` or ``(least_squares, huber)``.
-    """
-    opts = dict(lags=(20,), use_mean=True, ridge=1e-5, chunk=256, huber=None, iterations=3)
-    unknown = set(options) - set(opts)
-    if unknown:
-        raise TypeError(f"unknown option(s) {sorted(unknown)}; known: {sorted(opts)}")
-    opts.update(options)
-    x, m, nb, nbm, groups, lag_t = _checked(series, neighbours, neighbour_mask, mask, opts["lags"])
-    huber = opts["huber"]
-    return _fit_compiled(x, m, nb, nbm, groups=groups, lags=lag_t, use_mean=bool(opts["use_mean"]),
-                         ridge=float(opts["ridge"]), chunk=int(opts["chunk"]),
-                         huber=None if huber is None else float(huber), iterations=int(opts["iterations"]))
 
 
 @functools.partial(jax.jit, static_argnames=("groups", "lags", "use_mean", "ridge", "chunk", "huber", "iterations"))
@@ -248,9 +226,6 @@ def _fit_compiled(x, mask, nb, nbm, *, groups, lags, use_mean, ridge, chunk, hub
         return jnp.concatenate([jnp.ones((rows_a.shape[0], 1), bool), gnbm,
                                 jnp.ones((rows_a.shape[0], n_extra + 1), bool)], axis=1)  # (m, K)
 
-    def assemble(cf):
-        return _assemble(cf, counts, shift, nb, nbm, gdefs, valid_columns, lags, use_mean)
-
     def solve(sums):
         """Per group ``(m, K)`` coefficients (0 on padded columns and where data is too scarce)."""
         out = []
@@ -267,15 +242,15 @@ def _fit_compiled(x, mask, nb, nbm, *, groups, lags, use_mean, ridge, chunk, hub
         return out
 
     sums = accumulate(None)
-    counts = [gram[:, -1, -1] for gram, _ in sums]  # unweighted transitions per segment
-    least_squares = solve(sums)
-    fits = [least_squares]
+    coefs = solve(sums)
     if huber is not None and iterations > 0:  # iteratively reweighted least squares, from the LS fit
-        fits.append(jax.lax.fori_loop(0, int(iterations), lambda _, cf: solve(accumulate(cf)), least_squares))
-    return tuple(assemble(cf) for cf in fits)
+        coefs = jax.lax.fori_loop(0, int(iterations), lambda _, cf: solve(accumulate(cf)), coefs)
+    counts = [gram[:, -1, -1] for gram, _ in sums]  # unweighted transitions per segment
+    return _assemble(coefs, counts, shift, nb, nbm, gdefs, [valid_columns(gi) for gi in range(len(gdefs))], lags,
+                     use_mean)
 
 
-def _assemble(coefs, counts, shift, nb, nbm, gdefs, valid_columns, lags, use_mean) -> ContextParams:
+def _assemble(coefs, counts, shift, nb, nbm, gdefs, valid_cols, lags, use_mean) -> ContextParams:
     """Group coefficients (shifted units) -> :class:`ContextParams` in raw units."""
     n = shift.shape[0]
     n_lags = len(lags)
@@ -287,7 +262,7 @@ def _assemble(coefs, counts, shift, nb, nbm, gdefs, valid_columns, lags, use_mea
     icpt = jnp.zeros((n,))
     cnt = jnp.zeros((n,))
     for gi, ((rows_a, _, _, w), coef, n_seen) in enumerate(zip(gdefs, coefs, counts)):
-        ok = n_seen >= valid_columns(gi).sum(1)  # enough transitions for a unique fit, else hold the value
+        ok = n_seen >= valid_cols[gi].sum(1)  # enough transitions for a unique fit, else hold the value
         coef = jnp.where(ok[:, None], coef, 0.0)
         self_w = self_w.at[rows_a].set(jnp.where(ok, coef[:, 0], 1.0))
         nb_w = nb_w.at[rows_a, :w].set(coef[:, 1:1 + w])

@@ -113,25 +113,34 @@ def _coefficient_count(params: Any) -> np.ndarray:
     return count
 
 
-def _validation_mae(fitted: "FittedPropagation", val: ForecastSeries, horizon: int, context: int,
-                    stride: int = 50) -> float:
-    """Masked MAE of ``horizon``-step rollouts from every ``stride``-th validation step.
+class _ValidationWindows(NamedTuple):
+    """Validation rollouts every candidate is scored on: ``hist (W, context, E)``, ``truth`` / ``mask (W, h, E)``."""
 
-    Every candidate is scored from the same starts (from step ``context - 1``,
-    the longest history any candidate reads), through its own ``predict``.
-    """
-    r, t, _ = val.inputs.shape
+    hist: np.ndarray
+    truth: np.ndarray
+    mask: np.ndarray
+
+
+def _validation_windows(val: ForecastSeries, horizon: int, context: int, stride: int = 50) -> _ValidationWindows | None:
+    """``horizon``-step windows from every ``stride``-th validation step, from step ``context - 1`` on
+    (the longest history any candidate reads); ``None`` if the runs hold none."""
+    r, t, e = val.inputs.shape
     h = max(1, min(int(horizon), t - context))
     starts = np.arange(context - 1, t - h, stride)
     if starts.size == 0:
-        return float("inf")
+        return None
     past = starts[:, None] + np.arange(-context + 1, 1)[None]  # (S, context)
-    hist = val.inputs[:, past].reshape(-1, context, val.inputs.shape[-1])  # (R*S, context, E)
-    pred = fitted.predict(hist, h)  # (R*S, h, E)
     idx = starts[:, None] + np.arange(1, h + 1)[None]  # (S, h)
-    truth = val.targets[:, idx].reshape(pred.shape)
-    mask = val.mask[:, idx].reshape(pred.shape)
-    mae = float(np.abs(pred - truth)[mask].mean()) if mask.any() else float("inf")
+    return _ValidationWindows(val.inputs[:, past].reshape(-1, context, e), val.targets[:, idx].reshape(-1, h, e),
+                              val.mask[:, idx].reshape(-1, h, e))
+
+
+def _validation_mae(fitted: "FittedPropagation", windows: _ValidationWindows | None) -> float:
+    """Masked MAE of the candidate's rollouts over ``windows`` (through its own ``predict``); inf if none."""
+    if windows is None or not windows.mask.any():
+        return float("inf")
+    pred = fitted.predict(windows.hist, windows.truth.shape[1])
+    mae = float(np.abs(pred - windows.truth)[windows.mask].mean())
     return mae if np.isfinite(mae) else float("inf")  # a rollout that blows up is never the one kept
 
 
@@ -295,18 +304,23 @@ class PropagationForecaster:
                         and self._context_fits(None, train.inputs.shape[1], val.inputs.shape[1]))
         if not self.select_on_val:
             candidates = {"observed": candidates["observed"]}
-        # All fits are dispatched before the first result is read, so XLA can run them side by side.
-        fitted = {name: FittedPropagation(make(), train.graph) for name, make in candidates.items()}
-        if with_context:  # least squares and its Huber refit from one call (the refit starts from it)
+        if with_context:
             from mtjax.forecast import context as ctx
 
             nb, nbm = junction_neighbourhood(train.graph)
-            for name, params in zip(("context", "context_huber"), ctx.fit_least_squares_and_huber(  # Huber: if set
-                    x, nb, nbm, lags=tuple(self.context_lags), huber=c_huber, iterations=int(self.iterations))):
-                fitted[name] = FittedPropagation(params, train.graph)
-        context = self.context_steps if with_context else max(int(self.history), 1)
-        scores = {name: (_validation_mae(f, val, self.val_horizon, context) if len(fitted) > 1 else 0.0)
-                  for name, f in fitted.items()}
+            lags = tuple(self.context_lags)
+            candidates["context"] = lambda: ctx.fit(x, nb, nbm, lags=lags)
+            if c_huber is not None:
+                candidates["context_huber"] = lambda: ctx.fit(x, nb, nbm, lags=lags, huber=c_huber,
+                                                              iterations=int(self.iterations))
+        # All fits are dispatched before the first result is read, so XLA can run them side by side.
+        fitted = {name: FittedPropagation(make(), train.graph) for name, make in candidates.items()}
+        if len(fitted) > 1:  # the same windows for every candidate, built once
+            context = self.context_steps if with_context else max(int(self.history), 1)
+            windows = _validation_windows(val, self.val_horizon, context)
+            scores = {name: _validation_mae(f, windows) for name, f in fitted.items()}
+        else:
+            scores = {name: 0.0 for name in fitted}
         # The paper's plain fit unless another is clearly better on validation: with one or two
         # validation runs a 0.3 % edge was measured to flip to a fit 2x worse on the test runs.
         best = min(scores, key=lambda k: scores[k])
