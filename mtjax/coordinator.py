@@ -194,12 +194,12 @@ def _plan_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_
 
 @partial(jax.jit, static_argnames=("max_tasks", "horizon", "donor_rule"))
 def _plan_within_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported, reach,
-                        distance_m, approach, aim_other, *, max_tasks, horizon, donor_rule):  # fmt: skip
+                        distance_m, order, approach, aim_other, *, max_tasks, horizon, donor_rule):  # fmt: skip
     """``_plan_kernel`` with donors by detour budget and tasks weighted by what the shortage segments feed."""
     det = _detect_kernel(graph, params, p_e, n_e, observed, filled, target, lam, demand_scale, inflight, reported,
                          horizon=horizon, donor_rule=donor_rule)  # fmt: skip
     weight = shortage.feed_weight(approach, n_e, other=aim_other)
-    return det, shortage.make_tasks_within(det, reach, weight, distance_m, max_tasks=max_tasks)
+    return det, shortage.make_tasks_within(det, reach, weight, distance_m, max_tasks=max_tasks, order=order)
 
 
 class Coordinator:
@@ -237,11 +237,13 @@ class Coordinator:
         if config.aim == "approaches" and approach is None:
             raise ValueError('aim="approaches" needs the approach mask of the RV-controlled junctions')
         self._approach = jnp.asarray(np.zeros(n, bool) if approach is None else np.asarray(approach, bool).reshape(n))
-        self._reach = self._distance_m = None
+        self._reach = self._distance_m = self._within_order = None
         if config.donors == "within":  # the public map's all-pairs distances, once
             mm = np.asarray(routing.distance_table(graph))
-            self._distance_m = jnp.asarray(np.where(mm >= routing.UNREACHABLE_MM, np.inf, mm / 1000.0).astype(np.float32))
+            distance_m = np.where(mm >= routing.UNREACHABLE_MM, np.inf, mm / 1000.0).astype(np.float32)
+            self._distance_m = jnp.asarray(distance_m)
             self._reach = jnp.asarray((mm > 0) & (mm <= config.detour_budget_m * 1000.0))
+            self._within_order = shortage.within_order(distance_m)  # the tasks' tie-break: topology only
         self._width = max_degree(graph)
         # The donors' table depends on the topology only: built once here, not on every plan.
         self._upstream = shortage.upstream_table(graph, hops=config.hops, width=self._width) if config.donors == "upstream" else None
@@ -326,7 +328,7 @@ class Coordinator:
             aimed = cfg.aim == "approaches"  # else every segment weighs 1: the paper's order by shortage index
             approach = self._approach if aimed else jnp.zeros(self._n, bool)
             det, tasks = _plan_within_kernel(
-                *args, self._reach, self._distance_m, approach, jnp.float32(0.1 if aimed else 1.0),
+                *args, self._reach, self._distance_m, self._within_order, approach, jnp.float32(0.1 if aimed else 1.0),
                 max_tasks=cfg.max_tasks, horizon=cfg.horizon, donor_rule=cfg.donor_rule,
             )  # fmt: skip
         else:

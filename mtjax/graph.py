@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import networkx as nx
 import numpy as np
 
+from mtjax.ordering import lexsort_nonneg
+
 __all__ = ["RoadGraph", "predecessor_table", "padded_neighbours", "max_degree", "junction_neighbourhood"]
 
 
@@ -263,7 +265,7 @@ def padded_neighbours(graph: RoadGraph, *, width: int, reverse: bool = False) ->
     head = graph.senders if reverse else graph.receivers
     tail = graph.receivers if reverse else graph.senders
     n_arcs = head.shape[0]
-    order = jnp.lexsort((tail, head))
+    order = lexsort_nonneg((tail, head))  # = jnp.lexsort((tail, head)); 5x faster on CPU where it packs
     head_s, tail_s = head[order], tail[order]
     pos = jnp.arange(n_arcs, dtype=jnp.int32)
     first = jax.ops.segment_min(pos, head_s, num_segments=n, indices_are_sorted=True)

@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtjax.graph import RoadGraph
+from mtjax.ordering import argsort_nonneg, true_first
 
 __all__ = ["Vehicles", "LocalRates", "SegmentRates", "SegmentViews", "local_rates", "segment_views", "segment_rates", "crowdsense"]
 
@@ -164,7 +165,8 @@ def _cells(vehicles: Vehicles, radius: jnp.ndarray) -> _Cells:
     cy = jnp.floor(yr / radius).astype(jnp.int32) + 1
     stride = jnp.max(jnp.where(valid, cy, 0)) + 2
     key = jnp.where(valid, cx * stride + cy, jnp.iinfo(jnp.int32).max)
-    order = jnp.argsort(key)
+    # the padded rows last, as with the key above: one packed int32 sort (the same order as a stable argsort)
+    order = argsort_nonneg(jnp.where(valid, key, jnp.max(jnp.where(valid, key, 0)) + 1))
     sorted_key = key[order]
     cxs, cys = cx[order], cy[order]
     los, his = [], []
@@ -222,7 +224,7 @@ def _per_row(cells: _Cells, radius: jnp.ndarray, window: int, rows_fn: Callable)
     def tiered():
         out = full(windows[0])
         for need, w, spill in zip(needs, windows[1:], spills):
-            rows = jnp.argsort(~need, stable=True)[:spill].astype(jnp.int32)  # the longer runs first
+            rows = true_first(need)[:spill]  # the longer runs first
             again = rows_fn(rows, *_candidates(cells, rows, radius, w))
             keep = need[rows]
             out = jax.tree_util.tree_map(

@@ -15,13 +15,14 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from mtjax.graph import RoadGraph, max_degree, padded_neighbours
 
-__all__ = ["Detection", "Tasks", "Upstream", "upstream_table", "shortage_index", "detect", "detect_horizon", "make_tasks", "make_tasks_within",
-           "feed_weight", "tasks_per_rv"]
+__all__ = ["Detection", "Tasks", "Upstream", "upstream_table", "within_order", "shortage_index", "detect", "detect_horizon",
+           "make_tasks", "make_tasks_within", "feed_weight", "tasks_per_rv"]
 
 DEMAND_TOLERANCE = 1e-4  # vehicles: float32 rounding must not turn an exact 2 into ceil(2.0000002) = 3
 
@@ -184,11 +185,15 @@ class Upstream(NamedTuple):
       segment: ``(n, C) int32`` upstream segment (each listed once, at its smallest hop count).
       hop: ``(n, C) int32`` its hop count.
       valid: ``(n, C) bool``.
+      order: ``(n * C,) int32`` the flat entries (row-major) sorted by (hop, segment, upstream
+        segment), the task order's tie-break, which is topology only; or ``None``. With it
+        :func:`make_tasks` picks its tasks with one ``top_k`` instead of a 4-key sort (same tasks).
     """
 
     segment: jnp.ndarray
     hop: jnp.ndarray
     valid: jnp.ndarray
+    order: jnp.ndarray | None = None
 
 
 def upstream_table(graph: RoadGraph, *, hops: int = 1, width: int | None = None) -> Upstream:
@@ -207,7 +212,43 @@ def upstream_table(graph: RoadGraph, *, hops: int = 1, width: int | None = None)
     order = np.argsort(~ok, axis=1, kind="stable")  # valid first, row by row
     c = max(1, int(ok.sum(axis=1).max(initial=0)))
     take = lambda a: np.ascontiguousarray(np.take_along_axis(a, order, axis=1)[:, :c])  # noqa: E731
-    return Upstream(jnp.asarray(take(up), jnp.int32), jnp.asarray(take(hop), jnp.int32), jnp.asarray(take(ok)))
+    up, hop, ok = take(up), take(hop), take(ok)
+    row = np.broadcast_to(np.arange(up.shape[0])[:, None], up.shape).reshape(-1)
+    flat_order = np.lexsort((up.reshape(-1), row, hop.reshape(-1))).astype(np.int32)
+    return Upstream(jnp.asarray(up, jnp.int32), jnp.asarray(hop, jnp.int32), jnp.asarray(ok), jnp.asarray(flat_order))
+
+
+def within_order(distance_m: np.ndarray) -> jnp.ndarray:
+    """Host helper: ``(n * n,) int32`` flat ``[p, e]`` entries sorted by (distance, ``e``, ``p``).
+
+    The tie-break of :func:`make_tasks_within`'s task order, which depends only on the
+    public distances: pass it there as ``order`` to pick the tasks with one ``top_k``
+    instead of a 4-key sort of ``n^2`` entries (same tasks).
+
+    Args:
+      distance_m: ``(n, n) float32`` ``[p, e]`` metres (``inf``: unreachable).
+    """
+    d = np.asarray(distance_m, np.float32)
+    if d.ndim != 2 or d.shape[0] != d.shape[1]:
+        raise ValueError(f"distance_m must be (n, n), got shape {d.shape}")
+    n = d.shape[0]
+    p, e = np.divmod(np.arange(n * n), n)
+    return jnp.asarray(np.lexsort((p, e, d.reshape(-1))).astype(np.int32))
+
+
+def _top_tasks(key: jnp.ndarray, ok: jnp.ndarray, order: jnp.ndarray, max_tasks: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """``(take (M,) int32 flat entries, valid (M,) bool)``: the ``M`` largest ``key`` among ``ok`` entries.
+
+    Entries are visited in ``order``; ``top_k`` keeps the lower position first among equal keys,
+    so equal keys come out in ``order``: the result is that of a stable sort by ``(-key, order)``.
+    """
+    c = order.shape[0]
+    k = min(int(max_tasks), c)
+    ok_o = ok[order]
+    _, pos = jax.lax.top_k(jnp.where(ok_o, key[order], -jnp.inf), k)
+    take, valid = order[pos], ok_o[pos]
+    pad = int(max_tasks) - k
+    return jnp.pad(take, (0, pad)), jnp.pad(valid, (0, pad))
 
 
 def make_tasks(
@@ -238,26 +279,30 @@ def make_tasks(
     Returns:
       :class:`Tasks` with ``M`` rows, largest shortage index first.
     """
+    flat_order = None
     if upstream is None:
         if hops < 1:
             raise ValueError(f"hops must be >= 1, got {hops}")
         up, hop, ok = _upstream(graph, hops, max_degree(graph) if width is None else int(width))
     else:
-        up, hop, ok = upstream
+        up, hop, ok, flat_order = upstream
     n = detection.index.shape[0]
     e = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], up.shape)
     ok = ok & detection.is_shortage[:, None] & (detection.demand[:, None] > 0) & detection.surplus[up]
     flat = lambda a: a.reshape(-1)  # noqa: E731
     e, up, hop, ok = flat(e), flat(up), flat(hop), flat(ok)
-    prio = jnp.where(ok, -detection.index[e], jnp.inf)
-    order = jnp.lexsort((up, e, hop, prio))
-    c = order.shape[0]
-    take = order[: min(max_tasks, c)]
-    pad = max_tasks - take.shape[0]
-    valid = jnp.pad(ok[take], (0, pad))
+    if flat_order is not None:  # the tie-break order is precomputed: one top_k (measured 7.5 -> about 1 ms per call)
+        take, valid = _top_tasks(detection.index[e], ok, flat_order, max_tasks)
+    else:
+        prio = jnp.where(ok, -detection.index[e], jnp.inf)
+        order = jnp.lexsort((up, e, hop, prio))
+        take = order[: min(max_tasks, order.shape[0])]
+        pad = max_tasks - take.shape[0]
+        valid = jnp.pad(ok[take], (0, pad))
+        take = jnp.pad(take, (0, pad))
 
     def gather(a):
-        return jnp.where(valid, jnp.pad(a[take], (0, pad)), 0).astype(jnp.int32)
+        return jnp.where(valid, a[take], 0).astype(jnp.int32)
 
     return Tasks(
         shortage=gather(e),
@@ -270,7 +315,8 @@ def make_tasks(
 
 
 def make_tasks_within(
-    detection: Detection, reach: jnp.ndarray, weight: jnp.ndarray, distance_m: jnp.ndarray, *, max_tasks: int
+    detection: Detection, reach: jnp.ndarray, weight: jnp.ndarray, distance_m: jnp.ndarray, *, max_tasks: int,
+    order: jnp.ndarray | None = None,
 ) -> Tasks:
     """Re-routing tasks aimed at what the shortage segments feed, with donors by detour budget.
 
@@ -286,6 +332,8 @@ def make_tasks_within(
       weight: ``(n,) float32`` >= 0 per shortage segment (0: never a task target).
       distance_m: ``(n, n) float32`` ``[p, e]`` metres (ties between donors).
       max_tasks: static task budget ``M``.
+      order: optional :func:`within_order` of ``distance_m`` ``(n * n,) int32``: the same
+        tasks from one ``top_k`` instead of a 4-key sort of ``n^2`` entries.
 
     Returns:
       :class:`Tasks` with ``M`` rows; ``hops`` is 0 (a donor by distance, not by arcs).
@@ -297,14 +345,18 @@ def make_tasks_within(
           & (detection.demand[None, :] > 0) & (weight[None, :] > 0))  # fmt: skip
     flat = lambda a: a.reshape(-1)  # noqa: E731
     e, p, ok, dist = flat(e), flat(p), flat(ok), flat(distance_m)
-    prio = jnp.where(ok, -(weight[e] * detection.index[e]), jnp.inf)
-    order = jnp.lexsort((p, e, jnp.where(ok, dist, jnp.inf), prio))
-    take = order[: min(max_tasks, order.shape[0])]
-    pad = max_tasks - take.shape[0]
-    valid = jnp.pad(ok[take], (0, pad))
+    if order is not None:
+        take, valid = _top_tasks(weight[e] * detection.index[e], ok, order, max_tasks)
+    else:
+        prio = jnp.where(ok, -(weight[e] * detection.index[e]), jnp.inf)
+        full = jnp.lexsort((p, e, jnp.where(ok, dist, jnp.inf), prio))
+        take = full[: min(max_tasks, full.shape[0])]
+        pad = max_tasks - take.shape[0]
+        valid = jnp.pad(ok[take], (0, pad))
+        take = jnp.pad(take, (0, pad))
 
     def gather(a):
-        return jnp.where(valid, jnp.pad(a[take], (0, pad)), 0).astype(jnp.int32)
+        return jnp.where(valid, a[take], 0).astype(jnp.int32)
 
     return Tasks(
         shortage=gather(e), source=gather(p), demand=gather(detection.demand[e]),

@@ -262,3 +262,52 @@ def test_make_tasks_within__vmap_over_seeds_matches_loop():
         one = within(r[3], reach, ws[k], dist, max_tasks=512)
         for a, b in zip(one, batched):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[k])
+
+
+def _tied_detection(seed: int, n: int):
+    """A detection whose shortage indices take only 3 values, so the task order is mostly tie-breaks."""
+    rng = np.random.default_rng(seed)
+    p = rng.choice(np.array([0.1, 0.2, 0.3, 0.7, 0.9], np.float32), n)
+    n_e = rng.integers(1, 8, n).astype(np.float32)
+    obs = rng.random(n) < 0.8
+    return detect(jnp.asarray(p), jnp.asarray(n_e), jnp.asarray(obs), 0.5, 0.05), n_e
+
+
+@pytest.mark.parametrize("max_tasks", [3, 40, 4096])
+@pytest.mark.parametrize("which", ["random", "colorado"])
+def test_make_tasks__top_k_over_the_precomputed_order_equals_the_full_sort_with_ties(which, max_tasks, request):
+    graph = random_graph(5) if which == "random" else request.getfixturevalue("colorado_network").graph
+    width = shortage.max_degree(graph)
+    table = shortage.upstream_table(graph, hops=3, width=width)
+    slow_table = table._replace(order=None)  # the 4-key sort path
+    fn = jax.jit(functools.partial(shortage.make_tasks, max_tasks=max_tasks))
+    for seed in range(3):
+        det, _ = _tied_detection(seed, graph.n_segments)
+        fast, slow = fn(graph, det, upstream=table), fn(graph, det, upstream=slow_table)
+        for a, b in zip(fast, slow):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert 0 < int(fast.valid.sum()) <= max_tasks and (int(fast.valid.sum()) == max_tasks or not bool(fast.overflow))
+    dets = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[_tied_detection(s, graph.n_segments)[0] for s in range(3)])
+    batched = jax.vmap(lambda d: shortage.make_tasks(graph, d, max_tasks=max_tasks, upstream=table))(dets)
+    for k in range(3):
+        one = fn(graph, jax.tree_util.tree_map(lambda a: a[k], dets), upstream=slow_table)
+        for a, b in zip(one, batched):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[k])
+
+
+@pytest.mark.parametrize("max_tasks", [5, 64, 2048])
+def test_make_tasks_within__top_k_over_within_order_equals_the_full_sort_with_ties(max_tasks):
+    graph = random_graph(6, 30, 80)
+    _, _, _, _, reach, dist, approach = _within_inputs(graph, 0, 800.0)
+    dist = np.round(dist / 200.0) * 200.0  # many equal donor distances too
+    order = shortage.within_order(dist)
+    for seed in range(3):
+        det, n_e = _tied_detection(seed, graph.n_segments)
+        w = shortage.feed_weight(jnp.asarray(approach), jnp.asarray(np.round(n_e)))
+        fast = within(det, jnp.asarray(reach), w, jnp.asarray(dist), max_tasks=max_tasks, order=order)
+        slow = within(det, jnp.asarray(reach), w, jnp.asarray(dist), max_tasks=max_tasks)
+        for a, b in zip(fast, slow):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert int(fast.valid.sum()) > 0
+    with pytest.raises(ValueError, match="distance_m must be"):
+        shortage.within_order(np.zeros((3, 4), np.float32))
