@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtjax.graph import RoadGraph, max_degree, padded_neighbours
+from mtjax.ordering import lexsort_nonneg
 
 __all__ = ["Detection", "Tasks", "Upstream", "upstream_table", "within_order", "shortage_index", "detect", "detect_horizon",
            "make_tasks", "make_tasks_within", "feed_weight", "tasks_per_rv"]
@@ -186,8 +187,8 @@ class Upstream(NamedTuple):
       hop: ``(n, C) int32`` its hop count.
       valid: ``(n, C) bool``.
       order: ``(n * C,) int32`` the flat entries (row-major) sorted by (hop, segment, upstream
-        segment), the task order's tie-break, which is topology only; or ``None``. With it
-        :func:`make_tasks` picks its tasks with one ``top_k`` instead of a 4-key sort (same tasks).
+        segment), the task order's tie-break, which is topology only; ``None``: :func:`make_tasks`
+        builds it in every call. :func:`make_tasks` takes its tasks with one ``top_k`` over it.
     """
 
     segment: jnp.ndarray
@@ -212,28 +213,35 @@ def upstream_table(graph: RoadGraph, *, hops: int = 1, width: int | None = None)
     order = np.argsort(~ok, axis=1, kind="stable")  # valid first, row by row
     c = max(1, int(ok.sum(axis=1).max(initial=0)))
     take = lambda a: np.ascontiguousarray(np.take_along_axis(a, order, axis=1)[:, :c])  # noqa: E731
-    up, hop, ok = take(up), take(hop), take(ok)
-    row = np.broadcast_to(np.arange(up.shape[0])[:, None], up.shape).reshape(-1)
-    flat_order = np.lexsort((up.reshape(-1), row, hop.reshape(-1))).astype(np.int32)
-    return Upstream(jnp.asarray(up, jnp.int32), jnp.asarray(hop, jnp.int32), jnp.asarray(ok), jnp.asarray(flat_order))
+    up, hop = jnp.asarray(take(up), jnp.int32), jnp.asarray(take(hop), jnp.int32)
+    return Upstream(up, hop, jnp.asarray(take(ok)), _upstream_order(up, hop))
 
 
-def within_order(distance_m: np.ndarray) -> jnp.ndarray:
-    """Host helper: ``(n * n,) int32`` flat ``[p, e]`` entries sorted by (distance, ``e``, ``p``).
+@jax.jit
+def _upstream_order(up: jnp.ndarray, hop: jnp.ndarray) -> jnp.ndarray:
+    """``(n * C,) int32`` the flat ``(n, C)`` entries sorted by (hop, segment, upstream segment): the task
+    order's tie-break (topology only). Every key is a non-negative int: packed radix passes."""
+    row = jnp.broadcast_to(jnp.arange(up.shape[0], dtype=jnp.int32)[:, None], up.shape)
+    return lexsort_nonneg((up.reshape(-1), row.reshape(-1), hop.reshape(-1)))
+
+
+def within_order(distance_m: jnp.ndarray) -> jnp.ndarray:
+    """``(n * n,) int32`` flat ``[p, e]`` entries sorted by (distance, ``e``, ``p``).
 
     The tie-break of :func:`make_tasks_within`'s task order, which depends only on the
-    public distances: pass it there as ``order`` to pick the tasks with one ``top_k``
-    instead of a 4-key sort of ``n^2`` entries (same tasks).
+    public distances: build it once per network and pass it there as ``order``, so each
+    call picks its tasks with one ``top_k`` instead of sorting ``n^2`` entries (same tasks).
+    Jittable (``make_tasks_within`` builds it in the kernel when not given).
 
     Args:
       distance_m: ``(n, n) float32`` ``[p, e]`` metres (``inf``: unreachable).
     """
-    d = np.asarray(distance_m, np.float32)
+    d = jnp.asarray(distance_m, jnp.float32)
     if d.ndim != 2 or d.shape[0] != d.shape[1]:
         raise ValueError(f"distance_m must be (n, n), got shape {d.shape}")
     n = d.shape[0]
-    p, e = np.divmod(np.arange(n * n), n)
-    return jnp.asarray(np.lexsort((p, e, d.reshape(-1))).astype(np.int32))
+    p, e = jnp.divmod(jnp.arange(n * n, dtype=jnp.int32), n)
+    return jnp.lexsort((p, e, d.reshape(-1))).astype(jnp.int32)
 
 
 def _top_tasks(key: jnp.ndarray, ok: jnp.ndarray, order: jnp.ndarray, max_tasks: int) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -279,27 +287,22 @@ def make_tasks(
     Returns:
       :class:`Tasks` with ``M`` rows, largest shortage index first.
     """
-    flat_order = None
     if upstream is None:
         if hops < 1:
             raise ValueError(f"hops must be >= 1, got {hops}")
         up, hop, ok = _upstream(graph, hops, max_degree(graph) if width is None else int(width))
+        tie_order = _upstream_order(up, hop)
     else:
-        up, hop, ok, flat_order = upstream
+        up, hop, ok, tie_order = upstream
+        tie_order = _upstream_order(up, hop) if tie_order is None else tie_order
     n = detection.index.shape[0]
     e = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], up.shape)
     ok = ok & detection.is_shortage[:, None] & (detection.demand[:, None] > 0) & detection.surplus[up]
     flat = lambda a: a.reshape(-1)  # noqa: E731
     e, up, hop, ok = flat(e), flat(up), flat(hop), flat(ok)
-    if flat_order is not None:  # the tie-break order is precomputed: one top_k (measured 7.5 -> about 1 ms per call)
-        take, valid = _top_tasks(detection.index[e], ok, flat_order, max_tasks)
-    else:
-        prio = jnp.where(ok, -detection.index[e], jnp.inf)
-        order = jnp.lexsort((up, e, hop, prio))
-        take = order[: min(max_tasks, order.shape[0])]
-        pad = max_tasks - take.shape[0]
-        valid = jnp.pad(ok[take], (0, pad))
-        take = jnp.pad(take, (0, pad))
+    # largest index first, ties by (hop, segment, donor): on Colorado Springs 0.31 ms with a cached order,
+    # against 7.5 ms for the 4-key lexsort this replaced
+    take, valid = _top_tasks(detection.index[e], ok, tie_order, max_tasks)
 
     def gather(a):
         return jnp.where(valid, a[take], 0).astype(jnp.int32)
@@ -332,8 +335,9 @@ def make_tasks_within(
       weight: ``(n,) float32`` >= 0 per shortage segment (0: never a task target).
       distance_m: ``(n, n) float32`` ``[p, e]`` metres (ties between donors).
       max_tasks: static task budget ``M``.
-      order: optional :func:`within_order` of ``distance_m`` ``(n * n,) int32``: the same
-        tasks from one ``top_k`` instead of a 4-key sort of ``n^2`` entries.
+      order: :func:`within_order` of ``distance_m`` ``(n * n,) int32``, built once per
+        network; ``None``: built in every call (a sort of ``n^2`` entries). The tasks are
+        the ``top_k`` over it either way.
 
     Returns:
       :class:`Tasks` with ``M`` rows; ``hops`` is 0 (a donor by distance, not by arcs).
@@ -344,16 +348,9 @@ def make_tasks_within(
     ok = (reach & (p != e) & detection.surplus[:, None] & detection.is_shortage[None, :]
           & (detection.demand[None, :] > 0) & (weight[None, :] > 0))  # fmt: skip
     flat = lambda a: a.reshape(-1)  # noqa: E731
-    e, p, ok, dist = flat(e), flat(p), flat(ok), flat(distance_m)
-    if order is not None:
-        take, valid = _top_tasks(weight[e] * detection.index[e], ok, order, max_tasks)
-    else:
-        prio = jnp.where(ok, -(weight[e] * detection.index[e]), jnp.inf)
-        full = jnp.lexsort((p, e, jnp.where(ok, dist, jnp.inf), prio))
-        take = full[: min(max_tasks, full.shape[0])]
-        pad = max_tasks - take.shape[0]
-        valid = jnp.pad(ok[take], (0, pad))
-        take = jnp.pad(take, (0, pad))
+    e, p, ok = flat(e), flat(p), flat(ok)
+    order = within_order(distance_m) if order is None else order
+    take, valid = _top_tasks(weight[e] * detection.index[e], ok, order, max_tasks)
 
     def gather(a):
         return jnp.where(valid, a[take], 0).astype(jnp.int32)

@@ -273,41 +273,68 @@ def _tied_detection(seed: int, n: int):
     return detect(jnp.asarray(p), jnp.asarray(n_e), jnp.asarray(obs), 0.5, 0.05), n_e
 
 
+def _sorted_reference(ok, keys, max_tasks):
+    """numpy: the flat entries where ``ok``, in ``np.lexsort(keys)`` order (last key primary), cut to ``max_tasks``."""
+    sel = np.flatnonzero(ok)
+    return sel[np.lexsort(tuple(k[sel] for k in keys))][:max_tasks]
+
+
+def _assert_tasks_are(tasks, want, shortage_of, source_of, demand):
+    v = np.asarray(tasks.valid)
+    assert int(v.sum()) == want.size and v[: want.size].all()  # the valid rows first, as many as the reference
+    np.testing.assert_array_equal(np.asarray(tasks.shortage)[v], shortage_of[want])
+    np.testing.assert_array_equal(np.asarray(tasks.source)[v], source_of[want])
+    np.testing.assert_array_equal(np.asarray(tasks.demand)[v], demand[shortage_of[want]])
+    assert not np.asarray(tasks.shortage)[~v].any() and not np.asarray(tasks.source)[~v].any()
+
+
 @pytest.mark.parametrize("max_tasks", [3, 40, 4096])
 @pytest.mark.parametrize("which", ["random", "colorado"])
-def test_make_tasks__top_k_over_the_precomputed_order_equals_the_full_sort_with_ties(which, max_tasks, request):
+def test_make_tasks__top_k_over_the_tie_break_order_equals_a_numpy_full_sort_with_ties(which, max_tasks, request):
     graph = random_graph(5) if which == "random" else request.getfixturevalue("colorado_network").graph
     width = shortage.max_degree(graph)
     table = shortage.upstream_table(graph, hops=3, width=width)
-    slow_table = table._replace(order=None)  # the 4-key sort path
+    up, hop, valid = (np.asarray(a) for a in table[:3])
+    e = np.broadcast_to(np.arange(graph.n_segments)[:, None], up.shape).reshape(-1)
+    up, hop, valid = up.reshape(-1), hop.reshape(-1), valid.reshape(-1)
     fn = jax.jit(functools.partial(shortage.make_tasks, max_tasks=max_tasks))
     for seed in range(3):
         det, _ = _tied_detection(seed, graph.n_segments)
-        fast, slow = fn(graph, det, upstream=table), fn(graph, det, upstream=slow_table)
-        for a, b in zip(fast, slow):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-        assert 0 < int(fast.valid.sum()) <= max_tasks and (int(fast.valid.sum()) == max_tasks or not bool(fast.overflow))
+        idx, short, demand, surplus = (np.asarray(a) for a in (det.index, det.is_shortage, det.demand, det.surplus))
+        ok = valid & short[e] & (demand[e] > 0) & surplus[up]
+        want = _sorted_reference(ok, (up, e, hop, -idx[e]), max_tasks)  # the old in-kernel 4-key sort
+        for given in (table, table._replace(order=None)):  # cached order, and built in the call
+            got = fn(graph, det, upstream=given)
+            _assert_tasks_are(got, want, e, up, demand)
+            np.testing.assert_array_equal(np.asarray(got.hops)[np.asarray(got.valid)], hop[want])
+        assert want.size > 0 and bool(got.overflow) == (ok.sum() > max_tasks)
     dets = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[_tied_detection(s, graph.n_segments)[0] for s in range(3)])
     batched = jax.vmap(lambda d: shortage.make_tasks(graph, d, max_tasks=max_tasks, upstream=table))(dets)
     for k in range(3):
-        one = fn(graph, jax.tree_util.tree_map(lambda a: a[k], dets), upstream=slow_table)
+        one = fn(graph, jax.tree_util.tree_map(lambda a: a[k], dets), upstream=table)
         for a, b in zip(one, batched):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[k])
 
 
 @pytest.mark.parametrize("max_tasks", [5, 64, 2048])
-def test_make_tasks_within__top_k_over_within_order_equals_the_full_sort_with_ties(max_tasks):
+def test_make_tasks_within__top_k_over_within_order_equals_a_numpy_full_sort_with_ties(max_tasks):
     graph = random_graph(6, 30, 80)
+    n = graph.n_segments
     _, _, _, _, reach, dist, approach = _within_inputs(graph, 0, 800.0)
     dist = np.round(dist / 200.0) * 200.0  # many equal donor distances too
     order = shortage.within_order(dist)
+    p, e = (a.reshape(-1) for a in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))  # flat [p, e]
     for seed in range(3):
-        det, n_e = _tied_detection(seed, graph.n_segments)
+        det, n_e = _tied_detection(seed, n)
         w = shortage.feed_weight(jnp.asarray(approach), jnp.asarray(np.round(n_e)))
-        fast = within(det, jnp.asarray(reach), w, jnp.asarray(dist), max_tasks=max_tasks, order=order)
-        slow = within(det, jnp.asarray(reach), w, jnp.asarray(dist), max_tasks=max_tasks)
-        for a, b in zip(fast, slow):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-        assert int(fast.valid.sum()) > 0
+        idx, short, demand, surplus = (np.asarray(a) for a in (det.index, det.is_shortage, det.demand, det.surplus))
+        wn = np.asarray(w)
+        ok = reach.reshape(-1) & (p != e) & surplus[p] & short[e] & (demand[e] > 0) & (wn[e] > 0)
+        key = (wn[e] * idx[e]).astype(np.float32)  # the kernel's float32 product
+        want = _sorted_reference(ok, (p, e, dist.reshape(-1), -key), max_tasks)
+        for given in (order, None):  # cached order, and built in the call
+            got = within(det, jnp.asarray(reach), w, jnp.asarray(dist), max_tasks=max_tasks, order=given)
+            _assert_tasks_are(got, want, e, p, demand)
+        assert want.size > 0
     with pytest.raises(ValueError, match="distance_m must be"):
         shortage.within_order(np.zeros((3, 4), np.float32))
