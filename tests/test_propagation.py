@@ -288,6 +288,19 @@ def test_fit__nan_counts_as_unobserved():
         np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=2e-4)
 
 
+def test_fit__a_non_finite_feature_makes_the_whole_entry_unobserved():
+    graph = random_graph(5)
+    x = simulate(graph, 5, features=2)
+    rng = np.random.default_rng(5)
+    mask = rng.random(x.shape[:3]) > 0.2
+    hole = mask & (rng.random(x.shape[:3]) < 0.1)  # observed by the mask, but one feature is NaN or inf
+    bad = x.copy()
+    bad[..., 1] = np.where(hole, rng.choice([np.nan, np.inf], hole.shape), bad[..., 1])
+    ref = propagation.fit(graph, x, mask & ~hole, width=WIDTH, chunk=37)
+    for a, b in zip(ref, propagation.fit(graph, bad, mask, width=WIDTH, chunk=37)):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=2e-4)
+
+
 def test_fit__wrong_buckets_for_a_concrete_graph_are_refused():
     graph = random_graph(0)
     x = simulate(graph, 0)[..., 0]

@@ -245,15 +245,18 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
     rows = r * t  # the runs laid end to end; transition (i, i+1) is valid unless i ends a run
     flat_x = x.reshape(rows, n, f)
     nan_mask = mask is not None and observed_inputs
-    if mask is not None:
+    # Observed (t, e): the mask, and with observed_inputs every feature finite (features share it).
+    if mask is None:
+        seen = jnp.isfinite(flat_x)
+    else:
         m = mask.reshape(rows, n)
+        seen = m[..., None] & (jnp.all(jnp.isfinite(flat_x), axis=-1, keepdims=True) if nan_mask else True)
     # A fixed per-segment shift (the mean where observed) keeps the one-pass
     # float32 moment sums accurate; the exact weighted centring is applied
     # afterwards, which leaves the intercept unpenalised.
-    seen_x = jnp.isfinite(flat_x) & (m[..., None] if mask is not None else True)
-    shift = jnp.sum(jnp.where(seen_x, flat_x, 0.0), axis=0) / jnp.maximum(jnp.sum(seen_x, axis=0), 1)  # (n, F)
-    if nan_mask:  # one array carries both: NaN where unobserved (one transpose per block, not two)
-        data = jnp.where(m[..., None], flat_x - shift[None], jnp.nan)
+    shift = jnp.sum(jnp.where(seen, flat_x, 0.0), axis=0) / jnp.maximum(jnp.sum(seen, axis=0, dtype=jnp.float32), 1)
+    if nan_mask:
+        data = jnp.where(seen, flat_x - shift[None], jnp.nan)
     else:
         data = flat_x - shift[None]
     c = max(1, min(int(chunk), rows - 1))  # transitions per block
@@ -261,7 +264,7 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
     ends_run = (jnp.arange(rows) % t) == t - 1
 
     def block(i):
-        """Block ``i``: inputs ``(F*n, c)``, targets, input / target observed ``(n, c)``, row valid ``(c,)``.
+        """Block ``i``: the series ``(F*n, c+1)``, the target mask ``(n, c+1)`` (or None), row valid ``(c,)``.
 
         The last block is shifted back to end at the last transition; rows it
         repeats from the block before are marked invalid.
@@ -270,45 +273,53 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
         b = jax.lax.dynamic_slice_in_dim(data, st, c + 1)  # (c+1, n, F), rows major
         b = jnp.transpose(b, (2, 1, 0)).reshape(f * n, c + 1)  # a small transpose, cache-resident
         valid = ~jax.lax.dynamic_slice_in_dim(ends_run, st, c) & (st + jnp.arange(c) >= i * c)
-        if nan_mask:
-            bad = jnp.isnan(b)
-            ob = ~bad.reshape(f, n, c + 1).any(0)
-            b = jnp.where(bad, 0.0, b)
-        elif mask is not None:
-            ob = jax.lax.dynamic_slice_in_dim(m, st, c + 1).T
-        else:
-            ob = None
-        return b[:, :-1], b[:, 1:], (None if ob is None else ob[:, :-1]), (None if ob is None else ob[:, 1:]), valid
+        ob = jax.lax.dynamic_slice_in_dim(m, st, c + 1).T if (mask is not None and not nan_mask) else None
+        return b, ob, valid
 
-    # Row indices into a block's (F*n, c) layout, per bucket: regressors (F*m, k), their mask, targets (F*m,).
+    # Row indices into a block's (F*n, c+1) layout, per bucket: regressors (F*m, k), their mask, own rows (F*m,).
     feat = n * jnp.arange(f, dtype=jnp.int32)
     flat = [((g.nb[None] + feat[:, None, None]).reshape(-1, g.nb.shape[1]), jnp.tile(g.nbm, (f, 1)),
              (g.rows[None] + feat[:, None]).reshape(-1)) for g in groups]
+    off = 1 if self_loop else 0
 
-    def columns(gi: int, xc, yc, mc, oc, valid):
-        """Regressor columns ``k x (F*m, c)`` (0 where padded), the target, row weights ``(F*m, c)``."""
+    def columns(gi: int, b, ob, valid):
+        """Regressor columns ``k x (F*m, c)`` (0 where padded or unobserved), the target, row weights ``(F*m, c)``.
+
+        A segment's own rows are gathered once over ``c+1`` steps: the self
+        term is their first ``c``, the target their last ``c``. With NaN
+        marking unobserved entries, validity is read from the gathered values
+        themselves (feature 0; features share the mask): no mask gathers.
+        """
         g, (flat_nb, nbm_f, flat_rows) = groups[gi], flat[gi]
-        k = g.nb.shape[1]
-        cols = [jnp.where(nbm_f[:, j:j + 1], xc[flat_nb[:, j]], 0.0) for j in range(k)]
-        y = yc[flat_rows]
+        ms, k = g.nb.shape
+        own = b[flat_rows]  # (F*m, c+1)
+        cols = ([own[:, :-1]] if self_loop else []) + [b[flat_nb[:, j], :-1] for j in range(off, k)]
+        y = own[:, 1:]
         ok = valid[None, :]
-        if oc is not None:
-            ok = ok & oc[g.rows]
-            if observed_inputs:
-                for j in range(k):
-                    ok = ok & (mc[g.nb[:, j]] | ~g.nbm[:, j:j + 1])
-        ok = jnp.broadcast_to(ok, (g.rows.shape[0], c))
+        if nan_mask:
+            seen_own = ~jnp.isnan(own[:ms])
+            ok = ok & seen_own[:, 1:] & (seen_own[:, :-1] if self_loop else True)
+            for j in range(off, k):
+                ok = ok & (~jnp.isnan(cols[j][:ms]) | ~g.nbm[:, j:j + 1])
+            y = jnp.where(jnp.isnan(y), 0.0, y)
+            cols = [jnp.where(nbm_f[:, j:j + 1] & ~jnp.isnan(a), a, 0.0) for j, a in enumerate(cols)]
+        else:
+            if ob is not None:
+                ok = ok & ob[g.rows, 1:]
+            cols = [jnp.where(nbm_f[:, j:j + 1], a, 0.0) for j, a in enumerate(cols)]
+        ok = jnp.broadcast_to(ok, (ms, c))
         return cols + [y], jnp.tile(ok.astype(jnp.float32), (f, 1))
 
     def moments(fits):
         """Per bucket weighted sums ``S0 (F*m,)``, ``S1 (k+1, F*m)``, ``S2 (pairs, F*m)`` of ``[z, y]``."""
 
         def body(i, carry):
-            xc, yc, mc, oc, valid = block(i)
+            b, ob, valid = block(i)
             out = []
             for gi, (g, (s0, s1, s2)) in enumerate(zip(groups, carry)):
                 k = g.nb.shape[1]
-                u, wf = columns(gi, xc, yc, mc, oc, valid)
+                # Materialised once per block: left to fusion, every reduction below recomputed the gathers.
+                u, wf = jax.lax.optimization_barrier(columns(gi, b, ob, valid))
                 if fits is not None:
                     cf, ic = fits[gi]
                     res = u[k] - ic
@@ -363,7 +374,6 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
         solved = jax.lax.fori_loop(0, int(iterations), lambda _, sv: solve_all(moments(as_fits(sv))), solved)
 
     # Back to the full (n, 1 + W) regressor layout, then to the original units.
-    off = 1 if self_loop else 0
     kf = width + off
     coef = jnp.zeros((n, f, kf))
     icpt = jnp.zeros((n, f))
