@@ -14,6 +14,7 @@ functions, so training and evaluation see the same numbers.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -43,7 +44,7 @@ class V2Observer:
         graph = ctrl.network.graph
         self._capacity_m = np.maximum(np.asarray(graph.length, np.float64) * np.asarray(graph.lanes, np.float64), 1.0)
         self._conflicts = ctrl.movement_conflicts
-        self._observe = jax.jit(lambda *a: obs_v2.observe_v2(*a, config=config))
+        self._observe = functools.partial(_OBSERVE_V2, config=config)
 
     def __call__(self, step: PhaseStep, rows: np.ndarray) -> np.ndarray:
         """``(len(rows), v2_dim) float32`` for ``rows`` (indices into ``step.rows``)."""
@@ -62,6 +63,17 @@ class V2Observer:
             _pad(ctrl.vmax[step.jn[rows], step.grp[rows]], a_size, 1.0), _pad(occ.astype(np.float32), a_size, 0.0),
         )  # fmt: skip
         return np.asarray(out)[:a]
+
+
+# Shared by every controller of a process (a sweep worker's next job reuses the traces).
+_OBSERVE_V2 = jax.jit(obs_v2.observe_v2, static_argnames=("config",))
+
+
+@functools.lru_cache(maxsize=8)
+def _greedy_actions(hidden: tuple[int, ...]):
+    """Jitted ``(params, obs (B, D)) -> (B,) int`` greedy actions of a ``QNetwork(hidden)``."""
+    net = QNetwork(hidden=hidden)
+    return jax.jit(lambda p, o: net.apply(p, o).argmax(-1))
 
 
 def _pad(x: np.ndarray, size: int, value) -> np.ndarray:
@@ -86,8 +98,7 @@ class LearnedController:
         self.ctrl = PhaseController(network, layout, yields_by_rules=yields_by_rules)
         self.observer = V2Observer(self.ctrl, policy.obs)
         self.policy = policy
-        net = QNetwork(hidden=tuple(policy.dqn.hidden))
-        self._greedy = jax.jit(lambda p, o: net.apply(p, o).argmax(-1))
+        self._greedy = _greedy_actions(tuple(policy.dqn.hidden))
         self.halt = policy.meta.get("stop", "yield") == "halt"
         self.counts = {"policy_decisions": 0, "policy_go": 0}
         self.policy_s = 0.0

@@ -27,6 +27,7 @@ phase); that is the reservation without a rule.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -220,11 +221,12 @@ class PhaseController:
         self._sets_np = sets
         self.phase_state = ph.init_state(n_j)
         params_r, params_p = config.reservation, config.phase
-        self._grant = jax.jit(lambda t, v, c, m, e: rs.grant(t, v, c, m, e, params_r))
-        self._select = jax.jit(lambda s, p, st, sm, dt: ph.select_phase(s, p, st, sm, dt, params_p))
-        self._pressure = jax.jit(
-            lambda j, d, w, m: ph.movement_pressure(j, d, w, m, n_j, wait_scale_s=params_p.wait_scale_s)
-        )
+        # Module-level jitted kernels with the parameters static: every controller of a process (a sweep
+        # worker's next job, a benchmark's next run) reuses their traces instead of tracing its own closures.
+        self._grant = functools.partial(_GRANT, params=params_r)
+        self._select = functools.partial(_SELECT, params=params_p)
+        self._clear_ego = functools.partial(_CLEAR_EGO, params=params_r)
+        self._pressure = functools.partial(_PRESSURE, n_junctions=n_j, wait_scale_s=params_p.wait_scale_s)
         self._granted: dict[int, tuple[int, int, float]] = {}  # vid -> (junction, group, time granted)
         self._held: set[int] = set()
         self._stops = _InternalStops(self.tables, network.internal_index)
@@ -480,10 +482,10 @@ class PhaseController:
         waiting = np.flatnonzero(~step.approaching & step.granted & at_stop)
         if waiting.size == 0:
             return {}
-        # the reservation's bound for a granted RV: ego_accel up to max(ego_v_floor, v), no approach cap here
         length = self._length_np[step.jn[waiting], step.grp[waiting]]
-        t_clear = np.asarray(rs.clear_time_max(step.dist[waiting], step.speed[waiting], length, np.inf,
-                                               self.config.reservation, ego=True, halted_inside_never=False))
+        pad = bucket_size(waiting.size, 16) - waiting.size
+        t_clear = np.asarray(self._clear_ego(_pad(step.dist[waiting], pad, 0.0), _pad(step.speed[waiting], pad, 0.0),
+                                             _pad(length, pad, 0.0)))[:waiting.size]
         coming = np.flatnonzero(step.approaching & (~step.is_rv | step.granted))
         out = {}
         for r, t in zip(waiting.tolist(), t_clear.tolist()):
@@ -608,6 +610,19 @@ class _InternalStops:
     def ahead(self, junction: int, group: int) -> tuple[float, np.ndarray]:
         """``(metres from the line to the nearest internal stop of the group, foe lanes of all its stops)``."""
         return self._ahead.get((junction, group), (0.0, self._none))
+
+
+def _clear_ego(dist_m, speed, length_m, params: rs.ReservationParams):
+    """A granted RV's bound to clear the junction: ego_accel up to max(ego_v_floor, v), no approach cap."""
+    return rs.clear_time_max(dist_m, speed, length_m, np.inf, params, ego=True, halted_inside_never=False)
+
+
+# Called on padded rows (bucket sizes), so each compiles once per size class; eagerly on ragged rows
+# the waiting check compiled every op per new length (3 s of a 600-step run).
+_GRANT = jax.jit(rs.grant, static_argnames=("params",))
+_SELECT = jax.jit(ph.select_phase, static_argnames=("params",))
+_CLEAR_EGO = jax.jit(_clear_ego, static_argnames=("params",))
+_PRESSURE = jax.jit(ph.movement_pressure, static_argnames=("n_junctions", "wait_scale_s"))
 
 
 def _pad(a: np.ndarray, pad: int, value) -> np.ndarray:

@@ -149,8 +149,14 @@ def test_phase_controller__holds_and_grants_on_the_embedded_city_without_collisi
     assert c["granted"] > 0 and c["held"] > 0 and c["decisions"] >= c["granted"]
     assert r["collision_pairs"]["inside_rv_controlled"]["total"] == 0
     assert r["rv_controlled"] and r["physics"] == "priority"
+    from sumo_shell import phase_control as pc
+
+    kernels = (pc._GRANT, pc._SELECT, pc._CLEAR_EGO, pc._PRESSURE)
+    traces = [k._cache_size() for k in kernels]
     again = run_job(CoordinationJob(str(default_network()), "evening", "phase", 0.8, 0, 300))
     assert again["avg_waiting_s"] == r["avg_waiting_s"] and again["controller"]["granted"] == c["granted"]
+    # the second job's controller reuses the first one's traces (a sweep worker runs many jobs)
+    assert [k._cache_size() for k in kernels] == traces and traces[0] > 0
 
 
 def test_networks__hybrid_keeps_the_chosen_lights_and_allgreen_forces_the_rest_green():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import jax
@@ -15,11 +16,13 @@ from mtjax.intersection.reward import REWARDS, conflict_penalty, pressure_reward
 __all__ = ["make_policy"]
 
 
+@functools.lru_cache(maxsize=16)
 def make_policy(
     network: QNetwork, config: ObsConfig = ObsConfig(), *, lambda_l: float = 1.0, penalty: float = 1.0,
     reward_kind: str = "paper",
 ) -> Callable:
-    """Returns the jitted per-step policy.
+    """Returns the jitted per-step policy (memoised: equal arguments give the same function, so the
+    controllers of one process share its traces).
 
     ``policy(params, key, traffic, ego_junction, ego_dir, ego_dist_m, mask,
     conflicts, occupied, epsilon) -> (key, obs, action, executed, conflicted, reward)``;
