@@ -98,6 +98,7 @@ def _fixed_reports(
 
 _reports_kernel = jax.jit(_fixed_reports, static_argnames=("neighbour_segments", "noisy"))
 _keep_best = jax.jit(routing.keep_best_task)
+_score_tasks = jax.jit(routing.score_tasks, static_argnames=("width", "max_sources"))  # shared by every fleet
 
 
 class RVFleet:
@@ -119,7 +120,7 @@ class RVFleet:
         # instead of inside every scoring call (about a third of a cold call on a 14k-segment grid).
         self._width = max(routing.max_degree(graph), routing.max_degree(graph, reverse=True))  # static, for jit
         self._order = routing.sweep_order(graph, width=self._width) if self._table is None else None
-        self._score = jax.jit(routing.score_tasks, static_argnames=("width", "max_sources"))
+        self._score = _score_tasks
         self._pseudonyms: dict[int, tuple[int, int]] = {}  # pseudonym -> (row, shortage)
         self._used: set[int] = set()
         self._report_count = jnp.zeros((), jnp.int32)  # on the device: read when stats are asked for
