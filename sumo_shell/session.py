@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, Sequence
 
+import numpy as np
+
 from sumo_shell.actions import Actions, ApplyResult, check_actions
 from sumo_shell.demand import PASSENGER_CLASSES, RV_SUFFIX, RvRule
 from sumo_shell.network import RoadNetwork
@@ -120,6 +122,8 @@ class SumoSession:
         self._state: SimState | None = None
         self.sumo_step_s = 0.0  # wall seconds inside SUMO's own step (the rest of a run is ours)
         self.applied = ApplyResult()  # totals over the run
+        # the speed command each vehicle holds (NaN: none sent); SUMO keeps a setSpeed until the next one
+        self._speed_held = np.full(0, np.nan)
 
     # lifecycle -----------------------------------------------------------
     def start(self) -> "SumoSession":
@@ -230,7 +234,10 @@ class SumoSession:
         """Carries out a controller's ``Actions``: routes, then speed modes, then speed commands.
 
         A vehicle that left the network is skipped; a route SUMO refuses is
-        counted as failed and the vehicle keeps its old one.
+        counted as failed and the vehicle keeps its old one. A speed command
+        equal to the one the vehicle already holds is not sent again (SUMO keeps
+        a ``setSpeed`` until the next one; on Colorado Springs this skips 65-79 %
+        of the Stop/Go controllers' calls, with the same results).
         Raises:
           ValueError: a malformed ``Actions`` (``sumo_shell.actions.check_actions``), before anything is applied.
         """
@@ -259,9 +266,21 @@ class SumoSession:
         for vid, mode in zip(actions.mode_vid.tolist(), actions.mode.tolist()):
             with contextlib.suppress(error):
                 veh.setSpeedMode(state.sumo_id(vid), mode)
-        for vid, speed in zip(actions.speed_vid.tolist(), actions.speed.tolist()):
-            with contextlib.suppress(error):
-                veh.setSpeed(state.sumo_id(vid), speed)
+        if actions.speed_vid.size:
+            if self._speed_held.size < state.n_vehicles:
+                self._speed_held = np.pad(self._speed_held, (0, 2 * state.n_vehicles - self._speed_held.size),
+                                          constant_values=np.nan)
+            # A command equal to the one the vehicle already holds changes nothing in SUMO (a setSpeed lasts
+            # until the next one), so it is not sent again: held RVs get the same 0 m/s every step. A vehicle
+            # with several commands in one Actions gets all of them, in order, as before.
+            vids, speeds = actions.speed_vid, actions.speed
+            counts = np.bincount(vids, minlength=state.n_vehicles)
+            send = (counts[vids] > 1) | (self._speed_held[vids] != speeds)
+            for vid, speed in zip(vids[send].tolist(), speeds[send].tolist()):
+                with contextlib.suppress(error):
+                    veh.setSpeed(state.sumo_id(vid), speed)
+            once, back = np.unique(vids[::-1], return_index=True)
+            self._speed_held[once] = speeds[vids.size - 1 - back]  # each vehicle's last command
         result = ApplyResult(applied, failed)
         self.applied = ApplyResult(self.applied.routes_applied + applied, self.applied.routes_failed + failed)
         return result

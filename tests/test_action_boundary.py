@@ -210,3 +210,40 @@ def test_replay__the_same_controller_gives_the_same_actions_without_sumo(cross):
     step = next(st for st in rec.steps if st.calls)
     with pytest.raises(ReplayDiverged, match="step 7"):
         ReplayState(step, 1.0, index=7).leaders(np.array([999]), np.array([1.0]))
+
+
+def test_session_apply__sends_a_speed_command_only_when_it_changes(cross, monkeypatch):
+    from sumo_shell.scenarios import build_scenario, scenario_config
+    from sumo_shell.session import SessionConfig, SumoSession
+
+    unet, _, folder = cross
+    built = build_scenario(unet, scenario_config("evening", spawn_rv_rate=0.7, seed=5), folder / "scen_speed", end_s=120)
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg, seed=5), unet) as s:
+        snap = s.snapshot()
+        while snap.vid.size < 2:
+            s.step()
+            snap = s.snapshot()
+        a, b = (int(v) for v in snap.vid[:2])
+        sent = []
+        real = s._api.vehicle.setSpeed
+        monkeypatch.setattr(s._api.vehicle, "setSpeed", lambda name, v: (sent.append((name, v)), real(name, v)))
+
+        def apply(vids, speeds):
+            sent.clear()
+            s.apply(Actions(*(np.zeros(0, np.int32), np.zeros(1, np.int64), np.zeros(0, np.int32)),
+                            np.asarray(vids, np.int32), np.asarray(speeds, np.float64),
+                            np.zeros(0, np.int32), np.zeros(0, np.int32)))
+            return list(sent)
+
+        name_a, name_b = s.sumo_id(a), s.sumo_id(b)
+        assert apply([a, b], [0.0, 2.0]) == [(name_a, 0.0), (name_b, 2.0)]
+        assert apply([a, b], [0.0, 2.0]) == []  # both already hold these: nothing sent
+        assert apply([a, b], [0.0, 3.0]) == [(name_b, 3.0)]
+        assert apply([a, a], [5.0, 0.0]) == [(name_a, 5.0), (name_a, 0.0)]  # several in one step: all, in order
+        assert apply([a], [0.0]) == []  # its last command was 0
+        assert apply([a], [RELEASE]) == [(name_a, RELEASE)]
+        for _ in range(5):
+            s.step()
+        snap = s.snapshot()
+        speed = dict(zip(snap.vid.tolist(), snap.speed.tolist()))
+        assert b not in speed or speed[b] <= 3.0 + 1e-6  # the skipped repeats did not lift the command
