@@ -162,7 +162,7 @@ def sweep_order(graph: RoadGraph, *, width: int | None = None) -> jnp.ndarray:
     band = reach & (jnp.abs(l1 - half) <= 1)
     r2 = jnp.argmax(jnp.where(band & (a < n), a, -1))
     l2 = _hop_levels(nb, r2)
-    return jnp.stack([argsort_nonneg(l1), argsort_nonneg(l2)]).astype(jnp.int32)  # = stable argsorts
+    return jnp.stack([argsort_nonneg(l1), argsort_nonneg(l2)])  # = stable argsorts
 
 
 # Eager callers reuse one compiled order per shape (inlined under an outer jit).

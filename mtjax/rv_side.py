@@ -120,7 +120,6 @@ class RVFleet:
         # instead of inside every scoring call (about a third of a cold call on a 14k-segment grid).
         self._width = max(routing.max_degree(graph), routing.max_degree(graph, reverse=True))  # static, for jit
         self._order = routing.sweep_order(graph, width=self._width) if self._table is None else None
-        self._score = _score_tasks
         self._pseudonyms: dict[int, tuple[int, int]] = {}  # pseudonym -> (row, shortage)
         self._used: set[int] = set()
         self._report_count = jnp.zeros((), jnp.int32)  # on the device: read when stats are asked for
@@ -191,7 +190,7 @@ class RVFleet:
             on = private.on_route[pairs_rv, sh]
             self._counts["declined_on_route"] += int(on.sum())
             valid &= ~on
-        score = self._score(
+        score = _score_tasks(
             self.graph, padded(private.segment[pairs_rv], np.int32), padded(sh, np.int32),
             padded(private.destination[pairs_rv], np.int32), padded(private.remaining_m[pairs_rv], np.float32),
             jnp.asarray(np.pad(valid, (0, pad))), table=self._table, order=self._order,

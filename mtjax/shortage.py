@@ -291,10 +291,11 @@ def make_tasks(
         if hops < 1:
             raise ValueError(f"hops must be >= 1, got {hops}")
         up, hop, ok = _upstream(graph, hops, max_degree(graph) if width is None else int(width))
-        tie_order = _upstream_order(up, hop)
+        tie_order = None
     else:
         up, hop, ok, tie_order = upstream
-        tie_order = _upstream_order(up, hop) if tie_order is None else tie_order
+    if tie_order is None:
+        tie_order = _upstream_order(up, hop)
     n = detection.index.shape[0]
     e = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], up.shape)
     ok = ok & detection.is_shortage[:, None] & (detection.demand[:, None] > 0) & detection.surplus[up]

@@ -122,8 +122,7 @@ class SumoSession:
         self._state: SimState | None = None
         self.sumo_step_s = 0.0  # wall seconds inside SUMO's own step (the rest of a run is ours)
         self.applied = ApplyResult()  # totals over the run
-        # the speed command each vehicle holds (NaN: none sent); SUMO keeps a setSpeed until the next one
-        self._speed_held = np.full(0, np.nan)
+        self._speed_held = np.full(0, np.nan)  # per vid: the speed command it holds (NaN: none); see apply
 
     # lifecycle -----------------------------------------------------------
     def start(self) -> "SumoSession":
@@ -135,6 +134,7 @@ class SumoSession:
         libsumo.start(self.config.command())
         SumoSession._active = True
         self._sumo = libsumo
+        self._speed_held = np.full(0, np.nan)  # vehicle indices start again with the new simulation
         self._state = SimState(
             libsumo, self.network, self._rv_types, step_length_s=self.config.step_length_s,
             lane_positions=self.config.lane_positions, reader=self.config.reader,
@@ -274,13 +274,14 @@ class SumoSession:
             # until the next one), so it is not sent again: held RVs get the same 0 m/s every step. A vehicle
             # with several commands in one Actions gets all of them, in order, as before.
             vids, speeds = actions.speed_vid, actions.speed
-            counts = np.bincount(vids, minlength=state.n_vehicles)
-            send = (counts[vids] > 1) | (self._speed_held[vids] != speeds)
+            # over the commands in reverse: each vehicle's first hit there is its last command
+            once, last_rev, inverse, count = np.unique(vids[::-1], return_index=True, return_inverse=True,
+                                                       return_counts=True)
+            send = (count[inverse][::-1] > 1) | (self._speed_held[vids] != speeds)
             for vid, speed in zip(vids[send].tolist(), speeds[send].tolist()):
                 with contextlib.suppress(error):
                     veh.setSpeed(state.sumo_id(vid), speed)
-            once, back = np.unique(vids[::-1], return_index=True)
-            self._speed_held[once] = speeds[vids.size - 1 - back]  # each vehicle's last command
+            self._speed_held[once] = speeds[vids.size - 1 - last_rev]
         result = ApplyResult(applied, failed)
         self.applied = ApplyResult(self.applied.routes_applied + applied, self.applied.routes_failed + failed)
         return result

@@ -247,3 +247,10 @@ def test_session_apply__sends_a_speed_command_only_when_it_changes(cross, monkey
         snap = s.snapshot()
         speed = dict(zip(snap.vid.tolist(), snap.speed.tolist()))
         assert b not in speed or speed[b] <= 3.0 + 1e-6  # the skipped repeats did not lift the command
+    with s:  # started again: a new simulation, whose vehicles hold no command yet
+        snap = s.snapshot()
+        while snap.vid.size < 2:
+            s.step()
+            snap = s.snapshot()
+        assert [int(v) for v in snap.vid[:2]] == [a, b]  # the same indices as before, held RELEASE and 3.0 there
+        assert apply([a, b], [RELEASE, 3.0]) == [(s.sumo_id(a), RELEASE), (s.sumo_id(b), 3.0)]

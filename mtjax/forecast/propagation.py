@@ -245,20 +245,18 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
     rows = r * t  # the runs laid end to end; transition (i, i+1) is valid unless i ends a run
     flat_x = x.reshape(rows, n, f)
     nan_mask = mask is not None and observed_inputs
-    # Observed (t, e): the mask, and with observed_inputs every feature finite (features share it).
-    if mask is None:
-        seen = jnp.isfinite(flat_x)
-    else:
+    if mask is not None:
         m = mask.reshape(rows, n)
-        seen = m[..., None] & (jnp.all(jnp.isfinite(flat_x), axis=-1, keepdims=True) if nan_mask else True)
-    # A fixed per-segment shift (the mean where observed) keeps the one-pass
-    # float32 moment sums accurate; the exact weighted centring is applied
-    # afterwards, which leaves the intercept unpenalised.
-    shift = jnp.sum(jnp.where(seen, flat_x, 0.0), axis=0) / jnp.maximum(jnp.sum(seen, axis=0, dtype=jnp.float32), 1)
-    if nan_mask:
-        data = jnp.where(seen, flat_x - shift[None], jnp.nan)
+    if nan_mask:  # one array carries both: NaN where unobserved (the mask, or any feature not finite)
+        data = jnp.where(m[..., None] & jnp.all(jnp.isfinite(flat_x), axis=-1, keepdims=True), flat_x, jnp.nan)
+        seen = ~jnp.isnan(data)
     else:
-        data = flat_x - shift[None]
+        data = flat_x
+        seen = jnp.isfinite(flat_x) & (m[..., None] if mask is not None else True)
+    # A fixed per-segment shift (the mean where observed), subtracted block by block (one pass over
+    # the series fewer), keeps the one-pass float32 moment sums accurate; the exact weighted centring
+    # is applied afterwards, which leaves the intercept unpenalised.
+    shift = jnp.sum(jnp.where(seen, data, 0.0), axis=0) / jnp.maximum(jnp.sum(seen, axis=0, dtype=jnp.float32), 1)
     c = max(1, min(int(chunk), rows - 1))  # transitions per block
     n_blocks = -(-(rows - 1) // c)
     ends_run = (jnp.arange(rows) % t) == t - 1
@@ -270,7 +268,7 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
         repeats from the block before are marked invalid.
         """
         st = jnp.minimum(i * c, rows - 1 - c)
-        b = jax.lax.dynamic_slice_in_dim(data, st, c + 1)  # (c+1, n, F), rows major
+        b = jax.lax.dynamic_slice_in_dim(data, st, c + 1) - shift[None]  # (c+1, n, F), rows major
         b = jnp.transpose(b, (2, 1, 0)).reshape(f * n, c + 1)  # a small transpose, cache-resident
         valid = ~jax.lax.dynamic_slice_in_dim(ends_run, st, c) & (st + jnp.arange(c) >= i * c)
         ob = jax.lax.dynamic_slice_in_dim(m, st, c + 1).T if (mask is not None and not nan_mask) else None
