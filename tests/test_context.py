@@ -227,6 +227,20 @@ def test_context_huber__resists_outliers_where_least_squares_does_not():
         context.fit(x, nb, nbm, lag=(5,))
 
 
+def test_context_huber__the_threshold_is_an_argument_one_compilation_serves_every_value():
+    graph = _graph(9)
+    nb, nbm = _table(graph)
+    x = _simulate(graph, 9, runs=2, steps=120)
+    before = context._fit_compiled._cache_size()
+    a = context.fit(x, nb, nbm, lags=(5,), huber=0.1, iterations=2)
+    b = context.fit(x, nb, nbm, lags=(5,), huber=0.4, iterations=2)
+    assert context._fit_compiled._cache_size() == before + 1  # not one compilation per dataset's spread
+    assert not np.allclose(_as_matrix(a), _as_matrix(b))
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="huber must be a positive finite number"):
+            context.fit(x, nb, nbm, lags=(5,), huber=bad)
+
+
 def test_context_rollout__a_lag_past_the_history_reads_its_first_step():
     # one segment, x_{t+1} = x_{t-4}, history [10, 20, 30] (shorter than the lag needs)
     params = context.ContextParams(

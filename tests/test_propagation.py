@@ -265,6 +265,27 @@ def test_fit__huber_matches_numpy_irls(fit):
     np.testing.assert_allclose(np.asarray(propagation.arc_weights(params, graph))[:, 0], alpha, atol=3e-3)
 
 
+def test_fit__the_huber_threshold_is_an_argument_one_compilation_serves_every_value():
+    graph = random_graph(5)
+    x = jnp.asarray(simulate(graph, 5)[..., 0])
+    buckets = propagation.degree_buckets(graph, WIDTH)
+    traced = jax.jit(lambda g, series, h: propagation.fit(g, series, width=WIDTH, buckets=buckets, huber=h,
+                                                          iterations=2))
+    a, b = traced(graph, x, 0.05), traced(graph, x, 0.2)
+    assert traced._cache_size() == 1  # a threshold from the data's spread does not compile per dataset
+    for got, delta in ((a, 0.05), (b, 0.2)):  # the same numbers as the threshold given as a constant
+        want = propagation.fit(graph, x, width=WIDTH, huber=delta, iterations=2)
+        np.testing.assert_allclose(np.asarray(got.self_weight), np.asarray(want.self_weight), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(np.asarray(a.self_weight), np.asarray(b.self_weight))  # and the threshold is read
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, float("nan"), float("inf")])
+def test_fit__a_huber_threshold_that_is_not_positive_is_a_clear_error(bad):
+    graph = random_graph(5)
+    with pytest.raises(ValueError, match="huber must be a positive finite number"):
+        propagation.fit(graph, simulate(graph, 5)[..., 0], width=WIDTH, huber=bad)
+
+
 @pytest.mark.parametrize("options", [{"self_loop": False}, {"huber": 0.05, "iterations": 2, "observed_inputs": False}])
 def test_fit__buckets_match_the_wide_layout(options):
     graph = random_graph(2, n=16, m=30)  # small: the wide layout compiles every moment pair of WIDTH slots

@@ -119,12 +119,17 @@ def fit(
       iterations: reweighting passes when ``huber`` is set.
 
     Raises:
-      ValueError: on shapes that do not match, non-finite data, a lag < 1, or
+      ValueError: on shapes that do not match, non-finite data, a lag < 1, a
+        Huber threshold that is not positive, or
         runs too short for the largest lag.
     """
     x, m, nb, nbm, groups, lag_t = _checked(series, neighbours, neighbour_mask, mask, lags)
-    return _fit_compiled(x, m, nb, nbm, groups=groups, lags=lag_t, use_mean=bool(use_mean), ridge=float(ridge),
-                         chunk=int(chunk), huber=None if huber is None else float(huber), iterations=int(iterations))
+    if huber is not None and not (np.isfinite(huber) and huber > 0):
+        raise ValueError(f"huber must be a positive finite number or None, got {huber!r}")
+    # The threshold is an argument, not a static: taken from the data's spread, it would compile per dataset.
+    return _fit_compiled(x, m, nb, nbm, jnp.float32(0.0 if huber is None else huber), groups=groups, lags=lag_t,
+                         use_mean=bool(use_mean), ridge=float(ridge), chunk=int(chunk), robust=huber is not None,
+                         iterations=int(iterations))
 
 
 def _checked(series, neighbours, neighbour_mask, mask, lags):
@@ -155,9 +160,11 @@ def _checked(series, neighbours, neighbour_mask, mask, lags):
     return x, m, jnp.asarray(nb), jnp.asarray(nbm), groups, lag_t
 
 
-@functools.partial(jax.jit, static_argnames=("groups", "lags", "use_mean", "ridge", "chunk", "huber", "iterations"))
-def _fit_compiled(x, mask, nb, nbm, *, groups, lags, use_mean, ridge, chunk, huber, iterations) -> ContextParams:
-    """:func:`fit` on checked inputs: ``x (R, T, n)``, ``mask (R, T, n)`` or ``None``."""
+@functools.partial(jax.jit, static_argnames=("groups", "lags", "use_mean", "ridge", "chunk", "robust", "iterations"))
+def _fit_compiled(x, mask, nb, nbm, huber, *, groups, lags, use_mean, ridge, chunk, robust,
+                  iterations) -> ContextParams:
+    """:func:`fit` on checked inputs: ``x (R, T, n)``, ``mask (R, T, n)`` or ``None``, ``huber ()`` (read
+    only when ``robust``)."""
     r, t, n = x.shape
     lmax = max(lags, default=0)
     n_lags = len(lags)
@@ -243,7 +250,7 @@ def _fit_compiled(x, mask, nb, nbm, *, groups, lags, use_mean, ridge, chunk, hub
 
     sums = accumulate(None)
     coefs = solve(sums)
-    if huber is not None and iterations > 0:  # iteratively reweighted least squares, from the LS fit
+    if robust and iterations > 0:  # iteratively reweighted least squares, from the LS fit
         coefs = jax.lax.fori_loop(0, int(iterations), lambda _, cf: solve(accumulate(cf)), coefs)
     counts = [gram[:, -1, -1] for gram, _ in sums]  # unweighted transitions per segment
     return _assemble(coefs, counts, shift, nb, nbm, gdefs, [valid_columns(gi) for gi in range(len(gdefs))], lags,

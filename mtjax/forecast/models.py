@@ -93,15 +93,19 @@ def _jitted_rollouts() -> Callable:
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted_fit(width: int, buckets: tuple[int, ...], huber: float | None, iterations: int, masked: bool) -> Callable:
-    """Jitted ``propagation.fit(graph, inputs, mask)`` per static option set (inputs taken as given).
+def _jitted_fit(width: int, buckets: tuple[int, ...], robust: bool, iterations: int, masked: bool) -> Callable:
+    """Jitted ``propagation.fit(graph, inputs, mask, huber)`` per static option set (inputs taken as given).
 
-    ``buckets`` are the graph's static in-degree counts (``propagation.degree_buckets``).
+    ``buckets`` are the graph's static in-degree counts (``propagation.degree_buckets``). The Huber
+    threshold is an argument (read only when ``robust``), so one compilation serves every dataset of a
+    shape: it scales with the data's spread.
     """
     prop = _propagation_module()
-    f = functools.partial(prop.fit, width=width, observed_inputs=False, huber=huber, iterations=iterations,
-                          chunk=512, buckets=buckets)
-    return jax.jit(f) if masked else jax.jit(lambda g, x, _m: f(g, x))
+    f = functools.partial(prop.fit, width=width, observed_inputs=False, iterations=iterations, chunk=512,
+                          buckets=buckets)
+    if masked:
+        return jax.jit(lambda g, x, m, h: f(g, x, m, huber=h if robust else None))
+    return jax.jit(lambda g, x, _m, h: f(g, x, huber=h if robust else None))
 
 
 def _coefficient_count(params: Any) -> np.ndarray:
@@ -294,10 +298,10 @@ class PropagationForecaster:
 
         candidates = {
             # The paper's least squares on the filled series (every transition).
-            "filled": lambda: _jitted_fit(width, buckets, None, 0, False)(train.graph, x, None),
+            "filled": lambda: _jitted_fit(width, buckets, False, 0, False)(train.graph, x, None, 0.0),
             # Only transitions with an observed target, Huber loss.
-            "observed": lambda: _jitted_fit(width, buckets, huber, int(self.iterations), True)(
-                train.graph, x, jnp.asarray(seen)),
+            "observed": lambda: _jitted_fit(width, buckets, huber is not None, int(self.iterations), True)(
+                train.graph, x, jnp.asarray(seen), 0.0 if huber is None else huber),
         }
         c_huber = None if self.context_huber_scale is None else float(self.context_huber_scale * max(spread, 1e-6))
         with_context = (self.select_on_val and bool(self.context_lags)

@@ -166,7 +166,7 @@ def fit(
     width: int | None = None,
     chunk: int = 512,
     observed_inputs: bool = True,
-    huber: float | None = None,
+    huber: float | jax.Array | None = None,
     iterations: int = 6,
     buckets: tuple[int, ...] | None = None,
 ) -> PropagationParams:
@@ -190,8 +190,9 @@ def fit(
       observed_inputs: static; if False only the target ``X_{t+1}[e]`` has to
         be observed and the regressors are taken as given (e.g. a series whose
         gaps were filled, which is what the model is fed when forecasting).
-      huber: static Huber threshold (in units of the series) or ``None`` for
-        plain least squares. Huber is fitted by iteratively reweighted least
+      huber: Huber threshold (in units of the series, > 0; a float or a
+        traced scalar, so one compilation serves every threshold) or ``None``
+        for plain least squares. Huber is fitted by iteratively reweighted least
         squares (row weight ``min(1, huber / |residual|)``), starting from the
         least-squares fit: robust to the jumps of a crowdsensed estimate and
         closer to the median, which is what MAE scores.
@@ -226,18 +227,37 @@ def fit(
     if sum(buckets) != n or len(buckets) != w + 1:
         raise ValueError(f"buckets must hold {w + 1} counts summing to {n} segments, got {tuple(buckets)}")
     m = None if mask is None else jnp.broadcast_to(jnp.asarray(mask, bool), (r, t, n))
+    robust = huber is not None
+    delta = _huber_threshold(huber)
     # One compiled call (inlined under an outer jit): called eagerly, the op-by-op setup took ~16 s.
-    return _fit_compiled(graph, x, m, self_loop=bool(self_loop), ridge=float(ridge), width=w, chunk=int(chunk),
-                         observed_inputs=bool(observed_inputs), huber=None if huber is None else float(huber),
-                         iterations=int(iterations), buckets=tuple(int(b) for b in buckets))
+    return _fit_compiled(graph, x, m, delta, self_loop=bool(self_loop), ridge=float(ridge), width=w, chunk=int(chunk),
+                         observed_inputs=bool(observed_inputs), robust=robust, iterations=int(iterations),
+                         buckets=tuple(int(b) for b in buckets))
 
 
-@functools.partial(jax.jit, static_argnames=("self_loop", "ridge", "width", "chunk", "observed_inputs", "huber",
+def _huber_threshold(huber: float | jax.Array | None) -> jnp.ndarray:
+    """``()`` float32 threshold, an argument of the compiled fit rather than a static one: a threshold
+    taken from the data's spread would otherwise compile the fit again for every dataset.
+
+    Raises:
+      ValueError: a concrete threshold that is not a positive finite number.
+    """
+    if huber is None:
+        return jnp.zeros((), jnp.float32)
+    if not isinstance(huber, jax.core.Tracer):
+        value = np.asarray(huber, dtype=np.float64)
+        if value.shape != () or not np.isfinite(value) or value <= 0:
+            raise ValueError(f"huber must be a positive finite number or None, got {huber!r}")
+    return jnp.asarray(huber, jnp.float32)
+
+
+@functools.partial(jax.jit, static_argnames=("self_loop", "ridge", "width", "chunk", "observed_inputs", "robust",
                                              "iterations", "buckets"))
-def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *, self_loop: bool, ridge: float,
-                  width: int, chunk: int, observed_inputs: bool, huber: float | None, iterations: int,
+def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, huber: jnp.ndarray, *, self_loop: bool,
+                  ridge: float, width: int, chunk: int, observed_inputs: bool, robust: bool, iterations: int,
                   buckets: tuple[int, ...]) -> PropagationParams:
-    """:func:`fit` on checked inputs: ``x (R, T, n, F)``, ``mask (R, T, n)`` or ``None``."""
+    """:func:`fit` on checked inputs: ``x (R, T, n, F)``, ``mask (R, T, n)`` or ``None``, ``huber ()``
+    (read only when ``robust``)."""
     r, t, n, f = x.shape
     pred, pmask, _ = padded_neighbours(graph, width=width)
     groups = _buckets(pred, pmask, tuple(buckets), self_loop)
@@ -368,7 +388,7 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, *,
         return [(jnp.transpose(cf, (1, 0, 2)).reshape(-1, cf.shape[-1]), ic.T.reshape(-1, 1)) for cf, ic, _ in solved]
 
     solved = solve_all(moments(None))
-    if huber is not None and int(iterations) > 0:  # one compiled reweighting pass, run `iterations` times
+    if robust and int(iterations) > 0:  # one compiled reweighting pass, run `iterations` times
         solved = jax.lax.fori_loop(0, int(iterations), lambda _, sv: solve_all(moments(as_fits(sv))), solved)
 
     # Back to the full (n, 1 + W) regressor layout, then to the original units.
