@@ -8,9 +8,9 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from mtjax.forecast import context, models
+from mtjax.forecast import context, models, propagation
 from mtjax.forecast import dataset as fds
-from mtjax.graph import RoadGraph, junction_neighbourhood
+from mtjax.graph import RoadGraph, junction_neighbourhood, max_degree
 from tests.graphs import random_graph
 
 
@@ -251,6 +251,31 @@ def test_context_rollout__a_lag_past_the_history_reads_its_first_step():
     assert float(context.predict(params, hist)[0]) == 10.0
     out = np.asarray(context.rollout(params, hist, 4))[:, 0]
     np.testing.assert_array_equal(out, [10.0, 10.0, 10.0, 20.0])  # never the empty future slots
+
+
+def test_propagation_forecaster__one_call_fits_and_scores_every_candidate_as_separate_calls_do():
+    split = fds.split_by_run(fds.tiny_synthetic_dataset(runs=5, steps=120))
+    train, val, _ = (fds.target_series(p) for p in split[:3])
+    forecaster = models.PropagationForecaster(context_lags=(4,), context_huber_scale=0.25)
+    fitted = forecaster.fit(train, val)
+    spread = float(np.std(train.targets[train.mask]))
+    x = jnp.asarray(train.inputs)
+    width = int(max_degree(train.graph))
+    nb, nbm = junction_neighbourhood(train.graph)
+    alone = {  # each candidate fitted by its own public call, as the forecaster documents them
+        "filled": propagation.fit(train.graph, x, width=width, observed_inputs=False, chunk=512),
+        "observed": propagation.fit(train.graph, x, train.mask, width=width, observed_inputs=False, chunk=512,
+                                    huber=0.5 * spread, iterations=3),
+        "context": context.fit(x, nb, nbm, lags=(4,)),
+        "context_huber": context.fit(x, nb, nbm, lags=(4,), huber=0.25 * spread, iterations=3),
+    }
+    windows = models._validation_windows(val, 100, 5)
+    for name, params in alone.items():
+        want = models._validation_mae(models.FittedPropagation(params, train.graph), windows)
+        np.testing.assert_allclose(fitted.info["val_mae"][name], want, rtol=1e-5)
+    kept = alone[fitted.info["fit_on"]]
+    for got, want in zip(fitted.params, kept):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-7)
 
 
 def test_propagation_forecaster__short_validation_runs_leave_the_context_candidate_out():

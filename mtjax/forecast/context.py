@@ -36,6 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mtjax.forecast.linsolve import lu_solve_batched
+
 __all__ = ["ContextParams", "fit", "predict", "rollout", "rollout_many", "context_steps"]
 
 
@@ -244,7 +246,7 @@ def _fit_compiled(x, mask, nb, nbm, huber, *, groups, lags, use_mean, ridge, chu
                      / jnp.maximum(valid_col[:, :-1].sum(1), 1))
             pen = jnp.where(valid_col, ridge * scale[:, None] + 1e-12, 1.0)  # padded columns: unit diagonal, coef 0
             pen = pen.at[:, -1].set(1e-12)  # the intercept is not penalised
-            coef = jnp.linalg.solve(gram + pen[..., None] * jnp.eye(k)[None], rhs[..., None])[..., 0]
+            coef = lu_solve_batched(gram + pen[..., None] * jnp.eye(k)[None], rhs[..., None])[..., 0]
             out.append(jnp.where(valid_col, coef, 0.0))
         return out
 

@@ -92,22 +92,6 @@ def _jitted_rollouts() -> Callable:
     return jax.jit(many, static_argnums=(3,))
 
 
-@functools.lru_cache(maxsize=8)
-def _jitted_fit(width: int, buckets: tuple[int, ...], robust: bool, iterations: int, masked: bool) -> Callable:
-    """Jitted ``propagation.fit(graph, inputs, mask, huber)`` per static option set (inputs taken as given).
-
-    ``buckets`` are the graph's static in-degree counts (``propagation.degree_buckets``). The Huber
-    threshold is an argument (read only when ``robust``), so one compilation serves every dataset of a
-    shape: it scales with the data's spread.
-    """
-    prop = _propagation_module()
-    f = functools.partial(prop.fit, width=width, observed_inputs=False, iterations=iterations, chunk=512,
-                          buckets=buckets)
-    if masked:
-        return jax.jit(lambda g, x, m, h: f(g, x, m, huber=h if robust else None))
-    return jax.jit(lambda g, x, _m, h: f(g, x, huber=h if robust else None))
-
-
 def _coefficient_count(params: Any) -> np.ndarray:
     """``(n,)`` fitted coefficients per segment besides the intercept (padding repeats the segment itself)."""
     nb = np.asarray(params.neighbours)
@@ -146,6 +130,69 @@ def _validation_mae(fitted: "FittedPropagation", windows: _ValidationWindows | N
     pred = fitted.predict(windows.hist, windows.truth.shape[1])
     mae = float(np.abs(pred - windows.truth)[windows.mask].mean())
     return mae if np.isfinite(mae) else float("inf")  # a rollout that blows up is never the one kept
+
+
+class _CandidateSpec(NamedTuple):
+    """Static options of :func:`_jitted_candidates` (hashable: one compilation per spec and shape)."""
+
+    width: int  # predecessor-table width
+    buckets: tuple[int, ...]  # propagation.degree_buckets of the graph
+    names: tuple[str, ...]  # candidates, in order: filled / observed / context / context_huber
+    observed_robust: bool  # `observed` with a Huber loss
+    iterations: int  # reweighting passes of the Huber fits
+    context_groups: tuple  # context._checked's static neighbour groups (() without context)
+    lags: tuple[int, ...]  # context lags
+    scored: bool  # validation windows given: score every candidate in the same call
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_candidates(spec: _CandidateSpec) -> Callable:
+    """One jitted call that fits every candidate and scores each on the validation windows.
+
+    ``(graph, x (R, T, E), seen (R, T, E), huber (), nb, nbm, context_huber (), hist (W, C, E),
+    truth (W, h, E), mask (W, h, E)) -> ({name: params}, {name: (abs_sum (W,), count (W,))})``.
+    One trace, one lowering and one compilation (or cache lookup) for all of them, where separate
+    calls paid each per candidate and per rollout kind; the Huber thresholds are arguments, so the
+    compiled call serves every dataset of a shape. The per-window sums are pooled on the host, in
+    float64 (:func:`_pooled_mae`).
+    """
+    prop = _propagation_module()
+    from mtjax.forecast import context as ctx
+
+    def fit_one(name, graph, x, seen, huber, nb, nbm, c_huber):
+        if name == "filled":
+            return prop.fit(graph, x, width=spec.width, observed_inputs=False, chunk=512, buckets=spec.buckets)
+        if name == "observed":
+            return prop.fit(graph, x, seen, width=spec.width, observed_inputs=False, chunk=512, buckets=spec.buckets,
+                            huber=huber if spec.observed_robust else None, iterations=spec.iterations)
+        robust = name == "context_huber"
+        return ctx._fit_compiled(x, None, nb, nbm, c_huber, groups=spec.context_groups, lags=spec.lags,
+                                 use_mean=True, ridge=1e-5, chunk=256, robust=robust, iterations=spec.iterations)
+
+    def window_sums(params, graph, hist, truth, mask):
+        h = truth.shape[1]
+        if hasattr(params, "lags"):
+            need = ctx.context_steps(spec.lags)
+            out = ctx.rollout_many(params, jnp.transpose(hist[:, -need:], (1, 2, 0)), h)
+        else:
+            out = prop.rollout_many(params, graph, hist[:, -1].T, h)
+        err = jnp.where(mask, jnp.abs(jnp.transpose(out, (2, 0, 1)) - truth), 0.0)
+        return err.sum((1, 2)), mask.sum((1, 2))
+
+    def run(graph, x, seen, huber, nb, nbm, c_huber, hist, truth, mask):
+        fitted = {name: fit_one(name, graph, x, seen, huber, nb, nbm, c_huber) for name in spec.names}
+        sums = {name: window_sums(p, graph, hist, truth, mask) for name, p in fitted.items()} if spec.scored else {}
+        return fitted, sums
+
+    return jax.jit(run)
+
+
+def _pooled_mae(sums: tuple[np.ndarray, np.ndarray]) -> float:
+    """Masked MAE pooled over windows from per-window ``(abs_sum, count)``; inf if none or not finite."""
+    total, count = np.asarray(sums[0], np.float64).sum(), float(np.asarray(sums[1]).sum())
+    if count == 0 or not np.isfinite(total):
+        return float("inf")  # a rollout that blows up is never the one kept
+    return float(total / count)
 
 
 @functools.lru_cache(maxsize=1)
@@ -296,35 +343,36 @@ class PropagationForecaster:
         buckets = _propagation_module().degree_buckets(train.graph, width)
         x = jnp.asarray(train.inputs, dtype=jnp.float32)
 
-        candidates = {
-            # The paper's least squares on the filled series (every transition).
-            "filled": lambda: _jitted_fit(width, buckets, False, 0, False)(train.graph, x, None, 0.0),
-            # Only transitions with an observed target, Huber loss.
-            "observed": lambda: _jitted_fit(width, buckets, huber is not None, int(self.iterations), True)(
-                train.graph, x, jnp.asarray(seen), 0.0 if huber is None else huber),
-        }
         c_huber = None if self.context_huber_scale is None else float(self.context_huber_scale * max(spread, 1e-6))
         with_context = (self.select_on_val and bool(self.context_lags)
                         and self._context_fits(None, train.inputs.shape[1], val.inputs.shape[1]))
-        if not self.select_on_val:
-            candidates = {"observed": candidates["observed"]}
+        names: tuple[str, ...] = ("filled", "observed") if self.select_on_val else ("observed",)
+        e = train.graph.n_segments
+        nb = nbm = jnp.zeros((e, 1), jnp.int32)
+        groups: tuple = ()
+        lags: tuple[int, ...] = ()
         if with_context:
             from mtjax.forecast import context as ctx
 
-            nb, nbm = junction_neighbourhood(train.graph)
-            lags = tuple(self.context_lags)
-            candidates["context"] = lambda: ctx.fit(x, nb, nbm, lags=lags)
-            if c_huber is not None:
-                candidates["context_huber"] = lambda: ctx.fit(x, nb, nbm, lags=lags, huber=c_huber,
-                                                              iterations=int(self.iterations))
-        # All fits are dispatched before the first result is read, so XLA can run them side by side.
-        fitted = {name: FittedPropagation(make(), train.graph) for name, make in candidates.items()}
-        if len(fitted) > 1:  # the same windows for every candidate, built once
+            _, _, nb, nbm, groups, lags = ctx._checked(x, *junction_neighbourhood(train.graph), None,
+                                                        tuple(self.context_lags))
+            names += ("context",) + (("context_huber",) if c_huber is not None else ())
+        windows = None
+        if len(names) > 1:  # the same windows for every candidate, built once
             context = self.context_steps if with_context else max(int(self.history), 1)
             windows = _validation_windows(val, self.val_horizon, context)
-            scores = {name: _validation_mae(f, windows) for name, f in fitted.items()}
+        hist, truth, mask = windows if windows is not None else (np.zeros((0, 1, e), np.float32),) * 2 + (
+            np.zeros((0, 1, e), bool),)
+        spec = _CandidateSpec(width, buckets, names, huber is not None, int(self.iterations), groups, lags,
+                              windows is not None)
+        # Every candidate is fitted and scored in one compiled call.
+        params_by, sums = _jitted_candidates(spec)(train.graph, x, jnp.asarray(seen), 0.0 if huber is None else huber,
+                                                   nb, nbm, 0.0 if c_huber is None else c_huber, hist, truth, mask)
+        fitted = {name: FittedPropagation(p, train.graph) for name, p in params_by.items()}
+        if len(names) > 1:
+            scores = {name: (_pooled_mae(sums[name]) if name in sums else float("inf")) for name in names}
         else:
-            scores = {name: 0.0 for name in fitted}
+            scores = {name: 0.0 for name in names}
         # The paper's plain fit unless another is clearly better on validation: with one or two
         # validation runs a 0.3 % edge was measured to flip to a fit 2x worse on the test runs.
         best = min(scores, key=lambda k: scores[k])

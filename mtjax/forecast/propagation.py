@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtjax.files import atomic_write
+from mtjax.forecast.linsolve import lu_solve_batched
 from mtjax.graph import RoadGraph, max_degree, padded_neighbours
 
 __all__ = ["PropagationParams", "degree_buckets", "fit", "predict", "rollout", "rollout_many", "arc_weights", "save", "load"]
@@ -377,7 +378,7 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, hu
         # coefficient is then exactly 0 (zero right-hand side).
         pad_diag = jnp.where(g.nbm, 0.0, 1.0)[:, None, :]
         reg = ridge * scale + 1e-12
-        coef = jnp.linalg.solve(a + eye * (reg + pad_diag)[..., None], b[..., None])[..., 0]
+        coef = lu_solve_batched(a + eye * (reg + pad_diag)[..., None], b[..., None])[..., 0]
         icpt = mean[..., k] - jnp.sum(coef * mean[..., :k], axis=-1)  # shifted units
         return coef, icpt, s0[:, 0]
 
