@@ -133,7 +133,7 @@ def _validation_mae(fitted: "FittedPropagation", windows: _ValidationWindows | N
 
 
 class _CandidateSpec(NamedTuple):
-    """Static options of :func:`_jitted_candidates` (hashable: one compilation per spec and shape)."""
+    """Static options of :func:`_jitted_candidate` (hashable: one compilation per spec and shape)."""
 
     width: int  # predecessor-table width
     buckets: tuple[int, ...]  # propagation.degree_buckets of the graph
@@ -142,24 +142,25 @@ class _CandidateSpec(NamedTuple):
     iterations: int  # reweighting passes of the Huber fits
     context_groups: tuple  # context._checked's static neighbour groups (() without context)
     lags: tuple[int, ...]  # context lags
-    scored: bool  # validation windows given: score every candidate in the same call
+    scored: bool  # validation windows given: each candidate scored in its own fitting call
 
 
-@functools.lru_cache(maxsize=8)
-def _jitted_candidates(spec: _CandidateSpec) -> Callable:
-    """One jitted call that fits every candidate and scores each on the validation windows.
+@functools.lru_cache(maxsize=16)
+def _jitted_candidate(spec: _CandidateSpec, name: str) -> Callable:
+    """One jitted call that fits candidate ``name`` and scores it on the validation windows.
 
     ``(graph, x (R, T, E), seen (R, T, E), huber (), nb, nbm, context_huber (), hist (W, C, E),
-    truth (W, h, E), mask (W, h, E)) -> ({name: params}, {name: (abs_sum (W,), count (W,))})``.
-    One trace, one lowering and one compilation (or cache lookup) for all of them, where separate
-    calls paid each per candidate and per rollout kind; the Huber thresholds are arguments, so the
-    compiled call serves every dataset of a shape. The per-window sums are pooled on the host, in
-    float64 (:func:`_pooled_mae`).
+    truth (W, h, E), mask (W, h, E)) -> (params, (abs_sum (W,), count (W,)) or None)``. The
+    Huber thresholds are arguments, so the compiled call serves every dataset of a shape. One call
+    per candidate, dispatched before any result is read: while XLA runs one, Python traces and
+    lowers the next (one call for all of them measured slower in a fresh process on the
+    20-run set, which lost that overlap). The per-window sums are pooled on the host, in float64
+    (:func:`_pooled_mae`).
     """
     prop = _propagation_module()
     from mtjax.forecast import context as ctx
 
-    def fit_one(name, graph, x, seen, huber, nb, nbm, c_huber):
+    def fit_one(graph, x, seen, huber, nb, nbm, c_huber):
         if name == "filled":
             return prop.fit(graph, x, width=spec.width, observed_inputs=False, chunk=512, buckets=spec.buckets)
         if name == "observed":
@@ -180,9 +181,8 @@ def _jitted_candidates(spec: _CandidateSpec) -> Callable:
         return err.sum((1, 2)), mask.sum((1, 2))
 
     def run(graph, x, seen, huber, nb, nbm, c_huber, hist, truth, mask):
-        fitted = {name: fit_one(name, graph, x, seen, huber, nb, nbm, c_huber) for name in spec.names}
-        sums = {name: window_sums(p, graph, hist, truth, mask) for name, p in fitted.items()} if spec.scored else {}
-        return fitted, sums
+        params = fit_one(graph, x, seen, huber, nb, nbm, c_huber)
+        return params, (window_sums(params, graph, hist, truth, mask) if spec.scored else None)
 
     return jax.jit(run)
 
@@ -365,9 +365,14 @@ class PropagationForecaster:
             np.zeros((0, 1, e), bool),)
         spec = _CandidateSpec(width, buckets, names, huber is not None, int(self.iterations), groups, lags,
                               windows is not None)
-        # Every candidate is fitted and scored in one compiled call.
-        params_by, sums = _jitted_candidates(spec)(train.graph, x, jnp.asarray(seen), 0.0 if huber is None else huber,
-                                                   nb, nbm, 0.0 if c_huber is None else c_huber, hist, truth, mask)
+        args = (train.graph, x, jnp.asarray(seen), 0.0 if huber is None else huber, nb, nbm,
+                0.0 if c_huber is None else c_huber, hist, truth, mask)
+        # Dispatched before the first result is read, the heaviest first: XLA runs them while Python
+        # traces the next.
+        order = sorted(names, key=("observed", "context_huber", "context", "filled").index)
+        results = {name: _jitted_candidate(spec, name)(*args) for name in order}
+        params_by = {name: results[name][0] for name in names}
+        sums = {name: results[name][1] for name in names if results[name][1] is not None}
         fitted = {name: FittedPropagation(p, train.graph) for name, p in params_by.items()}
         if len(names) > 1:
             scores = {name: (_pooled_mae(sums[name]) if name in sums else float("inf")) for name in names}
