@@ -19,9 +19,9 @@ Fit: one least-squares problem per segment over the training transitions
 mean(diag)`` on every column but the intercept. Segments are grouped by
 neighbour count so each group's normal equations are only as wide as they
 need; the moment matrices are accumulated over blocks of transitions in one
-jitted call (each block transposed in cache, so the normal equations are one
-batched product along the contiguous axis), around a per-segment shift that
-keeps float32 accurate.
+jitted call (each block transposed in cache, so every entry of the normal
+equations is one multiply-reduce along the contiguous axis), around a
+per-segment shift that keeps float32 accurate.
 
 Rollout: pure ``jit`` / ``vmap`` kernels that start from the last
 ``H >= max(lags) + 1`` states and write into one time-major buffer.
@@ -206,8 +206,9 @@ def _fit_compiled(x, mask, nb, nbm, huber, *, groups, lags, use_mean, ridge, chu
         """Per group ``gram (m, K, K)`` and ``rhs (m, K)``; Huber row weights around ``coefs`` if given.
 
         Each block adds one fused multiply-reduce per column pair along the contiguous axis (the
-        upper triangle only), and the columns are materialised once per block: a batched
-        ``einsum`` over ``(m, K, c)`` ran ~5x slower on XLA:CPU (small matrices per segment).
+        upper triangle only), and the columns are materialised once per block: with a batched
+        ``einsum`` over ``(m, K, c)`` instead (small matrices per segment) the whole fit took 2x
+        as long on XLA:CPU (Colorado Springs, 14 runs x 2,000 steps).
         """
 
         def body(i, carry):
