@@ -278,6 +278,27 @@ def test_propagation_forecaster__one_call_fits_and_scores_every_candidate_as_sep
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("options,names,kept", [
+    ({"select_on_val": False}, {"observed"}, "observed"),  # one candidate, nothing scored
+    ({"huber_scale": None, "context_lags": ()}, {"filled", "observed"}, None),  # least squares on both
+])
+def test_propagation_forecaster__candidate_options_fit_what_they_name(options, names, kept):
+    split = fds.split_by_run(fds.tiny_synthetic_dataset(runs=5, steps=120))
+    train, val, test = (fds.target_series(p) for p in split[:3])
+    fitted = models.PropagationForecaster(**options).fit(train, val)
+    assert set(fitted.info["val_mae"]) == names
+    assert kept is None or fitted.info["fit_on"] == kept
+    if options.get("huber_scale", 0.5) is None:
+        assert fitted.info["huber"] is None and fitted.info["iterations"] == 0
+        seen = jnp.asarray(train.mask)
+        want = propagation.fit(train.graph, jnp.asarray(train.inputs), seen, width=int(max_degree(train.graph)),
+                               observed_inputs=False, chunk=512)  # `observed` without Huber: masked least squares
+        windows = models._validation_windows(val, 100, 1)
+        np.testing.assert_allclose(fitted.info["val_mae"]["observed"], models._validation_mae(
+            models.FittedPropagation(want, train.graph), windows), rtol=1e-5)
+    assert np.isfinite(fitted.predict(test.inputs[:, :5], 3)).all()
+
+
 def test_propagation_forecaster__short_validation_runs_leave_the_context_candidate_out():
     split = fds.split_by_run(fds.tiny_synthetic_dataset(runs=2, steps=400))  # by time: validation 40 steps
     train, val, _ = (fds.target_series(p) for p in split[:3])
