@@ -31,3 +31,18 @@ def colorado_network(colorado_net_path):
     from sumo_shell.network import load_network
 
     return load_network(colorado_net_path)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_kernels():
+    """Drops every compiled kernel after each test module.
+
+    XLA:CPU maps each compiled kernel into memory pages of its own (three
+    mappings per kernel, ~400-1,300 per forecaster fit); one process holding
+    every kernel the whole suite compiles passed Linux's default limit of
+    65,530 mappings (``vm.max_map_count``) and died with a segmentation fault
+    inside JAX's compilation cache. Modules seldom share kernels, so little is
+    compiled twice.
+    """
+    yield
+    jax.clear_caches()

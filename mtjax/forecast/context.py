@@ -19,9 +19,9 @@ Fit: one least-squares problem per segment over the training transitions
 mean(diag)`` on every column but the intercept. Segments are grouped by
 neighbour count so each group's normal equations are only as wide as they
 need; the moment matrices are accumulated over blocks of transitions in one
-jitted call (each block transposed in cache, so every entry of the normal
-equations is one multiply-reduce along the contiguous axis), around a
-per-segment shift that keeps float32 accurate.
+jitted call (each block transposed in cache, so the normal equations are one
+batched product along the contiguous axis), around a per-segment shift that
+keeps float32 accurate.
 
 Rollout: pure ``jit`` / ``vmap`` kernels that start from the last
 ``H >= max(lags) + 1`` states and write into one time-major buffer.
@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mtjax.forecast.linsolve import lu_solve_batched
+from mtjax.forecast.linsolve import huber_threshold, lu_solve_batched
 
 __all__ = ["ContextParams", "fit", "predict", "rollout", "rollout_many", "context_steps"]
 
@@ -126,10 +126,8 @@ def fit(
         runs too short for the largest lag.
     """
     x, m, nb, nbm, groups, lag_t = _checked(series, neighbours, neighbour_mask, mask, lags)
-    if huber is not None and not (np.isfinite(huber) and huber > 0):
-        raise ValueError(f"huber must be a positive finite number or None, got {huber!r}")
     # The threshold is an argument, not a static: taken from the data's spread, it would compile per dataset.
-    return _fit_compiled(x, m, nb, nbm, jnp.float32(0.0 if huber is None else huber), groups=groups, lags=lag_t,
+    return _fit_compiled(x, m, nb, nbm, huber_threshold(huber), groups=groups, lags=lag_t,
                          use_mean=bool(use_mean), ridge=float(ridge), chunk=int(chunk), robust=huber is not None,
                          iterations=int(iterations))
 
@@ -187,28 +185,28 @@ def _fit_compiled(x, mask, nb, nbm, huber, *, groups, lags, use_mean, ridge, chu
     n_extra = n_lags + (1 if use_mean else 0)
 
     def design(block_t, gi):
-        """Regressor columns ``[self, neighbours, lags, mean]``, each ``(m, c)`` (the intercept's ones
-        are implied), and the ``(m, c)`` targets.
+        """``(m, K, c)`` regressors ``[self, neighbours, lags, mean, 1]`` and ``(m, c)`` targets.
 
         ``block_t`` is the block transposed to ``(n, lmax + c + 1)``: every column below is
         a row gather, and the moments contract along the contiguous axis.
         """
         rows_a, gnb, gnbm, w = gdefs[gi]
         xt = block_t[:, lmax:lmax + c]
-        own = xt[rows_a]
-        cols = [own] + [jnp.where(gnbm[:, j:j + 1], xt[gnb[:, j]], 0.0) for j in range(w)]
-        cols += [block_t[rows_a, lmax - lag:lmax - lag + c] for lag in lags]
+        m = rows_a.shape[0]
+        cols = [xt[rows_a][:, None], jnp.where(gnbm[..., None], xt[gnb], 0.0)]
+        cols += [block_t[rows_a, lmax - lag:lmax - lag + c][:, None] for lag in lags]
         if use_mean:
-            cols.append(jnp.broadcast_to(xt.mean(0)[None], own.shape))
-        return cols, block_t[rows_a, lmax + 1:lmax + 1 + c]
+            cols.append(jnp.broadcast_to(xt.mean(0)[None, None], (m, 1, c)))
+        cols.append(jnp.ones((m, 1, c)))
+        return jnp.concatenate(cols, 1), block_t[rows_a, lmax + 1:lmax + 1 + c]
 
     def accumulate(coefs):
         """Per group ``gram (m, K, K)`` and ``rhs (m, K)``; Huber row weights around ``coefs`` if given.
 
-        Each block adds one fused multiply-reduce per column pair along the contiguous axis (the
-        upper triangle only), and the columns are materialised once per block: with a batched
-        ``einsum`` over ``(m, K, c)`` instead (small matrices per segment) the whole fit took 2x
-        as long on XLA:CPU (Colorado Springs, 14 runs x 2,000 steps).
+        One batched product per block. One multiply-reduce per column pair instead ran 1.7x
+        faster warm on Colorado Springs' count, but compiled 2-3x as many XLA:CPU kernels
+        (each its own memory mappings: the test suite ran out of them) and took 1.5-3x as long
+        to compile.
         """
 
         def body(i, carry):
@@ -218,32 +216,23 @@ def _fit_compiled(x, mask, nb, nbm, huber, *, groups, lags, use_mean, ridge, chu
             if seen is not None:
                 seen_next = jax.lax.dynamic_slice_in_dim(seen, st + lmax + 1, c).T  # (n, c)
             out = []
-            for gi, (pairs, lin, s0, rhs, rhs1) in enumerate(carry):
-                cols, y = jax.lax.optimization_barrier(design(block_t, gi))
+            for gi, (gram, rhs) in enumerate(carry):
+                z, y = design(block_t, gi)
                 wgt = ok[None, :].astype(jnp.float32)
                 if seen is not None:
                     wgt = wgt * seen_next[gdefs[gi][0]]
                 else:
                     wgt = jnp.broadcast_to(wgt, y.shape)
                 if coefs is not None:
-                    cf = coefs[gi]
-                    res = y - cf[:, -1:]
-                    for k, col in enumerate(cols):
-                        res = res - cf[:, k:k + 1] * col
+                    res = y - jnp.einsum("mk,mkc->mc", coefs[gi], z)
                     wgt = wgt * jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(res), 1e-12))
-                wcols = [wgt * col for col in cols]
-                kc = len(cols)
-                out.append((pairs + jnp.stack([jnp.sum(wcols[a] * cols[b], 1) for a in range(kc) for b in range(a, kc)]),
-                            lin + jnp.stack([wc.sum(1) for wc in wcols]), s0 + wgt.sum(1),
-                            rhs + jnp.stack([jnp.sum(wc * y, 1) for wc in wcols]), rhs1 + jnp.sum(wgt * y, 1)))
+                zw = z * wgt[:, None, :]
+                out.append((gram + jnp.einsum("mic,mjc->mij", zw, z), rhs + jnp.einsum("mic,mc->mi", zw, y)))
             return tuple(out)
 
-        init = []
-        for g in gdefs:
-            m, kc = g[0].shape[0], g[3] + n_extra + 1
-            init.append((jnp.zeros((kc * (kc + 1) // 2, m)), jnp.zeros((kc, m)), jnp.zeros((m,)), jnp.zeros((kc, m)),
-                         jnp.zeros((m,))))
-        return [_gram(*sums) for sums in jax.lax.fori_loop(0, n_blocks, body, tuple(init))]
+        init = tuple((jnp.zeros((g[0].shape[0], g[3] + n_extra + 2, g[3] + n_extra + 2)),
+                      jnp.zeros((g[0].shape[0], g[3] + n_extra + 2))) for g in gdefs)
+        return jax.lax.fori_loop(0, n_blocks, body, init)
 
     def valid_columns(gi):
         rows_a, _, gnbm, _ = gdefs[gi]
@@ -272,23 +261,6 @@ def _fit_compiled(x, mask, nb, nbm, huber, *, groups, lags, use_mean, ridge, chu
     counts = [gram[:, -1, -1] for gram, _ in sums]  # unweighted transitions per segment
     return _assemble(coefs, counts, shift, nb, nbm, gdefs, [valid_columns(gi) for gi in range(len(gdefs))], lags,
                      use_mean)
-
-
-def _gram(pairs, lin, s0, rhs, rhs1):
-    """Normal equations ``gram (m, K, K)``, ``rhs (m, K)`` of columns ``[cols..., 1]`` from the sums of
-    :func:`_fit_compiled`'s blocks: ``pairs (kc(kc+1)/2, m)`` (upper triangle, row major), ``lin (kc, m)``,
-    ``s0 (m,)``, ``rhs (kc, m)``, ``rhs1 (m,)``."""
-    kc = lin.shape[0]
-    full = [[None] * (kc + 1) for _ in range(kc + 1)]
-    p = 0
-    for a in range(kc):
-        for b in range(a, kc):
-            full[a][b] = full[b][a] = pairs[p]
-            p += 1
-        full[a][kc] = full[kc][a] = lin[a]
-    full[kc][kc] = s0
-    gram = jnp.transpose(jnp.stack([jnp.stack(row) for row in full]), (2, 0, 1))
-    return gram, jnp.concatenate([rhs, rhs1[None]], axis=0).T
 
 
 def _assemble(coefs, counts, shift, nb, nbm, gdefs, valid_cols, lags, use_mean) -> ContextParams:

@@ -144,6 +144,20 @@ class _CandidateSpec(NamedTuple):
     lags: tuple[int, ...]  # context lags
     scored: bool  # validation windows given: each candidate scored in its own fitting call
 
+    def for_candidate(self, name: str) -> "_CandidateSpec":
+        """This spec with the options ``name`` does not read reset, so that one candidate's
+        compiled call is shared by every set of candidates it is fitted among."""
+        uses_context = name in ("context", "context_huber")
+        return self._replace(
+            width=0 if uses_context else self.width,
+            buckets=() if uses_context else self.buckets,
+            names=(),
+            observed_robust=self.observed_robust and name == "observed",
+            iterations=self.iterations if name in ("observed", "context_huber") else 0,
+            context_groups=self.context_groups if uses_context else (),
+            lags=self.lags if uses_context else (),
+        )
+
 
 @functools.lru_cache(maxsize=16)
 def _jitted_candidate(spec: _CandidateSpec, name: str) -> Callable:
@@ -348,7 +362,7 @@ class PropagationForecaster:
                         and self._context_fits(None, train.inputs.shape[1], val.inputs.shape[1]))
         names: tuple[str, ...] = ("filled", "observed") if self.select_on_val else ("observed",)
         e = train.graph.n_segments
-        nb = nbm = jnp.zeros((e, 1), jnp.int32)
+        nb, nbm = jnp.zeros((e, 1), jnp.int32), jnp.zeros((e, 1), bool)  # unread without context
         groups: tuple = ()
         lags: tuple[int, ...] = ()
         if with_context:
@@ -370,7 +384,7 @@ class PropagationForecaster:
         # Dispatched before the first result is read, the heaviest first: XLA runs them while Python
         # traces the next.
         order = sorted(names, key=("observed", "context_huber", "context", "filled").index)
-        results = {name: _jitted_candidate(spec, name)(*args) for name in order}
+        results = {name: _jitted_candidate(spec.for_candidate(name), name)(*args) for name in order}
         params_by = {name: results[name][0] for name in names}
         sums = {name: results[name][1] for name in names if results[name][1] is not None}
         fitted = {name: FittedPropagation(p, train.graph) for name, p in params_by.items()}

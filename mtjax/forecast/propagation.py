@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtjax.files import atomic_write
-from mtjax.forecast.linsolve import lu_solve_batched
+from mtjax.forecast.linsolve import huber_threshold, lu_solve_batched
 from mtjax.graph import RoadGraph, max_degree, padded_neighbours
 
 __all__ = ["PropagationParams", "degree_buckets", "fit", "predict", "rollout", "rollout_many", "arc_weights", "save", "load"]
@@ -229,27 +229,11 @@ def fit(
         raise ValueError(f"buckets must hold {w + 1} counts summing to {n} segments, got {tuple(buckets)}")
     m = None if mask is None else jnp.broadcast_to(jnp.asarray(mask, bool), (r, t, n))
     robust = huber is not None
-    delta = _huber_threshold(huber)
+    delta = huber_threshold(huber)
     # One compiled call (inlined under an outer jit): called eagerly, the op-by-op setup took ~16 s.
     return _fit_compiled(graph, x, m, delta, self_loop=bool(self_loop), ridge=float(ridge), width=w, chunk=int(chunk),
                          observed_inputs=bool(observed_inputs), robust=robust, iterations=int(iterations),
                          buckets=tuple(int(b) for b in buckets))
-
-
-def _huber_threshold(huber: float | jax.Array | None) -> jnp.ndarray:
-    """``()`` float32 threshold, an argument of the compiled fit rather than a static one: a threshold
-    taken from the data's spread would otherwise compile the fit again for every dataset.
-
-    Raises:
-      ValueError: a concrete threshold that is not a positive finite number.
-    """
-    if huber is None:
-        return jnp.zeros((), jnp.float32)
-    if not isinstance(huber, jax.core.Tracer):
-        value = np.asarray(huber, dtype=np.float64)
-        if value.shape != () or not np.isfinite(value) or value <= 0:
-            raise ValueError(f"huber must be a positive finite number or None, got {huber!r}")
-    return jnp.asarray(huber, jnp.float32)
 
 
 @functools.partial(jax.jit, static_argnames=("self_loop", "ridge", "width", "chunk", "observed_inputs", "robust",
