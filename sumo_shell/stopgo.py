@@ -154,7 +154,9 @@ class StopGoController:
 
     def _decide(self, out: ActionList, dt: float, snap, appr, inner, occupied, rows) -> set[int]:
         n = rows.size
-        size = max(32, 1 << (n - 1).bit_length())
+        # One padded size for nearly every step: each new size is another trace and lowering of the
+        # policy (~0.8 s a size per process); 128 rows cost about what 32 do.
+        size = max(128, 1 << (n - 1).bit_length())
         pad = size - n
 
         def padded(a, dtype):
@@ -171,7 +173,7 @@ class StopGoController:
         self._key, *policy_out = self._policy(
             self.params, self._key, traffic, ej, ed, dist, mask, self._conflicts, occupied, np.float32(self.epsilon)
         )
-        obs, action, executed, conflicted, reward = (np.asarray(x)[:n] for x in policy_out)
+        obs, action, executed, conflicted, reward = (x[:n] for x in jax.device_get(policy_out))
         c = self.counts
         c["decisions"] += n
         c["go"] += int((action == rw.GO).sum())
@@ -214,10 +216,12 @@ class StopGoController:
         """Ends the commitment of granted RVs that crossed (now heading elsewhere) or left."""
         if not self._committed:
             return
-        row_of = {int(v): k for k, v in enumerate(snap.vid.tolist())}
-        for vid, (j, d, since) in list(self._committed.items()):
-            k = row_of.get(vid)
-            if k is None:
+        vids = np.fromiter(self._committed, np.int64, count=len(self._committed))
+        row_of = np.full(max(int(vids.max()), int(snap.vid.max(initial=-1))) + 1, -1, np.int64)
+        row_of[snap.vid] = np.arange(snap.vid.size)  # only the committed RVs are looked up
+        for vid, k in zip(vids.tolist(), row_of[vids].tolist()):
+            j, d, since = self._committed[vid]
+            if k < 0:
                 del self._committed[vid]
             elif snap.segment[k] >= 0 and (appr.junction[k] != j or appr.direction[k] != d):
                 del self._committed[vid]  # crossed: heading for another junction now
