@@ -137,7 +137,6 @@ class _CandidateSpec(NamedTuple):
 
     width: int  # predecessor-table width
     buckets: tuple[int, ...]  # propagation.degree_buckets of the graph
-    names: tuple[str, ...]  # candidates, in order: filled / observed / context / context_huber
     observed_robust: bool  # `observed` with a Huber loss
     iterations: int  # reweighting passes of the Huber fits
     context_groups: tuple  # context._checked's static neighbour groups (() without context)
@@ -151,7 +150,6 @@ class _CandidateSpec(NamedTuple):
         return self._replace(
             width=0 if uses_context else self.width,
             buckets=() if uses_context else self.buckets,
-            names=(),
             observed_robust=self.observed_robust and name == "observed",
             iterations=self.iterations if name in ("observed", "context_huber") else 0,
             context_groups=self.context_groups if uses_context else (),
@@ -377,7 +375,7 @@ class PropagationForecaster:
             windows = _validation_windows(val, self.val_horizon, context)
         hist, truth, mask = windows if windows is not None else (np.zeros((0, 1, e), np.float32),) * 2 + (
             np.zeros((0, 1, e), bool),)
-        spec = _CandidateSpec(width, buckets, names, huber is not None, int(self.iterations), groups, lags,
+        spec = _CandidateSpec(width, buckets, huber is not None, int(self.iterations), groups, lags,
                               windows is not None)
         args = (train.graph, x, jnp.asarray(seen), 0.0 if huber is None else huber, nb, nbm,
                 0.0 if c_huber is None else c_huber, hist, truth, mask)
