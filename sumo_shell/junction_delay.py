@@ -42,7 +42,7 @@ class JunctionDelay:
         inner = inner_vehicles(snap, self.tables)
         stuck = halted[inner.row] if inner.row.size else np.zeros(0, bool)
         np.add.at(self.delay, inner.junction[stuck], dt)
-        self.lookahead.forget_absent(set(snap.vid.tolist()))
+        self.lookahead.forget_absent(snap.vid)
         return NO_ACTIONS
 
     def stats(self) -> dict:

@@ -17,6 +17,7 @@ junction with their fraction along the internal path).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import chain
 from typing import NamedTuple
 
 import numpy as np
@@ -165,6 +166,11 @@ class Approaches(NamedTuple):
 class RouteLookahead:
     """Tracks each vehicle's position on its route and its next controlled junction.
 
+    Each route's table (per route position: next junction, movement, metres to its line) is built
+    once per route read and kept in one flat pool, so the per-step advance of the vehicles that
+    moved onto a new segment is a few numpy gathers; only a vehicle that needs its route read
+    (new, or given a new route) or that is not on its next route position takes a Python path.
+
     Args:
       tables: the junction tables; network: segment lengths.
       reach_m: junctions farther than this along the route are ignored.
@@ -180,8 +186,15 @@ class RouteLookahead:
         self.length = np.asarray(network.graph.length, np.float32)
         self.reach_m = reach_m
         self.through_internal = through_internal
-        self._routes: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]] = {}
-        self._ptr: dict[int, int] = {}
+        e = self._n_segments = int(self.length.size)
+        moves = sorted((a * e + b, jd) for (a, b), jd in tables.pair_move.items())
+        self._move_codes = np.asarray([c for c, _ in moves], np.int64)  # sorted (from * E + to) codes
+        self._move_j = np.asarray([jd[0] for _, jd in moves], np.int32)
+        self._move_d = np.asarray([jd[1] for _, jd in moves], np.int32)
+        cross = sorted((a * e + b, m) for (a, b), m in tables.crossing_m.items())
+        self._cross_codes = np.asarray([c for c, _ in cross], np.int64)
+        self._cross_m = np.asarray([m for _, m in cross], np.float64)
+        self._pool = _RoutePool()
         size = 0
         self._version = np.zeros(size, np.int32)  # per vid: the route version last seen
         self._seg = np.full(size, -2, np.int32)  # per vid: segment the cached values belong to
@@ -191,6 +204,8 @@ class RouteLookahead:
         self._key = np.full(size, -1, np.int32)  # junction * 8 + direction being approached
         self._wait = np.zeros(size, np.float32)
         self._dist = np.full(size, _FAR, np.float32)  # last distance to the line
+        self._route_version = np.full(size, -1, np.int32)  # per vid: version of the pooled route (-1: none)
+        self._ptr = np.zeros(size, np.int64)  # per vid: position on the pooled route
 
     def _grow(self, need: int) -> None:
         have = self._seg.size
@@ -205,49 +220,73 @@ class RouteLookahead:
         self._wait = np.pad(self._wait, (0, extra))
         self._dist = np.pad(self._dist, (0, extra), constant_values=_FAR)
         self._version = np.pad(self._version, (0, extra))
+        self._route_version = np.pad(self._route_version, (0, extra), constant_values=-1)
+        self._ptr = np.pad(self._ptr, (0, extra))
+        self._pool.grow(self._seg.size)
 
-    def _route_table(self, route: list[int]):
-        """Per route position: next junction, direction and metres from the position's end to its line."""
-        n = len(route)
+    def _route_tables(self, routes: list[list[int]]):
+        """The tables of several routes at once, laid end to end: ``(seg, j, d, extra)``, each ``(sum n,)``.
+
+        A position's line is that of the first junction movement at or after it on its route; the
+        metres are the segments and junction crossings driven to reach it. A segment not in the
+        network (-1) ends the look-ahead, as the route's end does; farther than ``reach_m``: none.
+        """
+        sizes = np.fromiter(map(len, routes), np.int64, count=len(routes))
+        r = np.fromiter(chain.from_iterable(routes), np.int64, count=int(sizes.sum()))
+        n = r.size
         nj = np.full(n, -1, np.int32)
         nd = np.full(n, -1, np.int32)
         extra = np.full(n, _FAR, np.float32)
-        nxt_j, nxt_d, nxt_extra = -1, -1, _FAR
-        for i in range(n - 1, -1, -1):
-            hit = self.tables.pair_move.get((route[i], route[i + 1])) if i + 1 < n else None
-            if hit is not None:
-                nxt_j, nxt_d, nxt_extra = hit[0], hit[1], np.float32(0.0)
-            elif i + 1 < n and route[i + 1] >= 0:
-                inside = self.tables.crossing_m.get((route[i], route[i + 1]), 0.0)
-                nxt_extra = np.float32(nxt_extra + self.length[route[i + 1]] + inside)
-            else:
-                nxt_j, nxt_d, nxt_extra = -1, -1, _FAR
-            if nxt_extra <= self.reach_m:
-                nj[i], nd[i], extra[i] = nxt_j, nxt_d, nxt_extra
-        return np.asarray(route, np.int32), nj, nd, extra
+        if n == 0:
+            return r.astype(np.int32), nj, nd, extra
+        nxt = np.append(r[1:], -1)  # the segment after each position, -1 past its route's end
+        nxt[np.cumsum(sizes)[sizes > 0] - 1] = -1
+        ends = nxt < 0  # nothing known beyond
+        code = np.where(ends, -1, r * self._n_segments + nxt)
+        is_move, move = _lookup(self._move_codes, code)
+        _, cross = _lookup(self._cross_codes, code)
+        step = np.where(ends | is_move, 0.0, self.length[np.maximum(nxt, 0)] + np.where(cross >= 0, self._cross_m[cross], 0.0))
+        reset = is_move | ends  # where the distance to the next line restarts: 0 at a movement, none past the end
+        at = np.arange(n)
+        k = np.minimum.accumulate(np.where(reset, at, n)[::-1])[::-1]  # nearest reset at or after: on the same route
+        after = np.append(np.cumsum(step[::-1])[::-1], 0.0)  # metres from each position on, to the last route's end
+        metres = np.where(is_move[k], after[at] - after[k], np.inf)
+        keep = metres <= self.reach_m
+        hit = move[k[keep]]
+        nj[keep], nd[keep], extra[keep] = self._move_j[hit], self._move_d[hit], metres[keep]
+        return r.astype(np.int32), nj, nd, extra
 
-    def _refresh(self, state: StateView, vid: int, seg: int, version: int) -> None:
-        cached = self._routes.get(vid)
-        if cached is None or cached[4] != version:
-            idx, route = state.routes.route(vid)
-            cached = (*self._route_table(route), version)
-            self._routes[vid] = cached
-            self._ptr[vid] = max(int(idx), 0)
-        segs, nj, nd, extra, _ = cached
-        start = self._ptr.get(vid, 0)
+    def _advance(self, state: StateView, vid: np.ndarray, seg: np.ndarray, version: np.ndarray) -> None:
+        """Places vehicles ``vid`` that moved onto segment ``seg`` (or were rerouted) on their routes.
+
+        A route is read (and its table pooled) when the vehicle has none or a newer version; then the
+        vehicle's position is the first match of ``seg`` at or after its last one: its last or next
+        position (numpy), or found by a search of the rest of the route (Python, rare). A segment not
+        on the route leaves no junction ahead.
+        """
+        pool = self._pool
+        read = np.flatnonzero((pool.off[vid] < 0) | (self._route_version[vid] != version))
+        if read.size:
+            readers = vid[read]
+            places, routes = zip(*map(state.routes.route, readers.tolist()))
+            pool.put(readers, np.fromiter(map(len, routes), np.int64, count=read.size), *self._route_tables(routes))
+            self._route_version[readers] = version[read]
+            self._ptr[readers] = np.maximum(np.asarray(places, np.int64), 0)
+        off, n, start = pool.off[vid], pool.n[vid], self._ptr[vid]
+        last = max(pool.used - 1, 0)
+        here = (start < n) & (pool.seg[np.minimum(off + start, last)] == seg)
+        found = here | ((start + 1 < n) & (pool.seg[np.minimum(off + start + 1, last)] == seg))
+        pos = np.where(here, start, start + 1)
+        for k in np.flatnonzero(~found).tolist():  # not at its last or next position: search the rest
+            hits = np.flatnonzero(pool.seg[off[k] + start[k] : off[k] + n[k]] == seg[k])
+            if hits.size:
+                pos[k], found[k] = start[k] + int(hits[0]), True
         self._seg[vid] = seg
-        if start < segs.size and segs[start] == seg:  # the first match at or after ``start``: usually here
-            p = start
-        elif start + 1 < segs.size and segs[start + 1] == seg:  # or the next one
-            p = start + 1
-        else:
-            hits = np.flatnonzero(segs[start:] == seg)
-            if hits.size == 0:
-                self._j[vid], self._d[vid], self._extra[vid] = -1, -1, _FAR
-                return
-            p = start + int(hits[0])
-        self._ptr[vid] = p
-        self._j[vid], self._d[vid], self._extra[vid] = nj[p], nd[p], extra[p]
+        v, at = vid[found], off[found] + pos[found]
+        self._ptr[v] = pos[found]
+        self._j[v], self._d[v], self._extra[v] = pool.j[at], pool.d[at], pool.extra[at]
+        lost = vid[~found]
+        self._j[lost], self._d[lost], self._extra[lost] = -1, -1, _FAR
 
     def update(self, state: StateView, snap: Snapshot) -> Approaches:
         """Advances every vehicle's route position to this snapshot; needs ``snap.lane_pos``."""
@@ -258,9 +297,9 @@ class RouteLookahead:
         version = state.routes.versions(vid)
         rerouted = version != self._version[vid]  # given a new route since the last step: read it again
         self._version[vid] = version
-        stale = on_road & ((self._seg[vid] != seg) | rerouted)
-        for k in np.flatnonzero(stale).tolist():
-            self._refresh(state, int(vid[k]), int(seg[k]), int(version[k]))
+        stale = np.flatnonzero(on_road & ((self._seg[vid] != seg) | rerouted))
+        if stale.size:
+            self._advance(state, vid[stale], seg[stale], version[stale])
         # on an internal lane: no junction, or (through_internal) the one ahead, dead-reckoned
         carried = ~on_road & self.through_internal & (self._dist[vid] < _FAR)
         j = np.where(on_road | carried, self._j[vid], -1).astype(np.int32)
@@ -281,16 +320,97 @@ class RouteLookahead:
         wait = np.where(j >= 0, self._wait[vid], 0.0).astype(np.float32)
         return Approaches(j, d, dist, wait)
 
-    def forget_absent(self, present: set[int]) -> None:
-        """Drops cached routes of vehicles not in ``present`` (they left the network)."""
-        for v in [v for v in self._routes if v not in present]:
-            del self._routes[v]
-            self._ptr.pop(v, None)
+    def forget_absent(self, present: np.ndarray | set[int]) -> None:
+        """Drops the pooled routes of vehicles not in ``present`` (vehicle indices: they left the network)."""
+        vids = present if isinstance(present, np.ndarray) else np.fromiter(present, np.int64, count=len(present))
+        held = self._pool.off >= 0
+        held[vids[vids < held.size]] = False
+        self._pool.drop(np.flatnonzero(held))
+
+
+def _lookup(sorted_codes: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(found (n,) bool, index (n,) int64)`` of ``codes`` in ``sorted_codes`` (index -1 where not found)."""
+    if sorted_codes.size == 0:
+        return np.zeros(codes.shape, bool), np.full(codes.shape, -1, np.int64)
+    pos = np.minimum(np.searchsorted(sorted_codes, codes), sorted_codes.size - 1)
+    found = sorted_codes[pos] == codes
+    return found, np.where(found, pos, -1)
+
+
+class _RoutePool:
+    """Route tables of many vehicles in flat arrays: vehicle ``v``'s positions are ``[off[v], off[v] + n[v])``
+    of ``seg`` (segment), ``j`` / ``d`` (next junction and movement, -1: none within reach) and ``extra``
+    (metres from the position's end to that line). Dropped routes leave holes, squeezed out once they
+    outnumber the held positions."""
+
+    squeeze_above = 65536  # positions written before holes are squeezed out
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self.off = np.full(0, -1, np.int64)  # per vid, -1: no route held
+        self.n = np.zeros(0, np.int64)
+        self.seg = np.zeros(capacity, np.int32)
+        self.j = np.zeros(capacity, np.int32)
+        self.d = np.zeros(capacity, np.int32)
+        self.extra = np.zeros(capacity, np.float32)
+        self.used = 0  # positions written (held or dropped)
+        self.held = 0  # positions of held routes
+
+    def grow(self, vehicles: int) -> None:
+        if self.off.size < vehicles:
+            self.off = np.pad(self.off, (0, vehicles - self.off.size), constant_values=-1)
+            self.n = np.pad(self.n, (0, vehicles - self.n.size))
+
+    def put(self, vids: np.ndarray, sizes: np.ndarray, seg: np.ndarray, j: np.ndarray, d: np.ndarray,
+            extra: np.ndarray) -> None:
+        """Holds the route tables of ``vids`` (distinct; replacing those they held), laid end to end in
+        ``seg`` / ``j`` / ``d`` / ``extra`` with ``sizes`` positions each."""
+        k = seg.size
+        if self.used + k > self.seg.size:
+            self._resize(max(2 * self.seg.size, self.used + k))
+        self.held -= int(self.n[vids].sum())  # 0 where none was held
+        a = self.used
+        self.seg[a : a + k], self.j[a : a + k], self.d[a : a + k], self.extra[a : a + k] = seg, j, d, extra
+        self.off[vids] = a + np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        self.n[vids] = sizes
+        self.used += k
+        self.held += k
+
+    def drop(self, vids: np.ndarray) -> None:
+        """Forgets the routes of ``vids`` (each holding one)."""
+        if vids.size:
+            self.held -= int(self.n[vids].sum())
+            self.off[vids], self.n[vids] = -1, 0
+        if self.used > self.squeeze_above and self.used > 2 * self.held:
+            self._squeeze()
+
+    def _resize(self, capacity: int) -> None:
+        for name in ("seg", "j", "d", "extra"):
+            old = getattr(self, name)
+            new = np.zeros(capacity, old.dtype)
+            new[: self.used] = old[: self.used]
+            setattr(self, name, new)
+
+    def _squeeze(self) -> None:
+        live = np.flatnonzero(self.off >= 0)
+        n = self.n[live]
+        new_off = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64) if live.size else np.zeros(0, np.int64)
+        src = np.repeat(self.off[live] - new_off, n) + np.arange(int(n.sum()))
+        for name in ("seg", "j", "d", "extra"):
+            arr = getattr(self, name)
+            arr[: src.size] = arr[src]  # the gather copies before the write
+        self.off[live] = new_off
+        self.used = self.held = int(src.size)
 
 
 def ids_in(vids: np.ndarray, ids) -> np.ndarray:
-    """``(R,) bool``: each of ``vids`` is one of ``ids`` (a dict's keys or a set of vehicle indices)."""
-    return np.isin(vids, np.fromiter(ids, np.int64, count=len(ids)))
+    """``(R,) bool``: each of ``vids`` (vehicle indices, >= 0) is one of ``ids`` (a dict's keys or a set of them)."""
+    vids = np.asarray(vids, np.int64)
+    if not len(ids) or not vids.size:
+        return np.zeros(vids.shape, bool)
+    keys = np.fromiter(ids, np.int64, count=len(ids))
+    table = np.zeros(max(int(vids.max()), int(keys.max())) + 1, bool)  # a lookup table: cheaper than np.isin's sort
+    table[keys] = True
+    return table[vids]
 
 
 def hold_speeds(dist_m: np.ndarray, dt: float, *, margin_m: float, comfort_decel: float, speed: np.ndarray | None = None) -> np.ndarray:

@@ -356,7 +356,7 @@ class PhaseController:
         beyond = np.setdiff1d(np.flatnonzero(holdable), cand)
         self._act(out, dt, snap, rows, jn, grp, dist, served, granted, cand, ok, step.stop_m, step.present, beyond)
         self._yield_inside(out, step)
-        self.lookahead.forget_absent(step.present)
+        self.lookahead.forget_absent(step.snap.vid)
         self.decide_s += time.perf_counter() - t0
         return out.build()
 

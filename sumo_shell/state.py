@@ -126,7 +126,7 @@ class RouteBook:
         hit = self._routes.get(vid)
         if hit is None or hit[0] != version or not self.cache:
             self.reads += 1
-            hit = (version, [self._edge_index.get(e, -1) for e in self._veh.getRoute(name)])
+            hit = (version, list(map(self._edge_index.get, self._veh.getRoute(name), repeat(-1))))
             self._routes[vid] = hit
         return int(self._veh.getRouteIndex(name)), hit[1]
 

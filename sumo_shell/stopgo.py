@@ -100,7 +100,7 @@ class StopGoController:
         self.network = network
         self.tables = junction_tables(layout, network)
         self.lookahead = RouteLookahead(self.tables, network, reach_m=max(config.queue_zone_m, config.control_zone_m) + 50.0)
-        self.params = params
+        self.params = jax.device_put(params)  # on the device once, not copied in every step's call
         self.config = config
         self.obs_config = obs_config
         self.epsilon = float(epsilon)
@@ -125,7 +125,6 @@ class StopGoController:
         self._count_collisions(state)
         appr = self.lookahead.update(state, snap)
         inner = inner_vehicles(snap, self.tables)
-        present = set(snap.vid.tolist())
         self._release_passed(snap, appr)
         out = ActionList()
 
@@ -146,9 +145,12 @@ class StopGoController:
             if v not in decided_vids:
                 obs, a, r = self._pending.pop(v)
                 self._emit(obs, a, r, obs, True)
-        for v in [v for v in self._held if v not in decided_vids]:
-            self._release(out, v, present)
-        self.lookahead.forget_absent(present)
+        undecided = [v for v in self._held if v not in decided_vids]
+        if undecided:
+            present = set(snap.vid[ids_in(snap.vid, undecided)].tolist())
+            for v in undecided:
+                self._release(out, v, present)
+        self.lookahead.forget_absent(snap.vid)
         self.decide_s += time.perf_counter() - t0
         return out.build()
 
