@@ -337,7 +337,7 @@ class PhaseController:
         cand = cand[order]
         n_rows = rows.size
         exit_free = self._exit_free(snap, jn, grp)
-        at_stop = np.isin(snap.vid[rows], list(self._at_stop))  # (R,) slowed for an internal stop last step
+        at_stop = ids_in(snap.vid[rows], self._at_stop)  # (R,) slowed for an internal stop last step
         veh = rs.Vehicles(
             _pad(jn, pad, -1), _pad(grp, pad, -1), _pad(dist, pad, 1e6), _pad(speed, pad, 0.0),
             _pad(self.vmax[jn, grp] if n_rows else np.zeros(0, np.float32), pad, 0.0),
@@ -391,15 +391,15 @@ class PhaseController:
                 self._held.discard(vid)
                 c["released_unstoppable"] += 1
         out.mode(revoked, SPEED_MODE_DEFAULT)
-        for r in beyond.tolist():  # holdable RVs before their zone: the braking curve as a speed cap
-            vid = int(snap.vid[rows[r]])
-            hold_vids.append(vid)
-            hold_rows.append(r)
-            self._held.add(vid)
+        if beyond.size:  # holdable RVs before their zone: the braking curve as a speed cap
+            beyond_vids = snap.vid[rows[beyond]].tolist()
+            hold_vids.extend(beyond_vids)
+            hold_rows.extend(beyond.tolist())
+            self._held.update(beyond_vids)
         hold = np.asarray(hold_rows, np.int64)
         cfg = self.config  # the braking curve, or the constant deceleration that still stops above it
         speeds = hold_speeds(dist[hold], dt, margin_m=cfg.stop_margin_m, comfort_decel=cfg.comfort_decel, speed=snap.speed[rows[hold]])
-        decided = {int(snap.vid[rows[r]]) for r in np.concatenate([cand, beyond]).tolist()}
+        decided = set(snap.vid[rows[np.concatenate([cand, beyond]).astype(np.int64)]].tolist())
         for v in [v for v in self._held if v not in decided]:  # left the zone
             self._held.discard(v)
             if v in present:
@@ -434,6 +434,10 @@ class PhaseController:
         ready_lanes[-1] = False
         row_of = dict(zip(snap.vid[rows].tolist(), range(rows.size)))
         moving = step.speed >= 0.5
+        # rows by internal lane, for one lookup per granted RV: lane n_lanes is the foe tables' padding, rows on
+        # no internal lane read the slot past it (never a foe)
+        lane_slot = np.where(lane >= 0, lane, stops.n_lanes + 1)
+        others = np.ones(rows.size, bool)
         slowed, speeds = [], []
         for vid in sorted(self._granted):
             r = row_of.get(vid)
@@ -451,7 +455,11 @@ class PhaseController:
                 d = float(stops.stop_m[here] - snap.lane_pos[rows[r]])
             if foes.size == 0:
                 continue
-            threat = self._blocked(step, r, np.flatnonzero(np.isin(lane, foes) & (np.arange(rows.size) != r)), moving)
+            is_foe = np.zeros(stops.n_lanes + 2, bool)
+            is_foe[foes] = True
+            others[r] = False
+            threat = self._blocked(step, r, np.flatnonzero(is_foe[lane_slot] & others), moving)
+            others[r] = True
             threat = threat or not self._recheck.get(vid, True)
             if step.approaching[r]:
                 threat = threat or bool(ready_lanes[foes].any())
@@ -547,12 +555,13 @@ class PhaseController:
         """Ends the reservations of granted RVs that crossed (or left, or timed out)."""
         if not self._granted:
             return
-        row_of = dict(zip(snap.vid.tolist(), range(snap.vid.size)))
+        granted = np.fromiter(self._granted, np.int64, count=len(self._granted))
+        row_of = np.full(max(int(granted.max()), int(snap.vid.max(initial=-1))) + 1, -1, np.int64)
+        row_of[snap.vid] = np.arange(snap.vid.size)  # only the granted RVs are looked up
         inside = {int(snap.vid[r]): (int(j), int(g)) for r, j, g in zip(inner.row.tolist(), inner.junction, inner.direction)}
         done = []
-        for vid, (j, g, since) in self._granted.items():
-            k = row_of.get(vid)
-            if k is None:
+        for (vid, (j, g, since)), k in zip(self._granted.items(), row_of[granted].tolist()):
+            if k < 0:
                 done.append(vid)
                 continue
             if vid in inside:
