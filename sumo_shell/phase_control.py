@@ -346,7 +346,7 @@ class PhaseController:
         )  # fmt: skip
         ok = np.zeros(0, bool)
         if cand.size:
-            c_size = bucket_size(cand.size, 16)
+            c_size = bucket_size(cand.size, 64)  # padding costs no iterations (reservation.grant stops at the last)
             c_row = _pad(cand.astype(np.int32), c_size - cand.size, 0)
             c_mask = np.arange(c_size) < cand.size
             ok_all, blocker = self._grant(self.links, veh, c_row, c_mask, _pad(exit_free, pad, False))

@@ -228,6 +228,16 @@ def grant(tables: LinkTables, veh: Vehicles, cand_row, cand_mask, exit_free, par
         granted_now = granted_now.at[e].set(granted_now[e] | ok)
         return granted_now, (ok, blocker)
 
-    start = veh.granted & valid
-    _, (ok, blocker) = jax.lax.scan(one, start, (jnp.asarray(cand_row, jnp.int32), jnp.asarray(cand_mask, bool)))
+    cand_row, cand_mask = jnp.asarray(cand_row, jnp.int32), jnp.asarray(cand_mask, bool)
+    # Only up to the last real candidate: the padding after it is never granted and blocks nothing, so its
+    # iterations are skipped (the host pads candidates to a size class; about half of them were padding).
+    n_real = jnp.max(jnp.where(cand_mask, jnp.arange(cand_mask.shape[0]) + 1, 0))
+
+    def body(i, carry):
+        granted_now, ok, blocker = carry
+        granted_now, (ok_i, blocker_i) = one(granted_now, (cand_row[i], cand_mask[i]))
+        return granted_now, ok.at[i].set(ok_i), blocker.at[i].set(blocker_i)
+
+    init = (veh.granted & valid, jnp.zeros(cand_mask.shape, bool), jnp.full(cand_mask.shape, -1, jnp.int32))
+    _, ok, blocker = jax.lax.fori_loop(0, n_real, body, init)
     return ok, blocker
