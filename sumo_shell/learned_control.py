@@ -50,7 +50,7 @@ class V2Observer:
         """``(len(rows), v2_dim) float32`` for ``rows`` (indices into ``step.rows``)."""
         ctrl, snap = self.ctrl, step.snap
         n, a = step.rows.size, rows.size
-        size, a_size = bucket_size(n, 64), bucket_size(a, 16)
+        size, a_size = bucket_size(n, 64), bucket_size(a, _AGENT_ROWS)
         on = snap.segment >= 0
         per_seg = np.bincount(snap.segment[on], minlength=self._capacity_m.size)
         exit_seg = ctrl.exit_segment[step.jn[rows], step.grp[rows]]
@@ -76,6 +76,11 @@ def _greedy_actions(hidden: tuple[int, ...]):
     return jax.jit(lambda p, o: net.apply(p, o).argmax(-1))
 
 
+# Agents are padded to at least this many rows: each row count class is another compile of the observation and
+# of the policy (16, 32 and 64 were three per process), and the policy's rows are independent.
+_AGENT_ROWS = 64
+
+
 def _pad(x: np.ndarray, size: int, value) -> np.ndarray:
     x = np.asarray(x)
     return np.concatenate([x, np.full(size - x.size, value, x.dtype)]) if size > x.size else x
@@ -98,6 +103,7 @@ class LearnedController:
         self.ctrl = PhaseController(network, layout, yields_by_rules=yields_by_rules)
         self.observer = V2Observer(self.ctrl, policy.obs)
         self.policy = policy
+        self._params = jax.device_put(policy.params)  # on the device once, not copied in every step's call
         self._greedy = _greedy_actions(tuple(policy.dqn.hidden))
         self.halt = policy.meta.get("stop", "yield") == "halt"
         self.counts = {"policy_decisions": 0, "policy_go": 0}
@@ -110,9 +116,9 @@ class LearnedController:
             return self.ctrl.act(step)
         t0 = time.perf_counter()
         obs = self.observer(step, agents)
-        size = bucket_size(agents.size, 16)
+        size = bucket_size(agents.size, _AGENT_ROWS)
         padded = np.concatenate([obs, np.zeros((size - agents.size, obs.shape[1]), np.float32)]) if size > agents.size else obs
-        go = np.asarray(self._greedy(self.policy.params, padded))[: agents.size] == 1
+        go = np.asarray(self._greedy(self._params, padded))[: agents.size] == 1
         self.counts["policy_decisions"] += int(agents.size)
         self.counts["policy_go"] += int(go.sum())
         self.policy_s += time.perf_counter() - t0
