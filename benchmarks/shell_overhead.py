@@ -25,7 +25,7 @@ from pathlib import Path
 
 from sumo_shell.network import load_network
 from sumo_shell.session import SessionConfig, SumoSession
-from sumo_shell.tools import binary
+from sumo_shell.tools import binary, sumo_versions
 
 REPO = Path(__file__).resolve().parents[1]
 COLORADO = REPO.parent / "shared" / "data" / "colorado_springs"
@@ -70,6 +70,11 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(f).exists():
             sys.stderr.write(f"benchmarks.shell_overhead: error: file not found: {f}\n")
             return 2
+    versions = sumo_versions()
+    if not versions.match:  # the ratios would compare two SUMO releases, not the shell's cost
+        sys.stderr.write(f"benchmarks.shell_overhead: error: libsumo is SUMO {versions.libsumo}, the sumo binary "
+                         f"{versions.tools}; install one release of both (pip install eclipse-sumo=={versions.libsumo})\n")
+        return 2
     net = load_network(args.net)
     base = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0)
     sub = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0, reader="subscriptions")
@@ -99,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         "net": args.net,
         "steps": args.steps,
         "repeats": args.repeats,
+        "sumo": versions.libsumo,
         "vehicle_steps_read": seen,
         "bare_s": round(med["bare"], 4),
         "libsumo_s": round(med["libsumo"], 4),
@@ -117,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         "lane_pos_over_bare_cpu": round(mcpu["snapshot_lane_pos"] / mcpu["bare"], 3),
         "subscriptions_over_getters_cpu": round(mcpu["snapshot_subscriptions"] / mcpu["snapshot"], 3),
     }
-    print(f"median of {args.repeats} runs, {args.steps} steps on {Path(args.net).name} (wall; CPU time in brackets):")
+    print(f"median of {args.repeats} runs, {args.steps} steps on {Path(args.net).name}, SUMO {versions.libsumo} "
+          "(wall; CPU time in brackets):")
     print(f"  bare sumo binary        {out['bare_s']:.3f} s  [{out['bare_cpu_s']:.3f} s]")
     print(f"  libsumo, no reads       {out['libsumo_s']:.3f} s  ({out['libsumo_over_bare']:.2f} x bare) [{out['libsumo_cpu_s']:.3f} s]")
     print(f"  libsumo + snapshot      {out['snapshot_s']:.3f} s  ({out['snapshot_over_bare']:.2f} x bare, target <= 1.3) "

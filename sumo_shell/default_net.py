@@ -2,8 +2,9 @@
 
 A random planar grid (seeded) with 3-way and 4-way junctions, no turnarounds,
 one- and two-lane roads (the two-lane ones act as arterials) and traffic lights
-guessed at busy junctions so the TL baseline exists. It is generated once into
-a cache folder (``$MTJAX_CACHE`` or ``~/.cache/mtjax``) and reused.
+guessed at busy junctions so the TL baseline exists. It is generated once per
+SUMO release into a cache folder (``$MTJAX_CACHE`` or ``~/.cache/mtjax``,
+``sumo-<release>/``) and reused.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mtjax.files import atomic_write
-from sumo_shell.tools import run_tool
+from sumo_shell.tools import run_tool, sumo_versions
 
 __all__ = ["DefaultNetConfig", "cache_dir", "default_network", "EMBEDDED_DEMAND_SCALE"]
 
@@ -82,7 +83,8 @@ def _strip_header_comment(path: Path) -> None:
 
 def default_network(config: DefaultNetConfig = DefaultNetConfig(), *, cache: Path | None = None) -> Path:
     """Path of the default network, generating it atomically on first use."""
-    folder = cache or cache_dir()
+    # One folder per SUMO release: netgenerate's output is that release's (the name stays the report's label).
+    folder = (cache or cache_dir()) / f"sumo-{sumo_versions().tools}"
     target = folder / f"{config.tag()}.net.xml"
     if target.exists():
         return target

@@ -24,7 +24,7 @@ from sumo_shell.actions import Actions, ApplyResult, check_actions
 from sumo_shell.demand import PASSENGER_CLASSES, RV_SUFFIX, RvRule
 from sumo_shell.network import RoadNetwork
 from sumo_shell.state import SimState, Snapshot
-from sumo_shell.tools import sumo_home
+from sumo_shell.tools import note_mixed_sumo, sumo_home
 
 __all__ = ["SessionConfig", "StepCounts", "SumoSession", "READERS"]
 
@@ -129,6 +129,7 @@ class SumoSession:
         if SumoSession._active:
             raise RuntimeError("a libsumo simulation is already running in this process (one per process)")
         sumo_home()
+        note_mixed_sumo()
         import libsumo
 
         libsumo.start(self.config.command())

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
+from typing import NamedTuple
 
-__all__ = ["sumo_home", "sumo_file", "binary", "run_tool", "SumoToolError"]
+__all__ = ["sumo_home", "sumo_file", "binary", "run_tool", "SumoToolError", "SumoVersions", "sumo_versions",
+           "note_mixed_sumo"]
 
 
 class SumoToolError(RuntimeError):
@@ -68,3 +72,44 @@ def sumo_file(relative: str) -> Path:
     if not path.exists():
         raise FileNotFoundError(f"no file {relative!r} in the SUMO installation ({sumo_home()})")
     return path
+
+
+class SumoVersions(NamedTuple):
+    """SUMO releases in use: ``libsumo`` simulates the runs, ``tools`` (the ``sumo`` binary of the
+    eclipse-sumo wheel) is the release of netconvert, duarouter and the bare ``sumo`` the benchmarks
+    compare against. Results depend on the release; ``pyproject.toml`` pins one for all of them."""
+
+    libsumo: str
+    tools: str
+
+    @property
+    def match(self) -> bool:
+        return self.libsumo == self.tools
+
+
+@functools.lru_cache(maxsize=1)
+def sumo_versions() -> SumoVersions:
+    """The installed releases, e.g. ``SumoVersions("1.28.0", "1.28.0")`` (``"unknown"`` where one cannot tell)."""
+    try:
+        import libsumo
+
+        lib = str(libsumo.getVersion()[1]).split()[-1]
+    except Exception:  # pragma: no cover - depends on the install
+        lib = "unknown"
+    try:
+        out = subprocess.run([binary("sumo"), "--version"], capture_output=True, text=True, timeout=60).stdout
+        tools = out.splitlines()[0].split()[-1] if out.strip() else "unknown"
+    except (OSError, SumoToolError, subprocess.TimeoutExpired):  # pragma: no cover - depends on the install
+        tools = "unknown"
+    return SumoVersions(lib, tools)
+
+
+@functools.lru_cache(maxsize=1)
+def note_mixed_sumo() -> SumoVersions:
+    """Says once per process, on stderr, when libsumo and the SUMO tools are different releases."""
+    v = sumo_versions()
+    if not v.match:
+        sys.stderr.write(f"mtjax: note: libsumo is SUMO {v.libsumo} but the SUMO tools are {v.tools}: networks and "
+                         f"demand are built by one release and simulated by another (pip install "
+                         f"eclipse-sumo=={v.libsumo} matches them)\n")
+    return v

@@ -25,7 +25,7 @@ from mtjax.files import atomic_write
 from sumo_shell.default_net import cache_dir
 from sumo_shell.junctions import JunctionLayout, load_junctions
 from sumo_shell.network import RoadNetwork, load_network
-from sumo_shell.tools import run_tool
+from sumo_shell.tools import run_tool, sumo_versions
 
 __all__ = ["unsignalized_net_path", "unsignalized", "UnknownJunctionError"]
 
@@ -40,6 +40,7 @@ def unsignalized_net_path(net_path: str | Path, junction_ids: Iterable[str], *, 
     ids = sorted(set(junction_ids))
     h = hashlib.sha256(src.read_bytes())
     h.update("\0".join(ids).encode())
+    h.update(f"\0sumo {sumo_versions().tools}".encode())  # netconvert's output is its release's
     folder = (cache or cache_dir()) / "unsignalized"
     folder.mkdir(parents=True, exist_ok=True)
     stem = src.name.split(".")[0]

@@ -135,3 +135,23 @@ def test_session__loop_metrics_are_consistent(city_scenario):
     assert m["steps"] == 200 and m["vehicles"] == m["departed"] > 0
     assert 0 <= m["arrived"] <= m["departed"] and m["avg_waiting_s"] >= 0
     assert 0.3 < m["rv_share"] < 0.8
+
+
+def test_sumo_versions__libsumo_and_the_tools_are_one_release():
+    from sumo_shell.tools import sumo_versions
+
+    v = sumo_versions()
+    assert v.libsumo != "unknown" and v.tools != "unknown"
+    assert v.match, f"libsumo {v.libsumo} but the SUMO tools {v.tools}: pyproject.toml pins one release for both"
+
+
+def test_sumo_versions__a_mixed_install_is_named_once_on_stderr(monkeypatch, capsys):
+    import sumo_shell.tools as tools
+
+    monkeypatch.setattr(tools, "sumo_versions", lambda: tools.SumoVersions("1.28.0", "1.29.0"))
+    assert not tools.note_mixed_sumo.__wrapped__().match
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "libsumo is SUMO 1.28.0 but the SUMO tools are 1.29.0" in err
+    monkeypatch.setattr(tools, "sumo_versions", lambda: tools.SumoVersions("1.28.0", "1.28.0"))
+    tools.note_mixed_sumo.__wrapped__()
+    assert capsys.readouterr().err == ""
