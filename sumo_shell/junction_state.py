@@ -193,7 +193,7 @@ class RouteLookahead:
         self._move_d = np.asarray([jd[1] for _, jd in moves], np.int32)
         cross = sorted((a * e + b, m) for (a, b), m in tables.crossing_m.items())
         self._cross_codes = np.asarray([c for c, _ in cross], np.int64)
-        self._cross_m = np.asarray([m for _, m in cross], np.float64)
+        self._cross_m = np.append(np.asarray([m for _, m in cross], np.float64), 0.0)  # [-1]: no crossing, 0 m
         self._pool = _RoutePool()
         size = 0
         self._version = np.zeros(size, np.int32)  # per vid: the route version last seen
@@ -245,7 +245,7 @@ class RouteLookahead:
         code = np.where(ends, -1, r * self._n_segments + nxt)
         is_move, move = _lookup(self._move_codes, code)
         _, cross = _lookup(self._cross_codes, code)
-        step = np.where(ends | is_move, 0.0, self.length[np.maximum(nxt, 0)] + np.where(cross >= 0, self._cross_m[cross], 0.0))
+        step = np.where(ends | is_move, 0.0, self.length[np.maximum(nxt, 0)] + self._cross_m[cross])
         reset = is_move | ends  # where the distance to the next line restarts: 0 at a movement, none past the end
         at = np.arange(n)
         k = np.minimum.accumulate(np.where(reset, at, n)[::-1])[::-1]  # nearest reset at or after: on the same route

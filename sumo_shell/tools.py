@@ -90,6 +90,7 @@ class SumoVersions(NamedTuple):
 @functools.lru_cache(maxsize=1)
 def sumo_versions() -> SumoVersions:
     """The installed releases, e.g. ``SumoVersions("1.28.0", "1.28.0")`` (``"unknown"`` where one cannot tell)."""
+    sumo_home()  # SUMO_HOME from the eclipse-sumo wheel before libsumo's import can set it elsewhere
     try:
         import libsumo
 

@@ -294,6 +294,37 @@ def test_reservation__vmaps_over_seeds_and_traces_once_per_shape():
         assert np.array_equal(batched[k], np.asarray(single))
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_reservation__stops_at_each_batch_element_s_last_candidate_and_accepts_none(seed):
+    """Under vmap each element loops to its own last real candidate; padding is never granted; C = 0 is empty.
+
+    One case batched three times with 0, 3 and all candidates real: a candidate's decision depends only on
+    the ones before it, so the first three of the full run are the three-candidate run's.
+    """
+    t, veh, cand, exit_free, _ = _random_case(np.random.default_rng(seed))
+    rep = lambda x: jnp.stack([jnp.asarray(x)] * 3)  # noqa: E731
+    tb = rs.LinkTables(*(rep(t[k]) for k in ("length", "foe", "yields", "from", "to")))
+    vb = rs.Vehicles(*(rep(np.asarray(veh[k], dt)) for k, dt in (
+        ("junction", np.int32), ("group", np.int32), ("dist", np.float32), ("speed", np.float32),
+        ("vmax", np.float32), ("granted", bool), ("holdable", bool), ("mask", bool))))  # fmt: skip
+    n_c = cand.size
+    mask = jnp.stack([jnp.arange(n_c) < k for k in (0, 3, n_c)])
+    ok, blocker = (np.asarray(a) for a in jax.jit(jax.vmap(lambda t, v, c, m, e: rs.grant(t, v, c, m, e, P)))(
+        tb, vb, rep(np.asarray(cand, np.int32)), mask, rep(exit_free)))
+    for k in range(3):
+        one = rs.grant(*jax.tree.map(lambda x: x[k], (tb, vb)), jnp.asarray(cand, jnp.int32), mask[k],
+                       jnp.asarray(exit_free), P)
+        assert np.array_equal(ok[k], np.asarray(one[0])) and np.array_equal(blocker[k], np.asarray(one[1]))
+        pad = ~np.asarray(mask[k])
+        assert not ok[k][pad].any() and (blocker[k][pad] == -1).all()
+    assert np.array_equal(ok[1][:3], ok[2][:3]) and np.array_equal(blocker[1][:3], blocker[2][:3])
+    assert (ok[2] | (blocker[2] >= 0)).any()  # the real candidates were decided (granted or blocked by a foe)
+    v0 = jax.tree.map(lambda x: x[0], vb)
+    empty = rs.grant(jax.tree.map(lambda x: x[0], tb), v0, jnp.zeros(0, jnp.int32), jnp.zeros(0, bool),
+                     jnp.asarray(exit_free), P)
+    assert empty[0].shape == (0,) and empty[1].shape == (0,)
+
+
 def test_reservation__kinematic_bounds():
     assert float(rs.arrival_time_min(0.0, 5.0, 10.0)) == 0.0
     # from rest with 2.6 m/s^2: 13 m in sqrt(2 * 13 / 2.6) = sqrt(10) s

@@ -29,8 +29,8 @@ foe; while the controller slows it (``slowed``: braked towards a halt at an
 internal stop) it may stay in any area it reaches (its window there never ends).
 A counted foe blocks the Go unless one window ends ``margin_s`` before the
 other begins, and an ego is granted only once it clears within ``horizon_s``
-(the host tracks foes over ``foe_reach_m``). Candidates are taken in the order given (``lax.scan``), each
-grant entering the reservation of the next.
+(the host tracks foes over ``foe_reach_m``). Candidates are taken in the order given (a ``fori_loop`` up
+to the last real one), each grant entering the reservation of the next.
 
 Pure and jittable; shapes are fixed by the host's padding (``mask`` arrays).
 """
@@ -229,9 +229,11 @@ def grant(tables: LinkTables, veh: Vehicles, cand_row, cand_mask, exit_free, par
         return granted_now, (ok, blocker)
 
     cand_row, cand_mask = jnp.asarray(cand_row, jnp.int32), jnp.asarray(cand_mask, bool)
+    if cand_mask.shape[0] == 0:  # static: no candidate slot at all
+        return jnp.zeros(0, bool), jnp.zeros(0, jnp.int32)
     # Only up to the last real candidate: the padding after it is never granted and blocks nothing, so its
     # iterations are skipped (the host pads candidates to a size class; about half of them were padding).
-    n_real = jnp.max(jnp.where(cand_mask, jnp.arange(cand_mask.shape[0]) + 1, 0))
+    n_real = jnp.max(jnp.where(cand_mask, jnp.arange(cand_mask.shape[0]) + 1, 0), initial=0)
 
     def body(i, carry):
         granted_now, ok, blocker = carry
