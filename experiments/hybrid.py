@@ -62,11 +62,11 @@ def _cache_file(job) -> Path:
 
     h = hashlib.sha256(Path(job.net).read_bytes())
     from sumo_shell.phase_control import CONTROLLER_VERSION, PhaseControlConfig
-
     from sumo_shell.tools import sumo_versions
 
+    sumo = sumo_versions()
     h.update(f"controller {CONTROLLER_VERSION}".encode())
-    h.update(f"sumo {sumo_versions().libsumo} {sumo_versions().tools}".encode())  # the calibration runs' release
+    h.update(f"sumo {sumo.libsumo} {sumo.tools}".encode())  # the release the calibration runs ran on
     h.update(json.dumps([job.scenario, job.rv_rate, job.steps, CALIBRATION_SEED, job.physics, MARGIN, _VERSION]).encode())
     extra = {k: v for k, v in spec_fields(job).items() if k in ("demand_scale", "demand")}  # only where not the default
     if extra:

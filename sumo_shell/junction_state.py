@@ -26,7 +26,7 @@ from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.state import WAITING_SPEED, Snapshot, StateView
 
-__all__ = ["JunctionTables", "junction_tables", "link_tables", "lane_leaders", "bucket_size", "Approaches", "RouteLookahead", "InnerVehicles", "inner_vehicles", "traffic_arrays"]
+__all__ = ["JunctionTables", "junction_tables", "link_tables", "lane_leaders", "bucket_size", "Approaches", "RouteLookahead", "InnerVehicles", "inner_vehicles", "traffic_arrays", "rows_of", "ids_in"]
 
 _FAR = np.float32(1e9)
 
@@ -225,7 +225,8 @@ class RouteLookahead:
         self._pool.grow(self._seg.size)
 
     def _route_tables(self, routes: list[list[int]]):
-        """The tables of several routes at once, laid end to end: ``(seg, j, d, extra)``, each ``(sum n,)``.
+        """The tables of several routes at once, laid end to end: ``(sizes (R,), seg, j, d, extra)``, each
+        table column ``(sum sizes,)``.
 
         A position's line is that of the first junction movement at or after it on its route; the
         metres are the segments and junction crossings driven to reach it. A segment not in the
@@ -238,7 +239,7 @@ class RouteLookahead:
         nd = np.full(n, -1, np.int32)
         extra = np.full(n, _FAR, np.float32)
         if n == 0:
-            return r.astype(np.int32), nj, nd, extra
+            return sizes, r.astype(np.int32), nj, nd, extra
         nxt = np.append(r[1:], -1)  # the segment after each position, -1 past its route's end
         nxt[np.cumsum(sizes)[sizes > 0] - 1] = -1
         ends = nxt < 0  # nothing known beyond
@@ -254,7 +255,7 @@ class RouteLookahead:
         keep = metres <= self.reach_m
         hit = move[k[keep]]
         nj[keep], nd[keep], extra[keep] = self._move_j[hit], self._move_d[hit], metres[keep]
-        return r.astype(np.int32), nj, nd, extra
+        return sizes, r.astype(np.int32), nj, nd, extra
 
     def _advance(self, state: StateView, vid: np.ndarray, seg: np.ndarray, version: np.ndarray) -> None:
         """Places vehicles ``vid`` that moved onto segment ``seg`` (or were rerouted) on their routes.
@@ -269,7 +270,7 @@ class RouteLookahead:
         if read.size:
             readers = vid[read]
             places, routes = zip(*map(state.routes.route, readers.tolist()))
-            pool.put(readers, np.fromiter(map(len, routes), np.int64, count=read.size), *self._route_tables(routes))
+            pool.put(readers, *self._route_tables(routes))
             self._route_version[readers] = version[read]
             self._ptr[readers] = np.maximum(np.asarray(places, np.int64), 0)
         off, n, start = pool.off[vid], pool.n[vid], self._ptr[vid]
@@ -400,6 +401,14 @@ class _RoutePool:
             arr[: src.size] = arr[src]  # the gather copies before the write
         self.off[live] = new_off
         self.used = self.held = int(src.size)
+
+
+def rows_of(vids: np.ndarray, snapshot_vid: np.ndarray) -> np.ndarray:
+    """``(n,) int64`` row of each of ``vids`` (vehicle indices, >= 0) in a snapshot's ``vid``, -1 where absent."""
+    vids = np.asarray(vids, np.int64)
+    row = np.full(max(int(vids.max(initial=-1)), int(snapshot_vid.max(initial=-1))) + 1, -1, np.int64)
+    row[snapshot_vid] = np.arange(snapshot_vid.size)
+    return row[vids]
 
 
 def ids_in(vids: np.ndarray, ids) -> np.ndarray:

@@ -39,7 +39,8 @@ import numpy as np
 from mtjax.intersection import phases as ph
 from mtjax.intersection import reservation as rs
 from sumo_shell.actions import RELEASE, SPEED_MODE_DEFAULT, SPEED_MODE_RIGHT_OF_WAY, ActionList, Actions
-from sumo_shell.junction_state import RouteLookahead, bucket_size, hold_speeds, ids_in, inner_vehicles, lane_leaders, link_tables
+from sumo_shell.junction_state import (RouteLookahead, bucket_size, hold_speeds, ids_in, inner_vehicles, lane_leaders,
+                                      link_tables, rows_of)
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.state import Snapshot, StateView
@@ -556,11 +557,9 @@ class PhaseController:
         if not self._granted:
             return
         granted = np.fromiter(self._granted, np.int64, count=len(self._granted))
-        row_of = np.full(max(int(granted.max()), int(snap.vid.max(initial=-1))) + 1, -1, np.int64)
-        row_of[snap.vid] = np.arange(snap.vid.size)  # only the granted RVs are looked up
         inside = {int(snap.vid[r]): (int(j), int(g)) for r, j, g in zip(inner.row.tolist(), inner.junction, inner.direction)}
         done = []
-        for (vid, (j, g, since)), k in zip(self._granted.items(), row_of[granted].tolist()):
+        for (vid, (j, g, since)), k in zip(self._granted.items(), rows_of(granted, snap.vid).tolist()):
             if k < 0:
                 done.append(vid)
                 continue

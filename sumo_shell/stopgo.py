@@ -26,7 +26,7 @@ from mtjax.intersection.obs import JunctionTraffic, ObsConfig
 from mtjax.intersection.policy import make_policy
 from sumo_shell.actions import RELEASE, ActionList, Actions
 from sumo_shell.junction_state import (RouteLookahead, hold_speeds, ids_in, inner_vehicles, junction_tables, lane_leaders,
-                                      traffic_arrays)
+                                      rows_of, traffic_arrays)
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
 from sumo_shell.state import WAITING_SPEED, Snapshot, StateView
@@ -219,9 +219,7 @@ class StopGoController:
         if not self._committed:
             return
         vids = np.fromiter(self._committed, np.int64, count=len(self._committed))
-        row_of = np.full(max(int(vids.max()), int(snap.vid.max(initial=-1))) + 1, -1, np.int64)
-        row_of[snap.vid] = np.arange(snap.vid.size)  # only the committed RVs are looked up
-        for vid, k in zip(vids.tolist(), row_of[vids].tolist()):
+        for vid, k in zip(vids.tolist(), rows_of(vids, snap.vid).tolist()):
             j, d, since = self._committed[vid]
             if k < 0:
                 del self._committed[vid]

@@ -70,8 +70,8 @@ def test_route_tables__match_the_per_position_reference(which, reach_m, request)
     look = RouteLookahead(junction_tables(layout, net), net, reach_m=reach_m)
     rng = np.random.default_rng(7)
     routes = _walks(net, rng, 300, 40)
-    seg, nj, nd, extra = look._route_tables(routes)
-    assert seg.size == sum(map(len, routes))
+    sizes, seg, nj, nd, extra = look._route_tables(routes)
+    assert seg.size == sum(map(len, routes)) and sizes.tolist() == [len(r) for r in routes]
     at = 0
     moves = 0
     for route in routes:

@@ -233,7 +233,7 @@ def grant(tables: LinkTables, veh: Vehicles, cand_row, cand_mask, exit_free, par
         return jnp.zeros(0, bool), jnp.zeros(0, jnp.int32)
     # Only up to the last real candidate: the padding after it is never granted and blocks nothing, so its
     # iterations are skipped (the host pads candidates to a size class; about half of them were padding).
-    n_real = jnp.max(jnp.where(cand_mask, jnp.arange(cand_mask.shape[0]) + 1, 0), initial=0)
+    n_real = jnp.max(jnp.where(cand_mask, jnp.arange(cand_mask.shape[0]) + 1, 0))
 
     def body(i, carry):
         granted_now, ok, blocker = carry
