@@ -32,6 +32,8 @@ from typing import Any, Callable, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.common import CliError
+from experiments.outdir import OutputFolder, claim_folder, config_of
 from experiments.validate import COUNT, SEED, STEPS, number_list
 from mtjax import metrics
 from mtjax.files import write_text_atomic
@@ -367,11 +369,18 @@ def report_json(report: dict[str, Any]) -> str:
     return json.dumps(_jsonable(report), allow_nan=False, separators=(",", ":"))
 
 
-def write_outputs(report: dict[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
-    """Writes ``forecast.json`` and ``forecast.csv`` (one row per model and horizon)."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    jpath, cpath = out / "forecast.json", out / "forecast.csv"
+def write_outputs(report: dict[str, Any], out_dir: str | Path | OutputFolder) -> tuple[Path, Path]:
+    """Writes ``forecast.json`` and ``forecast.csv`` (one row per model and horizon).
+
+    ``out_dir``: a claimed :class:`~experiments.outdir.OutputFolder` (the files are recorded as its
+    own), or a plain folder path (created if missing; its files of those names are replaced).
+    """
+    if isinstance(out_dir, OutputFolder):
+        jpath, cpath = out_dir.own("forecast.json"), out_dir.own("forecast.csv")
+    else:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        jpath, cpath = out / "forecast.json", out / "forecast.csv"
     write_text_atomic(jpath, json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n")
     buf = io.StringIO(newline="")
     w = csv.writer(buf)
@@ -416,7 +425,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-windows", type=COUNT, default=None, help="cap on test windows (evenly spaced)")
     p.add_argument("--quick", action="store_true", help="smoke test: tiny DCRNN, at most 8 windows")
     p.add_argument("--expect-sha256", default=None, help="refuse data built on another network")
-    p.add_argument("--out", default=None, help="write DIR/forecast.json and DIR/forecast.csv")
+    p.add_argument("--out", default=None,
+                   help="write DIR/forecast.json and DIR/forecast.csv (a new or empty folder, or this command's "
+                        "own earlier output of the same options; checked before any fitting)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into an --out folder that holds other files (only this command's files are replaced)")
     p.add_argument("--save-models", action="store_true", help="also save fitted models to OUT/models/")
     p.add_argument("--dcrnn-epochs", type=COUNT, default=None, help="DCRNN maximum epochs")
     p.add_argument("--dcrnn-units", type=COUNT, default=None, help="DCRNN hidden units per layer")
@@ -456,6 +469,15 @@ def main_from_args(args: argparse.Namespace) -> int:
     def progress(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
+    folder = None
+    if args.out:  # claimed before any fitting: a folder of the user's is refused, not overwritten
+        try:
+            folder = claim_folder(args.out, "mtjax-bench forecast", config_of(args, drop=("json", "list")),
+                                  overwrite=args.overwrite)
+        except CliError as e:
+            return _fail(str(e))
+        if args.save_models:
+            folder.own("models")
     if not args.no_compile_cache:
         from experiments.common import compilation_cache
 
@@ -463,11 +485,17 @@ def main_from_args(args: argparse.Namespace) -> int:
     try:
         report = run_benchmark(cfg, progress)
     except (BenchmarkInputError, fds.DatasetError) as e:
+        if folder is not None:
+            folder.release_if_empty()
         return _fail(str(e))
+    except BaseException:
+        if folder is not None:
+            folder.release_if_empty()
+        raise
     report["compile_cache"] = not args.no_compile_cache
     print(format_table(report))
-    if args.out:
-        jpath, cpath = write_outputs(report, args.out)
+    if folder is not None:
+        jpath, cpath = write_outputs(report, folder)
         print(f"wrote {jpath} and {cpath}")
     if args.json:
         print(report_json(report))

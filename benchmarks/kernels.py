@@ -367,6 +367,11 @@ def load_forecast_data(data: str | None, quick: bool, graph: RoadGraph) -> Forec
     return _split_arrays(rate, mask, f"sumo_shell.collect.collect_rv_rate {runs} runs x {steps} steps")
 
 
+FIT_WARMUP = 5  # untimed fit calls after compilation (bench_fit)
+VAR_REPEATS = 3  # statsmodels VAR(1) fits timed (bench_fit)
+VAR_SETTLE_S = 1.0  # pause after the VAR fits, so OpenBLAS's spinning threads do not slow the fits timed next
+
+
 def bench_fit(graph: RoadGraph, data: ForecastData, repeats: int):
     from statsmodels.tsa.api import VAR
 
@@ -390,21 +395,31 @@ def bench_fit(graph: RoadGraph, data: ForecastData, repeats: int):
     # (VAR takes one series: runs - 1 of its transitions cross a run boundary).
     endog = train.reshape(-1, n).astype(np.float64)
     keep = endog.std(axis=0) > 0  # VAR rejects constant columns
-    # One VAR fit (about a minute at 28k rows x 400 columns) between the fit repeats.
-    fit_times = []
+    # Steady state on both sides, as a sweep that fits many datasets of one shape sees it: the fit's
+    # first calls after compilation run slower (measured 9-12 ms, then 5-7 on the default data), so
+    # FIT_WARMUP untimed calls come first; then `repeats` timed fits, the VAR fits (VAR_REPEATS,
+    # median), a pause of VAR_SETTLE_S and `repeats` more timed fits. The pause: after a VAR fit,
+    # OpenBLAS's threads spin-wait on both cores for about 0.1 s, and fits timed then took 10-15 ms
+    # instead of 5 (measured; with OPENBLAS_NUM_THREADS=1 they did not slow down).
+    fit_times: list[float] = []
 
-    def timed_fit():
+    def fit_once() -> float:
         t0 = time.perf_counter()
         jax.block_until_ready(fit_fn(graph, train_d, mtrain_d))
-        fit_times.append(time.perf_counter() - t0)
+        return time.perf_counter() - t0
 
-    timed_fit()
-    t0 = time.perf_counter()
-    var = VAR(endog[:, keep]).fit(1, trend="c")
-    var_s = time.perf_counter() - t0
-    for _ in range(max(repeats - 1, 1)):
-        timed_fit()
-    fit_s = statistics.median(fit_times)
+    first_run_s = fit_once()
+    for _ in range(FIT_WARMUP - 1):
+        fit_once()
+    fit_times += [fit_once() for _ in range(max(repeats, 1))]
+    var_times = []
+    for _ in range(VAR_REPEATS):  # about a minute each at 28k rows x 400 columns
+        t0 = time.perf_counter()
+        var = VAR(endog[:, keep]).fit(1, trend="c")
+        var_times.append(time.perf_counter() - t0)
+    time.sleep(VAR_SETTLE_S)
+    fit_times += [fit_once() for _ in range(max(repeats, 1))]
+    fit_s, var_s = statistics.median(fit_times), statistics.median(var_times)
 
     step = jax.jit(jax.vmap(propagation.predict, in_axes=(None, None, 0)))
     xin, yout = test[:, :-1].reshape(-1, n), test[:, 1:].reshape(-1, n)
@@ -426,11 +441,17 @@ def bench_fit(graph: RoadGraph, data: ForecastData, repeats: int):
         "fit_s": fit_s,
         "fit_compile_s": max(first_call_s - fit_s, 0.0),
         "fit_first_call_s": first_call_s,
+        "fit_first_run_s": first_run_s,
+        "fit_warmup_calls": FIT_WARMUP,
         "var_fit_s": var_s,
+        "var_fit_first_s": var_times[0],
+        "var_repeats": len(var_times),
         "var_columns": int(keep.sum()),
         "test_mae_1step_ours": mae_ours,
         "test_mae_1step_var": mae_var,
         "fit_vs_var": var_s / fit_s,
+        # the cold pair: the first fit after compilation against the first VAR fit
+        "fit_vs_var_first_runs": var_times[0] / first_run_s,
     }
 
 
@@ -483,6 +504,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--only: unknown part {unknown[0]!r} (choose from {', '.join(PARTS)})" if unknown
                      else "--only: name at least one part")
 
+    if args.data and not Path(args.data).exists():  # checked before the other parts run
+        parser.error(f"--data {args.data} does not exist")
     from sumo_shell.network import load_network
 
     repeats = 3 if args.quick else 7
@@ -493,7 +516,11 @@ def main(argv: list[str] | None = None) -> int:
     if "route" in parts:
         _route_parts(graph, repeats, args.quick, summary)
     if "fit" in parts:
-        _fit_part(graph, args.data, args.quick, summary)
+        try:
+            _fit_part(graph, args.data, args.quick, summary)
+        except DataArgError as exc:
+            sys.stderr.write(f"python -m benchmarks.kernels: error: {exc}\n")
+            return 2
     if "rollout" in parts:
         _rollout_part(graph, repeats, summary)
     if "sensing" in parts:
@@ -548,8 +575,20 @@ def _route_parts(graph: RoadGraph, repeats: int, quick: bool, summary: dict) -> 
 
 
 
+class DataArgError(ValueError):
+    """``--data`` names something the fit benchmark cannot read (printed as one line, exit 2)."""
+
+
 def _fit_part(graph: RoadGraph, data_arg: str | None, quick: bool, summary: dict) -> None:
-    data = load_forecast_data(data_arg, quick, graph)
+    try:
+        data = load_forecast_data(data_arg, quick, graph)
+    except (OSError, EOFError, ValueError, KeyError) as exc:  # DatasetError, an empty, pickled or arrayless npz
+        if data_arg:
+            msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+            raise DataArgError(f"--data {data_arg}: {msg}") from None
+        raise
+    if isinstance(data, str) and data_arg:  # the user's --data: not a skip but an error
+        raise DataArgError(data if data.startswith("--data") else f"--data {data_arg}: {data}")
     if isinstance(data, str):
         log(f"[fit] skipped: {data}")
         summary["fit_vs_var"] = None

@@ -75,7 +75,15 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"benchmarks.shell_overhead: error: libsumo is SUMO {versions.libsumo}, the sumo binary "
                          f"{versions.tools}; install one release of both (pip install eclipse-sumo=={versions.libsumo})\n")
         return 2
-    net = load_network(args.net)
+    from sumo_shell.demand import DemandError, UserDemand, check_demand
+    from sumo_shell.network import NetworkError
+
+    try:
+        net = load_network(args.net)
+        check_demand(UserDemand((str(args.routes),)), net)  # routes of another network: one line, not sumo's exit 1
+    except (NetworkError, DemandError) as exc:
+        sys.stderr.write(f"benchmarks.shell_overhead: error: {exc}\n")
+        return 2
     base = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0)
     sub = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0, reader="subscriptions")
     lanepos = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0, lane_positions=True)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
 
 
@@ -86,10 +88,29 @@ def compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
+class Terminated(SystemExit):
+    """SIGTERM arrived: raised in the main thread so that ``finally`` blocks and context managers run."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated(128 + signum)
+
+
 def run_cli(fn, args: argparse.Namespace) -> int:
-    """Runs a subcommand, turning known input errors into one line + exit 2."""
+    """Runs a subcommand, turning known input errors into one line + exit 2.
+
+    A SIGTERM (``kill``, a batch scheduler's time limit) ends the command as Ctrl-C does: its temporary
+    folders and a claimed output folder that holds nothing yet are removed (Python's default would exit
+    without running any clean-up). Set only where nobody else handles SIGTERM.
+    """
+    handle = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    if handle:
+        signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(fn(args) or 0)
+    except Terminated as exc:
+        sys.stderr.write("mtjax: terminated (SIGTERM)\n")
+        return int(exc.code)
     except CliError as exc:
         sys.stderr.write(f"mtjax: error: {exc}\n")
         return 2
@@ -97,3 +118,6 @@ def run_cli(fn, args: argparse.Namespace) -> int:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         sys.stderr.write(f"mtjax: error: {msg}\n")
         return 2
+    finally:
+        if handle:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -444,7 +444,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of RV rates in (0, 1] (default 0.5,0.6,0.8; with a user's demand: --rv-share); "
                    "notl / tl replay each rate's demand without RVs")  # fmt: skip
     p.add_argument("--methods", type=name_list(METHODS, what="method", everything=None), default=",".join(DEFAULT_METHODS),
-                   help=f"comma list of {', '.join(METHODS)} (default all but resv_go); see docs/intersection.md")
+                   help=f"comma list of {', '.join(METHODS)} (default {','.join(DEFAULT_METHODS)}); see docs/intersection.md")
     p.add_argument("--physics", default="priority", type=one_name(PHYSICS, what="--physics"),
                    help="junction physics: priority (default; the controlled junctions unsignalized, HVs yield by "
                         "SUMO's rules) or allgreen (the paper's reference code: lights forced to all-green G); "
@@ -460,7 +460,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default=str(DEFAULT_POLICY),
                    help="v2 policy checkpoint stem from `mtjax train policy`, for the learned method (default: the shipped one)")
     p.add_argument("--forecaster", default=None, help="propagation parameters (.npz) for ours' coordinator (optional)")
-    p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
+    p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1),
+                   help="parallel SUMO processes (default: %(default)s, at most 2)")
     p.add_argument("--out", type=nonempty_text, required=True, help="output folder (jobs/, summary.json, summary.csv, waiting_bar.png)")
     add_overwrite(p)
     add_demand_arguments(p)
@@ -484,7 +485,7 @@ def main(args: argparse.Namespace) -> int:
         checkpoint = str(Path(args.checkpoint).resolve())
     policy = None
     if any(m in LEARNED_METHODS for m in methods):
-        pol = check_checkpoint(args.policy)
+        pol = check_checkpoint(args.policy, flag="--policy")
         if pol.observation != "v2":
             raise CliError(f"--policy {args.policy}: not a v2 policy checkpoint (it observes {pol.observation!r})")
         check_checkpoint_physics(pol, args.physics, args.policy)
@@ -512,6 +513,12 @@ def main(args: argparse.Namespace) -> int:
         print(f"RV-controlled junctions: {len(layout.controlled)}; left uncontrolled: {len(layout.uncontrolled)}", file=sys.stderr)
         for jid, why in sorted(layout.uncontrolled.items()):
             print(f"  {jid}: {why}", file=sys.stderr)
+        needs = [m for m in methods if m in CONTROLLED_METHODS]
+        if needs and not layout.controlled:
+            from sumo_shell.junctions import why_none_controlled
+
+            raise CliError(f"--methods {','.join(needs)}: {net.path.name} has no junction RVs can control "
+                           f"({why_none_controlled(layout)}); run tl, notl or rv there")
     from experiments.hybrid import CALIBRATION_SEED
 
     if any(m in HYBRID_METHODS for m in methods) and args.seeds > CALIBRATION_SEED:

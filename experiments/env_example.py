@@ -61,8 +61,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--physics", choices=("priority", "allgreen"), default="priority", help="junction physics (default priority)")
     args = p.parse_args(argv)
     from sumo_shell.envs import StopGoEnv, junction_delay_reward
+    from sumo_shell.network import NetworkError
 
-    env = StopGoEnv(args.net, episode_steps=args.steps, physics=args.physics, reward_fn=junction_delay_reward)
+    try:
+        env = StopGoEnv(args.net, episode_steps=args.steps, physics=args.physics, reward_fn=junction_delay_reward)
+    except NetworkError as exc:
+        p.error(f"--net: {exc}")
     t0 = time.perf_counter()
     scores = {}
     for theta in args.thetas:

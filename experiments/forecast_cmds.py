@@ -29,7 +29,7 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=nonempty_text, required=True, help="dataset folder from `mtjax data collect`")
     p.add_argument("--out", type=nonempty_text, required=True, help="parameter file to write (.npz)")
     p.add_argument("--no-self-term", action="store_true", help="the paper's formula literally (no a_e X_t[e] term)")
-    p.add_argument("--ridge", type=RIDGE, default=1e-5, help="relative ridge for rank-deficient segments (>= 0)")
+    p.add_argument("--ridge", type=RIDGE, default=1e-5, help="relative ridge for rank-deficient segments (>= 0; default %(default)g)")
     add_overwrite(p)
 
 

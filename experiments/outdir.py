@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,13 +115,29 @@ def _remove_entries(folder: Path, entries: list[str]) -> None:
             p.unlink()
 
 
+def _check_parent(path: Path, flag: str) -> None:
+    """Refuses, before any work, a path that cannot be created: a file where a parent folder would go,
+    or a nearest existing folder this user cannot write into."""
+    parent = path.absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise CliError(f"{flag} {path}: {parent} is a file, so no folder can be made there; give another {flag}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CliError(f"{flag} {path}: the folder {parent} is not writable; give another {flag}")
+
+
 def claim_folder(path: str | Path, command: str, config: dict, *, overwrite: bool = False, flag: str = "--out") -> OutputFolder:
     """Claims ``path`` for ``command`` with ``config`` (see the module docstring); a refusal is a ``CliError``."""
     folder = Path(path)
     if folder.exists() and not folder.is_dir():
         raise CliError(f"{flag} {folder} is a file, not a folder; give a folder path")
     if not folder.exists():
-        folder.mkdir(parents=True)
+        _check_parent(folder, flag)
+        try:
+            folder.mkdir(parents=True)
+        except OSError as e:
+            raise CliError(f"{flag} {folder}: cannot create the folder ({e.strerror or e})") from None
         out = OutputFolder(folder, command, config, created=True)
         out._save()
         return out
@@ -157,6 +174,8 @@ def claim_file(path: str | Path, *, overwrite: bool, ours: Callable[[Path], bool
     p = Path(path)
     if p.is_dir():
         raise CliError(f"{flag} {p} is a folder, not a file")
+    if not p.exists():
+        _check_parent(p, flag)
     if p.exists() and not overwrite and not (ours is not None and ours(p)):
         raise CliError(f"{flag} {p} exists and was not written by mtjax; give another {flag}, or --overwrite to replace it")
     return p

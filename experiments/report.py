@@ -14,6 +14,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import time
 from collections import defaultdict
@@ -24,7 +25,7 @@ import numpy as np
 from experiments.common import CliError, add_overwrite
 from experiments.report_coordination import scenario_key
 from experiments.validate import nonempty_text
-from experiments.outdir import claim_file
+from experiments.outdir import claim_file, claim_folder
 from mtjax.files import write_text_atomic
 from experiments.stats import mean_ci
 
@@ -374,8 +375,12 @@ def coordination_section(rows, fig_dir: Path, rel: str, origin: dict[str, str]) 
     return out
 
 
+FIGURES = "report_figures"  # the folder beside the report that holds its figures
+
+
 def build_report(sweeps: list[Path], forecasts: list[Path], out: Path, findings: Path | None = None) -> str:
-    fig_dir = out.parent / "report_figures"
+    """The report's Markdown (``findings``: a Markdown file put first); figures go to ``report_figures/`` beside ``out``."""
+    fig_dir = out.parent / FIGURES
     fig_dir.mkdir(parents=True, exist_ok=True)
     rel = os.path.relpath(fig_dir, out.parent)
     configs, rows, origin = _sweep_rows(sweeps)
@@ -385,7 +390,7 @@ def build_report(sweeps: list[Path], forecasts: list[Path], out: Path, findings:
              "mean ± 95 % CI over seeds unless stated.", ""]  # fmt: skip
     if findings is not None:
         lines += ["## Findings", "", f"*(hand-written, from `{findings.name}`; the tables below are generated)*", "",
-                  findings.read_text().strip(), ""]  # fmt: skip
+                  findings.read_text(encoding="utf-8").strip(), ""]  # fmt: skip
     lines += ["## Sweeps", ""]
     for c in configs:
         span = f", {c['span_s'] / 60:.0f} min from first to last job" if c["span_s"] else ""
@@ -435,10 +440,20 @@ def main(args: argparse.Namespace) -> int:
         if not ok:
             raise CliError(f"--forecast {f}: not a result file of `mtjax-bench forecast --out` (forecast.json)")
     findings = Path(args.findings) if args.findings else None
-    if findings is not None and not findings.exists():
-        raise CliError(f"findings file not found: {findings}")
+    if findings is not None:
+        if not findings.is_file():
+            raise CliError(f"--findings {findings}: " + ("a folder, not a file" if findings.is_dir() else "file not found"))
+        try:
+            findings.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise CliError(f"--findings {findings}: cannot read it as UTF-8 Markdown ({exc})") from None
     out = claim_file(args.out, overwrite=args.overwrite, ours=_is_report)
-    text = build_report(sweeps, forecasts, out, findings)
+    # The figures folder is claimed too: a folder of the user's named report_figures is never written into.
+    with claim_folder(out.parent / FIGURES, "mtjax report", {"figures_of": out.name}, overwrite=args.overwrite,
+                      flag="the figures folder") as folder:
+        text = build_report(sweeps, forecasts, out, findings)
+        for name in sorted(set(re.findall(rf"\]\({re.escape(FIGURES)}/([^)/]+)\)", text))):
+            folder.own(name)
     write_text_atomic(out, text)
     print(f"wrote {out} ({len(text.splitlines())} lines)", file=sys.stderr)
     return 0

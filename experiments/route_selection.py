@@ -260,7 +260,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
     p.add_argument("--scenario", type=scenarios_arg, default=None, help="comma list of morning, evening, night, or 'all' (default evening)")
     p.add_argument("--target", type=number_list(OPEN_RATE), default="0.5",
-                   help="comma list of target RV rates in (0, 1) (spawn rate = target + 0.05)")  # fmt: skip
+                   help="comma list of target RV rates in (0, 1) (spawn rate = target + 0.05; default 0.5)")  # fmt: skip
     p.add_argument("--seeds", type=COUNT, default=3, help="runs seeds 0..N-1 (default 3)")
     p.add_argument("--steps", type=STEPS, default=900, help="steps per run (default 900, as the paper)")
     p.add_argument("--methods", type=name_list(METHODS, what="method", everything=None), default=None,
@@ -272,7 +272,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of epsilons > 0: also run 'ours' with epsilon-LDP reports")  # fmt: skip
     p.add_argument("--period", type=PERIOD_STEPS, default=10, help="coordinator round every K steps (default 10)")
     p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP + "; 3x: near gridlock")
-    p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes")
+    p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1),
+                   help="parallel SUMO processes (default: %(default)s, at most 2)")
     p.add_argument("--out", type=nonempty_text, required=True, help="output folder (jobs/, summary.json, figures)")
     add_overwrite(p)
     add_demand_arguments(p)

@@ -107,7 +107,7 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
     from sumo_shell.stopgo import StopGoConfig, StopGoController
     from sumo_shell.unsignalize import unsignalized
 
-    from sumo_shell.junctions import load_junctions
+    from sumo_shell.junctions import load_junctions, why_none_controlled
     from sumo_shell.physics import Physics
 
     compilation_cache()
@@ -119,7 +119,7 @@ def train(net, config: TrainConfig, *, progress: bool = True) -> dict:
         unet, layout = net, load_junctions(net.path)
         green = tuple(sorted({t for j in layout.controlled for t in j.tl_ids}))
     if not layout.controlled:
-        raise CliError(f"{Path(net.path).name}: no junction can be RV-controlled ({layout.uncontrolled})")
+        raise CliError(f"{Path(net.path).name}: no junction can be RV-controlled ({why_none_controlled(layout)})")
     dqn_cfg = DQNConfig(
         hidden=tuple(config.hidden), learning_rate=config.learning_rate, gamma=config.gamma,
         batch_size=config.batch_size, target_period=config.target_period,
@@ -238,7 +238,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--physics", default="priority", type=one_name(PHYSICS, what="--physics"),
                    help="junction physics of training: priority (default) or allgreen (the paper's reference code); "
                         "recorded in the checkpoint, and runs under another physics refuse it")
-    p.add_argument("--out", type=nonempty_text, default="results/stopgo", help="checkpoint path stem: writes OUT.msgpack, OUT.json, OUT.png")
+    p.add_argument("--out", type=nonempty_text, default="results/stopgo", help="checkpoint path stem: writes OUT.msgpack, OUT.json, OUT.png (default %(default)s)")
     p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP)
     add_overwrite(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -32,7 +32,7 @@ import numpy as np
 from experiments.common import add_overwrite, compilation_cache
 from experiments.outdir import claim_file, side_file_names
 from experiments.progress import Progress
-from experiments.validate import COUNT, RATE, SEED, STEPS, nonempty_text, number_list, one_name, RV_RATE
+from experiments.validate import COUNT, COUNT_OR_ZERO, RATE, SEED, STEPS, nonempty_text, number_list, one_name, RV_RATE
 
 __all__ = ["PolicyTrainConfig", "train_policy", "add_arguments", "main"]
 
@@ -239,7 +239,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    default=("morning", "evening"), help="times of day cycled over episodes (default morning,evening)")  # fmt: skip
     p.add_argument("--rates", type=number_list(RV_RATE), default=[0.6, 0.8], help="RV rates cycled over episodes (default 0.6,0.8)")
     p.add_argument("--episode-steps", type=STEPS, default=600, help="SUMO steps per episode (default 600)")
-    p.add_argument("--imitation-episodes", type=lambda s: 0 if s == "0" else COUNT(s), default=4,
+    p.add_argument("--imitation-episodes", type=COUNT_OR_ZERO, default=4,
                    help="episodes of the phase rule's choices to imitate first (0: none; default 4)")  # fmt: skip
     p.add_argument("--steps", type=STEPS, default=12000, help="SUMO steps of DQN training after imitation (default 12000)")
     p.add_argument("--seed", type=SEED, default=0, help="seed of init, exploration and episodes (default 0)")
@@ -249,7 +249,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-every", type=COUNT, default=4, help="validate (and keep the best) every N DQN episodes (default 4)")
     p.add_argument("--val-steps", type=STEPS, default=400, help="SUMO steps of each validation episode (default 400)")
     p.add_argument("--physics", default="priority", type=one_name(PHYSICS, what="--physics"), help="junction physics (default priority)")
-    p.add_argument("--out", type=nonempty_text, default="results/policy_v2", help="checkpoint stem: OUT.msgpack, OUT.json, OUT.png")
+    p.add_argument("--out", type=nonempty_text, default="results/policy_v2", help="checkpoint stem: OUT.msgpack, OUT.json, OUT.png (default %(default)s)")
     add_overwrite(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

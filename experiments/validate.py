@@ -168,6 +168,7 @@ def nonempty_text(text: str) -> str:
 SEED = Number(True, 0, 2**31 - 1)  # SUMO's --seed is a C int
 STEPS = Number(True, 1, 10_000_000)  # 1 s steps: about 116 days
 COUNT = Number(True, 1, 100_000)  # runs, seeds, repeats
+COUNT_OR_ZERO = Number(True, 0, 100_000)  # an optional count (0: none)
 WORKERS = Number(True, 1, 1024)
 RATE = Number(False, 0.0, 1.0)  # a probability
 OPEN_RATE = Number(False, 0.0, 1.0, lo_open=True, hi_open=True)  # a target RV rate in (0, 1)

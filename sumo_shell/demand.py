@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import gzip
 import hashlib
+import math
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -113,19 +114,49 @@ class DemandCheck:
     last_depart_s: float | None = None
 
 
-def _depart(text: str | None) -> float | None:
-    try:
-        return float(text) if text is not None else None
-    except ValueError:  # "triggered", "now", ...
+DEPART_KEYWORDS = frozenset({"triggered", "containerTriggered", "now", "split", "begin"})  # SUMO's non-numeric departs
+MAX_WINDOW_S = 10_000_000.0  # the --steps cap: about 116 days of 1 s steps
+
+
+def _seconds(text: str) -> float:
+    """A SUMO time: seconds, or ``[[d:]h:]m:s``; ValueError if neither."""
+    parts = [float(v) for v in text.split(":")]
+    if len(parts) > 4:
+        raise ValueError(text)
+    return float(sum(v * u for v, u in zip(reversed(parts), (1.0, 60.0, 3600.0, 86400.0))))
+
+
+def _time(text: str | None, where: str, *, keywords: frozenset[str] = frozenset(), close: str = "") -> float | None:
+    """A time attribute in seconds (None: absent or one of ``keywords``); anything else that is not a
+    finite time >= 0 (``nan``, ``-5``, ``abc``) is a :class:`DemandError` naming ``where``."""
+    if text is None or text.strip() in keywords:
         return None
+    try:
+        value = _seconds(text.strip())
+    except ValueError:
+        value = float("nan")
+    if not math.isfinite(value) or value < 0:
+        raise DemandError(f"{where}=\"{text}\"{close} is not a time in seconds >= 0"
+                          + (f" nor one of {', '.join(sorted(keywords))}" if keywords else ""))
+    return value
+
+
+def _depart(text: str | None, where: str = "depart") -> float | None:
+    return _time(text, where, keywords=DEPART_KEYWORDS)
 
 
 def check_demand(demand: UserDemand, network: RoadNetwork) -> DemandCheck:
     """Reads the demand's files against the loaded network (its ``all_edges``); raises :class:`DemandError` with one line."""
     if not demand.routes:
         raise DemandError("no route file given")
+    for name, value in (("--begin", demand.begin_s), ("--end", demand.end_s)):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise DemandError(f"{name} {value:g} is not a time in seconds >= 0")
     if demand.end_s is not None and demand.end_s <= demand.begin_s:
         raise DemandError(f"--begin {demand.begin_s:g} is not before --end {demand.end_s:g}")
+    if demand.end_s is not None and demand.end_s - demand.begin_s > MAX_WINDOW_S:
+        raise DemandError(f"--begin {demand.begin_s:g} to --end {demand.end_s:g} is over {MAX_WINDOW_S:.0f} s "
+                          "(the most steps a run takes)")
     if demand.rv_params not in RV_PARAMS:
         raise DemandError(f"unknown RV parameters {demand.rv_params!r}; choose from {', '.join(RV_PARAMS)}")
     edges = network.all_edges
@@ -136,7 +167,7 @@ def check_demand(demand: UserDemand, network: RoadNetwork) -> DemandCheck:
     for f in (*demand.additional, *demand.routes):
         p = Path(f)
         if not p.is_file():
-            raise DemandError(f"route file not found: {f}")
+            raise DemandError(f"route file {f} is a folder, not a file" if p.is_dir() else f"route file not found: {f}")
         try:
             with open_xml(p) as fh:
                 root_tag, last = None, None
@@ -165,7 +196,8 @@ def check_demand(demand: UserDemand, network: RoadNetwork) -> DemandCheck:
                             if e not in edges:
                                 unknown[e] = None
                     if tag in counts or tag in ("person", "personFlow", "container"):
-                        d = _depart(el.get("begin") if tag.endswith("low") else el.get("depart"))
+                        attr = "begin" if tag.endswith("low") else "depart"
+                        d = _depart(el.get(attr), f"{p.name}: <{tag} id=\"{el.get('id')}\"> {attr}")
                         if d is not None:
                             if last is not None and d < last[0]:
                                 raise DemandError(f"{p.name}: departures are not sorted ({el.get('id')!r} at {d:g} s after "
@@ -222,8 +254,8 @@ def read_sumocfg(path: str | Path) -> tuple[Path | None, UserDemand]:
     routes = files("route-files")
     if not routes:
         raise DemandError(f"{cfg.name}: no route-files")
-    begin = _depart(value("begin")) or 0.0
-    end = _depart(value("end"))
+    begin = _time(value("begin"), f"{cfg.name}: <begin value", close="/>") or 0.0
+    end = _time(value("end"), f"{cfg.name}: <end value", close="/>")
     return (Path(net[0]) if net else None), UserDemand(routes, files("additional-files"), begin, end)
 
 

@@ -42,7 +42,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import Callable, Mapping, NamedTuple
 
 import jax
 import numpy as np
@@ -52,12 +52,12 @@ from pettingzoo import ParallelEnv
 from mtjax.intersection.obs import JunctionTraffic, ObsConfig, obs_dim, observe_fleet
 from mtjax.intersection.obs_v2 import V2Config, v2_dim
 from sumo_shell.actions import NO_ACTIONS, Actions
-from sumo_shell.demand import UserDemand, user_run
+from sumo_shell.demand import UserDemand, check_demand, user_run
 from sumo_shell.junction_state import Approaches, InnerVehicles, traffic_arrays
-from sumo_shell.junctions import load_junctions
+from sumo_shell.junctions import load_junctions, why_none_controlled
 from sumo_shell.learned_control import V2Observer
 from sumo_shell.loop import StepLoop
-from sumo_shell.network import RoadNetwork, load_network
+from sumo_shell.network import NetworkError, RoadNetwork, load_network
 from sumo_shell.phase_control import PhaseController, PhaseStep
 from sumo_shell.physics import Physics
 from sumo_shell.scenarios import TIMES_OF_DAY, build_scenario, scenario_config
@@ -179,8 +179,10 @@ class StopGoEnv(ParallelEnv):
             raise ValueError(f"unknown scenario {scenario!r}; choose from {', '.join(TIMES_OF_DAY)}")
         if not 0.0 < float(rv_rate) <= 1.0:
             raise ValueError(f"rv_rate {rv_rate} is not in (0, 1]")
-        if int(episode_steps) < 1:
-            raise ValueError(f"episode_steps {episode_steps} is not a positive number of steps")
+        if isinstance(episode_steps, bool) or int(episode_steps) != episode_steps or int(episode_steps) < 1:
+            raise ValueError(f"episode_steps {episode_steps} is not a positive whole number of steps")
+        if demand_scale is not None and not (np.isfinite(float(demand_scale)) and float(demand_scale) > 0):
+            raise ValueError(f"demand_scale {demand_scale} is not a finite number > 0 (None: the default)")
         if observation not in ("paper", "v2"):
             raise ValueError(f"observation {observation!r}: choose 'paper' (Wang et al.'s) or 'v2'")
         if stop not in ("halt", "yield"):
@@ -197,12 +199,16 @@ class StopGoEnv(ParallelEnv):
             self.network, self.layout = base, load_junctions(base.path)
             self._green = tuple(sorted({t for j in self.layout.controlled for t in j.tl_ids}))
         if not self.layout.controlled:
-            raise ValueError(f"{Path(base.path).name}: no junction RVs can control ({len(self.layout.uncontrolled)} left uncontrolled)")
+            raise NetworkError(f"{Path(base.path).name}: no junction RVs can control ({why_none_controlled(self.layout)})")
         self.scenario = scenario
+        if isinstance(routes, (str, os.PathLike)):  # one route file, not its characters
+            routes = (routes,)
         self.routes = tuple(str(Path(r).resolve()) for r in routes) if routes else ()
         for r in self.routes:
             if not Path(r).is_file():
                 raise FileNotFoundError(f"route file {r} not found")
+        if self.routes:  # unknown edges, junk, unsorted departures: one line now, not libsumo's at reset()
+            check_demand(UserDemand(self.routes), self.network)
         self.rv_rate = float(rv_rate)
         self.episode_steps = int(episode_steps)
         self.demand_scale = demand_scale if demand_scale is not None else (EMBEDDED_DEMAND_SCALE if embedded else 1.0)
@@ -276,6 +282,8 @@ class StopGoEnv(ParallelEnv):
         """One decision per live agent (0 Stop, 1 Go); returns ``(obs, rewards, terminations, truncations, infos)``."""
         if self._loop is None:
             raise RuntimeError("the episode is over (or never started): call reset()")
+        if not isinstance(actions, Mapping):
+            raise TypeError(f"actions must be a dict {{agent id: 0 or 1}}, got {type(actions).__name__}")
         live = list(self.agents)
         unknown = [a for a in actions if a not in self._live]
         if unknown:

@@ -373,6 +373,15 @@ def _is_foe(foes: dict[int, str], a: int, b: int) -> bool:
     return row[len(row) - 1 - b] == "1"  # SUMO writes link 0 as the rightmost bit
 
 
+def why_none_controlled(layout: JunctionLayout) -> str:
+    """Why ``layout`` has no controlled junction, in one clause (for the one-line errors)."""
+    if not layout.uncontrolled:
+        return "it has no signalized junction, and those are the junctions RVs control"
+    items = sorted(layout.uncontrolled.items())
+    shown = "; ".join(f"{j}: {reason}" for j, reason in items[:3])
+    return f"{len(items)} candidate junction(s) left uncontrolled: {shown}" + ("; ..." if len(items) > 3 else "")
+
+
 def load_junctions(
     path: str | Path, *, include_priority: bool = False, only: Iterable[str] | None = None
 ) -> JunctionLayout:

@@ -144,7 +144,37 @@ def _parse_shape(text: str | None) -> np.ndarray:
     if not text:
         return np.zeros((0, 2))
     pts = [tuple(float(v) for v in p.split(",")[:2]) for p in text.split()]
-    return np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    out = np.asarray(pts, dtype=np.float64)
+    if out.ndim != 2 or out.shape[1] != 2 or not np.isfinite(out).all():
+        raise ValueError("not a list of finite x,y points")
+    return out
+
+
+def _where(path: Path, el: ET.Element) -> str:
+    return f"{path}: <{el.tag} id=\"{el.get('id')}\">"
+
+
+def _number(path: Path, el: ET.Element, attr: str, default: float, *, nonnegative: bool = False) -> float:
+    """``float(el.get(attr, default))``; a value that is not a finite number (or is negative, with
+    ``nonnegative``) is a ``NetworkError`` naming the element and the attribute."""
+    raw = el.get(attr)
+    if raw is None:
+        return default
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not np.isfinite(value) or (nonnegative and value < 0):
+        need = "a finite number >= 0" if nonnegative else "a finite number"
+        raise NetworkError(f"{_where(path, el)} has {attr}=\"{raw}\", not {need}")
+    return value
+
+
+def _shape_of(path: Path, el: ET.Element, text: str | None) -> np.ndarray:
+    try:
+        return _parse_shape(text)
+    except ValueError:
+        raise NetworkError(f"{_where(path, el)} has shape=\"{(text or '')[:60]}\", not a list of x,y points") from None
 
 
 def iter_net_elements(path: str | Path, tags: tuple[str, ...] = ("edge", "junction", "connection")) -> Iterator[ET.Element]:
@@ -195,6 +225,8 @@ def load_network(path: str | Path) -> RoadNetwork:
     all_edges: set[str] = set()
     for el in iter_net_elements(path):
         tag = el.tag
+        if tag in ("edge", "junction") and not el.get("id"):
+            raise NetworkError(f"{path}: an <{tag}> without an id")
         if tag == "edge":
             eid = el.get("id")
             if el.get("function") != "internal":
@@ -215,14 +247,15 @@ def load_network(path: str | Path) -> RoadNetwork:
                     edges[eid] = {
                         "from": el.get("from"),
                         "to": el.get("to"),
-                        "length": max(float(ln.get("length", 0.0)) for ln in good),
-                        "speed": max(float(ln.get("speed", 13.89)) for ln in good),
+                        "length": max(_number(path, ln, "length", 0.0, nonnegative=True) for ln in good),
+                        "speed": max(_number(path, ln, "speed", 13.89, nonnegative=True) for ln in good),
                         "lanes": tuple(ln.get("id") for ln in good),
-                        "shape": _parse_shape(shape),
+                        "shape": _shape_of(path, el, shape),
                     }
         elif tag == "junction":
             if el.get("type") != "internal":
-                junction_xml[el.get("id")] = (el.get("type", "unknown"), float(el.get("x", 0)), float(el.get("y", 0)))
+                junction_xml[el.get("id")] = (el.get("type", "unknown"), _number(path, el, "x", 0.0),
+                                              _number(path, el, "y", 0.0))
         else:  # connection
             conns.append((el.get("from"), el.get("to"), el.get("fromLane"), el.get("toLane"), el.get("via"), el.get("dir", "")))
     if not edges:

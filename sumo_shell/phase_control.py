@@ -41,8 +41,8 @@ from mtjax.intersection import reservation as rs
 from sumo_shell.actions import RELEASE, SPEED_MODE_DEFAULT, SPEED_MODE_RIGHT_OF_WAY, ActionList, Actions
 from sumo_shell.junction_state import (RouteLookahead, bucket_size, hold_speeds, ids_in, inner_vehicles, lane_leaders,
                                       link_tables, rows_of)
-from sumo_shell.junctions import JunctionLayout
-from sumo_shell.network import RoadNetwork
+from sumo_shell.junctions import JunctionLayout, why_none_controlled
+from sumo_shell.network import NetworkError, RoadNetwork
 from sumo_shell.state import Snapshot, StateView
 
 # bump when the controller's behaviour changes: jobs that ran it are keyed by it (their stored results stay valid)
@@ -176,7 +176,7 @@ class PhaseController:
         """``yields_by_rules=False`` (allgreen physics): no driver yields at these junctions, whatever SUMO's
         right-of-way table says, so the reservation never counts on it."""
         if not layout.controlled:
-            raise ValueError(f"{layout.path.name}: no RV-controllable junction ({len(layout.uncontrolled)} left uncontrolled)")
+            raise NetworkError(f"{layout.path.name}: no RV-controllable junction ({why_none_controlled(layout)})")
         self.network = network
         self.config = config
         self.tables = link_tables(layout, network)

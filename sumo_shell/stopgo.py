@@ -27,8 +27,8 @@ from mtjax.intersection.policy import make_policy
 from sumo_shell.actions import RELEASE, ActionList, Actions
 from sumo_shell.junction_state import (RouteLookahead, hold_speeds, ids_in, inner_vehicles, junction_tables, lane_leaders,
                                       rows_of, traffic_arrays)
-from sumo_shell.junctions import JunctionLayout
-from sumo_shell.network import RoadNetwork
+from sumo_shell.junctions import JunctionLayout, why_none_controlled
+from sumo_shell.network import NetworkError, RoadNetwork
 from sumo_shell.state import WAITING_SPEED, Snapshot, StateView
 
 __all__ = ["StopGoConfig", "StopGoController"]
@@ -96,7 +96,7 @@ class StopGoController:
         learn: bool = False,
     ) -> None:
         if not layout.controlled:
-            raise ValueError(f"{layout.path.name}: no RV-controllable junction ({len(layout.uncontrolled)} left uncontrolled)")
+            raise NetworkError(f"{layout.path.name}: no RV-controllable junction ({why_none_controlled(layout)})")
         self.network = network
         self.tables = junction_tables(layout, network)
         self.lookahead = RouteLookahead(self.tables, network, reach_m=max(config.queue_zone_m, config.control_zone_m) + 50.0)

@@ -189,6 +189,24 @@ def test_folder_outputs_refuse_a_folder_they_did_not_write(argv, tmp_path, capsy
     assert main([*argv, "--out", str(f)]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
     assert f.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["a_file.txt", "mine"]
+    assert main([*argv, "--out", str(f / "sub")]) == 2  # a file where a parent folder would go
+    err = capsys.readouterr().err
+    assert "is a file, so no folder can be made there" in err and len(err.strip().splitlines()) == 1, err
+    assert f.read_text() == "keep me"
+
+
+@pytest.mark.parametrize("argv", [
+    ["train", "intersection", "--steps", "300", "--episode-steps", "100"],
+    ["train", "policy", "--steps", "2"],
+    ["sweep", "example"],
+])  # fmt: skip
+def test_file_outputs_under_a_file_are_refused_before_any_work(argv, tmp_path, capsys):
+    f = tmp_path / "a_file.txt"
+    f.write_text("keep me")
+    assert main([*argv, "--out", str(f / "ckpt")]) == 2
+    err = capsys.readouterr().err
+    assert "is a file, so no folder can be made there" in err and len(err.strip().splitlines()) == 1, err
+    assert f.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["a_file.txt"]
 
 
 def test_overwrite_writes_into_a_foreign_folder_and_keeps_its_files(tmp_path, capsys):
@@ -500,3 +518,27 @@ def test_flags__an_explicit_double_dash_value_is_refused_by_every_flag(capsys, t
     for path, flag, _ in CASES:
         rc = main([*path, *REQUIRED[path], f"{flag}=--"])
         _assert_refused(capsys, rc, tmp_path)
+
+
+def test_sigterm_removes_the_temporary_folders_of_a_run(tmp_path):
+    """A SIGTERM mid-training ends the command as Ctrl-C does: exit 143, one line, its temp folder gone."""
+    import subprocess
+    import sys
+    import time
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmp), "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", "train", "intersection", "--steps", "100000",
+                             "--out", str(tmp_path / "ckpt")], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while not any(p.name.startswith("mtjax_train_") for p in tmp.iterdir()):
+        assert proc.poll() is None and time.monotonic() < deadline, "training never started its temp folder"
+        time.sleep(0.2)
+    time.sleep(1.0)  # inside the run, SUMO going
+    proc.terminate()
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143 and "mtjax: terminated (SIGTERM)" in err and "Traceback" not in err, err
+    assert not any(p.name.startswith("mtjax_train_") for p in tmp.iterdir())
+    assert not (tmp_path / "ckpt.msgpack").exists()

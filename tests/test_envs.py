@@ -101,6 +101,8 @@ def test_env__bad_input_is_named(cross_net, tmp_path, monkeypatch):
         env.step({**{x: 0 for x in env.agents}, "ghost@C": 1})
     with pytest.raises(ValueError, match="no action for live agent"):
         env.step({})
+    with pytest.raises(TypeError, match="actions must be a dict"):
+        env.step([0] * len(env.agents))
     env.close()
     with pytest.raises(RuntimeError, match="call reset"):
         env.step({})
@@ -136,3 +138,13 @@ def test_env__runs_a_users_route_file(cross_net, tmp_path):
     assert len(seen) > 10  # the draw made RVs of the user's cars, and they decided
     with pytest.raises(FileNotFoundError, match="route file"):
         StopGoEnv(cross_net, routes=[str(tmp_path / "missing.rou.xml")])
+    one = StopGoEnv(cross_net, routes=str(built.routes_file), rv_rate=0.7, episode_steps=20)  # one path, not a list
+    assert one.routes == (str(built.routes_file.resolve()),)
+    one.close()
+    unknown = tmp_path / "unknown.rou.xml"
+    unknown.write_text('<routes><vehicle id="v" depart="0"><route edges="nowhere"/></vehicle></routes>')
+    with pytest.raises(ValueError, match="edge.* the network .* lacks, e.g. nowhere"):
+        StopGoEnv(cross_net, routes=[str(unknown)])
+    for bad in ({"episode_steps": 2.7}, {"demand_scale": float("nan")}, {"demand_scale": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            StopGoEnv(cross_net, **bad)

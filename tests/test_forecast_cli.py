@@ -158,3 +158,26 @@ def test_forecast_cli__every_model_scored_on_the_windows_of_the_longest_history(
                         capsys)
     assert rc == 0 and "candidate is left out" in err
     assert json.loads(out.strip().splitlines()[-1])["context_steps"] == 1
+
+
+def test_forecast_cli__out_never_replaces_a_users_files(data_dir, tmp_path, capsys):
+    """A folder of the user's is refused before any fitting, a file as --out too; --overwrite keeps other files."""
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "forecast.json").write_text("my notes\n")
+    argv = ["--data", str(data_dir), "--quick", "--models", "const", "--horizons", "5"]
+    rc, out, err = _run([*argv, "--out", str(user)], capsys)
+    assert rc == 2 and "not empty and was not written by `mtjax-bench forecast`" in err
+    assert "fitted" not in err and (user / "forecast.json").read_text() == "my notes\n"
+    (tmp_path / "afile").write_text("x")
+    for bad in (tmp_path / "afile", tmp_path / "afile" / "sub"):
+        rc, _, err = _run([*argv, "--out", str(bad)], capsys)
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert (tmp_path / "afile").read_text() == "x"
+    own = tmp_path / "own"
+    assert _run([*argv, "--out", str(own)], capsys)[0] == 0
+    assert _run([*argv, "--out", str(own)], capsys)[0] == 0  # its own output, same options: refreshed
+    (user / "keep.txt").write_text("keep\n")
+    (user / "forecast.json").unlink()
+    assert _run([*argv, "--out", str(user), "--overwrite"], capsys)[0] == 0
+    assert (user / "keep.txt").read_text() == "keep\n" and json.loads((user / "forecast.json").read_text())["models"]

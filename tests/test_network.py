@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import sumolib
@@ -102,6 +104,29 @@ def test_network__bad_files_give_clear_errors(tmp_path, content, message):
         path.write_text(content)
     with pytest.raises(NetworkError, match=message):
         load_network(path)
+
+
+_ONE_EDGE = ('<net><junction id="A" type="priority" x="{x}" y="0"/><junction id="B" type="priority" x="100" y="0"/>'
+             '<edge id="{eid}" from="A" to="B" shape="{shape}"><lane id="e_0" length="{length}" speed="13.9"/></edge></net>')
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [("length", "abc", 'lane id="e_0"> has length="abc", not a finite number >= 0'),
+     ("length", "nan", 'length="nan"'), ("length", "-5", 'length="-5"'),
+     ("x", "qq", 'junction id="A"> has x="qq", not a finite number'),
+     ("shape", "0,0 zz", 'edge id="e"> has shape="0,0 zz", not a list of x,y points'),
+     ("eid", "", "an <edge> without an id")],
+)
+def test_network__bad_numbers_name_the_element(tmp_path, field, value, message):
+    fields = {"x": "0", "eid": "e", "shape": "0,0 100,0", "length": "100", field: value}
+    path = tmp_path / "bad.net.xml"
+    path.write_text(_ONE_EDGE.format(**fields))
+    with pytest.raises(NetworkError, match=re.escape(message)):
+        load_network(path)
+    fields[field] = {"length": "100", "x": "0", "shape": "0,0 100,0", "eid": "e"}[field]
+    path.write_text(_ONE_EDGE.format(**fields))
+    assert load_network(path).n_segments == 1  # the same file with a good value loads
 
 
 def test_network__unknown_edge_id_names_it(colorado_network):

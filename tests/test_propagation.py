@@ -187,6 +187,11 @@ def test_save_load__roundtrip(tmp_path, fit):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError):
         propagation.load(tmp_path / "p.npz", RoadGraph.from_arrays([0], [1], [1.0, 1.0, 1.0]))
+    arrays = {k: np.asarray(v) for k, v in params._asdict().items()}
+    arrays["weight"] = np.full_like(arrays["weight"], np.nan)
+    np.savez(tmp_path / "nan.npz", **arrays)
+    with pytest.raises(ValueError, match="not finite .* in weight"):
+        propagation.load(tmp_path / "nan.npz", graph)
 
 
 def test_propagation__jitted_entry_points_trace_once_per_shape():

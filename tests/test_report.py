@@ -37,6 +37,29 @@ def test_report__bad_input_is_one_line(tmp_path, capsys):
     assert "forecast result file not found" in capsys.readouterr().err
 
 
+def test_report__findings_and_figures_folder_checked_before_any_work(tmp_path, capsys):
+    toml = tmp_path / "s.toml"
+    main(["sweep", "example", "--tiny", "--out", str(toml)])
+    capsys.readouterr()
+    latin = tmp_path / "latin.md"
+    latin.write_bytes(b"caf\xe9\n")
+    for findings, message in ((tmp_path, "a folder, not a file"), (latin, "cannot read it as UTF-8")):
+        assert main(["report", str(toml), "--findings", str(findings), "--out", str(tmp_path / "R.md")]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1
+    users = tmp_path / "u"
+    (users / "report_figures").mkdir(parents=True)
+    (users / "report_figures" / "mine.png").write_bytes(b"not mtjax's")
+    assert main(["report", str(toml), "--out", str(users / "R.md")]) == 2
+    assert "the figures folder" in capsys.readouterr().err and not (users / "R.md").exists()
+    assert (users / "report_figures" / "mine.png").read_bytes() == b"not mtjax's"
+    other = tmp_path / "o"
+    other.mkdir()
+    (other / "report_figures").write_text("a file")
+    assert main(["report", str(toml), "--out", str(other / "R.md")]) == 2
+    assert "is a file" in capsys.readouterr().err and (other / "report_figures").read_text() == "a file"
+
+
 def _result(method, rate, seed, wait, entered=100, arrived=80, inside_rv=0, physics="priority", scenario="morning"):
     return {"method": method, "rv_rate": rate, "scenario": scenario, "seed": seed, "physics": physics,
             "avg_waiting_s": wait, "arrived": arrived, "vehicles": entered, "teleports": 0, "collisions": inside_rv,

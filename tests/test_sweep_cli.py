@@ -6,6 +6,7 @@ import contextlib
 import json
 import os
 import signal
+import shutil
 import subprocess
 import sys
 import time
@@ -69,6 +70,12 @@ def test_sweep_cli__bad_input_is_one_line(tmp_path, capsys, monkeypatch):
     ok = tmp_path / "ok.toml"
     ok.write_text('[route_selection]\nnetworks = ["n.net.xml"]\nmethods = ["baseline"]\nsteps = 10\n')
     _one_line_error(capsys, ["sweep", "run", str(ok), "--workers", "0"], "--workers")
+    # a network that cannot be read is one line before any job, not a failed row per job
+    _one_line_error(capsys, ["sweep", "run", str(ok)], "route_selection.networks: ")
+    assert not (tmp_path / "ok.sqlite").exists()
+    from sumo_shell.default_net import default_network
+
+    shutil.copyfile(default_network(), tmp_path / "n.net.xml")
     monkeypatch.setitem(sys.modules, "ray", None)  # as if ray were not installed
     _one_line_error(capsys, ["sweep", "run", str(ok), "--ray", "local"], "ray is not installed")
     assert not (tmp_path / "ok.sqlite").exists() or _status(capsys, ok)["done"] == 0

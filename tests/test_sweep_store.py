@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -14,7 +15,7 @@ from contextlib import closing
 import pytest
 
 from experiments.sweep.runner import run_jobs
-from experiments.sweep.store import SweepStore, files_dir
+from experiments.sweep.store import StoreError, SweepStore, files_dir
 from tests.sweep_fakes import FakeJob
 
 # A writer that records rows 0..N-1 that are missing, each with a large result (so a kill lands mid-write).
@@ -44,6 +45,25 @@ def test_store__record_counts_and_ignores_other_rows(tmp_path):
         assert s.get("c") is None
         with pytest.raises(ValueError, match="status"):
             s.record("d", "fake", {}, "running")
+
+
+def test_store__refuses_what_is_not_a_sweep_store_and_leaves_it_unchanged(tmp_path):
+    user = tmp_path / "user.sqlite"
+    with closing(sqlite3.connect(user)) as db:
+        db.execute("CREATE TABLE notes (x)")
+        db.commit()
+    before = user.read_bytes()
+    text = tmp_path / "text.sqlite"
+    text.write_text("my notes\n")
+    for path, message in ((user, "SQLite database of something else (tables notes)"),
+                          (text, "cannot open it as an SQLite sweep store"), (tmp_path, "is a folder")):
+        with pytest.raises(StoreError, match=re.escape(message)):
+            SweepStore(path)
+    assert user.read_bytes() == before and text.read_text() == "my notes\n"
+    with SweepStore(tmp_path / "s.sqlite") as s:  # a store of its own reopens
+        s.record("a", "fake", {}, "done", result={})
+    with SweepStore(tmp_path / "s.sqlite") as s:
+        assert s.counts(["a"])["done"] == 1
 
 
 def test_store__done_row_is_final_failed_row_is_retried(tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -81,6 +82,40 @@ def test_check_demand_refuses_with_one_line(tmp_path, net, case, needle):
     with pytest.raises(DemandError) as exc:
         check_demand(UserDemand((str(f),), rv_types=types), net)
     assert needle in str(exc.value) and "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("depart, needle", [
+    ("nan", 'depart="nan" is not a time in seconds >= 0'), ("-5", 'depart="-5"'), ("abc", 'depart="abc"'),
+    ("triggered", None), ("0:00:02", None), ("2.5", None),
+])  # fmt: skip
+def test_check_demand_reads_departure_times_strictly(tmp_path, net, depart, needle):
+    f = tmp_path / "d.rou.xml"
+    f.write_text(f'<routes><trip id="t" depart="{depart}" from="-1123" to="1136"/></routes>')
+    if needle is None:  # SUMO's keywords and its h:m:s form are times too
+        assert check_demand(UserDemand((str(f),)), net).trips == 1
+        return
+    with pytest.raises(DemandError) as exc:
+        check_demand(UserDemand((str(f),)), net)
+    assert f'd.rou.xml: <trip id="t"> {needle}' in str(exc.value)
+
+
+@pytest.mark.parametrize("time_xml, needle", [
+    ('<begin value="abc"/>', '<begin value="abc"/> is not a time in seconds >= 0'),
+    ('<begin value="nan"/>', '<begin value="nan"/>'),
+    ('<end value="inf"/>', '<end value="inf"/>'),
+])  # fmt: skip
+def test_sumocfg_times_that_are_not_times_are_one_line(tmp_path, time_xml, needle):
+    user_routes(tmp_path)
+    cfg = tmp_path / "a.sumocfg"
+    cfg.write_text(f'<configuration><input><route-files value="mine.rou.xml"/></input><time>{time_xml}</time>'
+                   '</configuration>')
+    with pytest.raises(DemandError, match=re.escape(needle)):
+        read_sumocfg(cfg)
+
+
+def test_a_window_past_the_step_cap_is_refused(tmp_path, net):
+    with pytest.raises(DemandError, match="over 10000000 s"):
+        check_demand(UserDemand((str(user_routes(tmp_path)),), end_s=1e9), net)
 
 
 def test_sumocfg_with_missing_files_is_one_line(tmp_path):

@@ -109,19 +109,25 @@ def _load(args: argparse.Namespace) -> tuple[SweepConfig, list]:
 
 
 def _check_inputs(config: SweepConfig) -> None:
-    """Each grid's forecaster and user demands are read against each of its networks before any job starts."""
+    """Each grid's networks are read, and its forecaster and user demands against each of them, before any job
+    starts (a malformed network is one line, not a failed row per job)."""
     from experiments.common import resolve_network
     from experiments.inputs import check_forecaster
     from sumo_shell.demand import DemandError, check_demand, parse_demand_label
+    from sumo_shell.network import NetworkError
 
+    loaded: dict[str, object] = {}
     for kind, grid in config.grids().items():
         demands = [(s, parse_demand_label(s)) for s in grid.scenarios]
         demands = [(s, d) for s, d in demands if d is not None]
         forecaster = getattr(grid, "forecaster", None)
-        if not demands and not forecaster:
-            continue
         for label in grid.networks:
-            net = resolve_network(label)
+            if label not in loaded:
+                try:
+                    loaded[label] = resolve_network(label)
+                except NetworkError as exc:
+                    raise CliError(f"{kind}.networks: {exc}") from None
+            net = loaded[label]
             if forecaster:
                 check_forecaster(forecaster, net, flag=f"{kind}.forecaster")
             for entry, demand in demands:

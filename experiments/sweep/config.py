@@ -339,10 +339,14 @@ def load_sweep(path: str | Path, overrides: tuple[str, ...] | list[str] = (), *,
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"sweep file not found: {path}")
+    if not path.is_file():
+        raise SweepConfigError(f"{path} is not a file: give a sweep TOML file (`mtjax sweep example` writes one)")
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise SweepConfigError(f"{path}: not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SweepConfigError(f"{path}: cannot read it as a TOML text file ({exc})") from None
     for text in overrides:
         keys, value = parse_override(text)
         node = data

@@ -24,7 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-__all__ = ["SweepStore", "Row", "SCHEMA", "STATUSES", "files_dir"]
+from experiments.common import CliError
+
+__all__ = ["SweepStore", "StoreError", "Row", "SCHEMA", "STATUSES", "files_dir"]
 
 STATUSES = ("done", "failed")
 SCHEMA_VERSION = "1"
@@ -79,6 +81,10 @@ class Row:
     finished_at: float
 
 
+class StoreError(CliError):
+    """The store path is a folder, not SQLite, or a database that is not a sweep store."""
+
+
 class SweepStore:
     """A connection to the store (one per process: connections never cross ``spawn``).
 
@@ -89,8 +95,18 @@ class SweepStore:
 
     def __init__(self, path: str | Path, *, timeout_s: float = 60.0) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._db = sqlite3.connect(self.path, timeout=timeout_s, isolation_level=None)
+        if self.path.is_dir():
+            raise StoreError(f"store {self.path} is a folder, not a file; give the path of a .sqlite file")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(self.path, timeout=timeout_s, isolation_level=None)
+            tables = {r[0] for r in self._db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        except (OSError, sqlite3.Error) as exc:
+            raise StoreError(f"store {self.path}: cannot open it as an SQLite sweep store ({exc})") from None
+        if tables and not {"jobs", "meta"} <= tables:  # never add tables to a database of the user's
+            self._db.close()
+            raise StoreError(f"store {self.path} is an SQLite database of something else (tables "
+                             f"{', '.join(sorted(tables)[:3])}); give another store")
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")  # a commit is on disk when record() returns
         with self._transaction():

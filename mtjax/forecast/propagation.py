@@ -568,7 +568,7 @@ def load(path: str | Path, graph: RoadGraph | None = None) -> PropagationParams:
       graph: if given, shapes are checked against it.
 
     Raises:
-      ValueError: missing arrays or shapes that do not match ``graph``.
+      ValueError: missing arrays, coefficients that are not finite, or shapes that do not match ``graph``.
     """
     try:
         with np.load(Path(path), allow_pickle=False) as data:
@@ -580,6 +580,10 @@ def load(path: str | Path, graph: RoadGraph | None = None) -> PropagationParams:
     missing = [k for k in PropagationParams._fields if k not in arrays]
     if missing:
         raise ValueError(f"{path}: not a propagation parameter file (missing {missing})")
+    bad = [k for k in ("weight", "self_weight", "intercept")
+           if not (np.issubdtype(arrays[k].dtype, np.number) and np.isfinite(arrays[k]).all())]
+    if bad:  # a NaN coefficient would make every forecast NaN, silently
+        raise ValueError(f"{path}: not finite (NaN, inf or not numbers) in {', '.join(bad)}")
     params = PropagationParams(**{k: jnp.asarray(arrays[k]) for k in PropagationParams._fields})
     if graph is not None:
         if params.intercept.shape[0] != graph.n_segments or params.neighbours.shape[0] != graph.n_segments:
