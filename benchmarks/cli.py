@@ -38,7 +38,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # --help (0) or a bad flag (2, one line already on stderr)
         return int(exc.code or 0) if not isinstance(exc.code, str) else 2
-    return int(args.func(args))
+    from experiments.common import on_sigterm_clean_up
+
+    with on_sigterm_clean_up(prog="mtjax-bench"):
+        return int(args.func(args))
 
 
 if __name__ == "__main__":

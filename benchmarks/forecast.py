@@ -472,7 +472,8 @@ def main_from_args(args: argparse.Namespace) -> int:
     folder = None
     if args.out:  # claimed before any fitting: a folder of the user's is refused, not overwritten
         try:
-            folder = claim_folder(args.out, "mtjax-bench forecast", config_of(args, drop=("json", "list")),
+            folder = claim_folder(args.out, "mtjax-bench forecast",
+                                  config_of(args, drop=("json", "list"), data=str(Path(args.data).resolve())),
                                   overwrite=args.overwrite)
         except CliError as e:
             return _fail(str(e))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
 import threading
@@ -93,24 +94,39 @@ class Terminated(SystemExit):
 
 
 def _on_sigterm(signum, frame) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the clean-up short
     raise Terminated(128 + signum)
 
 
-def run_cli(fn, args: argparse.Namespace) -> int:
-    """Runs a subcommand, turning known input errors into one line + exit 2.
-
-    A SIGTERM (``kill``, a batch scheduler's time limit) ends the command as Ctrl-C does: its temporary
-    folders and a claimed output folder that holds nothing yet are removed (Python's default would exit
-    without running any clean-up). Set only where nobody else handles SIGTERM.
-    """
+@contextlib.contextmanager
+def on_sigterm_clean_up(prog: str = "mtjax"):
+    """While inside, a SIGTERM (``kill``, a batch scheduler's time limit) ends the command as Ctrl-C does:
+    ``finally`` blocks run (temporary folders, a claimed output folder that holds nothing yet), then one
+    line and exit 143 (Python's default would exit without any clean-up). Set only in the main thread and
+    where nobody else handles SIGTERM; the default is restored on the way out."""
     handle = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
     if handle:
         signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        return int(fn(args) or 0)
+        yield
     except Terminated as exc:
-        sys.stderr.write("mtjax: terminated (SIGTERM)\n")
-        return int(exc.code)
+        sys.stderr.write(f"{prog}: terminated (SIGTERM)\n")
+        raise SystemExit(int(exc.code)) from None
+    finally:
+        if handle:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def run_cli(fn, args: argparse.Namespace) -> int:
+    """Runs a subcommand, turning known input errors into one line + exit 2 (and a SIGTERM into exit 143,
+    after clean-up: :func:`on_sigterm_clean_up`)."""
+    try:
+        with on_sigterm_clean_up():
+            return int(fn(args) or 0)
+    except SystemExit as exc:
+        if isinstance(exc.code, int) and exc.code == 128 + signal.SIGTERM:
+            return exc.code
+        raise
     except CliError as exc:
         sys.stderr.write(f"mtjax: error: {exc}\n")
         return 2
@@ -118,6 +134,3 @@ def run_cli(fn, args: argparse.Namespace) -> int:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         sys.stderr.write(f"mtjax: error: {msg}\n")
         return 2
-    finally:
-        if handle:
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)

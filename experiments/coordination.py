@@ -461,7 +461,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="v2 policy checkpoint stem from `mtjax train policy`, for the learned method (default: the shipped one)")
     p.add_argument("--forecaster", default=None, help="propagation parameters (.npz) for ours' coordinator (optional)")
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1),
-                   help="parallel SUMO processes (default: %(default)s, at most 2)")
+                   help="parallel SUMO processes (default: min(2, CPUs) = %(default)s)")
     p.add_argument("--out", type=nonempty_text, required=True, help="output folder (jobs/, summary.json, summary.csv, waiting_bar.png)")
     add_overwrite(p)
     add_demand_arguments(p)

@@ -33,7 +33,7 @@ def add_collect_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP)
     p.add_argument("--radius", type=RADIUS_M, default=30.0, help="sensing radius, m, in (0, 10000] (default 30)")
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1),
-                   help="parallel SUMO processes (default: %(default)s, at most 2)")
+                   help="parallel SUMO processes (default: min(2, CPUs) = %(default)s)")
     p.add_argument("--out", type=nonempty_text, required=True,
                    help="dataset folder; finished runs are cached in OUT.runs/, keyed by every setting that changes them")  # fmt: skip
     p.add_argument("--resume", action="store_true",

@@ -46,7 +46,7 @@ def config_of(args: Any, *, drop: tuple[str, ...] = (), **extra: Any) -> dict:
 
     ``drop`` names further flags to leave out; ``extra`` adds fields (the network's hash).
     """
-    skip = {"fn", "out", "overwrite", "workers", "quiet", "resume", "job_timeout", *drop}
+    skip = {"fn", "func", "out", "overwrite", "workers", "quiet", "resume", "job_timeout", *drop}  # fn/func: the handler
     cfg = {k: v for k, v in sorted(vars(args).items()) if k not in skip and not k.endswith("_command") and k != "command"}
     cfg.update(extra)
     cfg["output_format"] = OUTPUT_FORMAT
@@ -121,17 +121,19 @@ def _check_parent(path: Path, flag: str) -> None:
     parent = path.absolute().parent
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
+    other = f"give another {flag}" if flag.startswith("--") else "move it away"
     if not parent.is_dir():
-        raise CliError(f"{flag} {path}: {parent} is a file, so no folder can be made there; give another {flag}")
+        raise CliError(f"{flag} {path}: {parent} is a file, so no folder can be made there; {other}")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise CliError(f"{flag} {path}: the folder {parent} is not writable; give another {flag}")
+        raise CliError(f"{flag} {path}: the folder {parent} is not writable; "
+                       + (other if flag.startswith("--") else "make it writable or write the report elsewhere"))
 
 
 def claim_folder(path: str | Path, command: str, config: dict, *, overwrite: bool = False, flag: str = "--out") -> OutputFolder:
     """Claims ``path`` for ``command`` with ``config`` (see the module docstring); a refusal is a ``CliError``."""
     folder = Path(path)
     if folder.exists() and not folder.is_dir():
-        raise CliError(f"{flag} {folder} is a file, not a folder; give a folder path")
+        raise CliError(f"{flag} {folder} is a file, not a folder; " + ("give a folder path" if flag.startswith("--") else "move it away"))
     if not folder.exists():
         _check_parent(folder, flag)
         try:
@@ -156,7 +158,8 @@ def claim_folder(path: str | Path, command: str, config: dict, *, overwrite: boo
         same = old.get("command") == command and old.get("config_sha256") == config_sha256(config)
         if same:
             return OutputFolder(folder, command, config, created=False, entries=list(old.get("entries", [])))
-        if not overwrite:
+        only_manifest = all(p.name == MANIFEST or _empty_tree(p) for p in folder.iterdir())
+        if not overwrite and not only_manifest:  # a manifest with nothing written yet (a killed run): empty
             what = (f"the output of `{old.get('command')}`" if old.get("command") != command
                     else f"an output of another configuration ({_differing(old.get('config', {}), config)})")  # fmt: skip
             raise CliError(f"{flag} {folder} holds {what}; {other}, or --overwrite to replace mtjax's files there")

@@ -25,7 +25,7 @@ import numpy as np
 from experiments.common import CliError, add_overwrite
 from experiments.report_coordination import scenario_key
 from experiments.validate import nonempty_text
-from experiments.outdir import claim_file, claim_folder
+from experiments.outdir import MANIFEST, claim_file, claim_folder
 from mtjax.files import write_text_atomic
 from experiments.stats import mean_ci
 
@@ -405,6 +405,14 @@ def build_report(sweeps: list[Path], forecasts: list[Path], out: Path, findings:
     return "\n".join(lines) + "\n"
 
 
+def _earlier_figures(fig_dir: Path, out: Path) -> bool:
+    """A ``report_figures/`` written before the folder had a manifest: only ``.png`` files, beside an mtjax
+    report. It is adopted (figures of the same names are replaced, nothing is removed)."""
+    if not fig_dir.is_dir() or (fig_dir / MANIFEST).exists() or not (out.is_file() and _is_report(out)):
+        return False
+    return all(p.is_file() and p.suffix == ".png" for p in fig_dir.iterdir())
+
+
 def _is_report(path: Path) -> bool:
     try:
         with open(path, encoding="utf-8", errors="replace") as fh:
@@ -449,8 +457,9 @@ def main(args: argparse.Namespace) -> int:
             raise CliError(f"--findings {findings}: cannot read it as UTF-8 Markdown ({exc})") from None
     out = claim_file(args.out, overwrite=args.overwrite, ours=_is_report)
     # The figures folder is claimed too: a folder of the user's named report_figures is never written into.
-    with claim_folder(out.parent / FIGURES, "mtjax report", {"figures_of": out.name}, overwrite=args.overwrite,
-                      flag="the figures folder") as folder:
+    fig_dir = out.parent / FIGURES
+    with claim_folder(fig_dir, "mtjax report", {"figures_of": out.name},
+                      overwrite=args.overwrite or _earlier_figures(fig_dir, out), flag="the figures folder") as folder:
         text = build_report(sweeps, forecasts, out, findings)
         for name in sorted(set(re.findall(rf"\]\({re.escape(FIGURES)}/([^)/]+)\)", text))):
             folder.own(name)

@@ -273,7 +273,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--period", type=PERIOD_STEPS, default=10, help="coordinator round every K steps (default 10)")
     p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP + "; 3x: near gridlock")
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1),
-                   help="parallel SUMO processes (default: %(default)s, at most 2)")
+                   help="parallel SUMO processes (default: min(2, CPUs) = %(default)s)")
     p.add_argument("--out", type=nonempty_text, required=True, help="output folder (jobs/, summary.json, figures)")
     add_overwrite(p)
     add_demand_arguments(p)

@@ -255,7 +255,10 @@ def read_sumocfg(path: str | Path) -> tuple[Path | None, UserDemand]:
     if not routes:
         raise DemandError(f"{cfg.name}: no route-files")
     begin = _time(value("begin"), f"{cfg.name}: <begin value", close="/>") or 0.0
-    end = _time(value("end"), f"{cfg.name}: <end value", close="/>")
+    end_text = value("end")
+    if end_text is not None and end_text.strip() in ("-1", "-1.0", "-1.00"):  # SUMO's default: no end
+        end_text = None
+    end = _time(end_text, f"{cfg.name}: <end value", close="/>")
     return (Path(net[0]) if net else None), UserDemand(routes, files("additional-files"), begin, end)
 
 

@@ -141,7 +141,7 @@ def _open_xml(path: Path):
 
 
 def _parse_shape(text: str | None) -> np.ndarray:
-    if not text:
+    if not text or not text.strip():
         return np.zeros((0, 2))
     pts = [tuple(float(v) for v in p.split(",")[:2]) for p in text.split()]
     out = np.asarray(pts, dtype=np.float64)

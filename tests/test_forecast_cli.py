@@ -177,6 +177,9 @@ def test_forecast_cli__out_never_replaces_a_users_files(data_dir, tmp_path, caps
     own = tmp_path / "own"
     assert _run([*argv, "--out", str(own)], capsys)[0] == 0
     assert _run([*argv, "--out", str(own)], capsys)[0] == 0  # its own output, same options: refreshed
+    again = subprocess.run([sys.executable, "-m", "benchmarks.cli", "forecast", *argv, "--out", str(own)],
+                           capture_output=True, text=True, timeout=300)  # another process: the same configuration
+    assert again.returncode == 0, again.stderr
     (user / "keep.txt").write_text("keep\n")
     (user / "forecast.json").unlink()
     assert _run([*argv, "--out", str(user), "--overwrite"], capsys)[0] == 0

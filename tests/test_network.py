@@ -129,6 +129,12 @@ def test_network__bad_numbers_name_the_element(tmp_path, field, value, message):
     assert load_network(path).n_segments == 1  # the same file with a good value loads
 
 
+def test_network__blank_shape_is_no_shape(tmp_path):
+    path = tmp_path / "blank.net.xml"
+    path.write_text(_ONE_EDGE.format(x="0", eid="e", shape=" ", length="100"))
+    assert load_network(path).shapes[0].shape == (0, 2)
+
+
 def test_network__unknown_edge_id_names_it(colorado_network):
     with pytest.raises(KeyError, match="no_such_edge"):
         colorado_network.segment_index("no_such_edge")

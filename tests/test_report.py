@@ -9,6 +9,7 @@ import pytest
 from scipy import stats
 
 from experiments.cli import main
+from experiments.outdir import MANIFEST
 from experiments.report import fmt, mean_ci
 
 
@@ -53,6 +54,13 @@ def test_report__findings_and_figures_folder_checked_before_any_work(tmp_path, c
     assert main(["report", str(toml), "--out", str(users / "R.md")]) == 2
     assert "the figures folder" in capsys.readouterr().err and not (users / "R.md").exists()
     assert (users / "report_figures" / "mine.png").read_bytes() == b"not mtjax's"
+    earlier = tmp_path / "e"  # figures written before the folder had a manifest, beside an mtjax report
+    (earlier / "report_figures").mkdir(parents=True)
+    (earlier / "report_figures" / "old.png").write_bytes(b"png")
+    (earlier / "R.md").write_text("# mtjax reproduction report\n")
+    assert main(["report", str(toml), "--out", str(earlier / "R.md")]) == 0
+    assert (earlier / "report_figures" / "old.png").exists() and (earlier / "report_figures" / MANIFEST).exists()
+    capsys.readouterr()
     other = tmp_path / "o"
     other.mkdir()
     (other / "report_figures").write_text("a file")

@@ -113,6 +113,14 @@ def test_sumocfg_times_that_are_not_times_are_one_line(tmp_path, time_xml, needl
         read_sumocfg(cfg)
 
 
+def test_sumocfg_end_minus_one_is_no_end(tmp_path):
+    user_routes(tmp_path)
+    cfg = tmp_path / "a.sumocfg"
+    cfg.write_text('<configuration><input><route-files value="mine.rou.xml"/></input>'
+                   '<time><begin value="0"/><end value="-1"/></time></configuration>')
+    assert read_sumocfg(cfg)[1].end_s is None  # SUMO's default end: the command's --end or --steps decide
+
+
 def test_a_window_past_the_step_cap_is_refused(tmp_path, net):
     with pytest.raises(DemandError, match="over 10000000 s"):
         check_demand(UserDemand((str(user_routes(tmp_path)),), end_s=1e9), net)

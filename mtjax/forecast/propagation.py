@@ -304,14 +304,14 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, hu
             ok = ok & seen_own[:, 1:] & (seen_own[:, :-1] if self_loop else True)
             for j in range(off, k):
                 ok = ok & (~jnp.isnan(cols[j][:ms]) | ~g.nbm[:, j:j + 1])
-            y = jnp.where(jnp.isnan(y), 0.0, y)
-            cols = [jnp.where(nbm_f[:, j:j + 1] & ~jnp.isnan(a), a, 0.0) for j, a in enumerate(cols)]
-        else:
-            if ob is not None:
-                ok = ok & ob[g.rows, 1:]
-            cols = [jnp.where(nbm_f[:, j:j + 1], a, 0.0) for j, a in enumerate(cols)]
+        elif ob is not None:
+            ok = ok & ob[g.rows, 1:]
         ok = jnp.broadcast_to(ok, (ms, c))
-        return cols + [y], jnp.tile(ok.astype(jnp.float32), (f, 1))
+        okf = jnp.tile(ok, (f, 1))
+        # Zero wherever the row is not used, so the 0/1-weighted sums need no weight stream (and a NaN of an
+        # unused row never reaches them): where ok, every regressor and the target are observed.
+        cols = [jnp.where(nbm_f[:, j:j + 1] & okf, a, 0.0) for j, a in enumerate(cols)]
+        return cols + [jnp.where(okf, y, 0.0)], okf.astype(jnp.float32)
 
     def moments(fits):
         """Per bucket weighted sums ``S0 (F*m,)``, ``S1 (k+1, F*m)``, ``S2 (pairs, F*m)`` of ``[z, y]``."""
@@ -323,13 +323,15 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, hu
                 k = g.nb.shape[1]
                 # Materialised once per block: left to fusion, every reduction below recomputed the gathers.
                 u, wf = jax.lax.optimization_barrier(columns(gi, b, ob, valid))
-                if fits is not None:
+                if fits is None:  # 0/1 weights, and the columns are 0 where the weight is: plain sums
+                    wu = u
+                else:
                     cf, ic = fits[gi]
                     res = u[k] - ic
                     for j in range(k):
                         res = res - cf[:, j:j + 1] * u[j]
                     wf = wf * jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(res), 1e-12))
-                wu = [wf * a for a in u]
+                    wu = [wf * a for a in u]
                 # One fused multiply-reduce per column pair, along the contiguous axis.
                 out.append((s0 + wf.sum(1), s1 + jnp.stack([a.sum(1) for a in wu]),
                             s2 + jnp.stack([jnp.sum(wu[a] * u[b], axis=1) for a, b in _upper_pairs(k)])))
