@@ -194,6 +194,9 @@ def run_pool(
                 queue.extend(on_result(item, kind, value) or ())
     finally:
         for w in pool:
+            if w.item is not None:  # interrupted (Ctrl-C, SIGTERM) with a job in hand: it will not read the pipe
+                w.process.terminate()
+                continue
             try:
                 w.conn.send(None)
             except (BrokenPipeError, OSError):
