@@ -10,7 +10,7 @@ from experiments.common import CliError, add_overwrite, resolve_network
 from experiments.validate import nonempty_text
 from experiments.outdir import claim_file
 from sumo_shell.network import load_network
-from sumo_shell.osm import KEPT_HIGHWAY_TYPES, import_osm
+from sumo_shell.osm import KEPT_HIGHWAY_TYPES, import_osm, known_highway_types
 
 
 def add_info_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,6 +52,11 @@ def import_cmd(args: argparse.Namespace) -> int:
     keep = tuple(t.strip() for t in args.keep.split(",") if t.strip())
     if not keep:
         raise CliError("--keep names no highway type")
+    known = known_highway_types()
+    unknown = [t for t in keep if known and t not in known]
+    if unknown:
+        raise CliError(f"--keep {unknown[0]!r} is not an OSM highway type SUMO's type map knows "
+                       f"(known: {', '.join(sorted(known)[:12])}, ...)")
     if not osm.is_file():
         raise CliError(f"OpenStreetMap file not found: {osm}")
     claim_file(out, overwrite=args.overwrite)

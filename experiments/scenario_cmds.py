@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from experiments.common import DEMAND_SCALE_HELP, add_overwrite, demand_scale_for, resolve_network
+from experiments.common import DEMAND_SCALE_HELP, CliError, add_overwrite, demand_scale_for, resolve_network
 from experiments.outdir import claim_folder, config_of
 from experiments.results import write_json_atomic
 from experiments.validate import DEMAND_SCALE, RATE, SEED, WINDOW_S, one_name, nonempty_text
@@ -31,7 +31,9 @@ def add_build_arguments(p: argparse.ArgumentParser) -> None:
 
 def build(args: argparse.Namespace) -> int:
     net = resolve_network(args.net)
-    low = tuple(e for e in args.low_rv_spawns.split(",") if e) if args.low_rv_spawns else ()
+    low = tuple(e.strip() for e in args.low_rv_spawns.split(",") if e.strip()) if args.low_rv_spawns is not None else ()
+    if args.low_rv_spawns is not None and not low:  # "" or ",": not the default chosen per network, silently
+        raise CliError(f"--low-rv-spawns {args.low_rv_spawns!r} names no edge id; leave it out for the default")
     cfg = scenario_config(
         args.scenario,
         spawn_rv_rate=args.spawn_rv_rate,

@@ -37,6 +37,21 @@ def netconvert_args(osm: Path, out: Path, *, keep: tuple[str, ...] = KEPT_HIGHWA
     ]  # fmt: skip
 
 
+def known_highway_types() -> frozenset[str]:
+    """The OSM ``highway`` types SUMO's netconvert type map knows (``data/typemap/osmNetconvert.typ.xml``);
+    empty if that file cannot be read."""
+    import xml.etree.ElementTree as ET
+
+    from sumo_shell.tools import sumo_file
+
+    try:
+        root = ET.parse(sumo_file("data/typemap/osmNetconvert.typ.xml")).getroot()
+    except (OSError, ET.ParseError, ValueError, FileNotFoundError):
+        return frozenset()
+    ids = (t.get("id") or "" for t in root.iter("type"))
+    return frozenset(i[len("highway."):] for i in ids if i.startswith("highway.") and "|" not in i)
+
+
 def import_osm(osm: str | Path, out: str | Path, *, keep: tuple[str, ...] = KEPT_HIGHWAY_TYPES) -> Path:
     """Runs netconvert on an ``.osm`` file; raises SumoToolError with netconvert's error."""
     osm, out = Path(osm), Path(out)

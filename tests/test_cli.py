@@ -99,6 +99,13 @@ def test_cli__import_osm_missing_file(capsys, tmp_path):
     _one_line_error(code, err, "not found")
 
 
+def test_cli__import_osm_unknown_highway_type_is_named(capsys, tmp_path):
+    osm = tmp_path / "a.osm"
+    osm.write_text("<osm/>")
+    code, _, err = _run(capsys, "net", "import-osm", str(osm), "--keep", "primary,bogus_type")
+    _one_line_error(code, err, "--keep 'bogus_type' is not an OSM highway type SUMO's type map knows")
+
+
 @pytest.mark.slow
 def test_cli__run_main_job_short(tmp_path):
     """The console script end to end: a short run on the embedded city."""

@@ -228,6 +228,8 @@ def test_a_failed_run_leaves_no_folder(tmp_path, capsys):
     out = tmp_path / "new"
     assert main(["scenario", "build", "--scenario", "night", "--low-rv-spawns", "no_such_edge", "--out", str(out)]) == 2
     assert "no_such_edge" in capsys.readouterr().err
+    assert main(["scenario", "build", "--scenario", "night", "--low-rv-spawns", ",", "--out", str(out)]) == 2
+    assert "--low-rv-spawns ',' names no edge id" in capsys.readouterr().err
     assert not out.exists()
 
 
