@@ -654,16 +654,24 @@ def select_routes(scores: jnp.ndarray, shortage: jnp.ndarray, demand: jnp.ndarra
       shortage: ``(n_rvs, n_slots) int32`` shortage segment of each response.
       demand: ``(n_segments,) int32`` ``D_e`` per segment (from
         ``shortage.detect``); values ``<= 0`` select nobody.
+        A response whose shortage segment is outside ``[0, n_segments)`` is
+        never selected.
 
     Returns:
       An :class:`Assignment`.
+
+    Raises:
+      ValueError: ``scores`` and ``shortage`` of different shapes, or not 2-D.
     """
+    if jnp.ndim(scores) != 2 or jnp.shape(scores) != jnp.shape(shortage):
+        raise ValueError(f"scores {jnp.shape(scores)} and shortage {jnp.shape(shortage)} must both be (n_rvs, n_slots)")
     best = keep_best_task(scores)
     v, k = best.shape
     n = demand.shape[0]
     flat = best.reshape(-1)
-    seg = jnp.clip(shortage.reshape(-1).astype(jnp.int32), 0, n - 1)
-    finite = jnp.isfinite(flat)
+    raw = shortage.reshape(-1).astype(jnp.int32)
+    seg = jnp.clip(raw, 0, n - 1)
+    finite = jnp.isfinite(flat) & (raw >= 0) & (raw < n)
     key_seg = jnp.where(finite, seg, n)  # non-finite responses sort last
     order = jnp.lexsort((jnp.arange(v * k), flat, key_seg))
     seg_sorted = key_seg[order]

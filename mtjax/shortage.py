@@ -146,7 +146,17 @@ def detect_horizon(
 
     Returns:
       :class:`Detection` of shape ``(n,)``.
+
+    Raises:
+      ValueError: ``p_e`` not ``(H, n)`` with ``H >= 1``, or ``n_e`` / ``observed`` of another ``n``
+        (static shapes: a 1-D ``p_e`` would be averaged over its segments).
     """
+    shape = jnp.shape(p_e)
+    if len(shape) != 2 or shape[0] < 1:
+        raise ValueError(f"p_e must be a (H, n) forecast with H >= 1, got shape {shape}")
+    for name, a in (("n_e", n_e), ("observed", observed)):
+        if jnp.ndim(a) not in (1, 2) or jnp.shape(a)[-1] != shape[1] or (jnp.ndim(a) == 2 and jnp.shape(a)[0] != shape[0]):
+            raise ValueError(f"{name} of shape {jnp.shape(a)} does not match p_e {shape}: give (n,) or (H, n)")
     p = reduce(jnp.asarray(p_e, jnp.float32), 0)
     n = reduce(jnp.asarray(n_e, jnp.float32), 0) if jnp.ndim(n_e) == 2 else jnp.asarray(n_e, jnp.float32)
     obs = jnp.all(observed, axis=0) if jnp.ndim(observed) == 2 else jnp.asarray(observed, bool)

@@ -336,3 +336,26 @@ def test_fit__wrong_buckets_for_a_concrete_graph_are_refused():
         propagation.fit(graph, x, width=WIDTH, buckets=tuple(counts))
     with pytest.raises(ValueError, match="traced"):
         jax.jit(lambda g: propagation.degree_buckets(g, WIDTH))(graph)
+
+
+def test_fit__without_mask_a_nan_is_unobserved_and_bad_shapes_are_named():
+    """mask=None: a NaN or inf counts as unobserved (as the docstring says), not as a NaN in the parameters."""
+    graph = RoadGraph.from_arrays([0, 1, 0, 3], [1, 2, 3, 2], [100.0, 50.0, 75.0, 20.0])
+    x = simulate(graph, 4)[..., 0]
+    bad = x.copy()
+    bad[0, 3, 1] = np.nan
+    bad[1, 7, 2] = np.inf
+    nomask = propagation.fit(graph, bad)
+    masked = propagation.fit(graph, np.nan_to_num(bad, posinf=0.0), np.isfinite(bad))
+    for a, b in zip(nomask, masked):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.isfinite(np.asarray(nomask.intercept)).all() and int(nomask.n_obs.sum()) < int(propagation.fit(graph, x).n_obs.sum())
+    with pytest.raises(ValueError, match="width 1 is below the graph's largest in-degree 2"):
+        propagation.fit(graph, x, width=1)
+    other = RoadGraph.from_arrays([0, 1], [1, 2], [1.0, 1.0, 1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="params are for 4 segments, graph has 5"):
+        propagation.rollout(nomask, other, jnp.ones(5), 2)
+    with pytest.raises(ValueError, match="x0 has 3 segments"):
+        propagation.rollout_many(nomask, graph, jnp.ones((3, 2)), 2)
+    with pytest.raises(ValueError, match=r"not \(n,\) or \(n, F\)"):
+        propagation.predict(nomask, graph, jnp.ones((4, 2)))

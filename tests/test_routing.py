@@ -450,3 +450,13 @@ def test_score_tasks__cached_order_gives_identical_scores(colorado_network):
     b = score_tasks(graph, cur, sh, dst, None, order=order)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.isfinite(np.asarray(a)).sum() > 5
+
+
+def test_select_routes__out_of_range_segments_never_selected_and_shapes_checked():
+    scores = jnp.array([[1.0], [2.0], [3.0]])
+    shortage = jnp.array([[9], [-1], [0]], jnp.int32)
+    a = routing.select_routes(scores, shortage, jnp.array([2, 0, 0, 2], jnp.int32))
+    np.testing.assert_array_equal(np.asarray(a.selected[:, 0]), [False, False, True])
+    np.testing.assert_array_equal(np.asarray(a.shortage), [-1, -1, 0])
+    with pytest.raises(ValueError, match="must both be"):
+        routing.select_routes(jnp.ones((1, 2)), jnp.zeros((1, 1), jnp.int32), jnp.ones(4, jnp.int32))

@@ -338,3 +338,14 @@ def test_make_tasks_within__top_k_over_within_order_equals_a_numpy_full_sort_wit
         assert want.size > 0
     with pytest.raises(ValueError, match="distance_m must be"):
         shortage.within_order(np.zeros((3, 4), np.float32))
+
+
+def test_detect_horizon__shapes_are_checked():
+    with pytest.raises(ValueError, match=r"p_e must be a \(H, n\) forecast"):
+        shortage.detect_horizon(jnp.array([0.0, 0.1, 0.2, 0.3]), jnp.full(4, 10.0), jnp.ones(4, bool), 0.5)
+    with pytest.raises(ValueError, match="H >= 1"):
+        shortage.detect_horizon(jnp.zeros((0, 4)), jnp.full(4, 10.0), jnp.ones(4, bool), 0.5)
+    with pytest.raises(ValueError, match="observed of shape"):
+        shortage.detect_horizon(jnp.zeros((3, 4)), jnp.full(4, 10.0), jnp.ones(5, bool), 0.5)
+    d = shortage.detect_horizon(jnp.full((3, 4), 0.2), jnp.full((3, 4), 10.0), jnp.ones((3, 4), bool), 0.5)
+    assert d.is_shortage.shape == (4,) and bool(d.is_shortage.all())

@@ -218,6 +218,9 @@ def fit(
         raise ValueError(f"series needs at least 2 time steps per run, got {t}")
     w = max_degree(graph) if width is None else int(width)
     concrete = not isinstance(graph.receivers, jax.core.Tracer)
+    if concrete and w < max_degree(graph):
+        raise ValueError(f"width {w} is below the graph's largest in-degree {max_degree(graph)}: predecessors "
+                         "would be dropped (leave width out, or pass max_degree(graph))")
     if concrete:
         own = degree_buckets(graph, w)
         if buckets is not None and tuple(buckets) != own:
@@ -249,11 +252,13 @@ def _fit_compiled(graph: RoadGraph, x: jnp.ndarray, mask: jnp.ndarray | None, hu
 
     rows = r * t  # the runs laid end to end; transition (i, i+1) is valid unless i ends a run
     flat_x = x.reshape(rows, n, f)
-    nan_mask = mask is not None and observed_inputs
+    # With observed_inputs a value that is not finite counts as unobserved, with or without a mask.
+    nan_mask = observed_inputs
     if mask is not None:
         m = mask.reshape(rows, n)
     if nan_mask:  # one array carries both: NaN where unobserved (the mask, or any feature not finite)
-        data = jnp.where(m[..., None] & jnp.all(jnp.isfinite(flat_x), axis=-1, keepdims=True), flat_x, jnp.nan)
+        finite = jnp.all(jnp.isfinite(flat_x), axis=-1, keepdims=True)
+        data = jnp.where((m[..., None] & finite) if mask is not None else finite, flat_x, jnp.nan)
         seen = ~jnp.isnan(data)
     else:
         data = flat_x
@@ -444,12 +449,23 @@ def _step(params: PropagationParams, graph: RoadGraph, x: jnp.ndarray) -> jnp.nd
     return sw * x + flow + c
 
 
+def _check_sizes(params: PropagationParams, graph: RoadGraph, n_state: int, what: str) -> None:
+    """Static check: parameters, graph and state all have ``graph.n_segments`` segments."""
+    n = graph.n_segments
+    if params.intercept.shape[0] != n or params.neighbours.shape[0] != n:
+        raise ValueError(f"params are for {params.intercept.shape[0]} segments, graph has {n}")
+    if n_state != n:
+        raise ValueError(f"{what} has {n_state} segments on its first axis, graph has {n}")
+
+
 def _with_features(params: PropagationParams, x: jnp.ndarray) -> tuple[jnp.ndarray, bool]:
     f = params.intercept.shape[1]
     if x.ndim == 1:
         if f != 1:
             raise ValueError(f"state of shape {x.shape} needs a feature axis: params have F={f}")
         return x[:, None], True
+    if x.ndim != 2 or x.shape[1] != f:
+        raise ValueError(f"state of shape {x.shape} is not (n,) or (n, F) with the params' F={f}")
     return x, False
 
 
@@ -465,6 +481,7 @@ def predict(params: PropagationParams, graph: RoadGraph, x: jnp.ndarray) -> jnp.
       Same shape as ``x``.
     """
     x2, squeeze = _with_features(params, jnp.asarray(x, jnp.float32))
+    _check_sizes(params, graph, x2.shape[0], "x")
     y = _step(params, graph, x2)
     return y[:, 0] if squeeze else y
 
@@ -505,6 +522,7 @@ def rollout(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, horizo
       ``(H, n)`` or ``(H, n, F)`` float32: predictions for ``t+1 .. t+H``.
     """
     x2, squeeze = _with_features(params, jnp.asarray(x0, jnp.float32))
+    _check_sizes(params, graph, x2.shape[0], "x0")
     ys = _iterate(lambda x: _step(params, graph, x), x2, int(horizon))
     return ys[..., 0] if squeeze else ys
 
@@ -533,6 +551,9 @@ def rollout_many(params: PropagationParams, graph: RoadGraph, x0: jnp.ndarray, h
     if squeeze and f != 1:
         raise ValueError(f"states of shape {x0.shape} need a feature axis (n, F, B): params have F={f}")
     xb = x0[:, None, :] if squeeze else x0  # (n, F, B)
+    if xb.ndim != 3 or xb.shape[1] != f:
+        raise ValueError(f"states of shape {x0.shape} are not (n, B) or (n, F, B) with the params' F={f}")
+    _check_sizes(params, graph, xb.shape[0], "x0")
     n, _, b = xb.shape
     xt = xb.reshape(n, f * b)  # features major
     nb = params.neighbours
