@@ -96,7 +96,14 @@ def lengths_mm(graph: RoadGraph) -> jnp.ndarray:
 
 
 def _width(graph: RoadGraph, width: int | None, reverse: bool) -> int:
-    return max_degree(graph, reverse=reverse) if width is None else int(width)
+    """The neighbour-table width; one below a concrete graph's largest degree (it would drop arcs and
+    give wrong distances) is a ValueError."""
+    if width is None:
+        return max_degree(graph, reverse=reverse)
+    if not isinstance(graph.receivers, jax.core.Tracer) and int(width) < max_degree(graph, reverse=reverse):
+        raise ValueError(f"width {int(width)} is below the graph's largest {'out' if reverse else 'in'}-degree "
+                         f"{max_degree(graph, reverse=reverse)}: arcs would be dropped (leave width out)")
+    return int(width)
 
 
 def _relax_table(graph: RoadGraph, width: int, reverse: bool) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:

@@ -460,3 +460,10 @@ def test_select_routes__out_of_range_segments_never_selected_and_shapes_checked(
     np.testing.assert_array_equal(np.asarray(a.shortage), [-1, -1, 0])
     with pytest.raises(ValueError, match="must both be"):
         routing.select_routes(jnp.ones((1, 2)), jnp.zeros((1, 1), jnp.int32), jnp.ones(4, jnp.int32))
+
+
+def test_distances__a_width_that_would_drop_arcs_is_refused():
+    g = RoadGraph.from_arrays([0, 1, 0, 3], [1, 2, 3, 2], [100.0, 50.0, 75.0, 20.0])
+    with pytest.raises(ValueError, match="width 1 is below the graph's largest in-degree 2"):
+        routing.distances(g, jnp.array([0]), width=1)
+    assert float(routing.distances(g, jnp.array([0]), width=2)[0, 2]) == pytest.approx(95.0)
