@@ -588,7 +588,7 @@ def _fit_part(graph: RoadGraph, data_arg: str | None, quick: bool, summary: dict
             raise DataArgError(f"--data {data_arg}: {msg}") from None
         raise
     if isinstance(data, str) and data_arg:  # the user's --data: not a skip but an error
-        raise DataArgError(data if data.startswith("--data") else f"--data {data_arg}: {data}")
+        raise DataArgError(f"--data {data_arg}: {data}")
     if isinstance(data, str):
         log(f"[fit] skipped: {data}")
         summary["fit_vs_var"] = None

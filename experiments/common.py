@@ -109,9 +109,9 @@ def on_sigterm_clean_up(prog: str = "mtjax"):
         signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         yield
-    except Terminated as exc:
+    except Terminated:  # a SystemExit of code 143: the process ends with it unless a caller returns it
         sys.stderr.write(f"{prog}: terminated (SIGTERM)\n")
-        raise SystemExit(int(exc.code)) from None
+        raise
     finally:
         if handle:
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -123,10 +123,8 @@ def run_cli(fn, args: argparse.Namespace) -> int:
     try:
         with on_sigterm_clean_up():
             return int(fn(args) or 0)
-    except SystemExit as exc:
-        if isinstance(exc.code, int) and exc.code == 128 + signal.SIGTERM:
-            return exc.code
-        raise
+    except Terminated as exc:
+        return int(exc.code)
     except CliError as exc:
         sys.stderr.write(f"mtjax: error: {exc}\n")
         return 2

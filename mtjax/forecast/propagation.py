@@ -216,10 +216,11 @@ def fit(
         raise ValueError(f"series has {n} segments, graph has {graph.n_segments}")
     if t < 2:
         raise ValueError(f"series needs at least 2 time steps per run, got {t}")
-    w = max_degree(graph) if width is None else int(width)
     concrete = not isinstance(graph.receivers, jax.core.Tracer)
-    if concrete and w < max_degree(graph):
-        raise ValueError(f"width {w} is below the graph's largest in-degree {max_degree(graph)}: predecessors "
+    widest = max_degree(graph) if concrete or width is None else None  # read once (traced, no width: its error)
+    w = widest if width is None else int(width)
+    if widest is not None and w < widest:
+        raise ValueError(f"width {w} is below the graph's largest in-degree {widest}: predecessors "
                          "would be dropped (leave width out, or pass max_degree(graph))")
     if concrete:
         own = degree_buckets(graph, w)
