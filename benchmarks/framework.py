@@ -2,8 +2,8 @@
 
 Five runs of one generated evening scenario (target 50 %, spawn RV rate 0.55,
 seed 0) on Colorado Springs (or ``--net``), in this process one after the
-other, repeated and interleaved, after one warm-up run that fills JAX's
-compilation cache:
+other, repeated and interleaved, after one full-length warm-up run per controller
+(every vehicle-count size class its kernels meet is compiled before the timed runs):
 
 - ``baseline``: shortest routes, nothing steers (the network as it is);
 - ``ours``: crowdsensing + the coordinator's route selection (``sumo_shell.framework.OURS``;
@@ -116,10 +116,13 @@ def main(argv: list[str] | None = None) -> int:
         params = propagation.load(FORECASTER, net.graph)
         prior = np.load(FORECASTER.with_name(FORECASTER.stem + ".prior.npy"))
     unet, layout = unsignalized(net)
-    print(f"warming up (compilation cache) on {net.path.name} ...", file=sys.stderr, flush=True)
-    _run("ours", net, unet, layout, min(args.steps, 60), args.seed, params, prior)
-    _run("wang", net, unet, layout, min(args.steps, 60), args.seed, params, prior)
-    _run("phase", net, unet, layout, min(args.steps, 60), args.seed, params, prior)
+    # One untimed run of each controller at the full length: its kernels compile once per vehicle-count
+    # size class, and the fleet grows through several of them. A 60-step warm-up left the larger classes
+    # to the first timed repeat (measured: ours 12.4 s there, 6.9-8.2 s in the next two).
+    print(f"warming up (compilation, {args.steps} steps per controller) on {net.path.name} ...", file=sys.stderr,
+          flush=True)
+    for m in ("ours", "wang", "phase"):
+        _run(m, net, unet, layout, args.steps, args.seed, params, prior)
     runs: dict[str, list[dict]] = {m: [] for m in METHODS}
     for r in range(args.repeats):
         for m in METHODS:  # interleaved: load drifts hit every method alike
