@@ -4,7 +4,9 @@ Three ways to run the same 1000 steps of the same demand:
   bare      the ``sumo`` binary as a subprocess (no Python in the loop);
   libsumo   libsumo stepping from Python, reading nothing;
   snapshot  libsumo stepping and reading the per-step numpy snapshot
-            (getters; getters plus lane positions; subscriptions).
+            (the default ``reckoned`` reader; it with lane positions; the
+            ``getters`` reader, every vehicle's road read every step;
+            subscriptions).
 Prints medians over ``--repeats`` runs and the ratios, of wall time and of CPU
 time (the CPU ratio is the robust one on a shared machine); the last line with
 ``--json`` is one JSON object (``bare_s``, ``libsumo_s``, ``snapshot_s``,
@@ -87,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     base = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0)
     sub = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0, reader="subscriptions")
     lanepos = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0, lane_positions=True)
-    names = ("bare", "libsumo", "snapshot", "snapshot_lane_pos", "snapshot_subscriptions")
+    getters = SessionConfig(net=Path(args.net), routes=Path(args.routes), seed=0, reader="getters")
+    names = ("bare", "libsumo", "snapshot", "snapshot_lane_pos", "snapshot_getters", "snapshot_subscriptions")
     times: dict[str, list[float]] = {k: [] for k in names}  # wall seconds
     cpu: dict[str, list[float]] = {k: [] for k in names}  # CPU seconds: robust on a shared machine
     seen = 0
@@ -97,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             ("libsumo", lambda: _libsumo(base, net, args.steps, read=False)[:2]),
             ("snapshot", lambda: _libsumo(base, net, args.steps, read=True)),
             ("snapshot_lane_pos", lambda: _libsumo(lanepos, net, args.steps, read=True)[:2]),
+            ("snapshot_getters", lambda: _libsumo(getters, net, args.steps, read=True)[:2]),
             ("snapshot_subscriptions", lambda: _libsumo(sub, net, args.steps, read=True)[:2]),
         ):
             res = fn()
@@ -118,18 +122,22 @@ def main(argv: list[str] | None = None) -> int:
         "libsumo_s": round(med["libsumo"], 4),
         "snapshot_s": round(med["snapshot"], 4),
         "snapshot_lane_pos_s": round(med["snapshot_lane_pos"], 4),
+        "snapshot_getters_s": round(med["snapshot_getters"], 4),
         "snapshot_subscriptions_s": round(med["snapshot_subscriptions"], 4),
+        "getters_over_bare": round(med["snapshot_getters"] / med["bare"], 3),
+        "reckoned_over_getters": round(med["snapshot"] / med["snapshot_getters"], 3),
         "lane_pos_over_bare": round(med["snapshot_lane_pos"] / med["bare"], 3),
         "libsumo_over_bare": round(med["libsumo"] / med["bare"], 3),
         "snapshot_over_bare": round(med["snapshot"] / med["bare"], 3),
-        "subscriptions_over_getters": round(med["snapshot_subscriptions"] / med["snapshot"], 3),
+        "subscriptions_over_getters": round(med["snapshot_subscriptions"] / med["snapshot_getters"], 3),
         "snapshot_us_per_vehicle": round(1e6 * (mcpu["snapshot"] - mcpu["libsumo"]) / max(seen, 1), 3),
         "bare_cpu_s": round(mcpu["bare"], 4),
         "libsumo_cpu_s": round(mcpu["libsumo"], 4),
         "snapshot_cpu_s": round(mcpu["snapshot"], 4),
         "snapshot_over_bare_cpu": round(mcpu["snapshot"] / mcpu["bare"], 3),
         "lane_pos_over_bare_cpu": round(mcpu["snapshot_lane_pos"] / mcpu["bare"], 3),
-        "subscriptions_over_getters_cpu": round(mcpu["snapshot_subscriptions"] / mcpu["snapshot"], 3),
+        "subscriptions_over_getters_cpu": round(mcpu["snapshot_subscriptions"] / mcpu["snapshot_getters"], 3),
+        "reckoned_over_getters_cpu": round(mcpu["snapshot"] / mcpu["snapshot_getters"], 3),
     }
     print(f"median of {args.repeats} runs, {args.steps} steps on {Path(args.net).name}, SUMO {versions.libsumo} "
           "(wall; CPU time in brackets):")
@@ -138,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  libsumo + snapshot      {out['snapshot_s']:.3f} s  ({out['snapshot_over_bare']:.2f} x bare, target <= 1.3) "
           f"[{out['snapshot_cpu_s']:.3f} s, {out['snapshot_over_bare_cpu']:.2f} x bare]")
     print(f"  ... plus lane positions {out['snapshot_lane_pos_s']:.3f} s  ({out['lane_pos_over_bare']:.2f} x bare)")
+    print(f"  ... every road read     {out['snapshot_getters_s']:.3f} s  ({out['getters_over_bare']:.2f} x bare; "
+          f"reckoned {out['reckoned_over_getters']:.2f} x this)")
     print(f"  ... with subscriptions  {out['snapshot_subscriptions_s']:.3f} s  ({out['subscriptions_over_getters']:.2f} x getters)")
     print(f"  snapshot cost           {out['snapshot_us_per_vehicle']:.2f} us per vehicle-step")
     if args.json:

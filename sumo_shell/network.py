@@ -69,6 +69,8 @@ class RoadNetwork:
       all_edges: ids of every non-internal edge, car or not (what a route file may name).
       internal_lanes: ids of every internal (junction) lane, sorted; ``Snapshot.internal_lane`` indexes it.
       internal_index: internal lane id -> its index in ``internal_lanes``.
+      opposite_lanes: some lane has a ``<neigh>`` (opposite-direction) lane: vehicles may overtake
+        on the opposite side (the ``reckoned`` state reader then reads every lane each step).
     """
 
     path: Path
@@ -87,6 +89,7 @@ class RoadNetwork:
     all_edges: frozenset[str] = frozenset()
     internal_lanes: tuple[str, ...] = ()
     internal_index: dict[str, int] = field(default_factory=dict)
+    opposite_lanes: bool = False
 
     @property
     def n_segments(self) -> int:
@@ -223,6 +226,7 @@ def load_network(path: str | Path) -> RoadNetwork:
     conns: list[tuple[str, str, str, str, str | None, str]] = []
     junction_xml: dict[str, tuple[str, float, float]] = {}
     all_edges: set[str] = set()
+    opposite = False
     for el in iter_net_elements(path):
         tag = el.tag
         if tag in ("edge", "junction") and not el.get("id"):
@@ -238,6 +242,7 @@ def load_network(path: str | Path) -> RoadNetwork:
             elif el.get("function") in (None, "normal"):
                 good = []
                 for ln in lanes:
+                    opposite = opposite or ln.find("neigh") is not None
                     ok = lane_allows_passenger(ln.get("allow"), ln.get("disallow"))
                     lane_ok[ln.get("id")] = ok
                     if ok:
@@ -321,5 +326,6 @@ def load_network(path: str | Path) -> RoadNetwork:
         all_edges=frozenset(all_edges),
         internal_lanes=(inner := tuple(sorted(internal_ok))),
         internal_index={lane: i for i, lane in enumerate(inner)},
+        opposite_lanes=opposite,
     )
 

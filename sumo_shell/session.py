@@ -28,7 +28,7 @@ from sumo_shell.tools import note_mixed_sumo, sumo_home
 
 __all__ = ["SessionConfig", "StepCounts", "SumoSession", "READERS"]
 
-READERS = ("getters", "subscriptions")
+READERS = ("reckoned", "getters", "subscriptions")
 
 
 @dataclass(frozen=True)
@@ -41,11 +41,16 @@ class SessionConfig:
       seed: SUMO's random seed (driver imperfection, departure lanes).
       step_length_s: seconds per step.
       time_to_teleport_s: jam teleport threshold; <= 0 disables teleports.
-      reader: ``getters`` (per-vehicle libsumo getters; measured faster here)
-        or ``subscriptions`` (per-vehicle variable subscriptions).
-      lane_positions: also read each vehicle's lane position (one more
-        getter per vehicle) and the lane of each vehicle inside a junction
-        (what junction control needs); NaN / -1 in the snapshot otherwise.
+      reader: ``reckoned`` (default: per-vehicle libsumo getters for speed and position;
+        the lane and lane position read only where a vehicle may have left its lane, carried
+        forward as ``position + speed * step`` elsewhere, which is exact under SUMO's Euler
+        update; falls back to ``getters`` with the ballistic update or opposite-direction lanes),
+        ``getters`` (every vehicle's road, position and speed read every step) or
+        ``subscriptions`` (per-vehicle variable subscriptions; measured slower here).
+      lane_positions: also give each vehicle's lane position and the lane of
+        each vehicle inside a junction (what junction control needs; carried
+        forward by the ``reckoned`` reader, one more getter per vehicle with
+        ``getters``); NaN / -1 in the snapshot otherwise.
       extra_args: further SUMO command-line options (e.g. output files).
       gui: run ``sumo-gui`` (needs a display) instead of ``sumo``.
     """
@@ -56,7 +61,7 @@ class SessionConfig:
     seed: int = 0
     step_length_s: float = 1.0
     time_to_teleport_s: float = 300.0
-    reader: str = "getters"
+    reader: str = "reckoned"
     lane_positions: bool = False
     extra_args: tuple[str, ...] = ()
     gui: bool = False

@@ -175,6 +175,10 @@ class SimState:
         self._get_lane_pos = getattr(raw, "vehicle_getLanePosition", veh.getLanePosition)
         c_pos = getattr(raw, "vehicle_getPosition", None)
         self._get_pos = (lambda ids: map(c_pos, ids, repeat(False))) if c_pos else (lambda ids: map(veh.getPosition, ids))
+        self._get_lane = getattr(raw, "vehicle_getLaneID", veh.getLaneID)
+        self._track = LaneTrack() if reader == "reckoned" and _reckoning_exact(libsumo, network) else None
+        self._lane_info: dict[str, tuple[int, int, float]] = {}  # lane id -> (segment, internal lane, room m)
+        self._last_time: float | None = None
 
     @property
     def time_s(self) -> float:
@@ -213,11 +217,14 @@ class SimState:
     def snapshot(self) -> Snapshot:
         """Reads every vehicle once into numpy arrays.
 
-        Three libsumo getters per vehicle (road, position, speed; SWIG's C functions
-        called directly, without libsumo's forwarding wrappers), the fastest
-        way measured here (``benchmarks/shell_overhead.py``); with
-        ``lane_positions`` a fourth (lane position) and, for the vehicles inside
-        a junction only, their lane (NaN / -1 otherwise). Waiting time is
+        The ``reckoned`` reader (default; :meth:`_reckoned_snapshot`): two libsumo getters per
+        vehicle (position, speed; SWIG's C functions called directly, without libsumo's
+        forwarding wrappers) and, for the vehicles that may have left their lane, two more
+        (lane, lane position): about 2.3 getters per vehicle-step on Colorado Springs instead of
+        3 (4 with ``lane_positions``), bit-equal results. The ``getters`` reader reads road,
+        position and speed of every vehicle; with ``lane_positions`` a fourth (lane position)
+        and, for the vehicles inside a junction only, their lane (NaN / -1 otherwise).
+        ``benchmarks/shell_overhead.py`` times them side by side. Waiting time is
         accumulated here from the speeds: seconds below 0.1 m/s since departure
         (SUMO's definition, without its 100 s memory window).
         """
@@ -225,6 +232,8 @@ class SimState:
         ids = veh.getIDList()
         n = len(ids)
         vid = self._register(ids)
+        if self._track is not None:
+            return self._reckoned_snapshot(ids, vid)
         if self.reader == "subscriptions":
             road, pos, speed, lane_pos = self._read_subscriptions(ids)
         else:
@@ -245,6 +254,85 @@ class SimState:
         waiting = self._accumulate_waiting(vid, speed)
         rv = self._rv_of(vid)
         return Snapshot(self.time_s, vid, segment, lane_pos, pos[:, 0], pos[:, 1], speed, waiting, rv, internal)
+
+    def _reckoned_snapshot(self, ids: Sequence[str], vid: np.ndarray) -> Snapshot:
+        """The ``reckoned`` reader: speed and position of every vehicle, the lane only where it may have changed.
+
+        Under SUMO's Euler update a vehicle's lane position after a step is its position before
+        plus ``speed * step``, exactly, for as long as it stays on its lane; it leaves the edge only
+        by driving past the end of its lane (lane changes stay on the edge). So a vehicle on a
+        normal edge whose new position is short of its edge's shortest lane keeps its segment,
+        and its lane position is that sum (bit-equal to SUMO's: tested over whole runs). Its lane
+        and lane position are read again (two getters) when it may have left the lane, when its
+        (x, y) moved more than ``speed * step + 1 m`` (a lane change, a teleport, anything
+        unusual), when it starts or ends a teleport, when it is inside a junction, on its first
+        step, and for every vehicle when the last snapshot was not the step before.
+        """
+        n = len(ids)
+        now = self.time_s
+        dt = self.step_length_s
+        track = self._track
+        track.grow(len(self._names))
+        if self._last_time is None or abs(now - self._last_time - dt) > 1e-9:
+            track.state[:, 1] = 0.0  # a step without a snapshot (or a second one in a step): read every lane
+        self._last_time = now
+        speed = np.fromiter(map(self._get_speed, ids), dtype=np.float64, count=n)
+        pos = np.fromiter(chain.from_iterable(self._get_pos(ids)), dtype=np.float64, count=2 * n).reshape(n, 2)
+        st = track.state[vid]  # (n, 4): lane position, room, x, y after the last step
+        ahead = st[:, 0] + speed * dt
+        reach = speed * dt + 1.0
+        d = pos - st[:, 2:]
+        stay = (ahead < st[:, 1]) & (np.einsum("ij,ij->i", d, d) <= reach * reach)  # room 0: not tracked
+        sim = self._sumo.simulation
+        jumped = sim.getStartingTeleportIDList() + sim.getEndingTeleportIDList()
+        if jumped:
+            stay[np.isin(vid, self.vid_of(jumped))] = False
+        segment = track.segment[vid]
+        st[:, 0] = np.where(stay, ahead, np.nan)
+        st[:, 2:] = pos
+        internal = np.full(n, -1, np.int32)
+        reread = np.flatnonzero(~stay)
+        if reread.size:
+            names = [ids[k] for k in reread.tolist()]
+            info, describe = self._lane_info, self._describe_lane
+            hits = [info.get(lane) or info.setdefault(lane, describe(lane)) for lane in map(self._get_lane, names)]
+            seg_new, inner_new, room_new = (np.array(col) for col in zip(*hits))
+            for i in np.flatnonzero(seg_new == -2).tolist():  # no lane: a parked vehicle still has its road
+                seg_new[i] = self._edge_index.get(self._get_road(names[i]), -1)
+            segment[reread] = seg_new
+            internal[reread] = inner_new
+            st[reread, 1] = room_new
+            # Lane positions of the vehicles read again: all of them with lane_positions, else only those
+            # on a normal lane (tracked from here); inside a junction nobody reads them then.
+            need = reread if self.lane_positions else reread[room_new > 0.0]
+            if need.size:
+                st[need, 0] = np.fromiter(map(self._get_lane_pos, [ids[k] for k in need.tolist()]),
+                                          dtype=np.float64, count=need.size)
+            track.segment[vid[reread]] = seg_new
+        track.state[vid] = st
+        if self.lane_positions:
+            lane_pos = st[:, 0].astype(np.float32)
+        else:
+            lane_pos = np.full(n, np.nan, np.float32)
+            internal[:] = -1
+        speed32 = speed.astype(np.float32)
+        waiting = self._accumulate_waiting(vid, speed32)
+        pos32 = pos.astype(np.float32)
+        return Snapshot(now, vid, segment, lane_pos, pos32[:, 0], pos32[:, 1], speed32, waiting, self._rv_of(vid),
+                        internal)
+
+    def _describe_lane(self, lane: str) -> tuple[int, int, float]:
+        """``(segment or -1, internal lane index or -1, room)`` of a lane: room is the shortest lane of a
+        normal edge, in metres (a vehicle short of it is still on the edge), 0 inside a junction or
+        off the network (read every step there)."""
+        if not lane:  # off its lane (teleporting, parked): the segment from the road, read again every step
+            return -2, -1, 0.0
+        api = self._sumo
+        edge = api.lane.getEdgeID(lane)
+        if edge.startswith(":"):
+            return -1, self.network.internal_index.get(lane, -1), 0.0
+        room = min(api.lane.getLength(f"{edge}_{i}") for i in range(api.edge.getLaneNumber(edge)))
+        return self._edge_index.get(edge, -1), -1, float(room)
 
     def _rv_of(self, vid: np.ndarray) -> np.ndarray:
         if self._rv_arr.size < len(self._vid_rv):
@@ -317,3 +405,27 @@ def _option(libsumo, name: str) -> str | None:
         return libsumo.simulation.getOption(name)
     except Exception:
         return None
+
+
+class LaneTrack:
+    """Per vehicle index: what the ``reckoned`` reader carries from one step to the next (host arrays)."""
+
+    def __init__(self) -> None:
+        # lane position (m), room (m: the shortest lane of its edge; 0 where not tracked), x, y after the last step
+        self.state = np.zeros((0, 4), np.float64)
+        self.segment = np.zeros(0, np.int32)
+
+    def grow(self, need: int) -> None:
+        have = self.segment.size
+        if have >= need:
+            return
+        extra = max(need, 2 * have, 256) - have
+        self.state = np.pad(self.state, ((0, extra), (0, 0)))
+        self.segment = np.pad(self.segment, (0, extra), constant_values=-1)
+
+
+def _reckoning_exact(libsumo, network: RoadNetwork) -> bool:
+    """Lane positions follow ``pos + speed * step`` exactly: SUMO's Euler update (not ballistic) and no
+    lanes for driving on the opposite side (where a vehicle's position runs backwards)."""
+    ballistic = _option(libsumo, "step-method.ballistic")
+    return ballistic is not None and ballistic.lower() in ("false", "0") and not network.opposite_lanes

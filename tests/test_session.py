@@ -20,7 +20,7 @@ def city_scenario(tmp_path_factory):
     return net, built
 
 
-@pytest.mark.parametrize("reader", ["getters", "subscriptions"])
+@pytest.mark.parametrize("reader", ["reckoned", "getters", "subscriptions"])
 def test_session__snapshot_equals_getters(city_scenario, reader):
     net, built = city_scenario
     cfg = SessionConfig(sumocfg=built.sumocfg, reader=reader, lane_positions=True)
@@ -51,6 +51,88 @@ def test_session__snapshot_equals_getters(city_scenario, reader):
                 assert snap.waiting[k] >= veh.getAccumulatedWaitingTime(v) - 1e-6
                 checked += 1
     assert checked > 100
+
+
+def _read_directly(veh, net, ids, lane_positions: bool):
+    """Every snapshot column straight from libsumo's getters (road, not lane: the getters reader's way)."""
+    road = [veh.getRoadID(v) for v in ids]
+    seg = np.array([net.index.get(r, -1) for r in road], np.int32)
+    out = {
+        "segment": seg,
+        "speed": np.array([veh.getSpeed(v) for v in ids], np.float32),
+        "xy": np.array([veh.getPosition(v) for v in ids], np.float32).reshape(-1, 2),
+    }
+    if lane_positions:
+        out["lane_pos"] = np.array([veh.getLanePosition(v) for v in ids], np.float32)
+        out["internal"] = np.array([net.internal_index.get(veh.getLaneID(v), -1) if seg[k] < 0 else -1
+                                    for k, v in enumerate(ids)], np.int32)
+    return out
+
+
+@pytest.mark.parametrize("lane_positions", [True, False])
+def test_session__reckoned_reader_is_bit_equal_every_step(tmp_path, colorado_network, lane_positions):
+    """The reckoned reader carries lane positions forward as ``pos + speed * step`` and reads a lane only where
+    a vehicle may have left it: every column, every step, bit-equal to the getters on Colorado Springs'
+    unsignalized evening (vehicles changing lanes and edges, jams, teleports)."""
+    from sumo_shell.physics import Physics
+    from sumo_shell.unsignalize import unsignalized
+
+    net = unsignalized(colorado_network)[0]
+    built = build_scenario(net, scenario_config("evening", spawn_rv_rate=0.55, seed=0), tmp_path, end_s=401)
+    cfg = SessionConfig(sumocfg=built.sumocfg, lane_positions=lane_positions, extra_args=Physics("priority").sumo_args())
+    import libsumo
+
+    checked = 0
+    with SumoSession(cfg, net) as s:
+        assert s.state._track is not None  # Euler update, no opposite lanes: the reckoned reader runs
+        for _ in range(400):
+            s.step()
+            snap = s.snapshot()
+            ids = libsumo.vehicle.getIDList()
+            want = _read_directly(libsumo.vehicle, net, ids, lane_positions)
+            np.testing.assert_array_equal(snap.segment, want["segment"])
+            np.testing.assert_array_equal(snap.speed, want["speed"])
+            np.testing.assert_array_equal(np.stack([snap.x, snap.y], 1), want["xy"])
+            if lane_positions:
+                np.testing.assert_array_equal(snap.lane_pos, want["lane_pos"])
+                np.testing.assert_array_equal(snap.internal_lane, want["internal"])
+            else:
+                assert np.isnan(snap.lane_pos).all() and (snap.internal_lane == -1).all()
+            checked += len(ids)
+        # what it saves: lanes read for a minority of the vehicle-steps
+        assert checked > 50_000
+
+
+def test_session__reckoned_reader_after_steps_without_a_snapshot(city_scenario):
+    """Steps taken without a snapshot (a warm-up, a user's loop) make the next one read every lane again."""
+    net, built = city_scenario
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg, lane_positions=True), net) as s:
+        import libsumo
+
+        for step in range(1, 161):
+            s.step()
+            if step % 3 == 0 or step > 150:  # gaps of two steps, then every step
+                snap = s.snapshot()
+                ids = libsumo.vehicle.getIDList()
+                want = _read_directly(libsumo.vehicle, net, ids, True)
+                np.testing.assert_array_equal(snap.segment, want["segment"])
+                np.testing.assert_array_equal(snap.lane_pos, want["lane_pos"])
+
+
+def test_session__reckoned_reader_falls_back_with_the_ballistic_update(city_scenario):
+    """Under the ballistic update positions do not follow ``pos + speed * step``: every lane is read."""
+    net, built = city_scenario
+    cfg = SessionConfig(sumocfg=built.sumocfg, lane_positions=True, extra_args=("--step-method.ballistic", "true"))
+    with SumoSession(cfg, net) as s:
+        import libsumo
+
+        assert s.state._track is None
+        for _ in range(60):
+            s.step()
+        snap = s.snapshot()
+        want = _read_directly(libsumo.vehicle, net, libsumo.vehicle.getIDList(), True)
+        np.testing.assert_array_equal(snap.segment, want["segment"])
+        np.testing.assert_array_equal(snap.lane_pos, want["lane_pos"])
 
 
 def test_session__vid_is_stable_and_waiting_accumulates(city_scenario):
