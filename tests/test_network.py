@@ -138,3 +138,13 @@ def test_network__blank_shape_is_no_shape(tmp_path):
 def test_network__unknown_edge_id_names_it(colorado_network):
     with pytest.raises(KeyError, match="no_such_edge"):
         colorado_network.segment_index("no_such_edge")
+
+
+def test_network__opposite_lanes_are_noticed(tmp_path, colorado_network):
+    """A lane with a ``<neigh>`` (overtaking on the opposite side) is recorded: positions there run backwards,
+    so the session's reckoned reader then reads every lane."""
+    assert not colorado_network.opposite_lanes
+    path = tmp_path / "opp.net.xml"
+    path.write_text(_ONE_EDGE.format(x="0", eid="e", shape="0,0 100,0", length="100").replace(
+        'speed="13.9"/>', 'speed="13.9"><neigh lane="-e_0"/></lane>'))
+    assert load_network(path).opposite_lanes
