@@ -31,7 +31,8 @@ def _frozen_device(a: jax.Array, dtype) -> jax.Array:
     """Device arrays are immutable already: kept where they are (no copy, no wait for the kernel)."""
     if not isinstance(a, jax.Array):
         raise TypeError(f"RateReports: mixes device and host arrays ({type(a).__name__})")
-    return (a if a.dtype == dtype else a.astype(dtype)).reshape(-1)
+    a = a if a.dtype == dtype else a.astype(dtype)
+    return a if a.ndim == 1 else a.reshape(-1)  # an eager reshape is a dispatch (~16 us), even to the same shape
 
 
 @dataclass(frozen=True, eq=False)
