@@ -19,6 +19,7 @@ from sumo_shell.network import RoadNetwork
 __all__ = ["Snapshot", "StateView", "RouteView", "SimState", "RouteBook", "Collision", "WAITING_SPEED"]
 
 WAITING_SPEED = 0.1  # m/s: SUMO counts a vehicle as waiting below this speed
+MOVE_SLACK_M = 0.01  # the reckoned reader reads a lane again when (x, y) moved more than speed * step + this
 
 
 class Snapshot(NamedTuple):
@@ -144,7 +145,7 @@ class SimState:
       rv_types: vehicle type ids that are RVs (grows as the session draws RVs).
       step_length_s: seconds per step.
       lane_positions: also read lane positions and, inside junctions, internal lanes.
-      reader: ``getters`` or ``subscriptions`` (``SessionConfig.reader``).
+      reader: ``reckoned``, ``getters`` or ``subscriptions`` (``SessionConfig.reader``).
     """
 
     def __init__(
@@ -178,7 +179,7 @@ class SimState:
         self._get_lane = getattr(raw, "vehicle_getLaneID", veh.getLaneID)
         self._track = LaneTrack() if reader == "reckoned" and _reckoning_exact(libsumo, network) else None
         self._lane_info: dict[str, tuple[int, int, float]] = {}  # lane id -> (segment, internal lane, room m)
-        self._last_time: float | None = None
+        self._edge_room: dict[str, float] | None = None  # normal edge -> its shortest lane, m (built on first use)
 
     @property
     def time_s(self) -> float:
@@ -220,8 +221,8 @@ class SimState:
         The ``reckoned`` reader (default; :meth:`_reckoned_snapshot`): two libsumo getters per
         vehicle (position, speed; SWIG's C functions called directly, without libsumo's
         forwarding wrappers) and, for the vehicles that may have left their lane, two more
-        (lane, lane position): about 2.3 getters per vehicle-step on Colorado Springs instead of
-        3 (4 with ``lane_positions``), bit-equal results. The ``getters`` reader reads road,
+        (lane, lane position): about 2.4-2.5 getters per vehicle-step on Colorado Springs instead
+        of 3 (4 with ``lane_positions``), bit-equal results. The ``getters`` reader reads road,
         position and speed of every vehicle; with ``lane_positions`` a fourth (lane position)
         and, for the vehicles inside a junction only, their lane (NaN / -1 otherwise).
         ``benchmarks/shell_overhead.py`` times them side by side. Waiting time is
@@ -233,7 +234,9 @@ class SimState:
         n = len(ids)
         vid = self._register(ids)
         if self._track is not None:
-            return self._reckoned_snapshot(ids, vid)
+            snap = self._reckoned_snapshot(ids, vid)
+            if snap is not None:
+                return snap
         if self.reader == "subscriptions":
             road, pos, speed, lane_pos = self._read_subscriptions(ids)
         else:
@@ -255,7 +258,7 @@ class SimState:
         rv = self._rv_of(vid)
         return Snapshot(self.time_s, vid, segment, lane_pos, pos[:, 0], pos[:, 1], speed, waiting, rv, internal)
 
-    def _reckoned_snapshot(self, ids: Sequence[str], vid: np.ndarray) -> Snapshot:
+    def _reckoned_snapshot(self, ids: Sequence[str], vid: np.ndarray) -> Snapshot | None:
         """The ``reckoned`` reader: speed and position of every vehicle, the lane only where it may have changed.
 
         Under SUMO's Euler update a vehicle's lane position after a step is its position before
@@ -264,34 +267,51 @@ class SimState:
         normal edge whose new position is short of its edge's shortest lane keeps its segment,
         and its lane position is that sum (bit-equal to SUMO's: tested over whole runs). Its lane
         and lane position are read again (two getters) when it may have left the lane, when its
-        (x, y) moved more than ``speed * step + 1 m`` (a lane change, a teleport, anything
-        unusual), when it starts or ends a teleport, when it is inside a junction, on its first
-        step, and for every vehicle when the last snapshot was not the step before.
+        (x, y) moved more than ``speed * step + 1 cm`` (a lane change, a teleport), when it came to
+        a halt this step (SUMO may have put it at its lane's end), when it starts or ends a
+        teleport, when it is inside a junction, and when it was not in the last snapshot (new,
+        re-added, or a step without a snapshot). Once the run holds a vehicle type whose action
+        step is longer than the simulation step (even one no vehicle uses), no position follows its
+        speed exactly any more (measured): this returns ``None`` and the session reads every lane
+        from then on. Not seen: what a user's own libsumo calls do behind the session's back
+        (``vehicle.moveTo`` to within 1 cm of where the vehicle would have driven,
+        ``setActionStepLength``); use ``reader="getters"`` with such calls.
         """
         n = len(ids)
         now = self.time_s
         dt = self.step_length_s
         track = self._track
         track.grow(len(self._names))
-        if self._last_time is None or abs(now - self._last_time - dt) > 1e-9:
-            track.state[:, 1] = 0.0  # a step without a snapshot (or a second one in a step): read every lane
-        self._last_time = now
+        types = self._sumo.vehicletype
+        if types.getIDCount() != track.types_checked:  # route files load vehicle types as the run goes
+            asl = types.getActionStepLength
+            if any(asl(t) > dt + 1e-9 for t in types.getIDList()):
+                # One vehicle type with a longer action step, even unused, and no vehicle's position follows
+                # its speed exactly any more (measured): read every lane from here on.
+                self._track = None
+                return None
+            track.types_checked = types.getIDCount()
         speed = np.fromiter(map(self._get_speed, ids), dtype=np.float64, count=n)
         pos = np.fromiter(chain.from_iterable(self._get_pos(ids)), dtype=np.float64, count=2 * n).reshape(n, 2)
-        st = track.state[vid]  # (n, 4): lane position, room, x, y after the last step
+        st = track.state[vid]  # (n, 6): lane position, room, x, y, speed, time after the last snapshot it was in
         ahead = st[:, 0] + speed * dt
-        reach = speed * dt + 1.0
-        d = pos - st[:, 2:]
-        stay = (ahead < st[:, 1]) & (np.einsum("ij,ij->i", d, d) <= reach * reach)  # room 0: not tracked
+        reach = speed * dt + MOVE_SLACK_M
+        d = pos - st[:, 2:4]
+        stay = ((ahead < st[:, 1]) & (np.einsum("ij,ij->i", d, d) <= reach * reach)  # room 0: not tracked
+                & (np.abs(st[:, 5] - (now - dt)) < 1e-9) & ((speed > 0.0) | (st[:, 4] <= 0.0)))
         sim = self._sumo.simulation
         jumped = sim.getStartingTeleportIDList() + sim.getEndingTeleportIDList()
         if jumped:
             stay[np.isin(vid, self.vid_of(jumped))] = False
         segment = track.segment[vid]
         st[:, 0] = np.where(stay, ahead, np.nan)
-        st[:, 2:] = pos
+        st[:, 2:4] = pos
+        st[:, 4] = speed
+        st[:, 5] = now
         internal = np.full(n, -1, np.int32)
         reread = np.flatnonzero(~stay)
+        track.rereads += reread.size
+        track.vehicle_steps += n
         if reread.size:
             names = [ids[k] for k in reread.tolist()]
             info, describe = self._lane_info, self._describe_lane
@@ -331,8 +351,12 @@ class SimState:
         edge = api.lane.getEdgeID(lane)
         if edge.startswith(":"):
             return -1, self.network.internal_index.get(lane, -1), 0.0
-        room = min(api.lane.getLength(f"{edge}_{i}") for i in range(api.edge.getLaneNumber(edge)))
-        return self._edge_index.get(edge, -1), -1, float(room)
+        if self._edge_room is None:  # every lane once (lane ids need not be "<edge>_<i>")
+            self._edge_room = {}
+            for ln in api.lane.getIDList():
+                e = api.lane.getEdgeID(ln)
+                self._edge_room[e] = min(self._edge_room.get(e, np.inf), api.lane.getLength(ln))
+        return self._edge_index.get(edge, -1), -1, float(self._edge_room[edge])
 
     def _rv_of(self, vid: np.ndarray) -> np.ndarray:
         if self._rv_arr.size < len(self._vid_rv):
@@ -411,21 +435,34 @@ class LaneTrack:
     """Per vehicle index: what the ``reckoned`` reader carries from one step to the next (host arrays)."""
 
     def __init__(self) -> None:
-        # lane position (m), room (m: the shortest lane of its edge; 0 where not tracked), x, y after the last step
-        self.state = np.zeros((0, 4), np.float64)
+        # lane position (m), room (m: the shortest lane of its edge; 0 where not tracked), x, y (m), speed (m/s)
+        # and the time of the last snapshot it was in (s), after that snapshot
+        self.state = np.zeros((0, 6), np.float64)
         self.segment = np.zeros(0, np.int32)
+        self.types_checked = -1  # vehicle types whose action steps were checked
+        self.rereads = 0  # vehicle-steps whose lane was read (counters for tests and benchmarks)
+        self.vehicle_steps = 0
 
     def grow(self, need: int) -> None:
         have = self.segment.size
         if have >= need:
             return
         extra = max(need, 2 * have, 256) - have
-        self.state = np.pad(self.state, ((0, extra), (0, 0)))
+        self.state = np.pad(self.state, ((0, extra), (0, 0)), constant_values=np.nan)
+        self.state[have:, 1] = 0.0  # room 0: read the lane
         self.segment = np.pad(self.segment, (0, extra), constant_values=-1)
 
 
 def _reckoning_exact(libsumo, network: RoadNetwork) -> bool:
-    """Lane positions follow ``pos + speed * step`` exactly: SUMO's Euler update (not ballistic) and no
-    lanes for driving on the opposite side (where a vehicle's position runs backwards)."""
+    """Lane positions follow ``pos + speed * step`` exactly: SUMO's Euler update (not ballistic), no
+    lanes for driving on the opposite side (where a vehicle's position runs backwards), and no default
+    action step longer than the simulation step (each vehicle's own is checked when it appears)."""
     ballistic = _option(libsumo, "step-method.ballistic")
-    return ballistic is not None and ballistic.lower() in ("false", "0") and not network.opposite_lanes
+    action = _option(libsumo, "default.action-step-length")
+    step = _option(libsumo, "step-length")
+    try:
+        long_action = action is not None and step is not None and float(action) > float(step) + 1e-9
+    except ValueError:
+        long_action = True  # an option we cannot read: do not reckon
+    return (ballistic is not None and ballistic.lower() in ("false", "0") and not network.opposite_lanes
+            and not long_action)

@@ -27,6 +27,7 @@ def test_session__snapshot_equals_getters(city_scenario, reader):
     with SumoSession(cfg, net) as s:
         import libsumo
 
+        assert (s.state._track is not None) == (reader == "reckoned")
         veh = libsumo.vehicle
         checked = 0
         for step in range(1, 121):
@@ -99,8 +100,10 @@ def test_session__reckoned_reader_is_bit_equal_every_step(tmp_path, colorado_net
             else:
                 assert np.isnan(snap.lane_pos).all() and (snap.internal_lane == -1).all()
             checked += len(ids)
-        # what it saves: lanes read for a minority of the vehicle-steps
+        # what it saves: lanes read for a minority of the vehicle-steps (about 12-15 % on this run)
         assert checked > 50_000
+        track = s.state._track
+        assert track.vehicle_steps == checked and 0 < track.rereads < 0.3 * checked
 
 
 def test_session__reckoned_reader_after_steps_without_a_snapshot(city_scenario):
@@ -109,6 +112,7 @@ def test_session__reckoned_reader_after_steps_without_a_snapshot(city_scenario):
     with SumoSession(SessionConfig(sumocfg=built.sumocfg, lane_positions=True), net) as s:
         import libsumo
 
+        assert s.state._track is not None
         for step in range(1, 161):
             s.step()
             if step % 3 == 0 or step > 150:  # gaps of two steps, then every step
@@ -119,10 +123,12 @@ def test_session__reckoned_reader_after_steps_without_a_snapshot(city_scenario):
                 np.testing.assert_array_equal(snap.lane_pos, want["lane_pos"])
 
 
-def test_session__reckoned_reader_falls_back_with_the_ballistic_update(city_scenario):
-    """Under the ballistic update positions do not follow ``pos + speed * step``: every lane is read."""
+@pytest.mark.parametrize("option", [("--step-method.ballistic", "true"), ("--default.action-step-length", "2")])
+def test_session__reckoned_reader_falls_back_where_positions_do_not_follow_speeds(city_scenario, option):
+    """Under the ballistic update, or with a longer action step, positions do not follow ``pos + speed * step``:
+    every lane is read."""
     net, built = city_scenario
-    cfg = SessionConfig(sumocfg=built.sumocfg, lane_positions=True, extra_args=("--step-method.ballistic", "true"))
+    cfg = SessionConfig(sumocfg=built.sumocfg, lane_positions=True, extra_args=option)
     with SumoSession(cfg, net) as s:
         import libsumo
 
@@ -133,6 +139,44 @@ def test_session__reckoned_reader_falls_back_with_the_ballistic_update(city_scen
         want = _read_directly(libsumo.vehicle, net, libsumo.vehicle.getIDList(), True)
         np.testing.assert_array_equal(snap.segment, want["segment"])
         np.testing.assert_array_equal(snap.lane_pos, want["lane_pos"])
+
+
+@pytest.mark.parametrize("slow_every", [0, 3])
+def test_session__reckoned_reader_halts_and_long_action_steps(tmp_path, city_scenario, slow_every):
+    """Bit-equal where positions jump without speed: vehicles whose speed mode is switched back to safe braking
+    a few metres before a red light (SUMO puts one that cannot stop at its lane's end, speed 0). With a vehicle
+    type whose action step is 2 s (every third vehicle), no position follows its speed exactly, not even those of
+    the other vehicles: every lane is read."""
+    net, built = city_scenario
+    import libsumo
+
+    routes = tmp_path / "r.rou.xml"
+    edges = sorted(net.index)
+    trips = "".join(f'<trip id="v{k}" type="{"slow" if slow_every and k % slow_every == 0 else "car"}" '
+                    f'depart="{k * 0.8:.1f}" from="{edges[(7 * k) % len(edges)]}" to="{edges[(13 * k + 5) % len(edges)]}" '
+                    'departPos="random" departLane="best" departSpeed="max"/>' for k in range(300))
+    slow = '<vType id="slow" vClass="passenger" actionStepLength="2"/>' if slow_every else ""
+    routes.write_text(f'<routes><vType id="car" vClass="passenger"/>{slow}{trips}</routes>')
+    cfg = SessionConfig(net=net.path, routes=routes, lane_positions=True)
+    revoked = 0
+    with SumoSession(cfg, net) as s:
+        veh = libsumo.vehicle
+        for _ in range(300):
+            s.step()
+            for v in libsumo.simulation.getDepartedIDList():
+                veh.setSpeedMode(v, 7)  # ignore the lights (a granted Go), until revoked below
+            for v in veh.getIDList():
+                tls = veh.getNextTLS(v) if veh.getSpeedMode(v) == 7 else ()
+                if tls and tls[0][3] in "rR" and tls[0][2] < 4.0 and veh.getSpeed(v) > 5.0:
+                    veh.setSpeedMode(v, 31)
+                    revoked += 1
+            snap = s.snapshot()
+            want = _read_directly(veh, net, veh.getIDList(), True)
+            np.testing.assert_array_equal(snap.segment, want["segment"])
+            np.testing.assert_array_equal(snap.lane_pos, want["lane_pos"])
+            np.testing.assert_array_equal(snap.internal_lane, want["internal"])
+        assert (s.state._track is None) == bool(slow_every)
+    assert revoked > 10
 
 
 def test_session__vid_is_stable_and_waiting_accumulates(city_scenario):
