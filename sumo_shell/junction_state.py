@@ -246,15 +246,18 @@ class RouteLookahead:
         code = np.where(ends, -1, r * self._n_segments + nxt)
         is_move, move = _lookup(self._move_codes, code)
         _, cross = _lookup(self._cross_codes, code)
-        step = np.where(ends | is_move, 0.0, self.length[np.maximum(nxt, 0)] + self._cross_m[cross])
+        step_len = np.where(ends | is_move, 0.0, self.length[np.maximum(nxt, 0)]).astype(np.float32)
+        step_in = np.where(ends | is_move, 0.0, self._cross_m[cross]).astype(np.float32)
         reset = is_move | ends  # where the distance to the next line restarts: 0 at a movement, none past the end
         at = np.arange(n)
         k = np.minimum.accumulate(np.where(reset, at, n)[::-1])[::-1]  # nearest reset at or after: on the same route
-        after = np.append(np.cumsum(step[::-1])[::-1], 0.0)  # metres from each position on, to the last route's end
-        metres = np.where(is_move[k], after[at] - after[k], np.inf)
-        keep = metres <= self.reach_m
+        # which positions are within reach, from a float64 estimate (a suffix sum; off by float rounding only)
+        after = np.append(np.cumsum((step_len.astype(np.float64) + step_in)[::-1])[::-1], 0.0)
+        near = is_move[k] & (after[at] - after[k] <= self.reach_m * (1.0 + 1e-4) + 1e-3)
+        metres = _walk_metres(k[near], k[near] - at[near], step_len, step_in)
+        keep = np.flatnonzero(near)[metres <= self.reach_m]
         hit = move[k[keep]]
-        nj[keep], nd[keep], extra[keep] = self._move_j[hit], self._move_d[hit], metres[keep]
+        nj[keep], nd[keep], extra[keep] = self._move_j[hit], self._move_d[hit], metres[metres <= self.reach_m]
         return sizes, r.astype(np.int32), nj, nd, extra
 
     def _advance(self, state: StateView, vid: np.ndarray, seg: np.ndarray, version: np.ndarray) -> None:
@@ -327,6 +330,27 @@ class RouteLookahead:
         held = self._pool.off >= 0
         held[vids[vids < held.size]] = False
         self._pool.drop(np.flatnonzero(held))
+
+
+def _walk_metres(head: np.ndarray, depth: np.ndarray, step_len: np.ndarray, step_in: np.ndarray) -> np.ndarray:
+    """``(m,) float32``: metres from each of ``m`` positions to its line, summed in float32 as a walk back from the
+    line does, one addition per segment length and one per junction crossing (so every float rounds as it
+    did when the tables were built route by route: the runs' decisions depend on these metres bit for bit).
+
+    Position ``head - depth`` is ``depth >= 0`` positions before its line's position ``head``; ``step_len`` /
+    ``step_in`` ``(n,) float32`` the segment after each position and the metres inside the junction to it.
+    """
+    if head.size == 0 or int(depth.max()) == 0:
+        return np.zeros(head.size, np.float32)
+    heads, row = np.unique(head, return_inverse=True)
+    width = int(depth.max())
+    pos = heads[:, None] - np.arange(1, width + 1)[None, :]  # (H, width): positions walked back from each line
+    ok = pos >= 0
+    terms = np.zeros((heads.size, 2 * width), np.float32)
+    terms[:, 0::2] = np.where(ok, step_len[np.maximum(pos, 0)], 0.0)
+    terms[:, 1::2] = np.where(ok, step_in[np.maximum(pos, 0)], 0.0)
+    walked = np.add.accumulate(terms, axis=1, dtype=np.float32)  # sequential, as the walk adds
+    return np.where(depth > 0, walked[row, np.maximum(2 * depth - 1, 0)], np.float32(0.0))
 
 
 def _lookup(sorted_codes: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

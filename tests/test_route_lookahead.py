@@ -13,23 +13,25 @@ from tests.helpers_sumo import cross_and_t
 
 
 def _reference_table(look: RouteLookahead, route: list[int]):
-    """The route table walked backwards position by position (the look-ahead's definition, in plain Python)."""
+    """The route table walked backwards position by position (the look-ahead's definition, in plain Python),
+    the metres summed in float32 one segment and one crossing at a time, as the tables were first built: the
+    controllers' decisions depend on every rounding, so the batched tables must equal these bit for bit."""
     tables, length = look.tables, look.length
     n = len(route)
     nj, nd, extra = [-1] * n, [-1] * n, [float(_FAR)] * n
-    j, d, metres = -1, -1, float("inf")
+    j, d, metres = -1, -1, np.float32(np.inf)
     for i in range(n - 1, -1, -1):
         nxt = route[i + 1] if i + 1 < n else -1
         hit = tables.pair_move.get((route[i], nxt)) if nxt >= 0 else None
         if hit is not None:
-            j, d, metres = hit[0], hit[1], 0.0
+            j, d, metres = hit[0], hit[1], np.float32(0.0)
         elif nxt >= 0:
-            metres += float(length[nxt]) + tables.crossing_m.get((route[i], nxt), 0.0)
+            metres = np.float32(np.float32(metres + length[nxt]) + np.float32(tables.crossing_m.get((route[i], nxt), 0.0)))
         else:
-            j, d, metres = -1, -1, float("inf")
+            j, d, metres = -1, -1, np.float32(np.inf)
         if metres <= look.reach_m:
             nj[i], nd[i], extra[i] = j, d, metres
-    return np.array(nj), np.array(nd), np.array(extra)
+    return np.array(nj), np.array(nd), np.array(extra, np.float32)
 
 
 def _walks(net, rng, count: int, max_len: int) -> list[list[int]]:
@@ -80,7 +82,7 @@ def test_route_tables__match_the_per_position_reference(which, reach_m, request)
         np.testing.assert_array_equal(seg[at : at + k], route)
         np.testing.assert_array_equal(nj[at : at + k], rj)
         np.testing.assert_array_equal(nd[at : at + k], rd)
-        np.testing.assert_allclose(extra[at : at + k], rx.astype(np.float32), rtol=1e-5, atol=1e-3)
+        np.testing.assert_array_equal(extra[at : at + k], rx.astype(np.float32))  # bit for bit
         moves += int((rj >= 0).sum())
         at += k
     assert moves > 50  # the walks do pass controlled junctions
