@@ -93,11 +93,13 @@ class CollisionLog:
     step). ``kind`` is ``rv_rv``, ``rv_hv`` or ``hv_hv``; ``inside`` means the
     first report lay on an internal lane of an RV-controlled junction
     (``controlled`` ids; internal lanes are named ``:<junction>_<link>_<lane>``).
+    Pairs first reported just after one of the two ended a teleport (SUMO put it
+    back where it found room) are counted as every pair, and also as ``after_teleport``.
     """
 
     def __init__(self, controlled: tuple[str, ...] | list[str] = ()) -> None:
         self.controlled = frozenset(controlled)
-        self.pairs: dict[tuple[str, str], tuple[str, bool, str]] = {}
+        self.pairs: dict[tuple[str, str], tuple[str, bool, str, bool]] = {}
 
     def junction_of(self, lane: str) -> str | None:
         if not lane.startswith(":"):
@@ -106,32 +108,37 @@ class CollisionLog:
         return parts[0] if len(parts) == 3 else None
 
     def add(self, events) -> None:
-        """``events``: ``(collider, victim, collider_rv, victim_rv, lane)`` tuples (``SumoSession.collisions``)."""
-        for a, b, a_rv, b_rv, lane in events:
+        """``events``: ``(collider, victim, collider_rv, victim_rv, lane[, after_teleport])`` tuples
+        (``SumoSession.collisions``)."""
+        for a, b, a_rv, b_rv, lane, *after in events:
             key = (a, b) if a <= b else (b, a)
             if key in self.pairs:
                 continue
             kind = "rv_rv" if a_rv and b_rv else ("rv_hv" if a_rv or b_rv else "hv_hv")
-            self.pairs[key] = (kind, self.junction_of(lane) in self.controlled, lane)
+            self.pairs[key] = (kind, self.junction_of(lane) in self.controlled, lane, bool(after and after[0]))
 
     def inside_of(self, ids) -> dict:
-        """Pairs first seen inside the given junctions: ``{"total", "rv_rv", "rv_hv", "hv_hv"}``."""
+        """Pairs first seen inside the given junctions: ``{"total", "rv_rv", "rv_hv", "hv_hv", "after_teleport"}``."""
         ids = frozenset(ids)
-        out = {"total": 0, "rv_rv": 0, "rv_hv": 0, "hv_hv": 0}
-        for kind, _, lane in self.pairs.values():
+        out = {"total": 0, "rv_rv": 0, "rv_hv": 0, "hv_hv": 0, "after_teleport": 0}
+        for kind, _, lane, after in self.pairs.values():
             if self.junction_of(lane) in ids:
                 out["total"] += 1
                 out[kind] += 1
+                out["after_teleport"] += after
         return out
 
     def summary(self) -> dict:
-        """``{"pairs", "inside", "outside", "inside_rv_rv", ..., "outside_hv_hv"}`` counts."""
-        out = {"pairs": len(self.pairs), "inside": 0, "outside": 0}
+        """``{"pairs", "inside", "outside", "inside_rv_rv", ..., "outside_hv_hv", "after_teleport",
+        "inside_after_teleport"}`` counts."""
+        out = {"pairs": len(self.pairs), "inside": 0, "outside": 0, "after_teleport": 0, "inside_after_teleport": 0}
         for where in ("inside", "outside"):
             for kind in ("rv_rv", "rv_hv", "hv_hv"):
                 out[f"{where}_{kind}"] = 0
-        for kind, inside, _ in self.pairs.values():
+        for kind, inside, _, after in self.pairs.values():
             where = "inside" if inside else "outside"
             out[where] += 1
             out[f"{where}_{kind}"] += 1
+            out["after_teleport"] += after
+            out["inside_after_teleport"] += after and inside
         return out

@@ -186,6 +186,8 @@ class SumoSession:
         self.sumo_step_s += time.perf_counter() - t0
         if self.rv_rule.share:
             self._draw_rvs(sim.getDepartedIDList())
+        if sim.getEndingTeleportNumber():
+            self.state.note_teleport_ends(sim.getEndingTeleportIDList())
         arrived = sim.getArrivedNumber()
         if arrived:
             state = self.state

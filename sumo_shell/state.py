@@ -52,13 +52,21 @@ class Snapshot(NamedTuple):
 
 
 class Collision(NamedTuple):
-    """One collision of the last step (SUMO ids: the host side only)."""
+    """One collision of the last step (SUMO ids: the host side only).
+
+    ``after_teleport``: one of the two ended a teleport within ``TELEPORT_WINDOW_S`` before it (SUMO put it
+    back on its route where it found room, which need not be clear of a junction's crossing traffic).
+    """
 
     collider: str
     victim: str
     collider_rv: bool
     victim_rv: bool
     lane: str
+    after_teleport: bool = False
+
+
+TELEPORT_WINDOW_S = 5.0  # s: a collision this soon after a vehicle's teleport ended is marked as after it
 
 
 class RouteView(Protocol):
@@ -168,6 +176,7 @@ class SimState:
         rerouting = _option(libsumo, "device.rerouting.probability")
         self.routes = RouteBook(libsumo.vehicle, self._names, self._edge_index, cache=not (rerouting and float(rerouting) > 0))
         self._collisions: tuple[float, list[Collision]] | None = None
+        self._teleport_end: dict[str, float] = {}  # SUMO id -> when its last teleport ended, s (recent ones)
         # The per-vehicle getters, called on SWIG's C functions directly: libsumo's Python wrappers
         # (``vehicle.getSpeed`` -> ``_libsumo.vehicle_getSpeed``) cost about a fifth of each read.
         raw, veh = getattr(libsumo, "_libsumo", None), libsumo.vehicle
@@ -410,13 +419,28 @@ class SimState:
                 out[i] = hit[1]
         return out
 
+    def note_teleport_ends(self, names: Sequence[str]) -> None:
+        """Records that ``names`` ended a teleport this step (the session calls it; ``Collision.after_teleport``)."""
+        now = self.time_s
+        ends = self._teleport_end
+        if len(ends) > 4096:  # only recent ends matter
+            for k in [k for k, t in ends.items() if now - t > TELEPORT_WINDOW_S]:
+                del ends[k]
+        ends.update(dict.fromkeys(names, now))
+
     def collisions(self) -> list[Collision]:
         """Collisions of the last step (read once per step)."""
         now = self.time_s
         if self._collisions is None or self._collisions[0] != now:
             rv = self._rv_types
+            ends = self._teleport_end
+
+            def recent(name: str) -> bool:
+                return now - ends.get(name, -np.inf) <= TELEPORT_WINDOW_S
+
             found = [
-                Collision(c.collider, c.victim, c.colliderType in rv, c.victimType in rv, c.lane)
+                Collision(c.collider, c.victim, c.colliderType in rv, c.victimType in rv, c.lane,
+                          recent(c.collider) or recent(c.victim))
                 for c in self._sumo.simulation.getCollisions()
             ]
             self._collisions = (now, found)

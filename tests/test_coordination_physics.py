@@ -34,8 +34,19 @@ def test_collision_log__counts_distinct_pairs_by_who_and_where():
     s = log.summary()
     assert s["pairs"] == 4 and s["inside"] == 2 and s["outside"] == 2
     assert s["inside_rv_hv"] == 1 and s["inside_rv_rv"] == 1 and s["outside_hv_hv"] == 2
-    assert log.inside_of(["J1"]) == {"total": 1, "rv_rv": 0, "rv_hv": 1, "hv_hv": 0}
-    assert log.inside_of([]) == {"total": 0, "rv_rv": 0, "rv_hv": 0, "hv_hv": 0}
+    assert log.inside_of(["J1"]) == {"total": 1, "rv_rv": 0, "rv_hv": 1, "hv_hv": 0, "after_teleport": 0}
+    assert log.inside_of([]) == {"total": 0, "rv_rv": 0, "rv_hv": 0, "hv_hv": 0, "after_teleport": 0}
+    assert s["after_teleport"] == 0 and s["inside_after_teleport"] == 0
+
+
+def test_collision_log__marks_pairs_first_seen_just_after_a_teleport():
+    log = CollisionLog(["J1"])
+    log.add([("v1", "v2", True, True, ":J1_0_0", True)])  # one of them was just put back by a teleport
+    log.add([("v2", "v1", True, True, ":J1_0_0", False)])  # the same pair later: still the first report's mark
+    log.add([("v3", "v4", True, False, ":J1_1_0", False), ("v5", "v6", False, False, "e_0", True)])
+    s = log.summary()
+    assert s["pairs"] == 3 and s["after_teleport"] == 2 and s["inside_after_teleport"] == 1
+    assert log.inside_of(["J1"]) == {"total": 2, "rv_rv": 1, "rv_hv": 1, "hv_hv": 0, "after_teleport": 1}
 
 
 def test_hybrid_choose__takes_the_least_delay_and_lets_the_lights_win_ties():

@@ -281,3 +281,33 @@ def test_sumo_versions__a_mixed_install_is_named_once_on_stderr(monkeypatch, cap
     monkeypatch.setattr(tools, "sumo_versions", lambda: tools.SumoVersions("1.28.0", "1.28.0"))
     tools.note_mixed_sumo.__wrapped__()
     assert capsys.readouterr().err == ""
+
+
+def test_session__records_teleport_ends_and_marks_collisions_after_them(city_scenario):
+    """With a short jam teleport (10 s) SUMO teleports stuck vehicles; the session records when each teleport ended,
+    and a collision counts as ``after_teleport`` exactly when one of its two vehicles ended one within the window."""
+    import libsumo
+
+    from sumo_shell.state import TELEPORT_WINDOW_S
+
+    net, built = city_scenario
+    started: dict[str, float] = {}
+    ended: dict[str, float] = {}
+    marked = unmarked = 0
+    with SumoSession(SessionConfig(sumocfg=built.sumocfg, time_to_teleport_s=10.0,
+                                   extra_args=("--collision.check-junctions", "true")), net) as s:  # fmt: skip
+        for _ in range(400):
+            s.step()
+            now = libsumo.simulation.getTime()
+            for v in libsumo.simulation.getStartingTeleportIDList():
+                started.setdefault(v, now)
+            for v in libsumo.simulation.getEndingTeleportIDList():
+                ended[v] = now
+            for c in s.state.collisions():
+                recent = any(now - ended.get(v, -1e9) <= TELEPORT_WINDOW_S for v in (c.collider, c.victim))
+                assert c.after_teleport == recent
+                marked += recent
+                unmarked += not recent
+        assert ended, "no teleport ended: the test needs a jam"
+        assert ended.keys() <= started.keys() and all(started[v] <= t for v, t in ended.items())
+        assert {v: t for v, t in s.state._teleport_end.items() if v in ended} == ended
