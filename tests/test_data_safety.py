@@ -530,7 +530,9 @@ def test_sigterm_removes_the_temporary_folders_of_a_run(tmp_path):
 
     tmp = tmp_path / "tmp"
     tmp.mkdir()
-    env = {**os.environ, "TMPDIR": str(tmp), "JAX_PLATFORMS": "cpu"}
+    # PYTHONFAULTHANDLER: should the command crash instead (once in a CI run: exit -11, not reproduced in 40
+    # runs since), its stderr, shown by the assertion below, holds every thread's Python stack
+    env = {**os.environ, "TMPDIR": str(tmp), "JAX_PLATFORMS": "cpu", "PYTHONFAULTHANDLER": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", "train", "intersection", "--steps", "100000",
                              "--out", str(tmp_path / "ckpt")], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
