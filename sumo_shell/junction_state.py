@@ -255,9 +255,10 @@ class RouteLookahead:
         after = np.append(np.cumsum((step_len.astype(np.float64) + step_in)[::-1])[::-1], 0.0)
         near = is_move[k] & (after[at] - after[k] <= self.reach_m * (1.0 + 1e-4) + 1e-3)
         metres = _walk_metres(k[near], k[near] - at[near], step_len, step_in)
-        keep = np.flatnonzero(near)[metres <= self.reach_m]
+        within = metres <= self.reach_m
+        keep = np.flatnonzero(near)[within]
         hit = move[k[keep]]
-        nj[keep], nd[keep], extra[keep] = self._move_j[hit], self._move_d[hit], metres[metres <= self.reach_m]
+        nj[keep], nd[keep], extra[keep] = self._move_j[hit], self._move_d[hit], metres[within]
         return sizes, r.astype(np.int32), nj, nd, extra
 
     def _advance(self, state: StateView, vid: np.ndarray, seg: np.ndarray, version: np.ndarray) -> None:

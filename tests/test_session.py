@@ -293,7 +293,6 @@ def test_session__records_teleport_ends_and_marks_collisions_after_them(city_sce
     net, built = city_scenario
     started: dict[str, float] = {}
     ended: dict[str, float] = {}
-    marked = unmarked = 0
     with SumoSession(SessionConfig(sumocfg=built.sumocfg, time_to_teleport_s=10.0,
                                    extra_args=("--collision.check-junctions", "true")), net) as s:  # fmt: skip
         for _ in range(400):
@@ -306,8 +305,6 @@ def test_session__records_teleport_ends_and_marks_collisions_after_them(city_sce
             for c in s.state.collisions():
                 recent = any(now - ended.get(v, -1e9) <= TELEPORT_WINDOW_S for v in (c.collider, c.victim))
                 assert c.after_teleport == recent
-                marked += recent
-                unmarked += not recent
         assert ended, "no teleport ended: the test needs a jam"
         assert ended.keys() <= started.keys() and all(started[v] <= t for v, t in ended.items())
         assert {v: t for v, t in s.state._teleport_end.items() if v in ended} == ended
