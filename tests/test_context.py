@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import networkx as nx
@@ -318,3 +320,77 @@ def test_validation_mae__a_rollout_that_blows_up_scores_inf_not_nan():
         score = models._validation_mae(models.FittedPropagation(exploding, train.graph),
                                        models._validation_windows(val, 100, 5))
     assert score == float("inf")
+
+
+def test_guard_windows__at_most_per_run_windows_of_each_run_from_the_validation_start():
+    split = fds.split_by_run(fds.tiny_synthetic_dataset(runs=5, steps=120))
+    train = fds.target_series(split.train)
+    runs = train.inputs.shape[0]
+    w = models._guard_windows(train, 100, 5, per_run=4)
+    h = w.truth.shape[1]
+    assert h == min(100, 120 - 5) and w.hist.shape[0] % runs == 0 and w.hist.shape[0] // runs <= 4
+    # run-major: the first window of run 1 is run 1's history from step 0 (context 5: steps 0..4)
+    per = w.hist.shape[0] // runs
+    np.testing.assert_array_equal(w.hist[per], train.inputs[1, :5])
+    np.testing.assert_array_equal(w.truth[per], train.targets[1, 5:5 + h])
+    assert models._guard_windows(train, 200, 120, per_run=4) is None  # the history fills the run: no window
+
+
+def test_per_run_mae__pools_each_runs_windows_and_is_inf_for_a_run_without_points():
+    abs_sum = np.array([1.0, 3.0, 2.0, 0.0])
+    count = np.array([1, 1, 4, 0])
+    np.testing.assert_allclose(models._per_run_mae(abs_sum, count, 2), [2.0, 0.5])
+    assert models._per_run_mae(np.zeros(2), np.zeros(2), 2).tolist() == [np.inf, np.inf]
+
+
+@pytest.mark.parametrize("val_mae,in_sample,kept", [
+    # the embedded city's vehicle count (seed 21; per training run, MAE over CONST's): `observed` is best on the
+    # evening validation run but loses to CONST and to `filled` on the night training run; `context` is kept
+    ({"filled": 1.382, "observed": 1.311, "context": 1.348},
+     {"filled": [0.79, 0.83, 0.88, 0.80], "observed": [0.82, 0.79, 1.47, 0.82], "context": [0.78, 0.77, 0.84, 0.78]},
+     "context"),
+    # Colorado Springs' count: `context` loses to CONST on a night run (1.02x) but beats `filled` there: kept
+    ({"filled": 1.69, "observed": 2.24, "context": 1.57},
+     {"filled": [0.80, 1.19], "observed": [0.93, 2.34], "context": [0.79, 1.02]}, "context"),
+    ({"filled": 1.382, "observed": 1.311, "context": 1.348}, {}, "observed"),  # no guard scores: validation alone
+    ({"filled": 1.0, "observed": 0.995}, {"filled": [0.9], "observed": [0.8]}, "filled"),  # within the margin
+])
+def test_select_candidate__leaves_out_fits_that_lose_to_const_and_filled_on_a_training_run(val_mae, in_sample, kept):
+    runs = {k: np.asarray(v) for k, v in in_sample.items()}
+    const = np.ones(len(next(iter(in_sample.values())))) if in_sample else None
+    assert models._select_candidate(val_mae, runs, const, 0.01) == kept
+
+
+def test_propagation_forecaster__in_sample_ratios_are_each_candidates_training_runs_against_const():
+    split = fds.split_by_run(fds.tiny_synthetic_dataset(runs=5, steps=120))
+    train, val, _ = (fds.target_series(p) for p in split[:3])
+    forecaster = models.PropagationForecaster(context_lags=(4,), guard_windows=3)
+    fitted = forecaster.fit(train, val)
+    ratios = fitted.info["in_sample_vs_const"]
+    assert set(ratios) == {"filled", "observed", "context"}
+    spread = float(np.std(train.targets[train.mask]))
+    x = jnp.asarray(train.inputs)
+    width = int(max_degree(train.graph))
+    nb, nbm = junction_neighbourhood(train.graph)
+    alone = {
+        "filled": propagation.fit(train.graph, x, width=width, observed_inputs=False, chunk=512),
+        "observed": propagation.fit(train.graph, x, train.mask, width=width, observed_inputs=False, chunk=512,
+                                    huber=0.5 * spread, iterations=3),
+        "context": context.fit(x, nb, nbm, lags=(4,)),
+    }
+    runs = train.inputs.shape[0]
+    w = models._guard_windows(train, 100, 5, per_run=3)
+    per = w.hist.shape[0] // runs
+    for name, params in alone.items():
+        pred = models.FittedPropagation(params, train.graph).predict(w.hist, w.truth.shape[1])
+        want = []
+        for r in range(runs):  # plain numpy per run: the model's MAE over CONST's
+            sl = slice(r * per, (r + 1) * per)
+            m = w.mask[sl]
+            want.append(np.abs(pred[sl] - w.truth[sl])[m].mean() / np.abs(w.hist[sl, -1:] - w.truth[sl])[m].mean())
+        np.testing.assert_allclose(ratios[name], want, rtol=1e-3)
+    r = {k: np.asarray(v) for k, v in ratios.items()}
+    assert fitted.info["left_out_in_sample"] == sorted(
+        k for k in r if k != "filled" and np.any((r[k] > 1.0) & (r[k] > r["filled"])))
+    off = dataclasses.replace(forecaster, in_sample_guard=False).fit(train, val)
+    assert "in_sample_vs_const" not in off.info and off.info["val_mae"] == pytest.approx(fitted.info["val_mae"])
