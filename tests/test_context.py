@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -394,3 +395,29 @@ def test_propagation_forecaster__in_sample_ratios_are_each_candidates_training_r
         k for k in r if k != "filled" and np.any((r[k] > 1.0) & (r[k] > r["filled"])))
     off = dataclasses.replace(forecaster, in_sample_guard=False).fit(train, val)
     assert "in_sample_vs_const" not in off.info and off.info["val_mae"] == pytest.approx(fitted.info["val_mae"])
+
+
+def test_propagation_forecaster__a_training_run_without_points_or_with_exact_const_is_reported_none_and_never_counts():
+    split = fds.split_by_run(fds.tiny_synthetic_dataset(runs=5, steps=120))
+    train, val, _ = (fds.target_series(p) for p in split[:3])
+    mask = train.mask.copy()
+    mask[1] = False  # run 1: no observed point
+    inputs, targets = train.inputs.copy(), train.targets.copy()
+    inputs[2], targets[2] = 0.0, 0.0  # run 2: constant, so CONST is exact there
+    mask[2] = True
+    odd = train._replace(inputs=inputs, targets=targets, mask=mask)
+    info = models.PropagationForecaster(context_lags=(4,), guard_windows=3).fit(odd, val).info
+    for ratios in info["in_sample_vs_const"].values():
+        assert ratios[1] is None and ratios[2] is None and all(r is not None for r in ratios[:1] + ratios[3:])
+    json.dumps(info, allow_nan=False)  # strict JSON: no NaN or inf in what the guard adds
+    runs = {"filled": np.array([1.0, 0.5]), "observed": np.array([0.9, 0.7])}
+    assert not models._dominated("observed", runs, np.array([1.0, 0.0]))  # worse only where CONST is exact
+    assert models._dominated("observed", runs, np.array([1.0, 0.6]))
+
+
+def test_propagation_forecaster__guard_windows_below_one_is_a_clear_error():
+    split = fds.split_by_run(fds.tiny_synthetic_dataset(runs=5, steps=120))
+    train, val, _ = (fds.target_series(p) for p in split[:3])
+    with pytest.raises(ValueError, match="guard_windows must be at least 1"):
+        models.PropagationForecaster(guard_windows=0).fit(train, val)
+    models.PropagationForecaster(guard_windows=0, in_sample_guard=False, context_lags=()).fit(train, val)

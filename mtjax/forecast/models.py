@@ -154,8 +154,17 @@ def _dominated(name: str, in_sample: Mapping[str, np.ndarray], const: np.ndarray
     per candidate ``(runs,)`` rollout MAE on each; ``const``: CONST's on the same windows). Never ``filled``."""
     if name == "filled" or name not in in_sample or "filled" not in in_sample or const is None:
         return False
-    ours = np.asarray(in_sample[name])
-    return bool(np.any((ours > np.asarray(const)) & (ours > np.asarray(in_sample["filled"]))))
+    ours, const = np.asarray(in_sample[name]), np.asarray(const)
+    counted = np.isfinite(const) & (const > 0)  # a run where CONST is exact (or has no point) tells nothing
+    return bool(np.any(counted & (ours > const) & (ours > np.asarray(in_sample["filled"]))))
+
+
+def _ratios(in_sample: Mapping[str, np.ndarray], const: np.ndarray) -> dict[str, list[float | None]]:
+    """Per candidate, MAE over CONST's per training run (6 digits); None where CONST's is 0 or has no point."""
+    const = np.asarray(const, np.float64)
+    ok = np.isfinite(const) & (const > 0)
+    return {k: [round(float(a / c), 6) if good and np.isfinite(a) else None
+                for a, c, good in zip(np.asarray(v, np.float64), const, ok)] for k, v in in_sample.items()}
 
 
 def _select_candidate(val_mae: Mapping[str, float], in_sample: Mapping[str, np.ndarray], const: np.ndarray | None,
@@ -347,7 +356,8 @@ class PropagationForecaster:
     training runs it was fitted on loses both to CONST (the last value held)
     and to ``filled`` is left out first (``guard_windows`` rollout windows per
     run, scored in the same call; ``info["in_sample_vs_const"]``: each
-    candidate's MAE over CONST's per training run): the validation runs are
+    candidate's MAE over CONST's per training run, None where CONST is exact
+    or the run has no point there, and such a run never counts): the validation runs are
     one or two times of day, and such a fit fails on that time of day in the
     test runs too (measured: ``observed`` on the embedded city's vehicle count,
     1.5x CONST's MAE on the night training run and on the night test run,
@@ -365,7 +375,7 @@ class PropagationForecaster:
       context_lags: self lags of the ``context`` candidates; ``()`` leaves
         them out.
       in_sample_guard: leave out candidates that lose to CONST and ``filled`` on a training run.
-      guard_windows: rollout windows per training run the guard scores.
+      guard_windows: rollout windows per training run the guard scores (at least 1).
       context_huber_scale: Huber threshold of the ``context_huber``
         candidate, relative to the target's spread; ``None`` (default) leaves
         it out. Measured: at 0.25 it won the 100-step MAE of a small test set
@@ -412,6 +422,9 @@ class PropagationForecaster:
     def fit(self, train: ForecastSeries, val: ForecastSeries) -> FittedPropagation:
         from mtjax.graph import junction_neighbourhood, max_degree
 
+        if self.in_sample_guard and int(self.guard_windows) < 1:
+            raise ValueError(f"guard_windows must be at least 1, got {self.guard_windows} "
+                             "(in_sample_guard=False turns the guard off)")
         seen = train.mask
         spread = float(np.std(train.targets[seen])) if seen.any() else 1.0
         huber = None if self.huber_scale is None else float(self.huber_scale * max(spread, 1e-6))
@@ -478,8 +491,7 @@ class PropagationForecaster:
             "iterations": int(self.iterations) if ((best == "observed" and huber is not None)
                                                    or (best == "context_huber" and c_huber is not None)) else 0,
             "val_mae": {k: float(v) for k, v in scores.items()},
-            **({"in_sample_vs_const": {k: [round(float(x), 4) for x in v / np.maximum(const, 1e-12)]
-                                       for k, v in in_sample.items()},
+            **({"in_sample_vs_const": _ratios(in_sample, const),
                 "left_out_in_sample": sorted(k for k in in_sample if _dominated(k, in_sample, const))}
                if in_sample else {}),
             "segments_without_data": int(np.sum(n_obs == 0)),
