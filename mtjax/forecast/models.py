@@ -127,10 +127,7 @@ def _guard_windows(train: ForecastSeries, horizon: int, context: int, per_run: i
     """At most ``per_run`` evenly spaced ``horizon``-step windows of each training run (run-major order), from the
     same first step as :func:`_validation_windows`; ``None`` if the runs hold none."""
     t = train.inputs.shape[1]
-    h = max(1, min(int(horizon), t - context))
-    room = t - h - (context - 1)
-    if room <= 0:
-        return None
+    room = t - max(1, min(int(horizon), t - context)) - (context - 1)  # window starts _validation_windows can take
     return _validation_windows(train, horizon, context, stride=max(1, -(-room // max(1, int(per_run)))))
 
 
@@ -261,11 +258,9 @@ def _jitted_candidate(spec: _CandidateSpec, name: str) -> Callable:
 
 
 def _pooled_mae(sums: tuple[np.ndarray, np.ndarray]) -> float:
-    """Masked MAE pooled over windows from per-window ``(abs_sum, count)``; inf if none or not finite."""
-    total, count = np.asarray(sums[0], np.float64).sum(), float(np.asarray(sums[1]).sum())
-    if count == 0 or not np.isfinite(total):
-        return float("inf")  # a rollout that blows up is never the one kept
-    return float(total / count)
+    """Masked MAE pooled over windows from per-window ``(abs_sum, count)``; inf if none or not finite (a rollout
+    that blows up is never the one kept)."""
+    return float(_per_run_mae(sums[0], sums[1], 1)[0])
 
 
 @functools.lru_cache(maxsize=1)
@@ -468,18 +463,18 @@ class PropagationForecaster:
         order = sorted(names, key=("observed", "context_huber", "context", "filled").index)
         results = {name: _jitted_candidate(spec.for_candidate(name), name)(*args) for name in order}
         params_by = {name: results[name][0] for name in names}
-        sums = {name: results[name][1] for name in names if results[name][1] is not None}
+        sums = {name: tuple(np.asarray(a) for a in results[name][1]) for name in names if results[name][1] is not None}
         fitted = {name: FittedPropagation(p, train.graph) for name, p in params_by.items()}
         n_val = 0 if windows is None else windows.hist.shape[0]
         in_sample: dict[str, np.ndarray] = {}
         const = None
         if len(names) > 1:
-            scores = {name: (_pooled_mae(tuple(np.asarray(a)[:n_val] for a in sums[name])) if name in sums
-                             else float("inf")) for name in names}
+            scores = {name: (_pooled_mae(tuple(a[:n_val] for a in sums[name])) if name in sums else float("inf"))
+                      for name in names}
             if guard is not None:  # each candidate's rollout MAE on each training run, and CONST's
                 runs = train.inputs.shape[0]
                 const = _per_run_mae(*_const_sums(guard), runs)
-                in_sample = {name: _per_run_mae(*(np.asarray(a)[n_val:] for a in sums[name]), runs) for name in sums}
+                in_sample = {name: _per_run_mae(*(a[n_val:] for a in sums[name]), runs) for name in sums}
         else:
             scores = {name: 0.0 for name in names}
         best = _select_candidate(scores, in_sample, const, self.select_margin)
