@@ -6,7 +6,8 @@ import os
 import sys
 from typing import Callable
 
-from experiments import data_cmds, forecast_cmds, main_job, net_cmds, coordination, report, route_selection, scenario_cmds, train_intersection, train_policy
+from experiments import (data_cmds, forecast_cmds, main_job, net_cmds, coordination, report, route_selection, scenario_cmds,
+                         train_intersection, train_policy, visibility_cmds)
 from experiments.common import OneLineParser, run_cli
 from experiments.sweep import cli as sweep_cli
 
@@ -27,6 +28,11 @@ COMMANDS: tuple[tuple[str | None, str, str, str, Callable, Callable], ...] = (
      "Run SUMO (parallel processes, resumable) and write a forecasting dataset: crowdsensed P_e, N_e "
      "with masks, true RV rate, count and mean speed per segment and step.",
      data_cmds.add_collect_arguments, data_cmds.collect),
+    ("data", "visibility", "how much of the true RV shortage the crowdsensed estimate sees",
+     "Split a dataset's true RV deficit max(0, P_target N - R) (per run and pooled) into the part on cells missing "
+     "a whole RV, on segments no RV reports from and on segments holding no RV, and count how often a true "
+     "whole-RV deficit shows in the crowdsensed estimate. Reads the dataset only.",
+     visibility_cmds.add_arguments, visibility_cmds.main),
     ("forecast", "fit", "fit graph propagation on a dataset's training runs",
      "Least-squares fit of the graph-propagation model on the training runs (70 % by run) of a "
      "dataset; writes the parameters the coordinator loads.", forecast_cmds.add_fit_arguments, forecast_cmds.fit),

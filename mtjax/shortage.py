@@ -23,7 +23,7 @@ from mtjax.graph import RoadGraph, max_degree, padded_neighbours
 from mtjax.ordering import lexsort_nonneg
 
 __all__ = ["Detection", "Tasks", "Upstream", "upstream_table", "within_order", "shortage_index", "detect", "detect_horizon",
-           "make_tasks", "make_tasks_within", "feed_weight", "tasks_per_rv"]
+           "make_tasks", "make_tasks_within", "feed_weight", "tasks_per_rv", "DeficitVisibility", "deficit_visibility"]
 
 DEMAND_TOLERANCE = 1e-4  # vehicles: float32 rounding must not turn an exact 2 into ceil(2.0000002) = 3
 
@@ -414,3 +414,71 @@ def tasks_per_rv(
     task = jnp.where(valid, order[jnp.minimum(idx, m - 1)], 0).astype(jnp.int32)
     overflow = jnp.any((hi - lo > max_per_rv) & rv_valid & (rv_segment >= 0))
     return task, valid, overflow
+
+
+class DeficitVisibility(NamedTuple):
+    """How much of the true RV deficit an estimate sees: sums over every step and segment given.
+
+    The deficit of a segment at a step is ``max(0, P_target * N - R)`` RVs (``N`` vehicles, ``R``
+    of them RVs, ``R = round(P * N)``); its sum over all cells divided by :attr:`vehicle_steps` is
+    the vehicle-weighted shortage index. Every field is a ``float32`` scalar (one per row under
+    ``vmap``); shares are ratios of two fields, so runs pool exactly by adding their sums.
+
+    Attributes:
+      vehicle_steps: ``sum N`` over the cells the truth covers.
+      deficit: ``sum max(0, P_target N - R)``, RV-steps missing.
+      deficit_whole: the part on cells where at least one whole RV is missing (deficit >= 1).
+      deficit_unobserved: the part on cells the estimate does not observe (``est_mask`` False).
+      deficit_no_rv: the part on cells that hold no RV at all (nothing there could report).
+      whole_cells: cells with deficit >= 1.
+      whole_observed: of those, cells the estimate observes.
+      whole_seen: of those, cells where the estimate too shows at least one whole RV missing.
+    """
+
+    vehicle_steps: jnp.ndarray
+    deficit: jnp.ndarray
+    deficit_whole: jnp.ndarray
+    deficit_unobserved: jnp.ndarray
+    deficit_no_rv: jnp.ndarray
+    whole_cells: jnp.ndarray
+    whole_observed: jnp.ndarray
+    whole_seen: jnp.ndarray
+
+
+def deficit_visibility(
+    true_count: jnp.ndarray,
+    true_rv_rate: jnp.ndarray,
+    true_mask: jnp.ndarray,
+    est_count: jnp.ndarray,
+    est_rv_rate: jnp.ndarray,
+    est_mask: jnp.ndarray,
+    p_target: float | jnp.ndarray,
+) -> DeficitVisibility:
+    """Sums of the true deficit and of what an estimate shows of it (:class:`DeficitVisibility`).
+
+    Args:
+      true_count, true_rv_rate: ``(..., E) float`` vehicles and RV share per segment (any
+        leading axes, e.g. ``(T, E)`` steps x segments), the ground truth.
+      true_mask: ``(..., E) bool`` cells the truth covers (unmasked cells count nothing; NaN there
+        is ignored).
+      est_count, est_rv_rate, est_mask: the estimate on the same cells (e.g. the crowdsensed
+        ``N_e``, ``P_e`` and their mask of a ``mtjax data collect`` dataset).
+      p_target: target RV rate (traced).
+
+    Pure and jittable; ``vmap`` over a leading run axis gives one row of sums per run.
+    """
+    m = jnp.asarray(true_mask, bool)
+    n = jnp.where(m, jnp.asarray(true_count, jnp.float32), 0.0)
+    r = jnp.round(jnp.where(m, jnp.asarray(true_rv_rate, jnp.float32), 0.0) * n)
+    deficit = jnp.maximum(p_target * n - r, 0.0)
+    whole = deficit >= 1.0 - DEMAND_TOLERANCE
+    em = jnp.asarray(est_mask, bool)
+    en = jnp.where(em, jnp.asarray(est_count, jnp.float32), 0.0)
+    ep = jnp.where(em, jnp.asarray(est_rv_rate, jnp.float32), 0.0)
+    est_whole = em & ((p_target - ep) * en >= 1.0 - DEMAND_TOLERANCE)
+    f32 = lambda a: jnp.sum(a, dtype=jnp.float32)  # noqa: E731
+    return DeficitVisibility(
+        vehicle_steps=f32(n), deficit=f32(deficit), deficit_whole=f32(jnp.where(whole, deficit, 0.0)),
+        deficit_unobserved=f32(jnp.where(em, 0.0, deficit)), deficit_no_rv=f32(jnp.where(r < 0.5, deficit, 0.0)),
+        whole_cells=f32(whole), whole_observed=f32(whole & em), whole_seen=f32(whole & est_whole),
+    )

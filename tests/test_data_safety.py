@@ -32,6 +32,7 @@ REQUIRED = {
     ("net", "import-osm"): ["x.osm"],
     ("scenario", "build"): ["--scenario", "evening", "--out", "o"],
     ("data", "collect"): ["--out", "o"],
+    ("data", "visibility"): ["--data", "d"],
     ("forecast", "fit"): ["--data", "d", "--out", "o.npz"],
     ("experiment", "route-selection"): ["--out", "o"],
     ("experiment", "coordination"): ["--out", "o"],

@@ -349,3 +349,71 @@ def test_detect_horizon__shapes_are_checked():
         shortage.detect_horizon(jnp.zeros((3, 4)), jnp.full(4, 10.0), jnp.ones(5, bool), 0.5)
     d = shortage.detect_horizon(jnp.full((3, 4), 0.2), jnp.full((3, 4), 10.0), jnp.ones((3, 4), bool), 0.5)
     assert d.is_shortage.shape == (4,) and bool(d.is_shortage.all())
+
+
+# ------------------------------------------------------------- how much of the true deficit an estimate sees
+def ref_visibility(tn, tp, tm, en, ep, em, target):
+    """Plain numpy, cell by cell."""
+    out = dict.fromkeys(shortage.DeficitVisibility._fields, 0.0)
+    for idx in np.ndindex(tn.shape):
+        if not tm[idx]:
+            continue
+        n = float(tn[idx])
+        r = round(float(tp[idx]) * n)
+        d = max(0.0, target * n - r)
+        out["vehicle_steps"] += n
+        out["deficit"] += d
+        whole = d >= 1.0 - 1e-4
+        out["deficit_whole"] += d if whole else 0.0
+        out["deficit_unobserved"] += 0.0 if em[idx] else d
+        out["deficit_no_rv"] += d if r == 0 else 0.0
+        out["whole_cells"] += whole
+        out["whole_observed"] += whole and bool(em[idx])
+        out["whole_seen"] += whole and bool(em[idx]) and (target - float(ep[idx])) * float(en[idx]) >= 1.0 - 1e-4
+    return out
+
+
+def visibility_case(seed: int, shape=(3, 40, 25)):
+    rng = np.random.default_rng(seed)
+    tn = rng.integers(0, 12, shape).astype(np.float32)
+    rv = rng.binomial(tn.astype(int), 0.45)
+    tp = np.where(tn > 0, rv / np.maximum(tn, 1), 0.0).astype(np.float32)
+    tm = rng.random(shape) < 0.9
+    tp[~tm] = np.nan  # masked cells may hold anything
+    em = tm & (rv > 0) & (rng.random(shape) < 0.8)
+    en = np.where(em, tn + rng.normal(0, 1.5, shape), 0.0).astype(np.float32)
+    ep = np.where(em, np.clip(np.nan_to_num(tp) + rng.normal(0, 0.1, shape), 0, 1), 0.0).astype(np.float32)
+    return tn, tp, tm, en, ep, em
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_deficit_visibility__matches_numpy_and_vmaps_over_runs(seed):
+    tn, tp, tm, en, ep, em = visibility_case(seed)
+    target = 0.6
+    got = jax.jit(shortage.deficit_visibility)(tn, tp, tm, en, ep, em, target)
+    ref = ref_visibility(tn, tp, tm, en, ep, em, target)
+    for name in shortage.DeficitVisibility._fields:
+        assert float(getattr(got, name)) == pytest.approx(ref[name], rel=1e-5, abs=1e-3), name
+    per_run = jax.vmap(shortage.deficit_visibility, in_axes=(0, 0, 0, 0, 0, 0, None))(tn, tp, tm, en, ep, em, target)
+    for name in shortage.DeficitVisibility._fields:
+        col = np.asarray(getattr(per_run, name))
+        assert col.shape == (3,)
+        one = ref_visibility(tn[1], tp[1], tm[1], en[1], ep[1], em[1], target)[name]
+        assert col[1] == pytest.approx(one, rel=1e-5, abs=1e-3), name
+        assert col.sum() == pytest.approx(ref[name], rel=1e-5, abs=1e-3), name
+    assert ref["deficit_whole"] > 0 and ref["deficit_unobserved"] > 0 and 0 < ref["whole_seen"] < ref["whole_cells"]
+
+
+def test_deficit_visibility__hand_computed():
+    # segment 0: 10 vehicles, 2 RVs at target 0.5 -> 3 RVs missing, observed, estimate says 4 missing;
+    # segment 1: 3 vehicles, no RV -> 1.5 missing, unobserved; segment 2: 4 vehicles, 2 RVs -> none; 3: masked
+    tn = np.array([10.0, 3.0, 4.0, 50.0], np.float32)
+    tp = np.array([0.2, 0.0, 0.5, np.nan], np.float32)
+    tm = np.array([True, True, True, False])
+    en, ep, em = np.array([10.0, 0.0, 4.0, 0.0], np.float32), np.array([0.1, 0.0, 0.5, 0.0], np.float32), np.array(
+        [True, False, True, False])
+    v = shortage.deficit_visibility(tn, tp, tm, en, ep, em, 0.5)
+    assert float(v.vehicle_steps) == 17.0 and float(v.deficit) == pytest.approx(4.5)
+    assert float(v.deficit_whole) == pytest.approx(4.5) and float(v.deficit_unobserved) == pytest.approx(1.5)
+    assert float(v.deficit_no_rv) == pytest.approx(1.5)
+    assert (float(v.whole_cells), float(v.whole_observed), float(v.whole_seen)) == (2.0, 1.0, 1.0)
