@@ -114,6 +114,7 @@ def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
             controller = FrameworkController(
                 net, method, job.target, params, prior=prior, seed=job.seed,
                 on_estimate=lambda est: tracker.update_estimate(est["p_e"], est["observed"]),
+                on_view=lambda v: tracker.update_view(v["p_e"], v["n_e"], v["observed"]),
             )  # fmt: skip
         n = net.n_segments
         controller = Chain([controller, QueueHeads(net, [j.id for j in load_junctions(net.path).controlled])])
@@ -192,6 +193,8 @@ def summarize(jobs: list[RouteJob], jobs_dir: Path, config: dict) -> dict:
                 fixed_si = round(float(np.where(np.isfinite(v), v, 0.0)[fixed].mean()), 6)
                 row[f"si_fixed_set_{m}"] = fixed_si
             row[f"rv_head_share_{m}"] = r["controller"].get("rv_head_share")
+            if r["shortage"].get("visibility") is not None:  # routed methods: what the coordinator saw of the deficit
+                row[f"visibility_{m}"] = r["shortage"]["visibility"]
             row[f"teleports_{m}"] = r["metrics"].get("teleports", 0)
             row[f"backlog_max_{m}"] = r["metrics"].get("backlog_max", 0)  # results from before it was measured: 0
             defs[m] = {k: r["shortage"].get(k) for k in DEFINITIONS}  # vehicle_weighted: None in results from before it

@@ -306,19 +306,29 @@ class Coordinator:
         self._estimate = Estimate(p_e=p_e, n_e=n_e, observed=observed)
         return self._estimate
 
+    def view(self) -> Estimate:
+        """The state the plan detects shortage on: :meth:`estimate`, and with ``use_prior`` each blind
+        segment (unobserved, prior at least ``prior_min``) as holding ``prior`` HVs and no RV
+        (``p_e`` 0, ``n_e`` the prior, observed). Host numpy, ``(n,)`` each; also ``filled``, the
+        last observed ``P_e`` the forecast starts from (0 on blind segments)."""
+        est = self.estimate()
+        p_e, n_e, observed, filled = est["p_e"], est["n_e"], est["observed"], self._filled
+        if self.config.use_prior:
+            blind = ~observed & (self._prior >= self.config.prior_min)
+            p_e = np.where(blind, 0.0, p_e).astype(np.float32)
+            n_e = np.where(blind, self._prior, n_e).astype(np.float32)
+            filled = np.where(blind, 0.0, filled).astype(np.float32)
+            observed = observed | blind
+        return Estimate(p_e=p_e, n_e=n_e, observed=observed, filled=filled)
+
     # route selection -----------------------------------------------------------
     def plan(self) -> RerouteTasks:
         """Detects shortage (on the forecast horizon) and broadcasts re-routing tasks."""
         self.round += 1
         cfg = self.config
         est = self.estimate()
-        p_e, n_e, observed, filled = est["p_e"], est["n_e"], est["observed"], self._filled
-        if cfg.use_prior:
-            blind = ~observed & (self._prior >= cfg.prior_min)
-            p_e = np.where(blind, 0.0, p_e).astype(np.float32)
-            n_e = np.where(blind, self._prior, n_e).astype(np.float32)
-            filled = np.where(blind, 0.0, filled).astype(np.float32)
-            observed = observed | blind
+        seen = self.view()
+        p_e, n_e, observed, filled = seen["p_e"], seen["n_e"], seen["observed"], seen["filled"]
         args = (
             self.graph, self.forecaster, jnp.asarray(p_e), jnp.asarray(n_e),
             jnp.asarray(observed), jnp.asarray(filled), jnp.float32(cfg.target), jnp.float32(cfg.lam),

@@ -93,6 +93,8 @@ class FrameworkController:
       seed: seeds pseudonyms and LDP noise.
       audit: if given, called with every message delivered to the coordinator.
       on_estimate: if given, called each step with the coordinator's estimate.
+      on_view: if given, called each step with what the plan detects on (``Coordinator.view``: the
+        estimate with the prior-filled blind spot).
       controlled: junction ids the RVs control (public; an ``aim="approaches"`` method sends RVs
         to the segments that end there first). Default: every RV-controllable junction of the network.
     """
@@ -108,6 +110,7 @@ class FrameworkController:
         seed: int = 0,
         audit: Callable[[object], None] | None = None,
         on_estimate: Callable[[dict], None] | None = None,
+        on_view: Callable[[dict], None] | None = None,
         controlled: tuple[str, ...] | None = None,
     ) -> None:
         self.name = method.name
@@ -128,6 +131,7 @@ class FrameworkController:
         self.fleet = RVFleet(network.graph, method.rv, seed=seed)
         self._audit = audit
         self._on_estimate = on_estimate
+        self._on_view = on_view
         self._length = np.asarray(network.graph.length, np.float64)
         self._width = max_degree(network.graph)  # the reroutes' tree solve: topology, once per network
         self._order = routing.sweep_order(network.graph, width=self._width)
@@ -153,6 +157,8 @@ class FrameworkController:
         self.part_s["reports"] += time.perf_counter() - t1
         if self._on_estimate is not None:
             self._on_estimate(self.coordinator.estimate())
+        if self._on_view is not None:
+            self._on_view(self.coordinator.view())
         if self._step % self.method.period_steps != 0:
             return NO_ACTIONS
         t0 = time.perf_counter()

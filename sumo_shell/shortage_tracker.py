@@ -13,18 +13,25 @@ pairs that held vehicles):
 - ``vehicle_weighted`` (primary): the mean over vehicle-steps of the index of the
   segment each vehicle is on (an empty road weighs nothing, so re-routed RVs
   touring empty roads cannot lower it: no denominator effect).
+
+With :meth:`ShortageTracker.update_view` fed each step (the coordinator's ``view``), the summary
+also says how much of the true deficit that view shows (``visibility``:
+``mtjax.shortage.deficit_visibility`` summed over the run).
 """
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
+from mtjax.shortage import DeficitVisibility, deficit_visibility
 from sumo_shell.observe import GroundTruth
 
 __all__ = ["ShortageTracker", "DEFINITIONS", "PRIMARY"]
 
 DEFINITIONS = ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed", "vehicle_weighted")
 PRIMARY = "vehicle_weighted"
+_VISIBILITY = jax.jit(deficit_visibility)
 
 
 class ShortageTracker:
@@ -40,6 +47,9 @@ class ShortageTracker:
         self._pairs = 0
         self._vw_sum = 0.0  # sum over vehicle-steps of the index of the vehicle's segment
         self._vw_n = 0.0
+        self._view: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the last view, until the step's truth
+        self._vis = np.zeros(len(DeficitVisibility._fields), np.float64)
+        self._vis_steps = 0
 
     def update_truth(self, truth: GroundTruth) -> None:
         occ = truth.occupied
@@ -52,6 +62,30 @@ class ShortageTracker:
         self._veh_steps += truth.count
         self._vw_sum += float((si * truth.count).sum())
         self._vw_n += float(truth.count.sum())
+        if self._view is not None:  # the view of this step against this step's truth
+            p_e, n_e, observed = self._view
+            sums = _VISIBILITY(truth.count, truth.rv_rate, occ, n_e, p_e, observed, np.float32(self.target))
+            self._vis += np.asarray(jax.device_get(sums), np.float64)
+            self._vis_steps += 1
+            self._view = None
+
+    def update_view(self, p_e: np.ndarray, n_e: np.ndarray, observed: np.ndarray) -> None:
+        """What the coordinator detects on this step (``Coordinator.view``), scored at the next :meth:`update_truth`."""
+        self._view = (np.asarray(p_e, np.float32), np.asarray(n_e, np.float32), np.asarray(observed, bool))
+
+    def visibility(self) -> dict | None:
+        """Shares of the run's true deficit the view showed (None without views; a share is None with nothing to divide)."""
+        if not self._vis_steps:
+            return None
+        v = dict(zip(DeficitVisibility._fields, self._vis.tolist()))
+
+        def share(a: str, b: str) -> float | None:
+            return round(v[a] / v[b], 5) if v[b] > 0 else None
+
+        return {"steps": self._vis_steps, "deficit_rv_steps": round(v["deficit"], 3),
+                "whole_share": share("deficit_whole", "deficit"), "unobserved_share": share("deficit_unobserved", "deficit"),
+                "whole_observed_share": share("whole_observed", "whole_cells"),
+                "whole_seen_share": share("whole_seen", "whole_cells")}  # fmt: skip
 
     def update_estimate(self, p_e: np.ndarray, observed: np.ndarray) -> None:
         self._est_sum += np.where(observed, np.maximum(0.0, self.target - p_e), 0.0)
@@ -83,4 +117,5 @@ class ShortageTracker:
             "crowdsensed": float(est.mean()) if est.size else 0.0,
             "segments_with_vehicles": int(np.isfinite(seg).sum()),
             "histogram_0.1": hist.tolist(),
+            **({"visibility": vis} if (vis := self.visibility()) is not None else {}),
         }

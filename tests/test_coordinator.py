@@ -42,6 +42,21 @@ def test_coordinator__estimate_is_mean_rate_and_count():
     assert est["observed"].tolist() == [False, True, False, False, False, True, False]
 
 
+def test_coordinator__view_fills_the_blind_spot_from_the_prior_and_plans_on_it():
+    prior = np.array([0.0, 0.0, 6.0, 0.1, 0.0, 0.0, 0.0], np.float32)
+    c = Coordinator(_graph(), CoordinatorConfig(target=0.5, horizon=0, use_prior=True, prior_min=0.3), prior=prior)
+    c.receive_reports(_reports([(1, 0.9, 3), (5, 0.1, 1)]))
+    view, est = c.view(), c.estimate()
+    assert view["observed"].tolist() == [False, True, True, False, False, True, False]  # 2 blind with prior 6; 3 below prior_min
+    assert view["p_e"][2] == 0.0 and view["n_e"][2] == pytest.approx(6.0) and view["filled"][2] == 0.0
+    np.testing.assert_array_equal(view["p_e"][est["observed"]], est["p_e"][est["observed"]])
+    tasks = c.plan()
+    assert 2 in tasks.shortage.tolist()  # the plan detects on the view
+    without = _coordinator()
+    without.receive_reports(_reports([(1, 0.9, 3), (5, 0.1, 1)]))
+    assert without.view()["observed"].tolist() == without.estimate()["observed"].tolist()
+
+
 def test_coordinator__tasks_go_to_surplus_predecessors_only():
     c = _coordinator()
     c.receive_reports(_reports([(1, 0.9, 3), (5, 0.1, 1), (2, 0.3, 1)]))

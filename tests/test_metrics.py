@@ -87,3 +87,23 @@ def test_shortage_tracker__vehicle_weighted_ignores_empty_roads():
     assert a.summary()["vehicle_weighted"] == pytest.approx(0.25 * 4 / 8)
     assert b.summary()["vehicle_weighted"] == pytest.approx(0.25 * 4 / 9)  # one more vehicle, no more shortage
     assert b.summary()["segment_time_mean"] < a.summary()["segment_time_mean"]  # the denominator effect
+
+
+def test_shortage_tracker__visibility_of_the_coordinators_view():
+    from sumo_shell.observe import GroundTruth
+    from sumo_shell.shortage_tracker import ShortageTracker
+
+    count = np.array([10.0, 3.0, 4.0], np.float32)  # truth: 2 of 10 RVs, 0 of 3, 2 of 4 at target 0.5
+    rate = np.array([0.2, 0.0, 0.5], np.float32)
+    truth = GroundTruth(rv_rate=rate, count=count, rv_count=rate * count, occupied=count > 0,
+                        mean_speed=np.zeros_like(count))  # fmt: skip
+    t = ShortageTracker(3, 0.5)
+    t.update_truth(truth)  # no view yet: nothing scored
+    assert "visibility" not in t.summary()
+    t.update_view(np.array([0.1, 0.0, 0.5]), np.array([10.0, 0.0, 4.0]), np.array([True, False, True]))
+    t.update_truth(truth)
+    t.update_truth(truth)  # a step without a new view is not scored again
+    vis = t.summary()["visibility"]
+    assert vis["steps"] == 1 and vis["deficit_rv_steps"] == pytest.approx(4.5)
+    assert vis["whole_share"] == pytest.approx(1.0) and vis["unobserved_share"] == pytest.approx(1.5 / 4.5, abs=1e-5)
+    assert vis["whole_observed_share"] == pytest.approx(0.5) and vis["whole_seen_share"] == pytest.approx(0.5)
