@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 import jax
 import numpy as np
@@ -19,7 +18,7 @@ import numpy as np
 from experiments.common import CliError
 from experiments.validate import OPEN_RATE, nonempty_text, number_list
 from mtjax.forecast.dataset import DatasetError, ForecastDataset, load_dataset
-from mtjax.shortage import DeficitVisibility, deficit_visibility
+from mtjax.shortage import DeficitVisibility, deficit_visibility, visibility_shares
 
 __all__ = ["add_arguments", "main", "visibility_rows"]
 
@@ -33,25 +32,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="end with one JSON line (every row's sums and shares)")
 
 
-def _share(num: float, den: float) -> float:
-    return num / den if den > 0 else math.nan  # no deficit (or no vehicle) at all: no share to give
-
-
-def _row(sums: dict[str, float]) -> dict[str, float]:
-    d = sums["deficit"]
-    return {
-        **sums,
-        "index": _share(d, sums["vehicle_steps"]),
-        "whole_share": _share(sums["deficit_whole"], d),
-        "unobserved_share": _share(sums["deficit_unobserved"], d),
-        "no_rv_share": _share(sums["deficit_no_rv"], d),
-        "whole_observed_share": _share(sums["whole_observed"], sums["whole_cells"]),
-        "whole_seen_share": _share(sums["whole_seen"], sums["whole_cells"]),
-    }
+def _row(sums: dict[str, float]) -> dict[str, float | None]:
+    return {**sums, **visibility_shares(sums)}
 
 
 def visibility_rows(ds: ForecastDataset, target: float) -> list[dict]:
-    """One row per run, then the pooled row (``run`` = ``"all"``): the sums and the shares (NaN: no deficit)."""
+    """One row per run, then the pooled row (``run`` = ``"all"``): the sums and the shares (None: nothing to divide)."""
     sums = _PER_RUN(ds.true_count, ds.true_rv_rate, ds.true_mask, ds.est_count, ds.est_rv_rate, ds.est_mask,
                     np.float32(target))  # fmt: skip
     per_run = np.stack([np.asarray(f, np.float64) for f in sums], axis=1)  # (R, fields)
@@ -62,8 +48,8 @@ def visibility_rows(ds: ForecastDataset, target: float) -> list[dict]:
     return rows
 
 
-def _pct(x: float) -> str:
-    return "    -" if math.isnan(x) else f"{100 * x:5.1f}"
+def _pct(x: float | None) -> str:
+    return "    -" if x is None else f"{100 * x:5.1f}"
 
 
 def main(args: argparse.Namespace) -> int:
@@ -81,14 +67,13 @@ def main(args: argparse.Namespace) -> int:
         out += rows
         for r in rows:
             seed = "" if r["seed"] is None else r["seed"]
-            index = "      -" if math.isnan(r["index"]) else f"{r['index']:7.4f}"
+            index = "      -" if r["index"] is None else f"{r['index']:7.4f}"
             print(f"{target:6.2f} {r['run']:>4} {seed:>6} {index} {_pct(r['whole_share']):>6} "
                   f"{_pct(r['unobserved_share']):>6} {_pct(r['no_rv_share']):>6} {_pct(r['whole_observed_share']):>9} "
                   f"{_pct(r['whole_seen_share']):>10}")  # fmt: skip
     print("index: vehicle-weighted shortage index; whole: on cells missing at least one whole RV; unobs: on cells the "
           "estimate does not observe; no RV: on cells holding no RV; whole obs / whole seen: of the cells missing a "
           "whole RV, those the estimate observes / where it too shows a whole RV missing")  # fmt: skip
-    if args.json:  # strict JSON: a share with no deficit to divide is null
-        clean = [{k: None if isinstance(v, float) and math.isnan(v) else v for k, v in r.items()} for r in out]
-        print(json.dumps({"data": args.data, "rows": clean}, allow_nan=False))
+    if args.json:  # strict JSON: a share with nothing to divide is null
+        print(json.dumps({"data": args.data, "rows": out}, allow_nan=False))
     return 0

@@ -13,7 +13,7 @@ pass ``observed=True`` there (see :func:`detect_horizon`).
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Callable, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +23,8 @@ from mtjax.graph import RoadGraph, max_degree, padded_neighbours
 from mtjax.ordering import lexsort_nonneg
 
 __all__ = ["Detection", "Tasks", "Upstream", "upstream_table", "within_order", "shortage_index", "detect", "detect_horizon",
-           "make_tasks", "make_tasks_within", "feed_weight", "tasks_per_rv", "DeficitVisibility", "deficit_visibility"]
+           "make_tasks", "make_tasks_within", "feed_weight", "tasks_per_rv", "DeficitVisibility", "deficit_visibility",
+           "visibility_shares"]
 
 DEMAND_TOLERANCE = 1e-4  # vehicles: float32 rounding must not turn an exact 2 into ceil(2.0000002) = 3
 
@@ -482,3 +483,19 @@ def deficit_visibility(
         deficit_unobserved=f32(jnp.where(em, 0.0, deficit)), deficit_no_rv=f32(jnp.where(r < 0.5, deficit, 0.0)),
         whole_cells=f32(whole), whole_observed=f32(whole & em), whole_seen=f32(whole & est_whole),
     )
+
+
+def visibility_shares(sums: Mapping[str, float]) -> dict[str, float | None]:
+    """Shares from :class:`DeficitVisibility` sums (host floats by field name; to pool runs, add their sums first).
+
+    Returns ``index`` (the vehicle-weighted shortage index: deficit over vehicle-steps), ``whole_share``,
+    ``unobserved_share`` and ``no_rv_share`` (parts of the deficit), ``whole_observed_share`` and
+    ``whole_seen_share`` (of the cells missing a whole RV); ``None`` where there is nothing to divide.
+    """
+    def share(num: str, den: str) -> float | None:
+        return float(sums[num]) / float(sums[den]) if float(sums[den]) > 0 else None
+
+    return {"index": share("deficit", "vehicle_steps"), "whole_share": share("deficit_whole", "deficit"),
+            "unobserved_share": share("deficit_unobserved", "deficit"), "no_rv_share": share("deficit_no_rv", "deficit"),
+            "whole_observed_share": share("whole_observed", "whole_cells"),
+            "whole_seen_share": share("whole_seen", "whole_cells")}  # fmt: skip

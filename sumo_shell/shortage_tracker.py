@@ -22,16 +22,19 @@ also says how much of the true deficit that view shows (``visibility``:
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from mtjax.shortage import DeficitVisibility, deficit_visibility
+from mtjax.shortage import DeficitVisibility, deficit_visibility, visibility_shares
 from sumo_shell.observe import GroundTruth
 
 __all__ = ["ShortageTracker", "DEFINITIONS", "PRIMARY"]
 
 DEFINITIONS = ("pair_mean", "segment_time_mean", "cumulative", "crowdsensed", "vehicle_weighted")
 PRIMARY = "vehicle_weighted"
-_VISIBILITY = jax.jit(deficit_visibility)
+# one step's visibility sums added to a running (fields,) total kept on the device: no host sync per step
+# (float32: a run's counts exactly, its deficit sums to about 1e-6 relative)
+_ADD_VISIBILITY = jax.jit(lambda total, *step: total + jnp.stack(deficit_visibility(*step)))
 
 
 class ShortageTracker:
@@ -48,7 +51,7 @@ class ShortageTracker:
         self._vw_sum = 0.0  # sum over vehicle-steps of the index of the vehicle's segment
         self._vw_n = 0.0
         self._view: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the last view, until the step's truth
-        self._vis = np.zeros(len(DeficitVisibility._fields), np.float64)
+        self._vis = jnp.zeros(len(DeficitVisibility._fields), jnp.float32)
         self._vis_steps = 0
 
     def update_truth(self, truth: GroundTruth) -> None:
@@ -64,8 +67,8 @@ class ShortageTracker:
         self._vw_n += float(truth.count.sum())
         if self._view is not None:  # the view of this step against this step's truth
             p_e, n_e, observed = self._view
-            sums = _VISIBILITY(truth.count, truth.rv_rate, occ, n_e, p_e, observed, np.float32(self.target))
-            self._vis += np.asarray(jax.device_get(sums), np.float64)
+            self._vis = _ADD_VISIBILITY(self._vis, truth.count, truth.rv_rate, occ, n_e, p_e, observed,
+                                        np.float32(self.target))  # fmt: skip
             self._vis_steps += 1
             self._view = None
 
@@ -77,15 +80,9 @@ class ShortageTracker:
         """Shares of the run's true deficit the view showed (None without views; a share is None with nothing to divide)."""
         if not self._vis_steps:
             return None
-        v = dict(zip(DeficitVisibility._fields, self._vis.tolist()))
-
-        def share(a: str, b: str) -> float | None:
-            return round(v[a] / v[b], 5) if v[b] > 0 else None
-
-        return {"steps": self._vis_steps, "deficit_rv_steps": round(v["deficit"], 3),
-                "whole_share": share("deficit_whole", "deficit"), "unobserved_share": share("deficit_unobserved", "deficit"),
-                "whole_observed_share": share("whole_observed", "whole_cells"),
-                "whole_seen_share": share("whole_seen", "whole_cells")}  # fmt: skip
+        v = dict(zip(DeficitVisibility._fields, np.asarray(self._vis, np.float64).tolist()))
+        shares = {k: None if x is None else round(x, 5) for k, x in visibility_shares(v).items()}
+        return {"steps": self._vis_steps, "deficit_rv_steps": round(v["deficit"], 3), **shares}
 
     def update_estimate(self, p_e: np.ndarray, observed: np.ndarray) -> None:
         self._est_sum += np.where(observed, np.maximum(0.0, self.target - p_e), 0.0)

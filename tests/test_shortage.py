@@ -417,3 +417,8 @@ def test_deficit_visibility__hand_computed():
     assert float(v.deficit_whole) == pytest.approx(4.5) and float(v.deficit_unobserved) == pytest.approx(1.5)
     assert float(v.deficit_no_rv) == pytest.approx(1.5)
     assert (float(v.whole_cells), float(v.whole_observed), float(v.whole_seen)) == (2.0, 1.0, 1.0)
+    shares = shortage.visibility_shares({k: float(x) for k, x in v._asdict().items()})
+    assert shares["index"] == pytest.approx(4.5 / 17) and shares["whole_share"] == pytest.approx(1.0)
+    assert shares["unobserved_share"] == pytest.approx(1.5 / 4.5) and shares["whole_seen_share"] == pytest.approx(0.5)
+    empty = shortage.visibility_shares(dict.fromkeys(shortage.DeficitVisibility._fields, 0.0))
+    assert all(x is None for x in empty.values())  # nothing to divide: no share, not NaN
