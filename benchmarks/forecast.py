@@ -121,9 +121,10 @@ class MetricSums(NamedTuple):
         """Sums over windows and segments of ``(B, H, E)`` arrays, per step (via :mod:`mtjax.metrics`)."""
         p = jnp.asarray(pred, jnp.float32)
         y = jnp.asarray(truth, jnp.float32)
-        m = jnp.asarray(mask, bool) & jnp.isfinite(y)
+        m = jnp.asarray(mask, bool)
         ax = (0, 2)
-        n = np.asarray(metrics.valid_count(p, m, axis=ax), np.float64)
+        n = np.asarray(metrics.valid_count(p, m, axis=ax, truth=y), np.float64)
+        m = m & jnp.isfinite(y)
         n_ape = np.asarray(metrics.valid_count(p, m & (y != 0), axis=ax), np.float64)
         mae = np.asarray(metrics.mae(p, y, m, axis=ax), np.float64)
         rmse = np.asarray(metrics.rmse(p, y, m, axis=ax), np.float64)

@@ -10,7 +10,7 @@ linked over time. Arrays are copied read-only on construction.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -162,7 +162,3 @@ def check_message(msg: object, *expected: type) -> None:
         names = ", ".join(t.__name__ for t in expected)
         raise TypeError(f"the coordinator only accepts {names}; got {type(msg).__name__}")
 
-
-def message_fields(msg: object) -> dict[str, Any]:
-    """Field name -> value of a message (for audits)."""
-    return {f.name: getattr(msg, f.name) for f in fields(msg)}

@@ -25,9 +25,19 @@ def _mean(values: jnp.ndarray, ok: jnp.ndarray, axis) -> jnp.ndarray:
     return jnp.where(count > 0, total / jnp.maximum(count, 1), 0.0)
 
 
-def valid_count(pred: jnp.ndarray, mask: jnp.ndarray | None = None, *, axis=None) -> jnp.ndarray:
-    """Number of points a metric averages over (int32)."""
-    return jnp.sum(_mask(pred, mask), axis=axis, dtype=jnp.int32)
+def valid_count(
+    pred: jnp.ndarray, mask: jnp.ndarray | None = None, *, axis=None, truth: jnp.ndarray | None = None
+) -> jnp.ndarray:
+    """Number of points :func:`mae` and :func:`rmse` average over (int32), ``axis`` reduced.
+
+    Without ``truth`` only ``mask`` is counted; with it, points whose truth is
+    not finite are left out too, as the metrics leave them out. (:func:`mape`
+    also leaves out ``truth == 0``: pass ``mask & (truth != 0)`` for its count.)
+    """
+    ok = _mask(pred, mask)
+    if truth is not None:
+        ok = ok & jnp.isfinite(truth)
+    return jnp.sum(ok, axis=axis, dtype=jnp.int32)
 
 
 def mae(pred: jnp.ndarray, truth: jnp.ndarray, mask: jnp.ndarray | None = None, *, axis=None) -> jnp.ndarray:

@@ -74,6 +74,7 @@ AIMED = RoutingMethod(
 
 
 def method_by_name(name: str) -> RoutingMethod:
+    """The routing method called ``name`` (``paper``, ``ours`` or ``aimed``); ``KeyError`` naming the choices."""
     table = {"paper": PAPER, "ours": OURS, "aimed": AIMED}
     if name not in table:
         raise KeyError(f"unknown routing method {name!r}; choose from {', '.join(table)}")

@@ -45,6 +45,7 @@ class GroundTruth(NamedTuple):
 
 
 def ground_truth(snap: Snapshot, n_segments: int) -> GroundTruth:
+    """The simulator truth per segment of one snapshot (:class:`GroundTruth`, ``(n_segments,)`` arrays)."""
     on = snap.segment >= 0
     seg = snap.segment[on]
     count = np.bincount(seg, minlength=n_segments).astype(np.float32)

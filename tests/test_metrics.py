@@ -36,6 +36,14 @@ def test_metrics__empty_mask_and_all_zero_truth_give_zero_not_nan():
     assert int(metrics.valid_count(x, none)) == 0
 
 
+def test_valid_count__with_truth_counts_what_mae_averages():
+    pred, truth = jnp.asarray([1.0, 2.0, 3.0]), jnp.asarray([1.5, jnp.nan, 0.0])
+    assert int(metrics.valid_count(pred)) == 3  # the mask alone
+    n = int(metrics.valid_count(pred, truth=truth))
+    assert n == 2
+    assert float(metrics.mae(pred, truth)) * n == 0.5 + 3.0  # the mean over exactly those n points
+
+
 def test_metrics__vmap_matches_loop():
     rng = np.random.default_rng(0)
     pred, truth = rng.normal(size=(2, 4, 6)), rng.normal(size=(2, 4, 6))

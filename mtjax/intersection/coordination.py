@@ -18,7 +18,10 @@ from mtjax.intersection.reward import GO, STOP
 __all__ = ["coordinate"]
 
 
-def coordinate(conflicts, occupied, ego_junction, ego_dir, action, mask):
+def coordinate(
+    conflicts: jax.Array, occupied: jax.Array, ego_junction: jax.Array, ego_dir: jax.Array, action: jax.Array,
+    mask: jax.Array,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Executes Stop/Go choices without conflicts.
 
     Args:

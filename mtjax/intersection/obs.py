@@ -109,7 +109,10 @@ def direction_features(traffic: JunctionTraffic, *, config: ObsConfig = ObsConfi
     return queue * present, wait * present, occupancy * present[:, None]
 
 
-def encode(queue, wait, occupancy, ego_dir, ego_dist_m, *, config: ObsConfig = ObsConfig()) -> jax.Array:
+def encode(
+    queue: jax.Array, wait: jax.Array, occupancy: jax.Array, ego_dir: jax.Array, ego_dist_m: jax.Array, *,
+    config: ObsConfig = ObsConfig(),
+) -> jax.Array:
     """Rotates junction-order features to the ego's direction and concatenates them.
 
     Args:
@@ -135,7 +138,8 @@ def observe(traffic: JunctionTraffic, ego_dir, ego_dist_m, *, config: ObsConfig 
 
 
 def observe_fleet(
-    traffic: JunctionTraffic, ego_junction, ego_dir, ego_dist_m, *, config: ObsConfig = ObsConfig()
+    traffic: JunctionTraffic, ego_junction: jax.Array, ego_dir: jax.Array, ego_dist_m: jax.Array, *,
+    config: ObsConfig = ObsConfig(),
 ) -> jax.Array:
     """Observations of many deciding RVs at many junctions in one call.
 

@@ -45,12 +45,14 @@ class V2Config:
 
 
 def v2_dim(config: V2Config = V2Config()) -> int:
+    """Length of one v2 observation: per-movement features for the 8 movements, then 5 ego features."""
     return N_MOVEMENTS * _PER_MOVEMENT + 5
 
 
 def observe_v2(
-    jn, move, dist, speed, wait, is_rv, valid, served, since_s, conflicts, ego_row, ego_zone_m, ego_vmax, ego_exit_occ,
-    *, config: V2Config = V2Config(),
+    jn: jax.Array, move: jax.Array, dist: jax.Array, speed: jax.Array, wait: jax.Array, is_rv: jax.Array,
+    valid: jax.Array, served: jax.Array, since_s: jax.Array, conflicts: jax.Array, ego_row: jax.Array,
+    ego_zone_m: jax.Array, ego_vmax: jax.Array, ego_exit_occ: jax.Array, *, config: V2Config = V2Config(),
 ) -> jax.Array:
     """Observations of ``A`` deciding RVs.
 

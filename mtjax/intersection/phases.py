@@ -90,10 +90,14 @@ def stack_phase_sets(per_junction: list[np.ndarray]) -> tuple[np.ndarray, np.nda
 
 
 def init_state(n_junctions: int) -> PhaseState:
+    """Every junction serving set 0, ``since_s`` 0: ``(J,) int32`` and ``(J,) float32``."""
     return PhaseState(jnp.zeros(n_junctions, jnp.int32), jnp.zeros(n_junctions, jnp.float32))
 
 
-def movement_pressure(junction, direction, wait_s, mask, n_junctions: int, *, wait_scale_s: float = 20.0):
+def movement_pressure(
+    junction: jax.Array, direction: jax.Array, wait_s: jax.Array, mask: jax.Array, n_junctions: int, *,
+    wait_scale_s: float = 20.0,
+) -> jax.Array:
     """``(J, 8) float32``: per movement, the sum of ``1 + wait_s / wait_scale_s`` of its queued vehicles.
 
     Args:
@@ -105,7 +109,10 @@ def movement_pressure(junction, direction, wait_s, mask, n_junctions: int, *, wa
     return jax.ops.segment_sum(w, flat, num_segments=n_junctions * N_MOVEMENTS).reshape(n_junctions, N_MOVEMENTS)
 
 
-def select_phase(state: PhaseState, pressure, sets, set_mask, dt_s, params: PhaseParams = PhaseParams()) -> PhaseState:
+def select_phase(
+    state: PhaseState, pressure: jax.Array, sets: jax.Array, set_mask: jax.Array, dt_s: float | jax.Array,
+    params: PhaseParams = PhaseParams(),
+) -> PhaseState:
     """One step of the phase rule for every junction.
 
     Args:

@@ -138,15 +138,17 @@ def _cover_time(dist, v0, vcap, accel):
     return jnp.where(dist <= d1, t_acc, t_cruise)
 
 
-def arrival_time_min(dist_m, speed, vmax, params: ReservationParams = ReservationParams()):
+def arrival_time_min(
+    dist_m: jax.Array, speed: jax.Array, vmax: jax.Array, params: ReservationParams = ReservationParams()
+) -> jax.Array:
     """Earliest seconds to the entrance line (0 when inside, ``dist_m <= 0``); any shape."""
     return jnp.where(dist_m <= 0.0, 0.0, _cover_time(dist_m, speed, vmax, params.accel))
 
 
 def clear_time_max(
-    dist_m, speed, length_m, vmax, params: ReservationParams = ReservationParams(), *, ego: bool = False,
-    halted_inside_never: bool = True,
-):
+    dist_m: jax.Array, speed: jax.Array, length_m: float | jax.Array, vmax: jax.Array,
+    params: ReservationParams = ReservationParams(), *, ego: bool = False, halted_inside_never: bool = True,
+) -> jax.Array:
     """Latest seconds until the vehicle's tail has left the junction; any shape.
 
     ``dist_m`` as in ``Vehicles`` (negative inside); ``length_m`` the internal path.
@@ -162,7 +164,7 @@ def clear_time_max(
     return jnp.where(remaining <= 0.0, 0.0, t)
 
 
-def stop_distance(speed, params: ReservationParams = ReservationParams()):
+def stop_distance(speed: jax.Array, params: ReservationParams = ReservationParams()) -> jax.Array:
     """Metres a yielding vehicle needs to stop: ``v^2 / (2 decel) + v * reaction_s``; any shape."""
     return speed * speed / (2.0 * params.decel) + speed * params.reaction_s
 
@@ -174,7 +176,10 @@ def _area_window(dist, speed, vmax, span_from, span_to, params, ego):
     return t_in, t_out
 
 
-def grant(tables: LinkTables, veh: Vehicles, cand_row, cand_mask, exit_free, params: ReservationParams = ReservationParams()):
+def grant(
+    tables: LinkTables, veh: Vehicles, cand_row: jax.Array, cand_mask: jax.Array, exit_free: jax.Array,
+    params: ReservationParams = ReservationParams(),
+) -> tuple[jax.Array, jax.Array]:
     """Grants Gos in the given order where no counted foe's window overlaps the ego's at a shared conflict area.
 
     Args:
