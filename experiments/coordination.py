@@ -162,7 +162,7 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
     """
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     compilation_cache()
-    from experiments.forecast_cmds import prior_path
+    from experiments.forecast_cmds import load_prior
     from mtjax.forecast import propagation
     from mtjax.intersection import checkpoint as ckpt
     from mtjax.intersection.dqn import QNetwork
@@ -200,8 +200,7 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
     controllers = []
     if job.method in ROUTED_METHODS:
         params = propagation.load(job.forecaster, net.graph) if job.forecaster else None
-        prior_file = prior_path(job.forecaster) if job.forecaster else None
-        prior = np.load(prior_file) if prior_file is not None and prior_file.exists() else None
+        prior = load_prior(job.forecaster, net.graph.n_segments) if job.forecaster else None
         routed = tuple(j.id for j in layout.controlled) if layout is not None else ()
         controllers.append(FrameworkController(net, method_by_name(ROUTING_OF[job.method]), job.rv_rate, params, prior=prior,
                                                seed=job.seed, controlled=routed))  # fmt: skip

@@ -12,17 +12,38 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.common import CliError, add_overwrite
-from experiments.outdir import claim_file, side_file_names
+from experiments.outdir import claim_file, config_difference, config_of, side_file_names
 from experiments.validate import RIDGE, nonempty_text
-from mtjax.files import atomic_write, write_text_atomic
+from mtjax.files import atomic_write, file_sha256, write_text_atomic
 from mtjax.forecast import propagation
-from mtjax.forecast.dataset import DatasetError, load_dataset, split_by_run, target_series
+from mtjax.forecast.dataset import DATA_FILE, DatasetError, load_dataset, split_by_run, target_series
 
 
 def prior_path(params_path: str | Path) -> Path:
     """Where ``fit`` stores the occupancy prior next to the parameters."""
     p = Path(params_path)
     return p.with_name(p.stem + ".prior.npy")
+
+
+def load_prior(params_path: str | Path, n_segments: int) -> np.ndarray | None:
+    """The occupancy prior beside a forecaster, ``(n_segments,) float32`` vehicles, or None when it has none.
+
+    Raises:
+      ValueError: one line naming the file, when it is unreadable, of another shape, not finite or negative.
+    """
+    p = prior_path(params_path)
+    if not p.exists():
+        return None
+    try:
+        prior = np.load(p, allow_pickle=False)
+    except (OSError, EOFError, ValueError) as exc:
+        raise ValueError(f"{p}: not an occupancy prior (.npy from `mtjax forecast fit`): {str(exc)[:80]}") from None
+    if prior.shape != (n_segments,) or not np.issubdtype(prior.dtype, np.number):
+        raise ValueError(f"{p}: an occupancy prior of shape {prior.shape} ({prior.dtype}), expected ({n_segments},) numbers")
+    if not np.isfinite(prior).all() or (prior < 0).any():
+        bad = int(np.sum(~np.isfinite(prior) | (np.nan_to_num(prior) < 0)))
+        raise ValueError(f"{p}: {bad} of {n_segments} prior values are NaN, inf or negative")
+    return prior.astype(np.float32)
 
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:
@@ -33,18 +54,46 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     add_overwrite(p)
 
 
+def _fit_config(args: argparse.Namespace, data_sha256: str) -> dict:
+    """What changes the fitted files: the dataset (its content hash) and the fit's options."""
+    return config_of(args, drop=("data",), data_sha256=data_sha256)
+
+
+def _claim_outputs(out: Path, config: dict, overwrite: bool) -> None:
+    """The forecaster, its prior and its JSON: new, this configuration's earlier output, or ``--overwrite``."""
+    side = out.with_suffix(".json")
+    written = side_file_names(side, "written_by", "mtjax forecast fit")
+    for p in (out, prior_path(out), side):
+        claim_file(p, overwrite=overwrite, ours=written)
+    if overwrite or not side.exists() or not written(side):
+        return
+    try:
+        old = json.loads(side.read_text()).get("config")
+    except (OSError, ValueError, AttributeError):
+        old = None
+    if old != config:
+        what = "of an unrecorded configuration" if not isinstance(old, dict) else \
+            f"of another configuration ({config_difference(old, config)})"
+        raise CliError(f"--out {out} holds a forecaster {what}; give another --out, or --overwrite to replace it")
+
+
 def fit(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    ours = side_file_names(out.with_suffix(".json"), "written_by", "mtjax forecast fit")
-    for p in (out, prior_path(out), out.with_suffix(".json")):
-        claim_file(p, overwrite=args.overwrite, ours=ours)
+    if out.suffix != ".npz":  # the prior and the JSON are named after its stem: one forecaster per stem
+        raise CliError(f"--out {out} must end in .npz (its prior and JSON are named after it: "
+                       f"{out.stem}.prior.npy, {out.stem}.json)")  # fmt: skip
     try:
         ds = load_dataset(args.data)
         split = split_by_run(ds)
     except DatasetError as exc:
         raise CliError(str(exc)) from None
+    config = _fit_config(args, file_sha256(Path(args.data) / DATA_FILE))
+    _claim_outputs(out, config, args.overwrite)
     train = target_series(split.train, target="rv_rate", truth="est")
     test = target_series(split.test, target="rv_rate", truth="est")
+    if not split.train.est_mask[:, 1:].any():
+        raise CliError(f"dataset {args.data}: no segment of the training runs ({split.description}) was ever "
+                       "observed by an RV (est_mask all False): nothing to fit")  # fmt: skip
     t0 = time.perf_counter()
     params = propagation.fit(train.graph, jnp.asarray(train.inputs), self_loop=not args.no_self_term, ridge=args.ridge)
     jax.block_until_ready(params)
@@ -56,7 +105,7 @@ def fit(args: argparse.Namespace) -> int:
     mae = float(np.abs(pred - test.targets[:, 1:])[m].mean()) if m.any() else float("nan")
     const = float(np.abs(test.inputs[:, :-1] - test.targets[:, 1:])[m].mean()) if m.any() else float("nan")
     propagation.save(out, params)
-    meta = {"written_by": "mtjax forecast fit", "data": str(args.data), "network_sha256": ds.network_sha256, "split": split.description,
+    meta = {"written_by": "mtjax forecast fit", "config": config, "data": str(args.data), "network_sha256": ds.network_sha256, "split": split.description,
             "self_term": not args.no_self_term, "fit_s": round(fit_s, 3), "test_one_step_mae": mae,
             "const_one_step_mae": const}  # fmt: skip
     blind = split.train.true_mask & ~split.train.est_mask  # held vehicles, sent no report

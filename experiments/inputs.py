@@ -16,7 +16,7 @@ __all__ = ["check_forecaster", "check_checkpoint", "forecaster_identity"]
 
 
 def check_forecaster(path: str | None, net, *, flag: str = "--forecaster") -> str | None:
-    """Loads the propagation parameters at ``path`` against ``net``'s graph; returns the resolved path (None: none)."""
+    """Loads the propagation parameters at ``path`` and their prior against ``net``'s graph; returns the resolved path (None: none)."""
     if not path:
         return None
     from mtjax.forecast import propagation
@@ -24,8 +24,11 @@ def check_forecaster(path: str | None, net, *, flag: str = "--forecaster") -> st
     p = Path(path)
     if not p.is_file():
         raise CliError(f"{flag}: forecaster file not found: {path}")
+    from experiments.forecast_cmds import load_prior
+
     try:
         propagation.load(p, net.graph)
+        load_prior(p, net.graph.n_segments)
     except ValueError as exc:
         raise CliError(f"{flag}: {exc}") from None
     return str(p.resolve())

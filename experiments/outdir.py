@@ -30,7 +30,7 @@ from typing import Any, Callable
 from experiments.common import CliError
 from mtjax.files import remove_stale_parts, write_json_atomic
 
-__all__ = ["MANIFEST", "OutputFolder", "claim_folder", "claim_file", "config_sha256", "config_of", "side_file_names"]
+__all__ = ["MANIFEST", "OutputFolder", "claim_folder", "claim_file", "config_difference", "config_sha256", "config_of", "side_file_names"]
 
 MANIFEST = ".mtjax-output.json"
 OUTPUT_FORMAT = 1  # bump when what a command writes changes meaning
@@ -53,7 +53,8 @@ def config_of(args: Any, *, drop: tuple[str, ...] = (), **extra: Any) -> dict:
     return json.loads(json.dumps(cfg, default=str))
 
 
-def _differing(old: dict, new: dict) -> str:
+def config_difference(old: dict, new: dict) -> str:
+    """One line naming the first fields two configurations differ in."""
     keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
     shown = ", ".join(f"{k}={old.get(k)!r} there, {new.get(k)!r} now" for k in keys[:2])
     return shown + (f" and {len(keys) - 2} more" if len(keys) > 2 else "")
@@ -161,7 +162,7 @@ def claim_folder(path: str | Path, command: str, config: dict, *, overwrite: boo
         only_manifest = all(p.name == MANIFEST or _empty_tree(p) for p in folder.iterdir())
         if not overwrite and not only_manifest:  # a manifest with nothing written yet (a killed run): empty
             what = (f"the output of `{old.get('command')}`" if old.get("command") != command
-                    else f"an output of another configuration ({_differing(old.get('config', {}), config)})")  # fmt: skip
+                    else f"an output of another configuration ({config_difference(old.get('config', {}), config)})")  # fmt: skip
             raise CliError(f"{flag} {folder} holds {what}; {other}, or --overwrite to replace mtjax's files there")
         _remove_entries(folder, [str(e) for e in old.get("entries", [])])
     elif any(p.name != MANIFEST for p in folder.iterdir()) and not overwrite:

@@ -29,7 +29,7 @@ from experiments.validate import COUNT, DEMAND_SCALE, EPSILON, OPEN_RATE, PERIOD
 from mtjax.files import write_text_atomic
 from sumo_shell.demand import UserDemand
 from sumo_shell.shortage_tracker import DEFINITIONS, PRIMARY
-from experiments.forecast_cmds import prior_path
+from experiments.forecast_cmds import load_prior
 from experiments.parallel import run_stored_jobs
 from experiments.results import spec_fields, write_json_atomic
 
@@ -109,8 +109,7 @@ def run_job(job: RouteJob, *, sumo_args: tuple[str, ...] = ()) -> dict:
                 method = replace(method, rv=replace(method.rv, ldp_epsilon=job.ldp_epsilon))
             method = replace(method, period_steps=job.period_steps)
             params = propagation.load(job.forecaster, net.graph) if job.forecaster else None
-            prior_file = prior_path(job.forecaster) if job.forecaster else None
-            prior = np.load(prior_file) if prior_file is not None and prior_file.exists() else None
+            prior = load_prior(job.forecaster, net.graph.n_segments) if job.forecaster else None
             controller = FrameworkController(
                 net, method, job.target, params, prior=prior, seed=job.seed,
                 on_estimate=lambda est: tracker.update_estimate(est["p_e"], est["observed"]),

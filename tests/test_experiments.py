@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import re
 
+import numpy as np
 import pytest
 
 from experiments.cli import main
@@ -72,3 +74,65 @@ def test_forecast_fit__missing_data(capsys, tmp_path):
     code = main(["forecast", "fit", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "p.npz")])
     err = capsys.readouterr().err
     assert code == 2 and "not found" in err
+
+
+def test_forecast_fit__outputs_are_one_configurations(capsys, tmp_path):
+    """The prior and JSON go with one .npz; another dataset or option set never replaces them silently."""
+    import dataclasses
+
+    from mtjax.forecast.dataset import save_dataset, tiny_synthetic_dataset
+
+    ds = tiny_synthetic_dataset(runs=4, steps=30)
+    save_dataset(ds, tmp_path / "a")
+    save_dataset(ds.select_runs([1, 0, 3, 2]), tmp_path / "b")
+    blind = save_dataset(dataclasses.replace(ds, est_mask=np.zeros_like(ds.est_mask)), tmp_path / "blind")
+    out = tmp_path / "f.npz"
+    fit = ["forecast", "fit", "--out", str(out)]
+    assert main([*fit, "--data", str(tmp_path / "a")]) == 0
+    assert main([*fit, "--data", str(tmp_path / "a")]) == 0  # the same configuration: refreshed
+    files = {p: p.read_bytes() for p in (out, tmp_path / "f.prior.npy", tmp_path / "f.json")}
+    capsys.readouterr()
+    for extra, needle in ((["--data", str(tmp_path / "b")], "another configuration (data_sha256"),
+                          (["--data", str(tmp_path / "a"), "--no-self-term"], "another configuration (no_self_term")):
+        assert main([*fit, *extra]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and "--overwrite" in err and len(err.strip().splitlines()) == 1
+    assert all(p.read_bytes() == b for p, b in files.items())  # nothing replaced
+    assert main([*fit, "--data", str(tmp_path / "b"), "--overwrite"]) == 0
+    # a name that is not .npz would share f.prior.npy / f.json with f.npz
+    assert main(["forecast", "fit", "--out", str(tmp_path / "f.v2"), "--data", str(tmp_path / "a")]) == 2
+    assert "must end in .npz" in capsys.readouterr().err and not (tmp_path / "f.v2").exists()
+    assert main(["forecast", "fit", "--out", str(tmp_path / "g.npz"), "--data", str(blind)]) == 2
+    assert "was ever observed by an RV" in capsys.readouterr().err and not (tmp_path / "g.npz").exists()
+
+
+def test_forecaster_prior__checked_before_any_job(tmp_path):
+    """A prior that is unreadable, mis-shaped, NaN or negative is one line before jobs start, not a wrong run."""
+    from types import SimpleNamespace
+
+    from experiments.common import CliError
+    from experiments.forecast_cmds import load_prior
+    from experiments.inputs import check_forecaster
+    from mtjax.forecast.dataset import save_dataset, tiny_synthetic_dataset
+
+    ds = tiny_synthetic_dataset(runs=4, steps=30)
+    save_dataset(ds, tmp_path / "d")
+    out = tmp_path / "f.npz"
+    assert main(["forecast", "fit", "--data", str(tmp_path / "d"), "--out", str(out)]) == 0
+    net = SimpleNamespace(graph=ds.graph())
+    assert check_forecaster(str(out), net) == str(out.resolve())
+    assert load_prior(out, ds.n_segments).shape == (ds.n_segments,)
+    prior = tmp_path / "f.prior.npy"
+    good = np.load(prior)
+    for bad, needle in ((np.full_like(good, np.nan), "NaN, inf or negative"), (-good - 1, "NaN, inf or negative"),
+                        (good[:3], "expected ({},)".format(ds.n_segments))):
+        np.save(prior, bad)
+        with pytest.raises(CliError, match=re.escape(needle)) as e:
+            check_forecaster(str(out), net)
+        assert "f.prior.npy" in str(e.value) and "\n" not in str(e.value)
+    prior.write_bytes(b"garbage, not numpy")
+    with pytest.raises(CliError, match="not an occupancy prior"):
+        check_forecaster(str(out), net)
+    prior.unlink()  # no prior at all: the methods run without one (documented)
+    assert load_prior(out, ds.n_segments) is None and check_forecaster(str(out), net)
+

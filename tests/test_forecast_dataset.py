@@ -71,6 +71,49 @@ def test_dataset__load_rejects_nan_and_bad_shapes(tiny, tmp_path):
         fds.load_dataset(d)
 
 
+@pytest.mark.parametrize("name, value, message", [
+    ("true_count", -3.0, "true_count holds .* values outside \\[0, inf\\]"),
+    ("est_rv_rate", 5.0, "est_rv_rate holds .* values outside \\[0, 1"),
+    ("mean_speed", -1.0, "mean_speed holds"),
+])
+def test_dataset__rejects_values_outside_their_physical_range(tiny, name, value, message):
+    arr = getattr(tiny, name).copy()
+    arr[0, 0, 0] = value
+    with pytest.raises(fds.DatasetError, match=message):
+        dataclasses.replace(tiny, **{name: arr})
+
+
+def test_dataset__rejects_an_empty_dataset(tiny):
+    with pytest.raises(fds.DatasetError, match="dataset is empty: 0 runs"):
+        tiny.select_runs([])
+    with pytest.raises(fds.DatasetError, match="dataset is empty: 4 runs x 0 steps"):
+        tiny.slice_steps(0, 0)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("steps", "abc", "steps must be an integer"),
+    ("steps", None, "steps must be an integer"),
+    ("seeds", 5, "seeds must be a list of integers"),
+    ("seeds", ["a"], "seeds must be a list of integers"),
+    ("features", "x", "features must be an object"),
+])
+def test_dataset__load_rejects_mistyped_meta_in_one_line(tiny, tmp_path, field, value, message):
+    d = fds.save_dataset(tiny, tmp_path / "ds")
+    meta = json.loads((d / "meta.json").read_text())
+    (d / "meta.json").write_text(json.dumps(dict(meta, **{field: value})))
+    with pytest.raises(fds.DatasetError, match=message) as e:
+        fds.load_dataset(d)
+    assert "\n" not in str(e.value)
+
+
+def test_dataset__load_rejects_a_non_numeric_array(tiny, tmp_path):
+    d = fds.save_dataset(tiny, tmp_path / "ds")
+    arrays = dict(np.load(d / "dataset.npz"))
+    np.savez_compressed(d / "dataset.npz", **dict(arrays, length=arrays["length"].astype(str)))
+    with pytest.raises(fds.DatasetError, match="length must be numeric"):
+        fds.load_dataset(d)
+
+
 def test_dataset__construction_rejects_out_of_range_arcs(tiny):
     with pytest.raises(fds.DatasetError, match="arc endpoint"):
         dataclasses.replace(tiny, receivers=np.full_like(tiny.receivers, tiny.n_segments))

@@ -46,3 +46,29 @@ def test_checkpoint__missing_and_malformed(tmp_path):
     (tmp_path / "cp.json").write_text("{not json")
     with pytest.raises(ckpt.CheckpointError, match="not a Stop/Go checkpoint"):
         ckpt.load(tmp_path / "cp")
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda d: d["dqn"].update(hidden=[-4]), "positive layer sizes"),
+    (lambda d: d["dqn"].update(hidden=[]), "positive layer sizes"),
+    (lambda d: d["obs"].update(n_cells="x"), "ObsConfig.n_cells must be int"),
+    (lambda d: d["obs"].update(zone_m=-75.0), "caps must be positive"),
+    (lambda d: d["dqn"].update(gamma="high"), "DQNConfig.gamma must be float"),
+    (lambda d: d.update(obs=[1, 2]), "ObsConfig must be an object"),
+])
+def test_checkpoint__mistyped_config_is_one_line(tmp_path, edit, needle):
+    _saved(tmp_path)
+    doc = json.loads((tmp_path / "cp.json").read_text())
+    edit(doc)
+    (tmp_path / "cp.json").write_text(json.dumps(doc))
+    with pytest.raises(ckpt.CheckpointError, match=needle) as e:
+        ckpt.load(tmp_path / "cp")
+    assert "not a Stop/Go checkpoint config" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_checkpoint__non_finite_parameters_are_refused(tmp_path):
+    params = _saved(tmp_path)
+    nan = jax.tree_util.tree_map(lambda a: np.full_like(np.asarray(a), np.nan), params)
+    ckpt.save(tmp_path / "cp", nan, DQNConfig(hidden=(8,)), ObsConfig(), {})
+    with pytest.raises(ckpt.CheckpointError, match="hold NaN or inf"):
+        ckpt.load(tmp_path / "cp")

@@ -47,6 +47,23 @@ def test_store__record_counts_and_ignores_other_rows(tmp_path):
             s.record("d", "fake", {}, "running")
 
 
+def test_store__readonly_reads_and_changes_nothing(tmp_path):
+    empty = tmp_path / "empty.db"
+    empty.write_bytes(b"")
+    with SweepStore(empty, readonly=True) as s:  # an empty file: a database without the store's tables
+        assert s.counts(["a"]) == {"done": 0, "pending": 1, "failed": 0} and s.rows() == [] and s.get("a") is None
+    assert empty.read_bytes() == b""
+    path = tmp_path / "s.sqlite"
+    with SweepStore(path) as s:
+        s.record("a", "fake", {"x": 1}, "done", result={"v": 1})
+    before = path.read_bytes()
+    with SweepStore(path, readonly=True) as s:
+        assert s.counts(["a", "b"]) == {"done": 1, "pending": 1, "failed": 0}
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            s.record("b", "fake", {}, "done", result={})
+    assert path.read_bytes() == before  # (SQLite's own -wal / -shm files may come and go)
+
+
 def test_store__refuses_what_is_not_a_sweep_store_and_leaves_it_unchanged(tmp_path):
     user = tmp_path / "user.sqlite"
     with closing(sqlite3.connect(user)) as db:

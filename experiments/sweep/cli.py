@@ -184,7 +184,7 @@ def status(args: argparse.Namespace) -> int:
     config, jobs = _load(args)
     keys = {j.key() for j in jobs}
     if config.store.exists():
-        with SweepStore(config.store) as store:
+        with SweepStore(config.store, readonly=True) as store:
             counts = store.counts(keys)
             errors = [r for r in store.rows() if r.status == "failed" and r.key in keys]
     else:

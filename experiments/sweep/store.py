@@ -91,15 +91,22 @@ class SweepStore:
     Args:
       path: the SQLite file; created with its schema if missing.
       timeout_s: how long a writer waits for another's transaction.
+      readonly: only read (``sweep status``): the file must exist, nothing is created or
+        changed in it, and a database without the store's tables reads as holding no job.
     """
 
-    def __init__(self, path: str | Path, *, timeout_s: float = 60.0) -> None:
+    def __init__(self, path: str | Path, *, timeout_s: float = 60.0, readonly: bool = False) -> None:
         self.path = Path(path)
+        self.readonly = readonly
         if self.path.is_dir():
             raise StoreError(f"store {self.path} is a folder, not a file; give the path of a .sqlite file")
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._db = sqlite3.connect(self.path, timeout=timeout_s, isolation_level=None)
+            if readonly:
+                self._db = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True, timeout=timeout_s,
+                                           isolation_level=None)  # fmt: skip
+            else:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._db = sqlite3.connect(self.path, timeout=timeout_s, isolation_level=None)
             tables = {r[0] for r in self._db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
         except (OSError, sqlite3.Error) as exc:
             raise StoreError(f"store {self.path}: cannot open it as an SQLite sweep store ({exc})") from None
@@ -107,6 +114,9 @@ class SweepStore:
             self._db.close()
             raise StoreError(f"store {self.path} is an SQLite database of something else (tables "
                              f"{', '.join(sorted(tables)[:3])}); give another store")
+        self._empty = readonly and not tables  # a writer creates the tables below
+        if readonly:
+            return
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")  # a commit is on disk when record() returns
         with self._transaction():
@@ -160,9 +170,13 @@ class SweepStore:
     # reading ---------------------------------------------------------------
     def statuses(self) -> dict[str, str]:
         """Key -> status of every stored job."""
+        if self._empty:
+            return {}
         return dict(self._db.execute("SELECT key, status FROM jobs").fetchall())
 
     def attempts(self) -> dict[str, int]:
+        if self._empty:
+            return {}
         return dict(self._db.execute("SELECT key, attempts FROM jobs").fetchall())
 
     def counts(self, keys: Iterable[str]) -> dict[str, int]:
@@ -174,6 +188,8 @@ class SweepStore:
         return out
 
     def get(self, key: str) -> Row | None:
+        if self._empty:
+            return None
         r = self._db.execute(
             "SELECT key, kind, config, status, result, error, files, attempts, wall_s, finished_at FROM jobs WHERE key = ?",
             (key,),
@@ -181,6 +197,8 @@ class SweepStore:
         return None if r is None else _row(r)
 
     def rows(self) -> list[Row]:
+        if self._empty:
+            return []
         cur = self._db.execute(
             "SELECT key, kind, config, status, result, error, files, attempts, wall_s, finished_at FROM jobs ORDER BY finished_at"
         )

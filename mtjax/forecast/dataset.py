@@ -156,6 +156,17 @@ def _as_int32(name: str, a: np.ndarray) -> np.ndarray:
     return arr.astype(np.int32).reshape(-1)
 
 
+_RATE_SLACK = 1e-5  # float32 rounding of a count ratio
+#: Physical ranges of the value arrays (masked cells hold 0, inside every range).
+_RANGES = (
+    ("est_rv_rate", 0.0, 1.0 + _RATE_SLACK),
+    ("true_rv_rate", 0.0, 1.0 + _RATE_SLACK),
+    ("est_count", 0.0, np.inf),
+    ("true_count", 0.0, np.inf),
+    ("mean_speed", 0.0, np.inf),
+)
+
+
 def _validate(ds: ForecastDataset) -> None:
     shape = ds.est_rv_rate.shape
     if len(shape) != 3:
@@ -167,11 +178,20 @@ def _validate(ds: ForecastDataset) -> None:
         if arr.dtype != np.bool_ and not np.all(np.isfinite(arr)):
             bad = int(np.sum(~np.isfinite(arr)))
             raise DatasetError(f"{name} holds {bad} NaN/inf values")
+    if 0 in shape:
+        raise DatasetError(f"dataset is empty: {shape[0]} runs x {shape[1]} steps x {shape[2]} segments")
+    for name, lo, hi in _RANGES:
+        arr = getattr(ds, name)
+        if arr.min() < lo or arr.max() > hi:
+            bad = int(np.sum((arr < lo) | (arr > hi)))
+            raise DatasetError(f"{name} holds {bad} values outside [{lo:g}, {hi:g}] (min {arr.min():g}, max {arr.max():g})")
     n_seg = shape[2]
     if ds.length.shape != (n_seg,):
         raise DatasetError(f"inconsistent shapes: length is {ds.length.shape}, expected ({n_seg},)")
     if not np.all(np.isfinite(ds.length)):
         raise DatasetError("length holds NaN/inf values")
+    if ds.length.size and ds.length.min() < 0:
+        raise DatasetError(f"length holds {int(np.sum(ds.length < 0))} negative values")
     if ds.senders.shape != ds.receivers.shape:
         raise DatasetError(f"inconsistent shapes: senders {ds.senders.shape} vs receivers {ds.receivers.shape}")
     if ds.senders.size and (min(ds.senders.min(), ds.receivers.min()) < 0
@@ -249,16 +269,26 @@ def load_dataset(directory: str | os.PathLike, *, expect_sha256: str | None = No
     missing = [k for k in needed if k not in arrays]
     if missing:
         raise DatasetError(f"{d / DATA_FILE} lacks arrays: {', '.join(missing)}")
+    seeds, features, steps = meta.get("seeds", []), meta.get("features", FEATURE_UNITS), meta.get("steps")
+    if not isinstance(seeds, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds):
+        raise DatasetError(f"{d / META_FILE}: seeds must be a list of integers, got {seeds!r:.60}")
+    if not isinstance(features, dict):
+        raise DatasetError(f"{d / META_FILE}: features must be an object of name: unit, got {features!r:.60}")
+    if "steps" in meta and (not isinstance(steps, int) or isinstance(steps, bool)):
+        raise DatasetError(f"{d / META_FILE}: steps must be an integer, got {steps!r:.60}")
+    for k in needed:
+        if arrays[k].dtype.kind not in "biuf":
+            raise DatasetError(f"{d / DATA_FILE}: {k} must be numeric, got dtype {arrays[k].dtype}")
     ds = ForecastDataset(
         **{k: arrays[k] for k in needed},
         network=str(meta.get("network", "")),
         network_sha256=sha,
         scenario=str(meta.get("scenario", "")),
-        seeds=tuple(meta.get("seeds", ())),
-        features=dict(meta.get("features", FEATURE_UNITS)),
+        seeds=tuple(seeds),
+        features=dict(features),
         created_by=str(meta.get("created_by", "")),
     )
-    if "steps" in meta and int(meta["steps"]) != ds.n_steps:
+    if "steps" in meta and steps != ds.n_steps:
         raise DatasetError(f"inconsistent shapes: meta.json says {meta['steps']} steps, arrays have {ds.n_steps}")
     if meta.get("data_sha256") and file_sha256(d / DATA_FILE) != meta["data_sha256"]:
         raise DatasetError(f"{d / DATA_FILE} does not match {META_FILE} (a write was interrupted?); collect it again")

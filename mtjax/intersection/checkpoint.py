@@ -45,6 +45,24 @@ def _dim(obs: ObsConfig | V2Config) -> int:
     return v2_dim(obs) if isinstance(obs, V2Config) else obs_dim(obs)
 
 
+def _typed(cls, fields: dict):
+    """``cls(**fields)`` with each field of the type its default has (an int passes for a float); else ValueError."""
+    if not isinstance(fields, dict):
+        raise ValueError(f"{cls.__name__} must be an object, got {fields!r:.40}")
+    defaults = cls()
+    for name, value in fields.items():
+        if not hasattr(defaults, name):
+            continue  # cls(**fields) names it
+        want = type(getattr(defaults, name))
+        ok = (isinstance(value, bool) if want is bool
+              else isinstance(value, (int, float)) and not isinstance(value, bool) if want is float
+              else isinstance(value, int) and not isinstance(value, bool) if want is int
+              else isinstance(value, want))  # fmt: skip
+        if not ok:
+            raise ValueError(f"{cls.__name__}.{name} must be {want.__name__}, got {value!r:.40}")
+    return cls(**fields)
+
+
 def _paths(path: str | Path) -> tuple[Path, Path]:
     p = Path(path)
     stem = p.with_suffix("") if p.suffix in (".msgpack", ".json") else p
@@ -74,16 +92,21 @@ def load(path: str | Path, *, expected_obs: ObsConfig | V2Config | None = None) 
             raise CheckpointError(f"checkpoint file {f} does not exist")
     try:
         doc = json.loads(p_json.read_text())
-        dqn = DQNConfig(**{**doc["dqn"], "hidden": tuple(doc["dqn"]["hidden"])})
+        dqn = _typed(DQNConfig, {**doc["dqn"], "hidden": tuple(doc["dqn"]["hidden"])})
+        if not dqn.hidden or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in dqn.hidden):
+            raise ValueError(f"dqn.hidden must be positive layer sizes, got {list(dqn.hidden)}")
         variant = doc.get("observation", "paper")  # checkpoints from before v2 hold the paper's
         if variant not in ("paper", "v2"):
             raise ValueError(f"unknown observation variant {variant!r}")
-        obs = (V2Config if variant == "v2" else ObsConfig)(**doc["obs"])
+        obs = _typed(V2Config if variant == "v2" else ObsConfig, doc["obs"])
+        if any(v <= 0 for v in dataclasses.asdict(obs).values()):
+            raise ValueError(f"observation caps must be positive, got {dataclasses.asdict(obs)}")
         size = int(doc["obs_dim"])
-    except (ValueError, KeyError, TypeError) as exc:
+        own = _dim(obs)
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise CheckpointError(f"{p_json}: not a Stop/Go checkpoint config ({exc})") from None
-    if size != _dim(obs):
-        raise CheckpointError(f"{p_json}: obs_dim {size} does not match its {type(obs).__name__} ({_dim(obs)})")
+    if size != own or own <= 0:
+        raise CheckpointError(f"{p_json}: obs_dim {size} does not match its {type(obs).__name__} ({own})")
     if expected_obs is not None and (_dim(expected_obs) != size or type(expected_obs) is not type(obs)):
         raise CheckpointError(
             f"{p_json}: {variant} observation size {size} does not match the controller's {_dim(expected_obs)} "
@@ -99,5 +122,7 @@ def load(path: str | Path, *, expected_obs: ObsConfig | V2Config | None = None) 
     )
     if not shapes_ok:
         raise CheckpointError(f"{p_params}: parameter shapes do not match a {dqn.hidden} network of input {size}")
+    if not jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a: bool(jnp.isfinite(a).all()), params)):
+        raise CheckpointError(f"{p_params}: parameters hold NaN or inf (a diverged or damaged checkpoint)")
     meta = {k: v for k, v in doc.items() if k not in ("dqn", "obs", "obs_dim", "observation")}
     return Checkpoint(params, dqn, obs, meta)
