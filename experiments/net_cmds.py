@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 from experiments.common import CliError, add_overwrite, resolve_network
 from experiments.validate import nonempty_text
 from experiments.outdir import claim_file
-from sumo_shell.network import load_network
+from sumo_shell.network import NetworkError, load_network
 from sumo_shell.osm import KEPT_HIGHWAY_TYPES, import_osm, known_highway_types
 
 
@@ -60,7 +63,27 @@ def import_cmd(args: argparse.Namespace) -> int:
     if not osm.is_file():
         raise CliError(f"OpenStreetMap file not found: {osm}")
     claim_file(out, overwrite=args.overwrite)
-    import_osm(osm, out, keep=keep)
-    s = load_network(out).summary()
+    # Imported and checked in a scratch folder beside --out, moved into place only when it loads as a road
+    # network: a failed import leaves nothing behind (and so does not block the next try).
+    made = [p for p in (out.parent, *out.parent.parents) if not p.exists()]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=".mtjax_import_", dir=out.parent))
+    try:
+        part = import_osm(osm, scratch / out.name, keep=keep)
+        try:
+            s = load_network(part).summary()
+        except NetworkError as exc:  # named as the user's --out, not the scratch file
+            raise CliError(f"{out} (imported from {osm}): {str(exc).replace(str(part) + ': ', '')}") from None
+        os.replace(part, out)
+    except BaseException:
+        shutil.rmtree(scratch, ignore_errors=True)
+        for p in made:  # the folders this command created, innermost first
+            try:
+                p.rmdir()
+            except OSError:
+                break
+        raise
+    shutil.rmtree(scratch, ignore_errors=True)
+    s["network"] = str(out)
     print(f"wrote {out}: {s['segments']} segments, {s['arcs']} arcs, {s['road_km']:.1f} km, {s['border_segments']} border segments")
     return 0

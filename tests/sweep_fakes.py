@@ -58,3 +58,12 @@ class FakeJob:
             (folder / "out.txt").write_text(self.name)
             files = ["out.txt"]
         return {"job": asdict(self), "value": len(self.name)}, files
+
+
+def temp_folder_then_sleep(parent: str, seconds: float) -> None:
+    """A job holding a ``TemporaryDirectory`` under ``parent`` (as the coordination jobs do) while it sleeps."""
+    import tempfile
+    import time
+
+    with tempfile.TemporaryDirectory(prefix="mtjax_fake_", dir=parent):
+        time.sleep(seconds)

@@ -94,6 +94,17 @@ def test_cli__import_osm(capsys, tmp_path):
     assert "wrote" in out
 
 
+def test_cli__import_osm_with_no_car_road_leaves_nothing_behind(capsys, tmp_path):
+    """An extract with no road of a kept type fails in one line, and writes no network that blocks a retry."""
+    osm = tiny_osm(tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    out = tmp_path / "new" / "only_spur.net.xml"
+    code, _, err = _run(capsys, "net", "import-osm", str(osm), "--keep", "residential,service", "--out", str(out))
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert f"{out} (imported from {osm}): no road segment open to passenger cars" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # not the output, not its new folder, no scratch
+
+
 def test_cli__import_osm_missing_file(capsys, tmp_path):
     code, _, err = _run(capsys, "net", "import-osm", str(tmp_path / "none.osm"))
     _one_line_error(code, err, "not found")

@@ -156,6 +156,42 @@ def test_runner__sigkilled_worker_is_survived(tmp_path):
         assert s.integrity_ok()
 
 
+def test_pool__a_terminated_worker_removes_its_jobs_temporary_folders(tmp_path):
+    """The pool stops workers with SIGTERM (a timeout, or the command's own SIGTERM / Ctrl-C): the job unwinds."""
+    import multiprocessing as mp
+
+    from experiments.sweep.pool import _serve
+    from tests.sweep_fakes import temp_folder_then_sleep
+
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    worker = ctx.Process(target=_serve, args=(child, temp_folder_then_sleep, {}))
+    worker.start()
+    parent.send((str(tmp_path), 60.0))
+    assert parent.recv() == ("started", None)
+    deadline = time.monotonic() + 60
+    while not any(tmp_path.iterdir()):
+        assert time.monotonic() < deadline, "the job never made its folder"
+        time.sleep(0.05)
+    worker.terminate()
+    worker.join(timeout=30)
+    assert worker.exitcode == 128 + signal.SIGTERM  # unwound by SystemExit, not killed by the signal
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pool__a_jax_error_keeps_its_message_not_jaxs_note():
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.sweep.pool import _error_line
+
+    try:
+        jax.jit(lambda x: x.no_such_attribute)(jnp.ones(2))
+    except AttributeError as exc:
+        line = _error_line(exc)
+    assert line.startswith("AttributeError:") and "no_such_attribute" in line and "JAX" not in line
+
+
 def test_cpu_slots__disjoint_contiguous_shares_or_none():
     from experiments.sweep.pool import cpu_slots
 

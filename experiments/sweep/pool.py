@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 import time
 import traceback
 from collections import deque
@@ -58,8 +59,16 @@ def cpu_slots(workers: int, cpus: Sequence[int] | None = None) -> list[frozenset
     return out
 
 
+def _exit_on_sigterm(signum, frame) -> None:
+    """A worker's SIGTERM (the pool stopping it): unwind, so the job's ``finally`` blocks and temporary folders
+    are cleaned up, instead of dying where it stands. A second SIGTERM is ignored; SIGKILL follows after 5 s."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise SystemExit(128 + signum)
+
+
 def _serve(conn, fn: Callable, env: dict[str, str], cpus: frozenset[int] | None = None) -> None:
     """Worker loop: receive ``args``, send back ``("ok", value)`` or ``("error", text)``; ``None`` ends it."""
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     os.environ.update(env)  # before any job's imports (JAX reads XLA_FLAGS once)
     if cpus:  # before JAX starts its threads: they inherit the mask
         os.sched_setaffinity(0, cpus)
@@ -74,8 +83,20 @@ def _serve(conn, fn: Callable, env: dict[str, str], cpus: frozenset[int] | None 
         try:
             reply = ("ok", fn(*args))
         except Exception as exc:  # noqa: BLE001 - reported to the parent, the worker lives on
-            reply = ("error", "".join(traceback.format_exception_only(exc)).strip())
+            reply = ("error", _error_line(exc))
         conn.send(reply)
+
+
+def _error_line(exc: BaseException) -> str:
+    """``Type: message`` of a failed job. JAX appends a note on its filtered frames after the message; the
+    parent keeps the last line, so the note is dropped here and the message stays."""
+    text = "".join(traceback.format_exception_only(exc)).strip()
+    kept = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith(_JAX_NOTE)
+            and "JAX_TRACEBACK_FILTERING" not in ln and not set(ln.strip()) <= {"-"}]  # fmt: skip
+    return " ".join(ln.strip() for ln in kept) or text
+
+
+_JAX_NOTE = "For simplicity, JAX has removed its internal frames"
 
 
 @dataclass
