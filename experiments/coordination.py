@@ -434,6 +434,38 @@ def check_checkpoint_physics(cp, physics: str, path: str) -> None:
                        f"train one with `mtjax train intersection --physics {physics}`")  # fmt: skip
 
 
+def checked_policies(methods, checkpoint: str, policy: str, physics: str):
+    """The Stop/Go checkpoint and the v2 policy the methods need, loaded and checked before any job.
+
+    Returns ``(checkpoint, policy, cp)``: resolved stems (None where no method needs one) and the loaded
+    Stop/Go checkpoint (None likewise). A wrong kind, physics or an unreadable file is a ``CliError``.
+    """
+    path, pol_path, cp = None, None, None
+    if any(m in STOPGO_METHODS for m in methods):
+        cp = check_checkpoint(checkpoint)
+        if cp.observation != "paper":
+            raise CliError(f"--checkpoint {checkpoint}: a {cp.observation} policy checkpoint; wang and ours take "
+                           "the paper's observation (`mtjax train intersection`); give a v2 policy as --policy with "
+                           "the learned method")  # fmt: skip
+        check_checkpoint_physics(cp, physics, checkpoint)
+        path = str(Path(checkpoint).resolve())
+    if any(m in LEARNED_METHODS for m in methods):
+        pol = check_checkpoint(policy, flag="--policy")
+        if pol.observation != "v2":
+            raise CliError(f"--policy {policy}: not a v2 policy checkpoint (it observes {pol.observation!r})")
+        check_checkpoint_physics(pol, physics, policy)
+        pol_path = str(Path(policy).resolve())
+    return path, pol_path, cp
+
+
+def add_policy_arguments(p: argparse.ArgumentParser) -> None:
+    """``--checkpoint`` (wang, ours) and ``--policy`` (learned), defaulting to the shipped ones."""
+    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
+                   help="Stop/Go checkpoint stem from `mtjax train intersection` (default: the shipped Colorado Springs one)")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY),
+                   help="v2 policy checkpoint stem from `mtjax train policy`, for the learned method (default: the shipped one)")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from sumo_shell.physics import PHYSICS
 
@@ -454,10 +486,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=COUNT, default=3, help="runs seeds 0..N-1 (default 3)")
     p.add_argument("--steps", type=STEPS, default=1000, help="steps of 1 s per run (default 1000)")
     p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP + "; 3x: near gridlock")
-    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
-                   help="Stop/Go checkpoint stem from `mtjax train intersection` (default: the shipped Colorado Springs one)")
-    p.add_argument("--policy", default=str(DEFAULT_POLICY),
-                   help="v2 policy checkpoint stem from `mtjax train policy`, for the learned method (default: the shipped one)")
+    add_policy_arguments(p)
     p.add_argument("--forecaster", default=None, help="propagation parameters (.npz) for ours' coordinator (optional)")
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1),
                    help="parallel SUMO processes (default: min(2, CPUs) = %(default)s)")
@@ -477,18 +506,7 @@ def main(args: argparse.Namespace) -> int:
         rates = [0.0]  # RVs by type only: no draw
     steps = window_steps(demand, args.steps)
     scale = demand_scale_for(net_arg, args.demand_scale)
-    checkpoint = None
-    if any(m in STOPGO_METHODS for m in methods):
-        cp = check_checkpoint(args.checkpoint)
-        check_checkpoint_physics(cp, args.physics, args.checkpoint)
-        checkpoint = str(Path(args.checkpoint).resolve())
-    policy = None
-    if any(m in LEARNED_METHODS for m in methods):
-        pol = check_checkpoint(args.policy, flag="--policy")
-        if pol.observation != "v2":
-            raise CliError(f"--policy {args.policy}: not a v2 policy checkpoint (it observes {pol.observation!r})")
-        check_checkpoint_physics(pol, args.physics, args.policy)
-        policy = str(Path(args.policy).resolve())
+    checkpoint, policy, cp = checked_policies(methods, args.checkpoint, args.policy, args.physics)
     net = resolve_network(net_arg)
     check_against(demand, net)
     fc = check_forecaster(args.forecaster, net) if any(m in ROUTED_METHODS for m in methods) else None

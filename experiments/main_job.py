@@ -24,11 +24,12 @@ import os
 import time
 from dataclasses import asdict
 
-from experiments.common import DEMAND_SCALE_HELP, add_overwrite, demand_scale_for, resolve_network
+from experiments.common import DEMAND_SCALE_HELP, CliError, add_overwrite, demand_scale_for, resolve_network
 from experiments.demand_args import add_demand_arguments, check_against, user_demand, window_steps
 from experiments.inputs import check_forecaster, forecaster_identity
 from experiments.outdir import claim_folder, config_of
 from experiments.results import write_json_atomic
+from mtjax.files import file_sha256
 from experiments.validate import DEMAND_SCALE, RV_RATE, SEED, STEPS, WORKERS, nonempty_text, one_name
 from sumo_shell.physics import PHYSICS
 from sumo_shell.scenarios import TIMES_OF_DAY
@@ -39,7 +40,7 @@ CONTROL_OF = {"hybrid_routed": "hybrid", "hybrid_aimed": "hybrid", "phase_routed
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from experiments.coordination import METHODS
+    from experiments.coordination import METHODS, add_policy_arguments
 
     p.add_argument("--net", default="default", help="SUMO network (.net.xml[.gz]); default: the embedded city")
     p.add_argument("--scenario", default=None, type=one_name(tuple(TIMES_OF_DAY), what="scenario"),
@@ -55,6 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=STEPS, default=1000, help="simulation steps of 1 s (default 1000)")
     p.add_argument("--demand-scale", type=DEMAND_SCALE, default=None, help=DEMAND_SCALE_HELP)
     p.add_argument("--forecaster", default=None, help="propagation parameters (.npz) for the coordinator (optional)")
+    add_policy_arguments(p)
     p.add_argument("--workers", type=WORKERS, default=min(2, os.cpu_count() or 1), help="parallel SUMO processes (default 2)")
     p.add_argument("--out", type=nonempty_text, default="results/run", help="output folder (default results/run)")
     add_overwrite(p)
@@ -63,7 +65,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from experiments.coordination import ROUTED_METHODS, CoordinationJob
+    from experiments.coordination import (HYBRID_METHODS, LEARNED_METHODS, ROUTED_METHODS, STOPGO_METHODS,
+                                          CoordinationJob, checked_policies)
+    from experiments.hybrid import CALIBRATION_SEED
 
     net_arg, demand = user_demand(args)
     scenario = demand.label() if demand is not None else (args.scenario or "evening")
@@ -74,12 +78,19 @@ def main(args: argparse.Namespace) -> int:
     check_against(demand, net)
     fc = check_forecaster(args.forecaster, net) if args.method in ROUTED_METHODS else None
     methods = [BASELINE] + ([CONTROL_OF[args.method]] if args.method in CONTROL_OF else []) + [args.method]
+    if args.seed == CALIBRATION_SEED and any(m in HYBRID_METHODS for m in methods):
+        raise CliError(f"--seed {CALIBRATION_SEED} is the hybrid calibration seed; evaluate {args.method} on another seed")
+    checkpoint, policy, _ = checked_policies(methods, args.checkpoint, args.policy, args.physics)
     jobs = [
-        CoordinationJob(str(net.path), scenario, m, rate, args.seed, steps, None, fc if m in ROUTED_METHODS else None,
-                        args.physics, None, scale, demand)  # fmt: skip
+        CoordinationJob(str(net.path), scenario, m, rate, args.seed, steps,
+                        checkpoint if m in STOPGO_METHODS else (policy if m in LEARNED_METHODS else None),
+                        fc if m in ROUTED_METHODS else None, args.physics, None, scale, demand)  # fmt: skip
         for m in methods
     ]
-    identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc), demand=demand.identity() if demand else None)
+    policies = {**({"checkpoint_sha256": file_sha256(checkpoint + ".msgpack")} if checkpoint else {}),
+                **({"policy_sha256": file_sha256(policy + ".msgpack")} if policy else {})}
+    identity = config_of(args, drop=("checkpoint", "policy"), net_sha256=net.sha256, **forecaster_identity(fc),
+                         **policies, demand=demand.identity() if demand else None)  # fmt: skip
     with claim_folder(args.out, "mtjax run", identity, overwrite=args.overwrite) as folder:
         for name in ("jobs", "result.json", "shortage_map.png"):
             folder.own(name)

@@ -105,6 +105,18 @@ def test_cli__import_osm_with_no_car_road_leaves_nothing_behind(capsys, tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # not the output, not its new folder, no scratch
 
 
+def test_cli__run_refuses_before_any_simulation(capsys, tmp_path):
+    """The calibration seed, or a checkpoint of the wrong kind, is one line before anything runs or is written."""
+    from experiments.coordination import DEFAULT_POLICY
+
+    for argv, needle in ((["--seed", "1000"], "--seed 1000 is the hybrid calibration seed"),
+                         (["--method", "wang", "--checkpoint", str(DEFAULT_POLICY)], "a v2 policy checkpoint"),
+                         (["--method", "learned", "--policy", str(tmp_path / "none")], "--policy: checkpoint file")):
+        code, _, err = _run(capsys, "run", *argv, "--steps", "30", "--out", str(tmp_path / "out"))
+        _one_line_error(code, err, needle)
+        assert not (tmp_path / "out").exists()
+
+
 def test_cli__import_osm_missing_file(capsys, tmp_path):
     code, _, err = _run(capsys, "net", "import-osm", str(tmp_path / "none.osm"))
     _one_line_error(code, err, "not found")

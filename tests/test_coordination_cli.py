@@ -59,6 +59,12 @@ def test_coordination__bad_input_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("mtjax: error: --checkpoint: checkpoint file") and "\n" not in err
     assert cli([*base, "--rates", "0.5,abc"]) == 2
+    from experiments.coordination import DEFAULT_POLICY
+
+    capsys.readouterr()
+    assert cli([*base, "--methods", "wang", "--checkpoint", str(DEFAULT_POLICY)]) == 2  # v2 where wang needs the paper's
+    err = capsys.readouterr().err.strip()
+    assert "a v2 policy checkpoint; wang and ours take the paper's observation" in err and "\n" not in err
 
 
 def test_coordination__notl_and_tl_replay_the_rl_demand_without_rvs(tmp_path):

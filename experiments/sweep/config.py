@@ -163,6 +163,10 @@ class CoordinationGrid:
             cp = ckpt.load(self.checkpoint_path)
         except ckpt.CheckpointError as exc:
             raise SweepConfigError(f"coordination.checkpoint: {exc}") from None
+        if cp.observation != "paper":
+            raise SweepConfigError(f"coordination.checkpoint: a {cp.observation} policy checkpoint; the Stop/Go "
+                                   "methods (wang, ours) take the paper's observation (`mtjax train intersection`); "
+                                   "a v2 policy goes in coordination.policy with the learned method")  # fmt: skip
         if checkpoint_physics(cp) != self.physics:
             raise SweepConfigError(
                 f"coordination.checkpoint was trained under physics {checkpoint_physics(cp)}, not {self.physics}"
