@@ -508,7 +508,7 @@ def main(args: argparse.Namespace) -> int:
     scale = demand_scale_for(net_arg, args.demand_scale)
     checkpoint, policy, cp = checked_policies(methods, args.checkpoint, args.policy, args.physics)
     net = resolve_network(net_arg)
-    check_against(demand, net)
+    check_against(demand, net, steps)
     fc = check_forecaster(args.forecaster, net) if any(m in ROUTED_METHODS for m in methods) else None
     keep = None
     if args.keep_lights is not None:

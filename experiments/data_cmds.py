@@ -75,10 +75,35 @@ def _check_resume(specs: list[RunSpec], sha: str, runs_dir: Path) -> None:
                                f"{k}={want.get(k)!r}; drop --resume to collect it again")  # fmt: skip
 
 
+def _drop_if_damaged(path: Path) -> None:
+    """A cached run (a file of this command's own cache) that no longer reads whole is collected again.
+
+    Runs are written atomically, so this is damage from outside (a truncated copy, a full disk); the
+    note names the file.
+    """
+    if not path.exists():
+        return
+    problem = None
+    try:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # numpy leaks its own handle on a bad zip
+            for k in RUN_ARRAYS:
+                a = z[k]
+                if a.dtype != np.bool_ and not np.isfinite(a).all():
+                    problem = f"{k} holds NaN/inf"
+                    break
+    except Exception as exc:  # noqa: BLE001 - zip, format and missing-array errors all mean a damaged file
+        problem = f"{type(exc).__name__}: {str(exc)[:60]}"
+    if problem:
+        print(f"note: cached run {path.name} is damaged ({problem}); collecting it again", file=sys.stderr)
+        path.unlink()
+
+
 def _collect_runs(specs: list[RunSpec], sha: str, cache, workers: int) -> None:
     """Runs the specs not cached yet into the cache folder, recording each finished one in its index."""
     runs_dir = cache.path
     remove_stale_parts(runs_dir)  # half-written runs of killed workers
+    for s in specs:
+        _drop_if_damaged(runs_dir / s.filename(sha))
     todo = [s for s in specs if not (runs_dir / s.filename(sha)).exists()]
     if len(todo) < len(specs):
         print(f"resuming: {len(specs) - len(todo)} of {len(specs)} runs already collected", file=sys.stderr)
@@ -104,7 +129,7 @@ def collect(args: argparse.Namespace) -> int:
     steps = window_steps(demand, args.steps)
     share = args.rv_share if args.rv_share is not None else args.spawn_rv_rate
     net = resolve_network(net_arg)
-    check_against(demand, net)
+    check_against(demand, net, steps)
     out = Path(args.out)
     runs_dir = out.with_name(out.name + ".runs")
     specs = [

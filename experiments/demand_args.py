@@ -73,14 +73,22 @@ def user_demand(args: argparse.Namespace) -> tuple[str, UserDemand | None]:
     return net, demand
 
 
-def check_against(demand: UserDemand | None, net) -> None:
-    """Reads the demand's files against the loaded network; a problem is a one-line CliError."""
+def check_against(demand: UserDemand | None, net, steps: int | None = None) -> None:
+    """Reads the demand's files against the loaded network; a problem is a one-line CliError.
+
+    With ``steps`` (the run's window, from ``--begin``), a demand none of whose vehicles departs inside
+    the window is refused too: every metric of such a run would read 0 (nothing drove), not a result.
+    """
     if demand is None:
         return
     try:
-        check_demand(demand, net)
+        found = check_demand(demand, net)
     except DemandError as exc:
         raise CliError(str(exc)) from None
+    end = demand.begin_s + steps if steps is not None else None
+    if end is not None and found.first_depart_s is not None and found.first_depart_s >= end:
+        raise CliError(f"no vehicle of the demand departs in the simulated window {demand.begin_s:g}-{end:g} s "
+                       f"(the first at {found.first_depart_s:g} s); give a longer --steps or an earlier --begin")  # fmt: skip
 
 
 def window_steps(demand: UserDemand | None, steps: int) -> int:

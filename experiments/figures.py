@@ -87,7 +87,8 @@ def shortage_map(shapes, si_by_method: dict[str, np.ndarray], target: float, pat
         ax.autoscale()
         ax.set_aspect("equal")
         ax.set_axis_off()
-        ax.set_title(f"{m}: avg S.I. {np.nanmean(vals):.3f}\n(grey: no vehicle)", fontsize=9)
+        avg = f"{np.nanmean(vals):.3f}" if np.isfinite(vals).any() else "n/a"
+        ax.set_title(f"{m}: avg S.I. {avg}\n(grey: no vehicle)", fontsize=9)
     if lc is not None:
         fig.colorbar(lc, ax=list(axes), shrink=0.7, label="shortage index")
     if title:

@@ -75,7 +75,7 @@ def main(args: argparse.Namespace) -> int:
     scale = demand_scale_for(net_arg, args.demand_scale)
     rate = args.rv_share if args.rv_share is not None else args.rv_rate
     net = resolve_network(net_arg)
-    check_against(demand, net)
+    check_against(demand, net, steps)
     fc = check_forecaster(args.forecaster, net) if args.method in ROUTED_METHODS else None
     methods = [BASELINE] + ([CONTROL_OF[args.method]] if args.method in CONTROL_OF else []) + [args.method]
     if args.seed == CALIBRATION_SEED and any(m in HYBRID_METHODS for m in methods):
@@ -106,11 +106,12 @@ def _run(args: argparse.Namespace, jobs: list, net, out, scale: float) -> int:
     failed = run_stored_jobs(jobs, out / "jobs", _run_and_store, min(args.workers, len(jobs)), label="run",
                              progress=not args.quiet)  # fmt: skip
     if failed:
-        from experiments.common import CliError
-
         raise CliError(f"{len(failed)} run(s) failed; first: {failed[0]}")
     wall = time.perf_counter() - t0
     res = [json.loads((out / "jobs" / f"{j.key()}.json").read_text()) for j in jobs]
+    if not any(r["vehicles"] for r in res):  # every metric would read 0: nothing drove, not a result
+        raise CliError(f"no vehicle entered the network in the {jobs[0].steps} s simulated (e.g. the demand's vehicle "
+                       f"classes may not use its roads); the runs are kept in {out / 'jobs'}")  # fmt: skip
     names = ["baseline", *(j.method for j in jobs[1:])]
     payload = {
         "command": "mtjax run",

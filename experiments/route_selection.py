@@ -294,7 +294,7 @@ def main(args: argparse.Namespace) -> int:
     steps = window_steps(demand, args.steps)
     scale = demand_scale_for(net_arg, args.demand_scale)
     net = resolve_network(net_arg)
-    check_against(demand, net)
+    check_against(demand, net, steps)
     fc = check_forecaster(args.forecaster, net)
     if demand is not None and args.rv_share is not None:
         demand = replace(demand, rv_share=args.rv_share)

@@ -255,9 +255,9 @@ def main(args: argparse.Namespace) -> int:
     args.scenario = None  # training cycles the times of day; a user's demand replaces them
     net_arg, demand = user_demand(args)
     net = resolve_network(net_arg)
-    check_against(demand, net)
-    rv_rate = args.rv_share if args.rv_share is not None else args.rv_rate
     episode_steps = window_steps(demand, args.episode_steps)
+    check_against(demand, net, episode_steps)
+    rv_rate = args.rv_share if args.rv_share is not None else args.rv_rate
     config = TrainConfig(rv_rate=rv_rate, steps=args.steps, seed=args.seed, episode_steps=episode_steps,
                          reward=args.reward, physics=args.physics, demand=demand,
                          demand_scale=demand_scale_for(net_arg, args.demand_scale))  # fmt: skip

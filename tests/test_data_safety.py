@@ -231,6 +231,9 @@ def test_a_failed_run_leaves_no_folder(tmp_path, capsys):
     assert "no_such_edge" in capsys.readouterr().err
     assert main(["scenario", "build", "--scenario", "night", "--low-rv-spawns", ",", "--out", str(out)]) == 2
     assert "--low-rv-spawns ',' names no edge id" in capsys.readouterr().err
+    for edge in ("1123", "-1005"):  # a sink, an interior segment of the embedded city: no vehicle departs there
+        assert main(["scenario", "build", "--scenario", "night", f"--low-rv-spawns={edge}", "--out", str(out)]) == 2
+        assert f"low-RV spawn '{edge}' is not a spawn segment" in capsys.readouterr().err
     assert not out.exists()
 
 

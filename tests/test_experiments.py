@@ -30,6 +30,12 @@ def test_data_collect__writes_dataset_and_resumes(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "resuming: 2 of 3" in err
     assert all((tmp_path / "ds.runs" / p).stat().st_mtime_ns == stamp[p] for p in runs[1:])  # not redone
+    damaged = tmp_path / "ds.runs" / runs[1]
+    damaged.write_bytes(damaged.read_bytes()[:100])  # a truncated cache file (damage from outside)
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert f"cached run {runs[1]} is damaged" in err and "resuming: 2 of 3" in err
+    np.testing.assert_array_equal(load_dataset(out).true_count, ds.true_count)  # collected again, the same run
     assert main(["forecast", "fit", "--data", str(out), "--out", str(tmp_path / "p.npz")]) == 0
     assert (tmp_path / "p.npz").exists() and (tmp_path / "p.prior.npy").exists()
 

@@ -141,12 +141,15 @@ def test_sumocfg_with_missing_files_is_one_line(tmp_path):
     (["--rv-share", "0.5"], "--rv-share needs a user's demand"),
     (["--routes", "R", "--methods", "baseline,floor"], "--methods floor needs a generated scenario"),
     (["--sumocfg", "C"], "route-files gone.rou.xml not found"),
+    (["--routes", "L"], "no vehicle of the demand departs in the simulated window 0-5 s (the first at 5000 s)"),
 ])  # fmt: skip
 def test_cli_bad_demand_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle):
     routes = user_routes(tmp_path)
     cfg = tmp_path / "c.sumocfg"
     cfg.write_text('<configuration><input><route-files value="gone.rou.xml"/></input></configuration>')
-    argv = [str(routes) if a == "R" else str(cfg) if a == "C" else a for a in argv]
+    late = tmp_path / "late.rou.xml"
+    late.write_text('<routes><trip id="t" depart="5000" from="-1123" to="1136"/></routes>')
+    argv = [str(routes) if a == "R" else str(cfg) if a == "C" else str(late) if a == "L" else a for a in argv]
     out = tmp_path / "o"
     assert main(["experiment", "route-selection", "--seeds", "1", "--steps", "5", "--out", str(out), *argv]) == 2
     err = capsys.readouterr().err
