@@ -82,13 +82,13 @@ def _run(method: str, net, unet, layout, steps: int, seed: int, params, prior) -
 
 
 def main(argv: list[str] | None = None) -> int:
-    from experiments.validate import COUNT, STEPS, OneLineParser
+    from experiments.validate import COUNT, SEED, STEPS, OneLineParser
 
     p = OneLineParser(prog="python -m benchmarks.framework", description=__doc__.split("\n\n")[0])
     p.add_argument("--net", default=None, help="network file, or 'default' for the embedded city (default: Colorado Springs, else the embedded city)")
     p.add_argument("--steps", type=STEPS, default=900, help="steps per run (default 900)")
     p.add_argument("--repeats", type=COUNT, default=3, help="interleaved repeats (default 3)")
-    p.add_argument("--seed", type=int, default=0, help="demand and SUMO seed (default 0)")
+    p.add_argument("--seed", type=SEED, default=0, help="demand and SUMO seed, 0 to 2^31-1 (default 0)")
     p.add_argument("--json", action="store_true", help="end with one JSON line")
     try:
         args = p.parse_args(argv)

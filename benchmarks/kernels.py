@@ -329,6 +329,26 @@ def _split_arrays(rate: np.ndarray, mask: np.ndarray, source: str) -> ForecastDa
     return ForecastData(rate[:, :split], mask[:, :split], rate[:, split:], mask[:, split:], source, desc)
 
 
+def _npz_problem(rate: np.ndarray, mask: np.ndarray, graph: RoadGraph) -> str | None:
+    """Why an ``(R, T, n)`` rate / mask pair cannot be benchmarked on ``graph``, or None."""
+    if rate.ndim == 2:
+        rate, mask = rate[None], mask[None] if mask.ndim == 2 else mask
+    if rate.ndim != 3 or mask.shape != rate.shape:
+        return f"rv_rate {rate.shape} and mask {mask.shape} must share one (runs, steps, segments) shape"
+    if rate.shape[2] != graph.n_segments:
+        return f"{rate.shape[2]} segments, the benchmark's graph (Colorado Springs) has {graph.n_segments}"
+    if rate.shape[1] < 4:
+        return f"{rate.shape[1]} steps per run; the split needs at least 4"
+    seen = np.where(mask.astype(bool), rate, 0.0)
+    if not np.isfinite(seen).all():
+        return f"rv_rate holds {int(np.sum(~np.isfinite(seen)))} NaN/inf values where mask is True"
+    if seen.min() < 0 or seen.max() > 1 + 1e-5:
+        return "rv_rate holds values outside [0, 1] where mask is True (a fraction of RVs)"
+    if not (mask[:, :-1] & mask[:, 1:]).any():
+        return "no segment is observed at two consecutive steps (mask): nothing to fit or score"
+    return None
+
+
 def load_forecast_data(data: str | None, quick: bool, graph: RoadGraph) -> ForecastData | str:
     """The --data dataset folder or npz file, else a small real SUMO collection; a reason string if none."""
     if data and Path(data).is_dir():
@@ -344,10 +364,17 @@ def load_forecast_data(data: str | None, quick: bool, graph: RoadGraph) -> Forec
         split = parts.description + " (validation runs unused)"
         return ForecastData(rate(parts.train), mask(parts.train), rate(parts.test), mask(parts.test), source, split)
     if data and Path(data).exists():
-        with np.load(data) as f:
-            rate = f["rv_rate"] if "rv_rate" in f else f["est_rv_rate"]
-            mask = f["mask"] if "mask" in f else f["est_mask"]
-            return _split_arrays(np.asarray(rate, np.float32), np.asarray(mask, bool), f"file {data}")
+        try:
+            with open(data, "rb") as fh, np.load(fh, allow_pickle=False) as f:
+                rate = f["rv_rate"] if "rv_rate" in f else f["est_rv_rate"]
+                mask = f["mask"] if "mask" in f else f["est_mask"]
+                rate, mask = np.asarray(rate), np.asarray(mask)
+        except (OSError, EOFError, ValueError, AttributeError) as exc:  # not a zip of plain arrays
+            return f"not an .npz of arrays rv_rate (or est_rv_rate) and mask (or est_mask) ({type(exc).__name__})"
+        problem = _npz_problem(rate, mask, graph)
+        if problem:
+            return problem
+        return _split_arrays(rate.astype(np.float32), mask.astype(bool), f"file {data}")
     if data:
         return f"--data {data} does not exist"
     try:

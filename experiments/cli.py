@@ -54,7 +54,7 @@ COMMANDS: tuple[tuple[str | None, str, str, str, Callable, Callable], ...] = (
      "Imitate the phase rule, then double DQN through sumo_shell.envs.StopGoEnv (v2 observation, every Go through "
      "the reservation, junction-delay reward); keeps the checkpoint of least validation waiting; writes "
      "OUT.msgpack, OUT.json (config, command, curve, wall time) and OUT.png.", train_policy.add_arguments, train_policy.main),
-    (None, "report", "sweep stores -> experiments/REPORT.md with the paper's tables and figures",
+    (None, "report", "sweep stores -> a Markdown report (default results/REPORT.md) with the paper's tables and figures",
      "Turn the results stores of one or more sweep files into a Markdown report: the forecasting table, the "
      "shortage index (table, map, histogram, bars) and the coordination comparison, each with mean and 95 % CI over "
      "seeds, the paper's numbers beside them and the configs that made them.", report.add_arguments, report.main),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import signal
 import sys
 import threading
@@ -125,6 +126,12 @@ def run_cli(fn, args: argparse.Namespace) -> int:
             return int(fn(args) or 0)
     except Terminated as exc:
         return int(exc.code)
+    except BrokenPipeError:  # the reader went away (`mtjax net info NET --json | head -c 100`): as a shell tool ends
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at interpreter exit
+        except OSError:
+            pass
+        return 128 + signal.SIGPIPE
     except CliError as exc:
         sys.stderr.write(f"mtjax: error: {exc}\n")
         return 2

@@ -1,4 +1,4 @@
-"""``mtjax report SWEEP.toml [...]``: the sweep store(s) -> ``experiments/REPORT.md`` with tables and figures.
+"""``mtjax report SWEEP.toml [...]``: the sweep store(s) -> a Markdown report (``--out``, default ``results/REPORT.md``) with tables and figures.
 
 Reads only rows of jobs the given sweeps expand to (a store may hold other
 jobs too), so a report always matches its configs. Every cell gives the mean
@@ -106,6 +106,34 @@ def _context_steps(doc: dict) -> int:
     return int(doc.get("context_steps", doc.get("history", 1)))
 
 
+def forecast_doc_problem(doc: dict) -> str | None:
+    """What a ``forecast.json`` lacks for :func:`forecast_section`, in words, or None."""
+    def number_or_none(v) -> bool:
+        return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
+
+    horizons, results = doc.get("horizons"), doc.get("results")
+    if not isinstance(doc.get("target"), str) or not isinstance(doc.get("data"), str):
+        return "target and data must be strings"
+    if not isinstance(horizons, list) or not horizons or not all(isinstance(h, int) for h in horizons):
+        return f"horizons must be a list of step counts, got {horizons!r:.40}"
+    if not isinstance(doc.get("windows"), int) or not isinstance(doc.get("split", ""), str):
+        return "windows must be a count and split a string"
+    if not isinstance(doc.get("models"), list) or not isinstance(results, dict):
+        return "models must be a list and results an object"
+    for model, per_h in results.items():
+        if not isinstance(per_h, dict) or not all(isinstance(m, dict) for m in per_h.values()):
+            return f"results.{model} must map horizons to metrics"
+        for h, metrics in per_h.items():
+            bad = [k for k, v in metrics.items() if not number_or_none(v)]
+            if bad:
+                return f"results.{model}.{h}.{bad[0]} is {metrics[bad[0]]!r:.30}, not a number"
+    for key in ("fit_s", "context_steps", "history"):
+        v = doc.get(key)
+        if v is not None and not (isinstance(v, dict) if key == "fit_s" else isinstance(v, int)):
+            return f"{key} is {v!r:.30}"
+    return None
+
+
 def forecast_section(files: list[Path]) -> list[str]:
     by_target: dict[str, dict] = defaultdict(dict)
     meta = {}
@@ -163,9 +191,15 @@ def forecast_section(files: list[Path]) -> list[str]:
     def command(d: dict) -> str:
         ctx = _context_steps(d)
         forced = f" --context {ctx}" if ctx > d.get("history", 1) and "propagation" not in d["models"] else ""
+        horizons = f" --horizons {','.join(map(str, d['horizons']))}" if list(d["horizons"]) != [10, 50, 100] else ""
+        quick = " --quick" if d.get("quick") else ""
         return (f"`mtjax-bench forecast --data {Path(d['data']).name} --models {','.join(d['models'])} "
-                f"--target {d['target']}{forced}`")
+                f"--target {d['target']}{forced}{horizons}{quick}`")
 
+    quick = [n for docs in meta.values() for n, d in docs if d.get("quick")]
+    if quick:  # a smoke run's numbers are not the benchmark's
+        out.append(f"**{', '.join(f'`{n}`' for n in quick)}: `--quick` runs (a smoke test: a tiny DCRNN, at most "
+                   "8 windows); not the benchmark's figures.**")
     out.append("Commands: " + "; ".join(command(d) for docs in meta.values() for _, d in docs))
     return out
 
@@ -442,11 +476,13 @@ def main(args: argparse.Namespace) -> int:
             raise CliError(f"forecast result file not found: {f}")
         try:
             doc = json.loads(f.read_text())
-            ok = isinstance(doc, dict) and {"target", "results", "data", "command"} <= set(doc)
+            problem = None if isinstance(doc, dict) and {"target", "results", "data", "command"} <= set(doc) \
+                else "it lacks target, results, data or command"
         except (OSError, UnicodeDecodeError, ValueError):
-            ok = False
-        if not ok:
-            raise CliError(f"--forecast {f}: not a result file of `mtjax-bench forecast --out` (forecast.json)")
+            problem = "it is not JSON"
+        problem = problem or forecast_doc_problem(doc)
+        if problem:
+            raise CliError(f"--forecast {f}: not a result file of `mtjax-bench forecast --out` (forecast.json): {problem}")
     findings = Path(args.findings) if args.findings else None
     if findings is not None:
         if not findings.is_file():

@@ -117,6 +117,18 @@ def test_cli__run_refuses_before_any_simulation(capsys, tmp_path):
         assert not (tmp_path / "out").exists()
 
 
+def test_cli__a_closed_pipe_ends_quietly():
+    """``mtjax net info NET | head -c 10``: the reader leaves; no BrokenPipeError traceback."""
+    import subprocess
+
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", "net", "info", "default"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    proc.stdout.close()
+    with proc.stderr:
+        err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141 and "Traceback" not in err, err
+
+
 def test_cli__import_osm_missing_file(capsys, tmp_path):
     code, _, err = _run(capsys, "net", "import-osm", str(tmp_path / "none.osm"))
     _one_line_error(code, err, "not found")

@@ -36,6 +36,17 @@ def test_report__bad_input_is_one_line(tmp_path, capsys):
     capsys.readouterr()
     assert main(["report", str(toml), "--forecast", str(tmp_path / "nope.json")]) == 2
     assert "forecast result file not found" in capsys.readouterr().err
+    good = {"command": "forecast", "data": "d", "split": "by run", "windows": 3, "horizons": [10], "target": "count",
+            "models": ["var"], "results": {"var": {"10": {"mae": 0.1}}}}
+    bad = tmp_path / "f.json"
+    for edit, needle in (({"results": "x"}, "models must be a list and results an object"),
+                         ({"results": {"var": {"10": {"mae": "0.1"}}}}, "results.var.10.mae is '0.1', not a number"),
+                         ({"horizons": None}, "horizons must be a list")):
+        bad.write_text(json.dumps({**good, **edit}))
+        assert main(["report", str(toml), "--forecast", str(bad), "--out", str(tmp_path / "r" / "R.md")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert needle in err and "\n" not in err, err
+        assert not (tmp_path / "r").exists()  # nothing left behind
 
 
 def test_report__findings_and_figures_folder_checked_before_any_work(tmp_path, capsys):
@@ -119,8 +130,12 @@ def test_forecast_section__says_which_dcrnn_size_ran_and_whether_the_cache_was_o
         "fit_on": "context", "val_mae": {"filled": 1.69, "context": 1.57}}}, True), windows=2, context_steps=61)))
     same = "\n".join(forecast_section([a, b]))
     assert "Propagation kept its `context` fit (validation MAE: filled 1.69, context 1.57" in same
-    assert "--models dcrnn --target rv_rate --context 61`" in same  # the flag that gave the same windows
-    assert "--models var,propagation --target rv_rate`" in same
+    assert "--models dcrnn --target rv_rate --context 61 --horizons 10`" in same  # the flag that gave the same windows
+    assert "--models var,propagation --target rv_rate --horizons 10`" in same
+    assert "--quick" not in same
+    a.write_text(json.dumps(dict(doc(["var"], {}, True), quick=True, horizons=[10, 50, 100])))
+    smoke = "\n".join(forecast_section([a]))
+    assert "--models var --target rv_rate --quick`" in smoke and "`a.json`: `--quick` runs" in smoke
 
 
 def test_definition_table__each_definition_paired_against_its_seeds_baseline():
