@@ -330,11 +330,10 @@ def _split_arrays(rate: np.ndarray, mask: np.ndarray, source: str) -> ForecastDa
 
 
 def _npz_problem(rate: np.ndarray, mask: np.ndarray, graph: RoadGraph) -> str | None:
-    """Why an ``(R, T, n)`` rate / mask pair cannot be benchmarked on ``graph``, or None."""
-    if rate.ndim == 2:
-        rate, mask = rate[None], mask[None] if mask.ndim == 2 else mask
-    if rate.ndim != 3 or mask.shape != rate.shape:
-        return f"rv_rate {rate.shape} and mask {mask.shape} must share one (runs, steps, segments) shape"
+    """Why an ``(R, T, n)`` rate / bool mask pair cannot be benchmarked on ``graph``, or None."""
+    if rate.ndim != 3 or mask.shape != rate.shape or mask.dtype != np.bool_:
+        return (f"rv_rate {rate.shape} and mask {mask.shape} ({mask.dtype}) must share one (runs, steps, segments) "
+                "shape, the mask boolean or 0/1")
     if rate.shape[2] != graph.n_segments:
         return f"{rate.shape[2]} segments, the benchmark's graph (Colorado Springs) has {graph.n_segments}"
     if rate.shape[1] < 4:
@@ -369,12 +368,15 @@ def load_forecast_data(data: str | None, quick: bool, graph: RoadGraph) -> Forec
                 rate = f["rv_rate"] if "rv_rate" in f else f["est_rv_rate"]
                 mask = f["mask"] if "mask" in f else f["est_mask"]
                 rate, mask = np.asarray(rate), np.asarray(mask)
-        except (OSError, EOFError, ValueError, AttributeError) as exc:  # not a zip of plain arrays
+        except (OSError, EOFError, ValueError, AttributeError, TypeError, KeyError) as exc:  # not a zip of plain arrays
             return f"not an .npz of arrays rv_rate (or est_rv_rate) and mask (or est_mask) ({type(exc).__name__})"
+        if rate.ndim == 2:  # one run
+            rate, mask = rate[None], mask[None] if mask.ndim == 2 else mask
+        mask = mask.astype(bool) if mask.dtype.kind in "biuf" else mask  # a 0/1 float mask reads as before
         problem = _npz_problem(rate, mask, graph)
         if problem:
             return problem
-        return _split_arrays(rate.astype(np.float32), mask.astype(bool), f"file {data}")
+        return _split_arrays(rate.astype(np.float32), mask, f"file {data}")
     if data:
         return f"--data {data} does not exist"
     try:

@@ -437,7 +437,7 @@ def check_checkpoint_physics(cp, physics: str, path: str) -> None:
 def checked_policies(methods, checkpoint: str, policy: str, physics: str):
     """The Stop/Go checkpoint and the v2 policy the methods need, loaded and checked before any job.
 
-    Returns ``(checkpoint, policy, cp)``: resolved stems (None where no method needs one) and the loaded
+    Returns ``(checkpoint, policy, cp)``: resolved stems, suffix dropped (None where no method needs one), and the loaded
     Stop/Go checkpoint (None likewise). A wrong kind, physics or an unreadable file is a ``CliError``.
     """
     path, pol_path, cp = None, None, None
@@ -448,14 +448,20 @@ def checked_policies(methods, checkpoint: str, policy: str, physics: str):
                            "the paper's observation (`mtjax train intersection`); give a v2 policy as --policy with "
                            "the learned method")  # fmt: skip
         check_checkpoint_physics(cp, physics, checkpoint)
-        path = str(Path(checkpoint).resolve())
+        path = _stem(checkpoint)
     if any(m in LEARNED_METHODS for m in methods):
         pol = check_checkpoint(policy, flag="--policy")
         if pol.observation != "v2":
             raise CliError(f"--policy {policy}: not a v2 policy checkpoint (it observes {pol.observation!r})")
         check_checkpoint_physics(pol, physics, policy)
-        pol_path = str(Path(policy).resolve())
+        pol_path = _stem(policy)
     return path, pol_path, cp
+
+
+def _stem(path: str) -> str:
+    """A checkpoint's resolved stem: ``X``, ``X.msgpack`` and ``X.json`` all name ``X`` (its two files)."""
+    p = Path(path).resolve()
+    return str(p.with_suffix("") if p.suffix in (".msgpack", ".json") else p)
 
 
 def add_policy_arguments(p: argparse.ArgumentParser) -> None:

@@ -59,8 +59,12 @@ def _fit_config(args: argparse.Namespace, data_sha256: str) -> dict:
     return config_of(args, drop=("data",), data_sha256=data_sha256)
 
 
-def _claim_outputs(out: Path, config: dict, overwrite: bool) -> None:
-    """The forecaster, its prior and its JSON: new, this configuration's earlier output, or ``--overwrite``."""
+def _claim_outputs(out: Path, config: dict, overwrite: bool, data: str) -> None:
+    """The forecaster, its prior and its JSON: new, this configuration's earlier output, or ``--overwrite``.
+
+    A JSON from before configurations were recorded counts as this configuration's when it names the
+    same ``--data`` path and self term.
+    """
     side = out.with_suffix(".json")
     written = side_file_names(side, "written_by", "mtjax forecast fit")
     for p in (out, prior_path(out), side):
@@ -68,9 +72,12 @@ def _claim_outputs(out: Path, config: dict, overwrite: bool) -> None:
     if overwrite or not side.exists() or not written(side):
         return
     try:
-        old = json.loads(side.read_text()).get("config")
+        doc = json.loads(side.read_text())
+        old = doc.get("config")
     except (OSError, ValueError, AttributeError):
-        old = None
+        doc, old = {}, None
+    if old is None and doc.get("data") == data and doc.get("self_term") == (not config.get("no_self_term")):
+        return
     if old != config:
         what = "of an unrecorded configuration" if not isinstance(old, dict) else \
             f"of another configuration ({config_difference(old, config)})"
@@ -88,7 +95,7 @@ def fit(args: argparse.Namespace) -> int:
     except DatasetError as exc:
         raise CliError(str(exc)) from None
     config = _fit_config(args, file_sha256(Path(args.data) / DATA_FILE))
-    _claim_outputs(out, config, args.overwrite)
+    _claim_outputs(out, config, args.overwrite, str(args.data))
     train = target_series(split.train, target="rv_rate", truth="est")
     test = target_series(split.test, target="rv_rate", truth="est")
     if not split.train.est_mask[:, 1:].any():

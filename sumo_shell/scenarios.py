@@ -301,6 +301,11 @@ def build_scenario(net: RoadNetwork, config: ScenarioConfig, out_dir: str | Path
     for e in config.low_rv_spawns:
         if e not in net.index:
             raise ScenarioError(f"low-RV spawn {e!r} is not a segment of {net.path.name}")
+    border = _spawn_ids(net) if config.low_rv_spawns else []
+    not_spawn = [e for e in config.low_rv_spawns if e not in border]
+    if not_spawn:  # a choice that would change nothing: no vehicle departs there
+        raise ScenarioError(f"low-RV spawn {not_spawn[0]!r} is not a spawn segment of {net.path.name} (spawns: "
+                            f"{', '.join(border[:8])}{', ...' if len(border) > 8 else ''})")  # fmt: skip
     busy = config.low_rv_spawns or choose_low_rv_spawns(
         net, spawn_rv_rate=config.spawn_rv_rate, low_rv_rate=config.low_rv_rate
     )
@@ -310,10 +315,6 @@ def build_scenario(net: RoadNetwork, config: ScenarioConfig, out_dir: str | Path
     if not pr.routes:
         raise ScenarioError(f"{net.path.name}: no spawn segment can reach any sink")
     spawns = sorted({s for s, _ in pr.routes})
-    not_spawn = [e for e in config.low_rv_spawns if e not in spawns]
-    if not_spawn:  # it would change nothing: no vehicle departs there
-        raise ScenarioError(f"low-RV spawn {not_spawn[0]!r} is not a spawn segment of {net.path.name} (spawns: "
-                            f"{', '.join(spawns[:8])}{', ...' if len(spawns) > 8 else ''})")  # fmt: skip
     sinks_of = {s: sorted(t for (a, t) in pr.routes if a == s) for s in spawns}
     weights = _spawn_weights(net, config.time_of_day, spawns, set(busy))
     rng = np.random.default_rng(config.seed)

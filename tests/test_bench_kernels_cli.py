@@ -30,3 +30,13 @@ def test_kernels_bad_data_is_one_line(tmp_path, capsys, make, needle):
     err = capsys.readouterr().err.strip().splitlines()
     assert needle in err[-1] and err[-1].startswith("python -m benchmarks.kernels: error: --data")
     assert not any("Traceback" in line for line in err)
+
+
+def test_kernels_data_reads_a_float_mask_and_a_single_run(tmp_path, colorado_network):
+    from benchmarks.kernels import ForecastData, load_forecast_data
+
+    rate = np.random.default_rng(0).random((4, 40, N)).astype(np.float32)
+    for name, r, m in (("float", rate, np.ones(rate.shape, np.float32)), ("one_run", rate[0], np.ones(rate.shape[1:], bool))):
+        path = _npz(tmp_path / f"{name}.npz", r, m)
+        data = load_forecast_data(str(path), True, colorado_network.graph)
+        assert isinstance(data, ForecastData) and data.train_mask.dtype == np.bool_ and data.train_rate.ndim == 3

@@ -65,6 +65,12 @@ def test_coordination__bad_input_is_one_line(tmp_path, capsys):
     assert cli([*base, "--methods", "wang", "--checkpoint", str(DEFAULT_POLICY)]) == 2  # v2 where wang needs the paper's
     err = capsys.readouterr().err.strip()
     assert "a v2 policy checkpoint; wang and ours take the paper's observation" in err and "\n" not in err
+    from experiments.coordination import DEFAULT_CHECKPOINT, checked_policies
+
+    for suffix in ("", ".msgpack", ".json"):  # any of a checkpoint's names gives its stem (the files hashed)
+        stem, pol, _ = checked_policies(("wang", "learned"), f"{DEFAULT_CHECKPOINT}{suffix}", f"{DEFAULT_POLICY}{suffix}",
+                                        "priority")  # fmt: skip
+        assert (stem, pol) == (str(DEFAULT_CHECKPOINT), str(DEFAULT_POLICY))
 
 
 def test_coordination__notl_and_tl_replay_the_rl_demand_without_rvs(tmp_path):

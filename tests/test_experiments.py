@@ -105,6 +105,12 @@ def test_forecast_fit__outputs_are_one_configurations(capsys, tmp_path):
         assert needle in err and "--overwrite" in err and len(err.strip().splitlines()) == 1
     assert all(p.read_bytes() == b for p, b in files.items())  # nothing replaced
     assert main([*fit, "--data", str(tmp_path / "b"), "--overwrite"]) == 0
+    side = tmp_path / "f.json"  # as written before configurations were recorded: the same command reruns
+    side.write_text(json.dumps({k: v for k, v in json.loads(side.read_text()).items() if k != "config"}))
+    assert main([*fit, "--data", str(tmp_path / "b")]) == 0 and "config" in json.loads(side.read_text())
+    side.write_text(json.dumps({k: v for k, v in json.loads(side.read_text()).items() if k != "config"}))
+    assert main([*fit, "--data", str(tmp_path / "a")]) == 2  # another dataset path: not recognisably the same
+    assert "of an unrecorded configuration" in capsys.readouterr().err
     # a name that is not .npz would share f.prior.npy / f.json with f.npz
     assert main(["forecast", "fit", "--out", str(tmp_path / "f.v2"), "--data", str(tmp_path / "a")]) == 2
     assert "must end in .npz" in capsys.readouterr().err and not (tmp_path / "f.v2").exists()

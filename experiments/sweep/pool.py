@@ -61,7 +61,8 @@ def cpu_slots(workers: int, cpus: Sequence[int] | None = None) -> list[frozenset
 
 def _exit_on_sigterm(signum, frame) -> None:
     """A worker's SIGTERM (the pool stopping it): unwind, so the job's ``finally`` blocks and temporary folders
-    are cleaned up, instead of dying where it stands. A second SIGTERM is ignored; SIGKILL follows after 5 s."""
+    are cleaned up, instead of dying where it stands. A second SIGTERM is ignored; the pool sends SIGKILL
+    when the clean-up overruns (5 s for a job past its time, 10 s when the pool itself stops)."""
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise SystemExit(128 + signum)
 
@@ -224,6 +225,6 @@ def run_pool(
                 pass
         for w in pool:
             w.process.join(timeout=10)
-            if w.process.is_alive():
-                w.process.terminate()
+            if w.process.is_alive():  # its job's clean-up overran (workers ignore a second SIGTERM): SIGKILL
+                w.process.kill()
                 w.process.join()
