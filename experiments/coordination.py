@@ -43,7 +43,7 @@ from experiments.demand_args import add_demand_arguments, check_against, scenari
 from experiments.inputs import check_checkpoint, check_forecaster, forecaster_identity
 from experiments.figures import savefig_atomic
 from experiments.outdir import claim_folder, config_of
-from experiments.validate import COUNT, DEMAND_SCALE, RV_RATE, STEPS, WORKERS, name_list, number_list, one_name, nonempty_text
+from experiments.validate import COUNT, DEMAND_SCALE, RV_RATE, SPEED_FACTOR_MAX, STEPS, WORKERS, name_list, number_list, one_name, nonempty_text
 from experiments.parallel import run_stored_jobs
 from experiments.results import spec_fields, write_json_atomic
 from mtjax.files import file_sha256, write_text_atomic
@@ -83,11 +83,14 @@ class CoordinationJob:
     keep_lights: tuple[str, ...] | None = None  # hybrid methods: the user's choice instead of the calibration
     demand_scale: float = 1.0  # multiplies every inflow of a generated scenario
     demand: UserDemand | None = None  # a user's demand instead of the generated scenario (``scenario`` is its label)
+    speed_factor_max: float | None = None  # generated demand: drivers' speed factors cut here (None: SUMO's default)
 
     def key(self) -> str:
         spec = spec_fields(self)  # physics always: runs from before it lacked the junction collision check
         if self.keep_lights is None:
             spec.pop("keep_lights")
+        if self.speed_factor_max is None:  # keys from before the option stay valid
+            spec.pop("speed_factor_max")
         if self.method in HYBRID_METHODS:
             from experiments.hybrid import selection_version
 
@@ -112,8 +115,10 @@ def _scenario(net, job: CoordinationJob):
     from sumo_shell.scenarios import choose_low_rv_spawns, scenario_config
 
     # as the route-selection experiment: spawns at rate + 0.05, the low-RV spawns at 0.2
+    from sumo_shell.scenarios import VehicleTypes
+
     cfg = scenario_config(job.scenario, spawn_rv_rate=round(min(1.0, job.rv_rate + 0.05), 4), seed=job.seed,
-                          demand_scale=job.demand_scale)  # fmt: skip
+                          demand_scale=job.demand_scale, vtypes=VehicleTypes(speed_factor_max=job.speed_factor_max))  # fmt: skip
     if job.method in RV_METHODS:
         return cfg
     busy = choose_low_rv_spawns(net, spawn_rv_rate=cfg.spawn_rv_rate, low_rv_rate=cfg.low_rv_rate)
@@ -406,7 +411,7 @@ def bar_chart(summary: dict, path: Path) -> Path:
 def build_jobs(
     net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None,
     physics: str = "priority", keep_lights: tuple[str, ...] | None = None, demand_scale: float = 1.0,
-    demand: UserDemand | None = None, policy: str | None = None,
+    demand: UserDemand | None = None, policy: str | None = None, speed_factor_max: float | None = None,
 ) -> list[CoordinationJob]:
     """The grid: every method at every scenario, RV rate (its demand) and seed (``policy``: ``learned``'s checkpoint)."""
     jobs = []
@@ -417,7 +422,8 @@ def build_jobs(
                     cp = checkpoint if m in STOPGO_METHODS else (policy if m in LEARNED_METHODS else None)
                     fc = forecaster if m in ROUTED_METHODS else None
                     kl = keep_lights if m in HYBRID_METHODS else None
-                    jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl, demand_scale, demand))
+                    jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl, demand_scale, demand,
+                                                speed_factor_max))  # fmt: skip
     return jobs
 
 
@@ -486,6 +492,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="junction physics: priority (default; the controlled junctions unsignalized, HVs yield by "
                         "SUMO's rules) or allgreen (the paper's reference code: lights forced to all-green G); "
                         "junction collision checks are on in both")
+    p.add_argument("--speed-factor-max", type=SPEED_FACTOR_MAX, default=None,
+                   help="generated demand: cut every driver's speed factor (SUMO's normc(1, 0.1, 0.2, 2)) at this, "
+                        "in [1, 2]; 1.25 makes the reservation's assumed bound exact (default: SUMO's distribution)")
     p.add_argument("--keep-lights", default=None,
                    help="hybrid / hybrid_rv: comma list of candidate junction ids that keep their lights (the rest "
                         "RV-controlled), instead of the calibration's choice")
@@ -505,6 +514,9 @@ def main(args: argparse.Namespace) -> int:
     net_arg, demand = user_demand(args)
     methods = args.methods
     scenarios = scenario_names(args, "all") if demand is None else [demand.label()]
+    if demand is not None and args.speed_factor_max is not None:
+        raise CliError("--speed-factor-max cuts the generated demand's speed factors; a user's demand keeps its "
+                       "own vTypes' (set speedFactor there)")  # fmt: skip
     if demand is not None and args.rates is not None and args.rv_share is not None:
         raise CliError("give --rates or --rv-share, not both")
     rates = args.rates or ([args.rv_share] if args.rv_share is not None else [0.5, 0.6, 0.8])
@@ -547,11 +559,13 @@ def main(args: argparse.Namespace) -> int:
     if any(m in HYBRID_METHODS for m in methods) and args.seeds > CALIBRATION_SEED:
         raise CliError(f"--seeds must stay below {CALIBRATION_SEED}, the hybrid calibration seed")
     jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, steps, checkpoint, fc,
-                      physics=args.physics, keep_lights=keep, demand_scale=scale, demand=demand, policy=policy)  # fmt: skip
+                      physics=args.physics, keep_lights=keep, demand_scale=scale, demand=demand, policy=policy,
+                      speed_factor_max=args.speed_factor_max)  # fmt: skip
     cp_identity = {"checkpoint_sha256": file_sha256(checkpoint + ".msgpack")} if checkpoint else {}
     if policy:
         cp_identity["policy_sha256"] = file_sha256(policy + ".msgpack")
-    identity = config_of(args, net_sha256=net.sha256, **forecaster_identity(fc), **cp_identity,
+    unset = ("speed_factor_max",) if args.speed_factor_max is None else ()  # folders from before the flag stay valid
+    identity = config_of(args, drop=unset, net_sha256=net.sha256, **forecaster_identity(fc), **cp_identity,
                          demand=demand.identity() if demand else None)  # fmt: skip
     with claim_folder(args.out, "mtjax experiment coordination", identity, overwrite=args.overwrite) as folder:
         for name in ("jobs", "summary.json", "summary.csv", "waiting_bar.png"):

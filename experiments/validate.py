@@ -181,3 +181,4 @@ PERIOD_STEPS = Number(True, 1, 1_000_000)
 EPSILON = Number(False, 0.0, 1e6, lo_open=True)  # an LDP epsilon
 RIDGE = Number(False, 0.0, 1e6)
 TIMEOUT_S = Number(False, 0.0, 10_000_000.0, lo_open=True)
+SPEED_FACTOR_MAX = Number(False, 1.0, 2.0)  # a cutoff of SUMO's speed factor distribution (its own is 2)

@@ -71,7 +71,13 @@ TIMES_OF_DAY: dict[str, TimeOfDay] = {
 @dataclass(frozen=True)
 class VehicleTypes:
     """SUMO vehicle types. RVs drive without driver imperfection (Krauss sigma 0,
-    shorter reaction tau); HVs use SUMO's default Krauss human model (sigma 0.5)."""
+    shorter reaction tau); HVs use SUMO's default Krauss human model (sigma 0.5).
+
+    ``speed_factor_max``: None leaves SUMO's default speed factor distribution (each driver
+    draws ``normc(1, 0.1, 0.2, 2)`` times the limit); a number cuts that distribution there
+    (``normc(1, 0.1, 0.2, max)``, every type), an explicit physics choice: at 1.25 no driver
+    exceeds the bound the phase controller's reservation assumes (``speed_factor_cap``).
+    """
 
     rv_id: str = "rv"
     hv_id: str = "hv"
@@ -83,9 +89,17 @@ class VehicleTypes:
     hv_tau: float = 1.0  # s
     length_m: float = 5.0
     min_gap_m: float = 2.5
+    speed_factor_max: float | None = None
+
+    def __post_init__(self) -> None:
+        m = self.speed_factor_max
+        if m is not None and not (1.0 <= m <= 2.0):
+            raise ScenarioError(f"speed factor max must be in [1, 2] (SUMO's cutoff is 2), got {m}")
 
     def xml(self) -> str:
         common = f'vClass="passenger" accel="{self.accel}" decel="{self.decel}" length="{self.length_m}" minGap="{self.min_gap_m}" carFollowModel="Krauss"'
+        if self.speed_factor_max is not None:
+            common += f' speedFactor="normc(1,0.1,0.2,{self.speed_factor_max:g})"'
         return (
             f'    <vType id="{self.rv_id}" {common} sigma="{self.rv_sigma}" tau="{self.rv_tau}" color="0,200,255"/>\n'
             f'    <vType id="{self.hv_id}" {common} sigma="{self.hv_sigma}" tau="{self.hv_tau}" color="255,200,0"/>\n'

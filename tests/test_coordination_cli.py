@@ -65,6 +65,12 @@ def test_coordination__bad_input_is_one_line(tmp_path, capsys):
     assert cli([*base, "--methods", "wang", "--checkpoint", str(DEFAULT_POLICY)]) == 2  # v2 where wang needs the paper's
     err = capsys.readouterr().err.strip()
     assert "a v2 policy checkpoint; wang and ours take the paper's observation" in err and "\n" not in err
+    assert cli([*base, "--speed-factor-max", "2.5"]) == 2
+    assert "--speed-factor-max" in capsys.readouterr().err
+    routes = tmp_path / "r.rou.xml"
+    routes.write_text('<routes><trip id="t" depart="0" from="-1123" to="1136"/></routes>')
+    assert cli([*base, "--routes", str(routes), "--speed-factor-max", "1.25", "--methods", "tl"]) == 2
+    assert "a user's demand keeps its own vTypes'" in capsys.readouterr().err
     from experiments.coordination import DEFAULT_CHECKPOINT, checked_policies
 
     for suffix in ("", ".msgpack", ".json"):  # any of a checkpoint's names gives its stem (the files hashed)

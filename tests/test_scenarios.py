@@ -108,3 +108,35 @@ def test_scenario__network_without_border_rejected(tmp_path):
 def test_scenario__unknown_low_rv_spawn_rejected(city, tmp_path):
     with pytest.raises(ScenarioError, match="nope"):
         build_scenario(city, scenario_config("morning", low_rv_spawns=("nope",)), tmp_path)
+
+
+def test_scenario__speed_factor_cut_is_written_and_bounds_every_driver(city, tmp_path):
+    """An explicit, recorded physics choice: with a cut at 1.25 no driver is faster than the reservation assumes."""
+    import libsumo
+
+    from sumo_shell.scenarios import VehicleTypes
+
+    default = build_scenario(city, scenario_config("evening", seed=1), tmp_path / "a")
+    assert "speedFactor" not in default.routes_file.read_text()  # None: SUMO's own distribution, as before
+    cut = scenario_config("evening", seed=1, vtypes=VehicleTypes(speed_factor_max=1.25))
+    built = build_scenario(city, cut, tmp_path / "b")
+    assert built.routes_file.read_text().count('speedFactor="normc(1,0.1,0.2,1.25)"') == 2  # RV and HV types
+    libsumo.start(["sumo", "-c", str(built.sumocfg), "--seed", "1", "--no-step-log", "true", "--no-warnings", "true"])
+    try:
+        factors = []
+        for _ in range(200):
+            libsumo.simulationStep()
+            factors += [libsumo.vehicle.getSpeedFactor(v) for v in libsumo.simulation.getDepartedIDList()]
+    finally:
+        libsumo.close()
+    assert len(factors) > 50 and max(factors) <= 1.25 and min(factors) >= 0.2
+    with pytest.raises(ScenarioError, match="speed factor max must be in \\[1, 2\\]"):
+        VehicleTypes(speed_factor_max=2.5)
+
+
+def test_coordination_job_key__unchanged_without_a_speed_factor_cut():
+    from experiments.coordination import CoordinationJob
+
+    job = CoordinationJob("n.net.xml", "evening", "phase", 0.6, 0)
+    assert job.key() == "evening_phase_r0.6_s0_1b37dedd"  # the key before the option existed
+    assert CoordinationJob("n.net.xml", "evening", "phase", 0.6, 0, speed_factor_max=1.25).key() != job.key()
