@@ -120,3 +120,29 @@ def test_route_job__key_unchanged():
     # RouteJob keys name the per-job files of `mtjax experiment route-selection`; the sweep must not move them
     assert RouteJob("n.net.xml", "evening", 0.5, 0, "ours", 120).key() == "evening_t0.5_s0_ours_486ffef1"
     assert ForecastDataGrid().steps == 2000
+
+
+def test_sweep_config__speed_factor_max_reaches_every_coordination_job(sweep_file):
+    cfg = load_sweep(sweep_file, ["coordination.methods=['tl']", "coordination.speed_factor_max=1.25"])
+    jobs = [j for j in expand(cfg) if j.kind == "coordination"]
+    assert jobs and all(j.spec.speed_factor_max == 1.25 for j in jobs)
+    plain = [j for j in expand(load_sweep(sweep_file, ["coordination.methods=['tl']"])) if j.kind == "coordination"]
+    assert all(j.spec.speed_factor_max is None for j in plain) and not {j.key() for j in jobs} & {j.key() for j in plain}
+    for override, needle in (("coordination.speed_factor_max=2.5", "speed_factor_max"),
+                             ("coordination.speed_factor_max='fast'", "speed_factor_max")):
+        with pytest.raises(SweepConfigError, match=needle):
+            load_sweep(sweep_file, ["coordination.methods=['tl']", override])
+    (sweep_file.parent / "x.rou.xml").write_text('<routes><trip id="t" depart="0" from="a" to="b"/></routes>')
+    with pytest.raises(SweepConfigError, match="cuts generated demand only"):
+        load_sweep(sweep_file, ["coordination.methods=['tl']", "coordination.speed_factor_max=1.25",
+                                "coordination.scenarios=['routes:x.rou.xml']"])  # fmt: skip
+
+
+def test_coordination_sweep_job__keys_unchanged_without_a_speed_factor_cut(tmp_path):
+    """The keys of sweep jobs from before ``speed_factor_max`` existed (stored rows stay found)."""
+    (tmp_path / "a.net.xml").write_text("<net/>")
+    (tmp_path / "t.toml").write_text('[sweep]\nname = "t"\nstore = "out/t.sqlite"\n[coordination]\nnetworks = ["a.net.xml"]\n'
+                                     'scenarios = ["evening"]\nrates = [0.6]\nmethods = ["tl", "phase"]\nseeds = [0]\n'
+                                     'steps = 30\n')  # fmt: skip
+    assert sorted(j.key() for j in expand(load_sweep(tmp_path / "t.toml"))) == ["474eb63c5c410622", "ae8348a78c8e30f3"]
+

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments.validate import (
-    EPSILON, OPEN_RATE, PERIOD_STEPS, RADIUS_M, RATE, RV_RATE, SEED, STEPS, TIMEOUT_S, InvalidValue, Number,
+    EPSILON, OPEN_RATE, PERIOD_STEPS, RADIUS_M, RATE, RV_RATE, SEED, SPEED_FACTOR_MAX, STEPS, TIMEOUT_S, InvalidValue, Number,
 )  # fmt: skip
 
 __all__ = [
@@ -25,7 +25,7 @@ __all__ = [
 
 KINDS = ("route_selection", "forecast_data", "coordination")
 DEMAND_PREFIXES = ("routes:", "sumocfg:")  # a user's demand in a scenarios (or demands) list
-_OPTIONAL_NUMBERS = {"route_selection.ldp_epsilon"}  # fields whose default is None but whose values are numbers
+_OPTIONAL_NUMBERS = {"route_selection.ldp_epsilon", "coordination.speed_factor_max"}  # fields whose default is None but whose values are numbers
 NOT_YET: dict[str, str] = {}  # kinds named in the docs that do not exist yet
 
 
@@ -115,6 +115,8 @@ class CoordinationGrid:
       policy: the ``learned`` method's v2 checkpoint stem; empty: the shipped one.
       forecaster: propagation parameters (.npz) for ours' coordinator, or None.
       physics: junction physics (``sumo_shell.physics.PHYSICS``), recorded in every job.
+      speed_factor_max: generated demand: every driver's speed factor cut here (in [1, 2]), or
+        None for SUMO's distribution (``sumo_shell.scenarios.VehicleTypes``).
     """
 
     networks: tuple[str, ...] = ("default",)
@@ -127,6 +129,7 @@ class CoordinationGrid:
     forecaster: str | None = None
     physics: str = "priority"
     policy: str = ""
+    speed_factor_max: float | None = None
 
     def validate(self) -> None:
         from experiments.coordination import METHODS
@@ -143,6 +146,12 @@ class CoordinationGrid:
         _check_scenarios(self.scenarios, "coordination")
         _check_members(self.methods, METHODS, "coordination.methods")
         _check_numbers(self.rates, RV_RATE, "coordination.rates")
+        if self.speed_factor_max is not None:
+            _check_number(self.speed_factor_max, SPEED_FACTOR_MAX, "coordination.speed_factor_max")
+            users = [s for s in self.scenarios if str(s).startswith(("routes:", "sumocfg:"))]
+            if users:
+                raise SweepConfigError(f"coordination.speed_factor_max cuts generated demand only; {users[0]!r} keeps "
+                                       "its own vTypes' speed factors")  # fmt: skip
         _check_common(self, "coordination")
         if self.forecaster is not None and not Path(self.forecaster).exists():
             raise SweepConfigError(f"coordination.forecaster not found: {self.forecaster}")

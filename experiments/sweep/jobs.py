@@ -151,6 +151,8 @@ class CoordinationSweepJob(_SpecJob):
         cfg = super().config()
         if cfg.get("keep_lights", 0) is None:
             del cfg["keep_lights"]  # the calibration's choice: keys of jobs from before the option stay valid
+        if cfg.get("speed_factor_max", 0) is None:
+            del cfg["speed_factor_max"]  # SUMO's speed factors: the same keys as before the option
         from experiments.coordination import HYBRID_METHODS, controller_identity
 
         if cfg.get("method") in HYBRID_METHODS:
@@ -240,6 +242,7 @@ def expand(config: SweepConfig) -> list[Job]:
                 specs = build_jobs(
                     path, [scen], co.rates, co.methods, len(co.seeds), co.steps, co.checkpoint_path, co.forecaster,
                     seeds_list=co.seeds, physics=co.physics, demand=demand, demand_scale=_scale(label), policy=co.policy_path,
+                    speed_factor_max=co.speed_factor_max,
                 )  # fmt: skip
                 jobs.extend(CoordinationSweepJob(label, sha, spec, config.sumo_outputs) for spec in specs)
     return jobs
