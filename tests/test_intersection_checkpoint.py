@@ -50,7 +50,7 @@ def test_checkpoint__missing_and_malformed(tmp_path):
 
 @pytest.mark.parametrize("edit, needle", [
     (lambda d: d["dqn"].update(hidden=[-4]), "positive layer sizes"),
-    (lambda d: d["dqn"].update(hidden=[]), "positive layer sizes"),
+    (lambda d: d["dqn"].update(hidden=[8, 0]), "positive layer sizes"),
     (lambda d: d["obs"].update(n_cells="x"), "ObsConfig.n_cells must be int"),
     (lambda d: d["obs"].update(zone_m=-75.0), "caps must be positive"),
     (lambda d: d["dqn"].update(gamma="high"), "DQNConfig.gamma must be float"),

@@ -93,7 +93,7 @@ def load(path: str | Path, *, expected_obs: ObsConfig | V2Config | None = None) 
     try:
         doc = json.loads(p_json.read_text())
         dqn = _typed(DQNConfig, {**doc["dqn"], "hidden": tuple(doc["dqn"]["hidden"])})
-        if not dqn.hidden or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in dqn.hidden):
+        if not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in dqn.hidden):  # () is linear
             raise ValueError(f"dqn.hidden must be positive layer sizes, got {list(dqn.hidden)}")
         variant = doc.get("observation", "paper")  # checkpoints from before v2 hold the paper's
         if variant not in ("paper", "v2"):
