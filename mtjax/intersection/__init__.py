@@ -4,14 +4,21 @@ Public API::
 
     from mtjax.intersection import obs, reward, dqn
     from mtjax.intersection import ObsConfig, JunctionTraffic, DQNConfig, make_dqn
+    from mtjax.intersection import coordination, policy, checkpoint, obs_v2, reservation, phases
 """
 
-from mtjax.intersection import dqn, obs, reward
+from mtjax.intersection import checkpoint, coordination, dqn, obs, obs_v2, phases, policy, reservation, reward
 from mtjax.intersection.dqn import DQNConfig, DQNState, ReplayBuffer, Transitions, make_dqn
 from mtjax.intersection.obs import JunctionTraffic, ObsConfig, obs_dim, observe, observe_fleet
 from mtjax.intersection.reward import GO, STOP
 
 __all__ = [
+    "checkpoint",
+    "coordination",
+    "obs_v2",
+    "phases",
+    "policy",
+    "reservation",
     "obs",
     "reward",
     "dqn",
