@@ -458,7 +458,7 @@ def main_from_args(args: argparse.Namespace) -> int:
     if args.save_models and not args.out:
         return _fail("--save-models needs --out DIR")
     cfg = ForecastBenchConfig(
-        data=args.data, models=tuple(m.strip() for m in args.models.split(",") if m.strip()),
+        data=args.data, models=tuple(dict.fromkeys(m.strip() for m in args.models.split(",") if m.strip())),
         horizons=tuple(args.horizons), history=args.history, stride=args.stride, target=args.target,
         truth=args.truth, seed=args.seed, max_windows=args.max_windows, quick=args.quick,
         expect_sha256=args.expect_sha256,

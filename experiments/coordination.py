@@ -529,6 +529,8 @@ def main(args: argparse.Namespace) -> int:
     check_against(demand, net, steps)
     fc = check_forecaster(args.forecaster, net) if any(m in ROUTED_METHODS for m in methods) else None
     keep = None
+    if args.keep_lights is not None and not any(m in HYBRID_METHODS for m in methods):
+        raise CliError(f"--keep-lights applies to the hybrid methods ({', '.join(HYBRID_METHODS)}); none is in --methods")
     if args.keep_lights is not None:
         from sumo_shell.unsignalize import UnknownJunctionError, unsignalized
 

@@ -32,7 +32,7 @@ import numpy as np
 from experiments.common import add_overwrite, compilation_cache
 from experiments.outdir import claim_file, side_file_names
 from experiments.progress import Progress
-from experiments.validate import COUNT, COUNT_OR_ZERO, RATE, SEED, STEPS, nonempty_text, number_list, one_name, RV_RATE
+from experiments.validate import COUNT, COUNT_OR_ZERO, RATE, RV_RATE, STEPS, TRAIN_SEED, nonempty_text, number_list, one_name
 
 __all__ = ["PolicyTrainConfig", "train_policy", "add_arguments", "main"]
 
@@ -206,7 +206,9 @@ def train_policy(net, config: PolicyTrainConfig, *, progress: bool = True) -> di
     finally:  # a failed episode must not leave libsumo's one simulation running
         for env in envs.values():
             env.close()
+    dqn_steps = sum(config.episode_steps for c in curve if c.get("stage") == "dqn")  # whole episodes: --steps rounded up
     return {"params": best_params, "dqn": dqn_cfg, "obs": obs_cfg, "curve": curve, "best_val_waiting_s": round(best_wait, 3),
+            "dqn_steps": dqn_steps,
             "wall_s": round(time.perf_counter() - t0, 1), "controlled_junctions": [j.id for j in next(iter(envs.values())).layout.controlled]}  # fmt: skip
 
 
@@ -242,7 +244,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--imitation-episodes", type=COUNT_OR_ZERO, default=4,
                    help="episodes of the phase rule's choices to imitate first (0: none; default 4)")  # fmt: skip
     p.add_argument("--steps", type=STEPS, default=12000, help="SUMO steps of DQN training after imitation (default 12000)")
-    p.add_argument("--seed", type=SEED, default=0, help="seed of init, exploration and episodes (default 0)")
+    p.add_argument("--seed", type=TRAIN_SEED, default=0,
+                   help="seed of init, exploration and episodes, 0 to 2147482 (episode k runs seed*1000+k; default 0)")
     p.add_argument("--reward", choices=("delay", "paper"), default="delay",
                    help="delay: minus the junction's delay (every vehicle) until the next decision; paper: +-w (default delay)")
     p.add_argument("--epsilon", type=RATE, default=0.05, help="exploration rate of the DQN episodes (default 0.05)")
@@ -277,13 +280,16 @@ def main(args: argparse.Namespace) -> int:
         "net_sha256": net.sha256,
         "controlled_junctions": result["controlled_junctions"],
         "best_val_waiting_s": result["best_val_waiting_s"],
+        "dqn_steps_run": result["dqn_steps"],
         "wall_s": result["wall_s"],
         "machine_cpus": os.cpu_count(),
         "curve": result["curve"],
     }
     path = checkpoint.save(out, result["params"], result["dqn"], result["obs"], meta)
     png = curve_png(result["curve"], out.with_suffix(".png"), f"Stop/Go policy v2 on {Path(net.path).name}")
-    print(f"trained    {config.imitation_episodes} imitation + {config.steps} DQN steps in {result['wall_s']:.0f} s")
+    rounded = f" (--steps {config.steps} in whole episodes of {config.episode_steps})" if result["dqn_steps"] != config.steps else ""
+    print(f"trained    {config.imitation_episodes} imitation episodes + {result['dqn_steps']} DQN steps{rounded} "
+          f"in {result['wall_s']:.0f} s")
     print(f"validation best average waiting {result['best_val_waiting_s']:.2f} s")
     print(f"checkpoint {path} (+ .msgpack), curve {png}")
     return 0

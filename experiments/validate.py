@@ -110,14 +110,14 @@ def _fmt(x: float) -> str:
 
 
 def number_list(rule: Number) -> Callable[[str], list]:
-    """argparse type for a non-empty comma list of numbers that each follow ``rule``."""
+    """argparse type for a non-empty comma list of numbers that each follow ``rule`` (a repeat counts once)."""
 
     def parse(text: str) -> list:
         items = [s for s in text.split(",") if s.strip()]
         if not items:
             raise argparse.ArgumentTypeError(f"must be a comma list of {rule.describe()}, got {text!r}")
         try:
-            return [rule.parse(s) for s in items]
+            return list(dict.fromkeys(rule.parse(s) for s in items))
         except InvalidValue as exc:
             raise argparse.ArgumentTypeError(f"each value {exc}") from None
 
@@ -126,7 +126,8 @@ def number_list(rule: Number) -> Callable[[str], list]:
 
 
 def name_list(allowed: Sequence[str], *, what: str = "name", everything: str | None = "all") -> Callable[[str], list[str]]:
-    """argparse type for a non-empty comma list of ``what`` names from ``allowed`` (``everything``: all of them)."""
+    """argparse type for a non-empty comma list of ``what`` names from ``allowed`` (``everything``: all of them;
+    a repeat counts once)."""
 
     def parse(text: str) -> list[str]:
         if everything is not None and text.strip() == everything:
@@ -138,7 +139,7 @@ def name_list(allowed: Sequence[str], *, what: str = "name", everything: str | N
             if s not in allowed:
                 extra = f" or '{everything}'" if everything else ""
                 raise argparse.ArgumentTypeError(f"unknown {what} {s!r}; choose from {', '.join(allowed)}{extra}")
-        return names
+        return list(dict.fromkeys(names))
 
     parse.__name__ = "list"
     return parse
@@ -166,6 +167,7 @@ def nonempty_text(text: str) -> str:
 
 
 SEED = Number(True, 0, 2**31 - 1)  # SUMO's --seed is a C int
+TRAIN_SEED = Number(True, 0, (2**31 - 1) // 1000 - 1)  # training runs episode seed * 1000 + k, k < 1000
 STEPS = Number(True, 1, 10_000_000)  # 1 s steps: about 116 days
 COUNT = Number(True, 1, 100_000)  # runs, seeds, repeats
 COUNT_OR_ZERO = Number(True, 0, 100_000)  # an optional count (0: none)

@@ -288,13 +288,21 @@ def parse_demand_label(text: str) -> UserDemand | None:
     return None
 
 
+LOW_RATE_FIX_BELOW = 0.2  # rates under the low-RV spawns' 0.2 (+ the 0.05 spawn margin, generously) changed
+
+
 def key_fields(spec) -> dict:
     """A job spec dataclass's fields for its cache key (every job kind uses this one rule).
 
     ``demand_scale`` only where it is not 1 and ``demand`` only where given (keys from before
-    they existed stay valid); a user's demand by its files' content, not their paths.
+    they existed stay valid); a user's demand by its files' content, not their paths. Jobs at an
+    RV rate below 0.2 carry ``low_rv_spawns_capped``: their generated demand changed when the
+    low-RV spawns stopped drawing more RVs than the rest (``build_scenario``).
     """
     d = asdict(spec)
+    rates = [d[k] for k in ("target", "rv_rate", "spawn_rv_rate") if isinstance(d.get(k), (int, float))]
+    if any(r < LOW_RATE_FIX_BELOW for r in rates):  # generated demand changed there (2026-12-24): new keys
+        d["low_rv_spawns_capped"] = True
     if d.get("demand_scale", 1.0) == 1.0:
         d.pop("demand_scale", None)
     if "demand" in d:

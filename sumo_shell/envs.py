@@ -133,6 +133,9 @@ class _DecisionPoint:
         return self.ctrl.stats()
 
 
+_MAX_SEED = 2**31 - 1  # SUMO's --seed is a C int
+
+
 class StopGoEnv(ParallelEnv):
     """Stop/Go control as a PettingZoo ``ParallelEnv`` (see the module docstring).
 
@@ -245,10 +248,12 @@ class StopGoEnv(ParallelEnv):
     # episodes -------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         """Starts an episode (a fresh SUMO run); returns ``(observations, infos)`` of the first deciding RVs."""
-        self._close_session()
-        self._seed = int(seed) if seed is not None else self._seed + (1 if self._episode >= 0 else 0)
-        if self._seed < 0:
-            raise ValueError(f"seed {seed} is negative")
+        nxt = self._seed + (1 if self._episode >= 0 else 0) if seed is None else seed
+        if isinstance(nxt, (bool, np.bool_)) or not isinstance(nxt, (int, np.integer)) or not 0 <= nxt <= _MAX_SEED:
+            raise ValueError(f"seed {nxt!r} is not an integer in [0, {_MAX_SEED}] (SUMO's seed is a C int)")
+        self._close_session()  # checked first: a refused seed leaves the running episode as it was
+        self.agents = []
+        self._seed = int(nxt)
         self._episode += 1
         self._tmp = Path(tempfile.mkdtemp(prefix="mtjax_env_"))
         rule = None
@@ -296,7 +301,7 @@ class StopGoEnv(ParallelEnv):
             value = actions[a]
             if isinstance(value, np.ndarray) and value.shape == ():
                 value = value.item()
-            if isinstance(value, (bool, np.bool_)) or value not in (STOP, GO):
+            if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value not in (STOP, GO):
                 raise ValueError(f"action {value!r} for agent {a!r} is not 0 (Stop) or 1 (Go)")
             go[k] = value == GO
         point, ctrl = self._point, self._point.ctrl

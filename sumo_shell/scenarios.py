@@ -340,7 +340,8 @@ def build_scenario(net: RoadNetwork, config: ScenarioConfig, out_dir: str | Path
         n = rng.poisson(rate * config.departure_window_s)
         departs = np.sort(rng.uniform(0.0, config.departure_window_s, size=n))
         dests = rng.integers(0, len(sinks_of[s]), size=n)
-        p_rv = config.low_rv_rate if s in busy else config.spawn_rv_rate
+        # the low-RV spawns draw fewer RVs, never more: at a spawn rate below low_rv_rate they draw it too
+        p_rv = min(config.low_rv_rate, config.spawn_rv_rate) if s in busy else config.spawn_rv_rate
         rv = rng.random(n) < p_rv
         vehicles.extend((float(d), s, sinks_of[s][j], bool(r)) for d, j, r in zip(departs, dests, rv))
     vehicles.sort(key=lambda v: (v[0], v[1], v[2]))

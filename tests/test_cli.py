@@ -162,3 +162,10 @@ def test_cli__help_for_every_command():
     for argv in (["--help"], ["run", "--help"], ["net", "info", "--help"], ["net", "import-osm", "--help"],
                  ["scenario", "build", "--help"]):  # fmt: skip
         assert main(argv) == 0
+
+
+def test_list_flags__a_repeat_counts_once():
+    from experiments.validate import RATE, name_list, number_list
+
+    assert number_list(RATE)("0.5,0.6,0.5") == [0.5, 0.6]
+    assert name_list(("a", "b", "c"))("b,a,b") == ["b", "a"]

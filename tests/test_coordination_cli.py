@@ -65,6 +65,8 @@ def test_coordination__bad_input_is_one_line(tmp_path, capsys):
     assert cli([*base, "--methods", "wang", "--checkpoint", str(DEFAULT_POLICY)]) == 2  # v2 where wang needs the paper's
     err = capsys.readouterr().err.strip()
     assert "a v2 policy checkpoint; wang and ours take the paper's observation" in err and "\n" not in err
+    assert cli([*base, "--methods", "rv", "--keep-lights", "C"]) == 2
+    assert "--keep-lights applies to the hybrid methods" in capsys.readouterr().err
     assert cli([*base, "--speed-factor-max", "2.5"]) == 2
     assert "--speed-factor-max" in capsys.readouterr().err
     routes = tmp_path / "r.rou.xml"

@@ -95,8 +95,14 @@ def test_env__bad_input_is_named(cross_net, tmp_path, monkeypatch):
     while not env.agents:
         obs, _ = env.reset(seed=env._seed + 1)
     a = env.agents[0]
-    with pytest.raises(ValueError, match="is not 0 \\(Stop\\) or 1 \\(Go\\)"):
-        env.step({x: (2 if x == a else 0) for x in env.agents})
+    for bad in (2, -1, 0.5, 1.0, "go", None, np.array([0, 1]), np.array([1]), complex(1, 0), True):
+        with pytest.raises(ValueError, match="is not 0 \\(Stop\\) or 1 \\(Go\\)"):
+            env.step({x: (bad if x == a else 0) for x in env.agents})
+    live = list(env.agents)
+    for seed in (-3, 2**31, 0.7, "3", True):  # refused before the running episode is touched
+        with pytest.raises(ValueError, match="is not an integer in \\[0, 2147483647\\]"):
+            env.reset(seed=seed)
+    assert env.agents == live
     with pytest.raises(ValueError, match="'ghost@C' is not a live agent"):
         env.step({**{x: 0 for x in env.agents}, "ghost@C": 1})
     with pytest.raises(ValueError, match="no action for live agent"):

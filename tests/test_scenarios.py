@@ -140,3 +140,23 @@ def test_coordination_job_key__unchanged_without_a_speed_factor_cut():
     job = CoordinationJob("n.net.xml", "evening", "phase", 0.6, 0)
     assert job.key() == "evening_phase_r0.6_s0_1b37dedd"  # the key before the option existed
     assert CoordinationJob("n.net.xml", "evening", "phase", 0.6, 0, speed_factor_max=1.25).key() != job.key()
+
+
+@pytest.mark.parametrize("rate", [0.0, 0.1])
+def test_scenario__low_rv_spawns_never_raise_a_low_rv_rate(city, tmp_path, rate):
+    """Below the low-RV spawns' own 0.2 they draw the spawn rate too (they used to lift every rate to about 0.2)."""
+    built = build_scenario(city, scenario_config("evening", spawn_rv_rate=rate, seed=0), tmp_path)
+    share = built.n_rv / built.n_vehicles  # 0.208 at both rates before (seed 0)
+    assert share <= rate + 4 * math.sqrt(max(rate * (1 - rate), 1e-9) / built.n_vehicles)
+
+
+def test_job_keys__change_only_where_the_low_rate_demand_changed():
+    from experiments.coordination import CoordinationJob
+    from experiments.route_selection import RouteJob
+
+    assert "low_rv" not in str(CoordinationJob("n", "evening", "phase", 0.6, 0).key())
+    low, high = CoordinationJob("n", "evening", "rv", 0.1, 0), CoordinationJob("n", "evening", "rv", 0.5, 0)
+    from sumo_shell.demand import key_fields
+
+    assert key_fields(low).get("low_rv_spawns_capped") and "low_rv_spawns_capped" not in key_fields(high)
+    assert key_fields(RouteJob("n", "evening", 0.1, 0, "baseline", 60)).get("low_rv_spawns_capped")

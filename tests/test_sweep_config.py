@@ -92,6 +92,8 @@ def test_sweep_config__tables(sweep_file, extra, needle):
         ("forecast_data.spawn_rv_rates=[2]", "spawn_rv_rates"),
         ("route_selection.forecaster='none.npz'", "forecaster not found"),
         ("nokey", "KEY=VALUE"),
+        ("route_selection=5", "\\[route_selection\\] must be a table"),
+        ("sweep=1", "\\[sweep\\] must be a table"),
     ],
 )
 def test_sweep_config__bad_values(sweep_file, override, needle):

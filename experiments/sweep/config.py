@@ -301,6 +301,9 @@ def _resolve_demand(entry: str, base: Path) -> str:
 
 
 def _grid(cls, table: dict, section: str, base: Path):
+    if not isinstance(table, dict):
+        raise SweepConfigError(f"[{section}] must be a table of keys (`[{section}]` then `key = value` lines), "
+                               f"got {type(table).__name__} {table!r:.40}")  # fmt: skip
     table = dict(table)
     if "demands" in table:  # the same list under the name that says what it may hold
         if "scenarios" in table:
@@ -374,6 +377,8 @@ def load_sweep(path: str | Path, overrides: tuple[str, ...] | list[str] = (), *,
     unknown = sorted(set(data) - {"sweep", *KINDS})
     if unknown:
         raise SweepConfigError(f"unknown table(s) {', '.join(unknown)}; known: sweep, {', '.join(KINDS)}")
+    if not isinstance(data.get("sweep", {}), dict):
+        raise SweepConfigError(f"[sweep] must be a table of keys (name, store, ...), got {data['sweep']!r:.40}")
     head = dict(data.get("sweep", {}))
     extra = sorted(set(head) - {"name", "store", "sumo_outputs", "timeout_s"})
     if extra:
