@@ -180,12 +180,16 @@ class StopGoEnv(ParallelEnv):
             raise ValueError("render_mode='human' runs sumo-gui, which needs a display (DISPLAY is not set)")
         if not routes and scenario not in TIMES_OF_DAY:
             raise ValueError(f"unknown scenario {scenario!r}; choose from {', '.join(TIMES_OF_DAY)}")
-        if not 0.0 < float(rv_rate) <= 1.0:
-            raise ValueError(f"rv_rate {rv_rate} is not in (0, 1]")
-        if isinstance(episode_steps, bool) or int(episode_steps) != episode_steps or int(episode_steps) < 1:
-            raise ValueError(f"episode_steps {episode_steps} is not a positive whole number of steps")
-        if demand_scale is not None and not (np.isfinite(float(demand_scale)) and float(demand_scale) > 0):
-            raise ValueError(f"demand_scale {demand_scale} is not a finite number > 0 (None: the default)")
+        def real(v) -> bool:
+            return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+        if not (real(rv_rate) and 0.0 < float(rv_rate) <= 1.0):
+            raise ValueError(f"rv_rate {rv_rate!r} is not a number in (0, 1]")
+        if not (real(episode_steps) and np.isfinite(episode_steps) and int(episode_steps) == episode_steps
+                and int(episode_steps) >= 1):  # fmt: skip
+            raise ValueError(f"episode_steps {episode_steps!r} is not a positive whole number of steps")
+        if demand_scale is not None and not (real(demand_scale) and np.isfinite(demand_scale) and demand_scale > 0):
+            raise ValueError(f"demand_scale {demand_scale!r} is not a finite number > 0 (None: the default)")
         if observation not in ("paper", "v2"):
             raise ValueError(f"observation {observation!r}: choose 'paper' (Wang et al.'s) or 'v2'")
         if stop not in ("halt", "yield"):
@@ -320,9 +324,15 @@ class StopGoEnv(ParallelEnv):
             go.astype(np.int32), granted, step.jn[rows].astype(np.int32), step.move[rows].astype(np.int32),
             point.delay[step.jn[rows]].astype(np.float32), point.elapsed_s,
         )  # fmt: skip
-        rewards = np.asarray(self.reward_fn(outcome), np.float32).reshape(-1) if live else np.zeros(0, np.float32)
-        if rewards.size != len(live):
-            raise ValueError(f"reward_fn returned {rewards.size} rewards for {len(live)} agents")
+        raw = self.reward_fn(outcome) if live else np.zeros(0, np.float32)
+        try:
+            rewards = np.asarray(raw, np.float32).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValueError(f"reward_fn returned {type(raw).__name__} {raw!r:.40}, not {len(live)} numbers") from None
+        if rewards.size != len(live) or raw is None:
+            raise ValueError(f"reward_fn returned {0 if raw is None else rewards.size} rewards for {len(live)} agents")
+        if not np.isfinite(rewards).all():
+            raise ValueError(f"reward_fn returned {int(np.sum(~np.isfinite(rewards)))} NaN/inf of {len(live)} rewards")
         old = {a: self._live[a] for a in live}
         obs, infos = self._new_agents(ended, old)
         still = set(self.agents)

@@ -87,6 +87,16 @@ def test_env__injected_reward_function_is_what_the_agents_get(cross_net):
         assert o.obs.shape[0] == len(live) and (o.action == GO).all() and o.junction_delay_s.shape == (len(live),)
         assert [rew[a] for a in live] == pytest.approx((-o.junction_delay_s / 60.0).tolist())
     assert any(o.junction_delay_s.sum() > 0 for o in calls)
+    env.close()
+    for bad, needle in ((lambda o: None, "returned 0 rewards"), (lambda o: np.full(len(o.action), np.nan), "NaN/inf"),
+                        (lambda o: "x", "not .* numbers")):
+        env = StopGoEnv(cross_net, episode_steps=100, rv_rate=0.7, reward_fn=bad)
+        env.reset(seed=2)
+        while not env.agents:
+            env.reset(seed=env._seed + 1)
+        with pytest.raises(ValueError, match=needle):
+            env.step({a: GO for a in env.agents})
+        env.close()
 
 
 def test_env__bad_input_is_named(cross_net, tmp_path, monkeypatch):
@@ -117,6 +127,11 @@ def test_env__bad_input_is_named(cross_net, tmp_path, monkeypatch):
         StopGoEnv(cross_net, render_mode="human")
     with pytest.raises(ValueError, match="unknown scenario"):
         StopGoEnv(cross_net, scenario="noon")
+    for kwargs, needle in (({"rv_rate": "x"}, "rv_rate 'x' is not a number"),
+                           ({"episode_steps": float("nan")}, "episode_steps nan is not a positive whole"),
+                           ({"demand_scale": "x"}, "demand_scale 'x' is not a finite number")):
+        with pytest.raises(ValueError, match=needle):
+            StopGoEnv(cross_net, **kwargs)
     # a straight road: no junction an RV could control
     nodes, edges = tmp_path / "line.nod.xml", tmp_path / "line.edg.xml"
     nodes.write_text('<nodes><node id="A" x="0" y="0"/><node id="B" x="200" y="0"/><node id="C" x="400" y="0"/></nodes>')
