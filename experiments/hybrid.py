@@ -68,7 +68,7 @@ def _cache_file(job) -> Path:
     h.update(f"controller {CONTROLLER_VERSION}".encode())
     h.update(f"sumo {sumo.libsumo} {sumo.tools}".encode())  # the release the calibration runs ran on
     h.update(json.dumps([job.scenario, job.rv_rate, job.steps, CALIBRATION_SEED, job.physics, MARGIN, _VERSION]).encode())
-    extra = {k: v for k, v in spec_fields(job).items() if k in ("demand_scale", "demand")}  # only where not the default
+    extra = {k: v for k, v in spec_fields(job).items() if k in ("demand_scale", "demand", "low_rv_spawns_capped")}
     if getattr(job, "speed_factor_max", None) is not None:
         extra["speed_factor_max"] = job.speed_factor_max
     if extra:

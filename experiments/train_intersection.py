@@ -26,7 +26,7 @@ import numpy as np
 from experiments.common import DEMAND_SCALE_HELP, CliError, add_overwrite, compilation_cache, demand_scale_for, resolve_network
 from experiments.demand_args import add_demand_arguments, check_against, user_demand, window_steps
 from experiments.outdir import claim_file, side_file_names
-from experiments.validate import DEMAND_SCALE, RATE, STEPS, TRAIN_SEED, nonempty_text, one_name
+from experiments.validate import DEMAND_SCALE, RATE, STEPS, TRAIN_SEED, last_episode_seed_problem, nonempty_text, one_name
 from sumo_shell.demand import UserDemand
 from sumo_shell.physics import PHYSICS
 from experiments.progress import Progress
@@ -258,6 +258,9 @@ def main(args: argparse.Namespace) -> int:
     net = resolve_network(net_arg)
     episode_steps = window_steps(demand, args.episode_steps)
     check_against(demand, net, episode_steps)
+    problem = last_episode_seed_problem(args.seed, -(-args.steps // episode_steps))
+    if problem:
+        raise CliError(problem)
     rv_rate = args.rv_share if args.rv_share is not None else args.rv_rate
     config = TrainConfig(rv_rate=rv_rate, steps=args.steps, seed=args.seed, episode_steps=episode_steps,
                          reward=args.reward, physics=args.physics, demand=demand,

@@ -29,10 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import add_overwrite, compilation_cache
+from experiments.common import CliError, add_overwrite, compilation_cache
 from experiments.outdir import claim_file, side_file_names
 from experiments.progress import Progress
-from experiments.validate import COUNT, COUNT_OR_ZERO, RATE, RV_RATE, STEPS, TRAIN_SEED, nonempty_text, number_list, one_name
+from experiments.validate import (COUNT, COUNT_OR_ZERO, RATE, RV_RATE, STEPS, TRAIN_SEED, last_episode_seed_problem,
+                                  nonempty_text, number_list, one_name)
 
 __all__ = ["PolicyTrainConfig", "train_policy", "add_arguments", "main"]
 
@@ -239,7 +240,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default="default", help="SUMO network (.net.xml[.gz]); default: the embedded city")
     p.add_argument("--scenarios", type=lambda s: tuple(one_name(tuple(TIMES_OF_DAY), what="scenario")(x) for x in s.split(",")),
                    default=("morning", "evening"), help="times of day cycled over episodes (default morning,evening)")  # fmt: skip
-    p.add_argument("--rates", type=number_list(RV_RATE), default=[0.6, 0.8], help="RV rates cycled over episodes (default 0.6,0.8)")
+    p.add_argument("--rates", type=number_list(RV_RATE, unique=False), default=[0.6, 0.8],
+                   help="RV rates cycled over episodes, a repeat weighing twice (default 0.6,0.8)")
     p.add_argument("--episode-steps", type=STEPS, default=600, help="SUMO steps per episode (default 600)")
     p.add_argument("--imitation-episodes", type=COUNT_OR_ZERO, default=4,
                    help="episodes of the phase rule's choices to imitate first (0: none; default 4)")  # fmt: skip
@@ -265,6 +267,10 @@ def main(args: argparse.Namespace) -> int:
     for suffix in (".msgpack", ".json", ".png"):
         claim_file(out.with_suffix(suffix), overwrite=args.overwrite,
                    ours=side_file_names(out.with_suffix(".json"), "command", "mtjax train policy"))  # fmt: skip
+    episodes = args.imitation_episodes + -(-args.steps // args.episode_steps)
+    problem = last_episode_seed_problem(args.seed, episodes)
+    if problem:
+        raise CliError(problem)
     net = resolve_network(args.net)
     config = PolicyTrainConfig(scenarios=tuple(args.scenarios), rates=tuple(float(r) for r in args.rates),
                                episode_steps=args.episode_steps, imitation_episodes=args.imitation_episodes,

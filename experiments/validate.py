@@ -109,15 +109,19 @@ def _fmt(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else str(x)
 
 
-def number_list(rule: Number) -> Callable[[str], list]:
-    """argparse type for a non-empty comma list of numbers that each follow ``rule`` (a repeat counts once)."""
+def number_list(rule: Number, *, unique: bool = True) -> Callable[[str], list]:
+    """argparse type for a non-empty comma list of numbers that each follow ``rule``.
+
+    ``unique``: a repeat counts once (a grid); False keeps repeats (a cycle where they weigh).
+    """
 
     def parse(text: str) -> list:
         items = [s for s in text.split(",") if s.strip()]
         if not items:
             raise argparse.ArgumentTypeError(f"must be a comma list of {rule.describe()}, got {text!r}")
         try:
-            return list(dict.fromkeys(rule.parse(s) for s in items))
+            values = [rule.parse(s) for s in items]
+            return list(dict.fromkeys(values)) if unique else values
         except InvalidValue as exc:
             raise argparse.ArgumentTypeError(f"each value {exc}") from None
 
@@ -184,3 +188,13 @@ EPSILON = Number(False, 0.0, 1e6, lo_open=True)  # an LDP epsilon
 RIDGE = Number(False, 0.0, 1e6)
 TIMEOUT_S = Number(False, 0.0, 10_000_000.0, lo_open=True)
 SPEED_FACTOR_MAX = Number(False, 1.0, 2.0)  # a cutoff of SUMO's speed factor distribution (its own is 2)
+
+
+def last_episode_seed_problem(seed: int, episodes: int) -> str | None:
+    """Why episode seeds ``seed * 1000 + k``, ``k < episodes``, would not all fit SUMO's int, or None."""
+    last = seed * 1000 + max(episodes, 1) - 1
+    if last > 2**31 - 1:
+        return (f"--seed {seed} with {episodes} episodes: the last episode seed {last} passes SUMO's 2147483647; "
+                f"give a --seed of at most {max(0, (2**31 - max(episodes, 1)) // 1000)}")
+    return None
+

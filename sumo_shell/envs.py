@@ -303,8 +303,8 @@ class StopGoEnv(ParallelEnv):
         go = np.zeros(len(live), bool)
         for k, a in enumerate(live):
             value = actions[a]
-            if isinstance(value, np.ndarray) and value.shape == ():
-                value = value.item()
+            if getattr(value, "shape", None) == ():  # a 0-d numpy or JAX array (jnp.argmax(q))
+                value = np.asarray(value).item()
             if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value not in (STOP, GO):
                 raise ValueError(f"action {value!r} for agent {a!r} is not 0 (Stop) or 1 (Go)")
             go[k] = value == GO

@@ -146,7 +146,12 @@ class ScenarioConfig:
         return self.time_of_day.name
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields as plain data (a route file's header); ``speed_factor_max`` only where set, so the
+        files of SUMO's own speed factors read as before the option."""
+        d = asdict(self)
+        if d["vtypes"].get("speed_factor_max") is None:
+            del d["vtypes"]["speed_factor_max"]
+        return d
 
 
 def scenario_config(name: str, **overrides) -> ScenarioConfig:
@@ -390,7 +395,7 @@ def build_scenario(net: RoadNetwork, config: ScenarioConfig, out_dir: str | Path
     write_text_atomic(sumocfg, cfg)
     n_rv = sum(1 for v in vehicles if v[3])
     w_all = _spawn_weights(net, config.time_of_day, spawns, set(busy))
-    p_all = np.array([config.low_rv_rate if s in busy else config.spawn_rv_rate for s in spawns])
+    p_all = np.array([min(config.low_rv_rate, config.spawn_rv_rate) if s in busy else config.spawn_rv_rate for s in spawns])
     return BuiltScenario(
         sumocfg=sumocfg,
         routes_file=routes_file,

@@ -168,4 +168,14 @@ def test_list_flags__a_repeat_counts_once():
     from experiments.validate import RATE, name_list, number_list
 
     assert number_list(RATE)("0.5,0.6,0.5") == [0.5, 0.6]
+    assert number_list(RATE, unique=False)("0.6,0.6,0.8") == [0.6, 0.6, 0.8]  # train policy's cycle: repeats weigh
     assert name_list(("a", "b", "c"))("b,a,b") == ["b", "a"]
+
+
+def test_training_seeds__every_episode_seed_fits_sumos_int():
+    from experiments.validate import last_episode_seed_problem
+
+    assert last_episode_seed_problem(2147482, 999) is None  # 2147482999 < 2^31 - 1
+    problem = last_episode_seed_problem(2147482, 1671)
+    assert "last episode seed 2147483670" in problem and "at most 2147481" in problem
+    assert last_episode_seed_problem(2147481, 1671) is None

@@ -119,6 +119,9 @@ def test_env__bad_input_is_named(cross_net, tmp_path, monkeypatch):
         env.step({})
     with pytest.raises(TypeError, match="actions must be a dict"):
         env.step([0] * len(env.agents))
+    import jax.numpy as jnp
+
+    env.step({x: (jnp.argmax(jnp.array([1.0, 0.0])) if x == a else np.int64(0)) for x in env.agents})  # 0-d arrays
     env.close()
     with pytest.raises(RuntimeError, match="call reset"):
         env.step({})

@@ -118,6 +118,7 @@ def test_scenario__speed_factor_cut_is_written_and_bounds_every_driver(city, tmp
 
     default = build_scenario(city, scenario_config("evening", seed=1), tmp_path / "a")
     assert "speedFactor" not in default.routes_file.read_text()  # None: SUMO's own distribution, as before
+    assert "speed_factor_max" not in default.routes_file.read_text()  # the header too: files as before the option
     cut = scenario_config("evening", seed=1, vtypes=VehicleTypes(speed_factor_max=1.25))
     built = build_scenario(city, cut, tmp_path / "b")
     assert built.routes_file.read_text().count('speedFactor="normc(1,0.1,0.2,1.25)"') == 2  # RV and HV types
@@ -148,6 +149,7 @@ def test_scenario__low_rv_spawns_never_raise_a_low_rv_rate(city, tmp_path, rate)
     built = build_scenario(city, scenario_config("evening", spawn_rv_rate=rate, seed=0), tmp_path)
     share = built.n_rv / built.n_vehicles  # 0.208 at both rates before (seed 0)
     assert share <= rate + 4 * math.sqrt(max(rate * (1 - rate), 1e-9) / built.n_vehicles)
+    assert built.expected_rv_share == pytest.approx(rate)  # what the floor run rebuilds at
 
 
 def test_job_keys__change_only_where_the_low_rate_demand_changed():
