@@ -89,8 +89,6 @@ class CoordinationJob:
         spec = spec_fields(self)  # physics always: runs from before it lacked the junction collision check
         if self.keep_lights is None:
             spec.pop("keep_lights")
-        if self.speed_factor_max is None:  # keys from before the option stay valid
-            spec.pop("speed_factor_max")
         if self.method in HYBRID_METHODS:
             from experiments.hybrid import selection_version
 
@@ -112,11 +110,9 @@ def controller_identity(method: str) -> dict:
 
 def _scenario(net, job: CoordinationJob):
     """The demand at ``job.rv_rate``; without RVs for notl / tl (same departures, all HVs)."""
-    from sumo_shell.scenarios import choose_low_rv_spawns, scenario_config
+    from sumo_shell.scenarios import VehicleTypes, choose_low_rv_spawns, scenario_config
 
     # as the route-selection experiment: spawns at rate + 0.05, the low-RV spawns at 0.2
-    from sumo_shell.scenarios import VehicleTypes
-
     cfg = scenario_config(job.scenario, spawn_rv_rate=round(min(1.0, job.rv_rate + 0.05), 4), seed=job.seed,
                           demand_scale=job.demand_scale, vtypes=VehicleTypes(speed_factor_max=job.speed_factor_max))  # fmt: skip
     if job.method in RV_METHODS:
@@ -464,6 +460,14 @@ def checked_policies(methods, checkpoint: str, policy: str, physics: str):
     return path, pol_path, cp
 
 
+def policy_identity(checkpoint: str | None, policy: str | None) -> dict:
+    """What identifies the checkpoints of :func:`checked_policies` in an output's configuration: their content."""
+    out = {"checkpoint_sha256": file_sha256(checkpoint + ".msgpack")} if checkpoint else {}
+    if policy:
+        out["policy_sha256"] = file_sha256(policy + ".msgpack")
+    return out
+
+
 def _stem(path: str) -> str:
     """A checkpoint's resolved stem: ``X``, ``X.msgpack`` and ``X.json`` all name ``X`` (its two files)."""
     p = Path(path).resolve()
@@ -563,9 +567,7 @@ def main(args: argparse.Namespace) -> int:
     jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, steps, checkpoint, fc,
                       physics=args.physics, keep_lights=keep, demand_scale=scale, demand=demand, policy=policy,
                       speed_factor_max=args.speed_factor_max)  # fmt: skip
-    cp_identity = {"checkpoint_sha256": file_sha256(checkpoint + ".msgpack")} if checkpoint else {}
-    if policy:
-        cp_identity["policy_sha256"] = file_sha256(policy + ".msgpack")
+    cp_identity = policy_identity(checkpoint, policy)
     unset = ("speed_factor_max",) if args.speed_factor_max is None else ()  # folders from before the flag stay valid
     identity = config_of(args, drop=unset, net_sha256=net.sha256, **forecaster_identity(fc), **cp_identity,
                          demand=demand.identity() if demand else None)  # fmt: skip

@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -76,22 +77,21 @@ def _check_resume(specs: list[RunSpec], sha: str, runs_dir: Path) -> None:
 
 
 def _drop_if_damaged(path: Path) -> None:
-    """A cached run (a file of this command's own cache) that no longer reads whole is collected again.
+    """A cached run (a file of this command's own cache) that no longer opens whole is collected again.
 
     Runs are written atomically, so this is damage from outside (a truncated copy, a full disk); the
-    note names the file.
+    note names the file. Only the archive's directory is read here (no array is decompressed: the
+    assembly reads each run once, and names a run whose contents are still bad).
     """
     if not path.exists():
         return
     problem = None
     try:
         with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # numpy leaks its own handle on a bad zip
-            for k in RUN_ARRAYS:
-                a = z[k]
-                if a.dtype != np.bool_ and not np.isfinite(a).all():
-                    problem = f"{k} holds NaN/inf"
-                    break
-    except Exception as exc:  # noqa: BLE001 - zip, format and missing-array errors all mean a damaged file
+            missing = [k for k in RUN_ARRAYS if k not in z.files]
+            if missing:
+                problem = f"no {missing[0]}"
+    except Exception as exc:  # noqa: BLE001 - zip and format errors all mean a damaged file
         problem = f"{type(exc).__name__}: {str(exc)[:60]}"
     if problem:
         print(f"note: cached run {path.name} is damaged ({problem}); collecting it again", file=sys.stderr)
@@ -148,9 +148,15 @@ def collect(args: argparse.Namespace) -> int:
             _collect_runs(specs, sha, cache, args.workers)
         arrays = {k: [] for k in RUN_ARRAYS}
         for s in specs:
-            with np.load(runs_dir / s.filename(sha)) as z:
-                for k in RUN_ARRAYS:
-                    arrays[k].append(z[k])
+            run = runs_dir / s.filename(sha)
+            try:
+                with np.load(run, allow_pickle=False) as z:
+                    for k in RUN_ARRAYS:
+                        arrays[k].append(z[k])
+                        if arrays[k][-1].dtype != np.bool_ and not np.isfinite(arrays[k][-1]).all():
+                            raise ValueError(f"{k} holds NaN/inf")
+            except (OSError, ValueError, zipfile.BadZipFile) as exc:  # damaged inside a whole archive
+                raise CliError(f"cached run {run} is damaged ({exc}); delete it to collect that run again") from None
         g = net.graph
         ds = ForecastDataset(
             **{k: np.stack(v) for k, v in arrays.items()},

@@ -29,7 +29,6 @@ from experiments.demand_args import add_demand_arguments, check_against, user_de
 from experiments.inputs import check_forecaster, forecaster_identity
 from experiments.outdir import claim_folder, config_of
 from experiments.results import write_json_atomic
-from mtjax.files import file_sha256
 from experiments.validate import DEMAND_SCALE, RV_RATE, SEED, STEPS, WORKERS, nonempty_text, one_name
 from sumo_shell.physics import PHYSICS
 from sumo_shell.scenarios import TIMES_OF_DAY
@@ -66,7 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from experiments.coordination import (HYBRID_METHODS, LEARNED_METHODS, ROUTED_METHODS, STOPGO_METHODS,
-                                          CoordinationJob, checked_policies)
+                                          CoordinationJob, checked_policies, policy_identity)
     from experiments.hybrid import CALIBRATION_SEED
 
     net_arg, demand = user_demand(args)
@@ -87,10 +86,8 @@ def main(args: argparse.Namespace) -> int:
                         fc if m in ROUTED_METHODS else None, args.physics, None, scale, demand)  # fmt: skip
         for m in methods
     ]
-    policies = {**({"checkpoint_sha256": file_sha256(checkpoint + ".msgpack")} if checkpoint else {}),
-                **({"policy_sha256": file_sha256(policy + ".msgpack")} if policy else {})}
     identity = config_of(args, drop=("checkpoint", "policy"), net_sha256=net.sha256, **forecaster_identity(fc),
-                         **policies, demand=demand.identity() if demand else None)  # fmt: skip
+                         **policy_identity(checkpoint, policy), demand=demand.identity() if demand else None)  # fmt: skip
     with claim_folder(args.out, "mtjax run", identity, overwrite=args.overwrite) as folder:
         for name in ("jobs", "result.json", "shortage_map.png"):
             folder.own(name)

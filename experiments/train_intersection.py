@@ -26,7 +26,7 @@ import numpy as np
 from experiments.common import DEMAND_SCALE_HELP, CliError, add_overwrite, compilation_cache, demand_scale_for, resolve_network
 from experiments.demand_args import add_demand_arguments, check_against, user_demand, window_steps
 from experiments.outdir import claim_file, side_file_names
-from experiments.validate import DEMAND_SCALE, RATE, STEPS, TRAIN_SEED, last_episode_seed_problem, nonempty_text, one_name
+from experiments.validate import DEMAND_SCALE, RATE, SEED, STEPS, last_episode_seed_problem, nonempty_text, one_name
 from sumo_shell.demand import UserDemand
 from sumo_shell.physics import PHYSICS
 from experiments.progress import Progress
@@ -230,8 +230,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default="default", help="SUMO network (.net.xml[.gz]); default: the embedded city")
     p.add_argument("--rv-rate", type=RATE, default=0.6, help="RV probability at spawn (default 0.6)")
     p.add_argument("--steps", type=STEPS, default=30000, help="simulation steps in all (default 30000)")
-    p.add_argument("--seed", type=TRAIN_SEED, default=0,
-                   help="seed of init, exploration, demand and SUMO, 0 to 2147482 (episode k runs seed*1000+k; default 0)")
+    p.add_argument("--seed", type=SEED, default=0,
+                   help="seed of init, exploration, demand and SUMO (episode k runs seed*1000+k, which must fit "
+                        "SUMO's int; default 0)")
     p.add_argument("--episode-steps", type=STEPS, default=600, help="steps per SUMO episode (default 600)")
     p.add_argument("--reward", choices=("paper", "pressure"), default="paper",
                    help="paper: r_L = +w (Go) / -w (Stop), the paper's; pressure: Go pays w - w_c, w_c the longest "

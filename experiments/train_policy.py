@@ -32,7 +32,7 @@ import numpy as np
 from experiments.common import CliError, add_overwrite, compilation_cache
 from experiments.outdir import claim_file, side_file_names
 from experiments.progress import Progress
-from experiments.validate import (COUNT, COUNT_OR_ZERO, RATE, RV_RATE, STEPS, TRAIN_SEED, last_episode_seed_problem,
+from experiments.validate import (COUNT, COUNT_OR_ZERO, RATE, RV_RATE, SEED, STEPS, last_episode_seed_problem,
                                   nonempty_text, number_list, one_name)
 
 __all__ = ["PolicyTrainConfig", "train_policy", "add_arguments", "main"]
@@ -246,8 +246,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--imitation-episodes", type=COUNT_OR_ZERO, default=4,
                    help="episodes of the phase rule's choices to imitate first (0: none; default 4)")  # fmt: skip
     p.add_argument("--steps", type=STEPS, default=12000, help="SUMO steps of DQN training after imitation (default 12000)")
-    p.add_argument("--seed", type=TRAIN_SEED, default=0,
-                   help="seed of init, exploration and episodes, 0 to 2147482 (episode k runs seed*1000+k; default 0)")
+    p.add_argument("--seed", type=SEED, default=0,
+                   help="seed of init, exploration and episodes (episode k runs seed*1000+k, which must fit SUMO's "
+                        "int; default 0)")
     p.add_argument("--reward", choices=("delay", "paper"), default="delay",
                    help="delay: minus the junction's delay (every vehicle) until the next decision; paper: +-w (default delay)")
     p.add_argument("--epsilon", type=RATE, default=0.05, help="exploration rate of the DQN episodes (default 0.05)")

@@ -171,7 +171,6 @@ def nonempty_text(text: str) -> str:
 
 
 SEED = Number(True, 0, 2**31 - 1)  # SUMO's --seed is a C int
-TRAIN_SEED = Number(True, 0, (2**31 - 1) // 1000 - 1)  # training runs episode seed * 1000 + k, k < 1000
 STEPS = Number(True, 1, 10_000_000)  # 1 s steps: about 116 days
 COUNT = Number(True, 1, 100_000)  # runs, seeds, repeats
 COUNT_OR_ZERO = Number(True, 0, 100_000)  # an optional count (0: none)

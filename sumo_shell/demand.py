@@ -294,8 +294,8 @@ LOW_RATE_FIX_BELOW = 0.2  # rates under the low-RV spawns' 0.2 (+ the 0.05 spawn
 def key_fields(spec) -> dict:
     """A job spec dataclass's fields for its cache key (every job kind uses this one rule).
 
-    ``demand_scale`` only where it is not 1 and ``demand`` only where given (keys from before
-    they existed stay valid); a user's demand by its files' content, not their paths. Jobs at an
+    ``demand_scale`` only where it is not 1, ``speed_factor_max`` and ``demand`` only where given
+    (keys from before they existed stay valid); a user's demand by its files' content, not their paths. Jobs at an
     RV rate below 0.2 carry ``low_rv_spawns_capped``: their generated demand changed when the
     low-RV spawns stopped drawing more RVs than the rest (``build_scenario``).
     """
@@ -305,6 +305,8 @@ def key_fields(spec) -> dict:
         d["low_rv_spawns_capped"] = True
     if d.get("demand_scale", 1.0) == 1.0:
         d.pop("demand_scale", None)
+    if d.get("speed_factor_max", 0) is None:  # SUMO's own speed factors: keys as before the option
+        d.pop("speed_factor_max")
     if "demand" in d:
         demand = getattr(spec, "demand", None)
         if demand is None:

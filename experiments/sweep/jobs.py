@@ -151,8 +151,6 @@ class CoordinationSweepJob(_SpecJob):
         cfg = super().config()
         if cfg.get("keep_lights", 0) is None:
             del cfg["keep_lights"]  # the calibration's choice: keys of jobs from before the option stay valid
-        if cfg.get("speed_factor_max", 0) is None:
-            del cfg["speed_factor_max"]  # SUMO's speed factors: the same keys as before the option
         from experiments.coordination import HYBRID_METHODS, controller_identity
 
         if cfg.get("method") in HYBRID_METHODS:

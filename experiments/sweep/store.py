@@ -114,9 +114,11 @@ class SweepStore:
             self._db.close()
             raise StoreError(f"store {self.path} is an SQLite database of something else (tables "
                              f"{', '.join(sorted(tables)[:3])}); give another store")
-        self._empty = readonly and not tables  # a writer creates the tables below
-        if readonly:
+        if readonly and tables:
             return
+        if readonly:  # a database without the store's tables holds no job: read an empty store in memory
+            self._db.close()
+            self._db = sqlite3.connect(":memory:", isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")  # a commit is on disk when record() returns
         with self._transaction():
@@ -124,6 +126,8 @@ class SweepStore:
                 if statement.strip():
                     self._db.execute(statement)
             self._db.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (SCHEMA_VERSION,))
+        if readonly:
+            self._db.execute("PRAGMA query_only=ON")
 
     def _transaction(self):
         db = self._db
@@ -170,13 +174,9 @@ class SweepStore:
     # reading ---------------------------------------------------------------
     def statuses(self) -> dict[str, str]:
         """Key -> status of every stored job."""
-        if self._empty:
-            return {}
         return dict(self._db.execute("SELECT key, status FROM jobs").fetchall())
 
     def attempts(self) -> dict[str, int]:
-        if self._empty:
-            return {}
         return dict(self._db.execute("SELECT key, attempts FROM jobs").fetchall())
 
     def counts(self, keys: Iterable[str]) -> dict[str, int]:
@@ -188,8 +188,6 @@ class SweepStore:
         return out
 
     def get(self, key: str) -> Row | None:
-        if self._empty:
-            return None
         r = self._db.execute(
             "SELECT key, kind, config, status, result, error, files, attempts, wall_s, finished_at FROM jobs WHERE key = ?",
             (key,),
@@ -197,8 +195,6 @@ class SweepStore:
         return None if r is None else _row(r)
 
     def rows(self) -> list[Row]:
-        if self._empty:
-            return []
         cur = self._db.execute(
             "SELECT key, kind, config, status, result, error, files, attempts, wall_s, finished_at FROM jobs ORDER BY finished_at"
         )
