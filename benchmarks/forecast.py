@@ -191,6 +191,16 @@ def evaluate(model: FittedForecaster, test: fds.ForecastSeries, starts: np.ndarr
     return total, seconds
 
 
+def _context_source(cfg: ForecastBenchConfig, context: int, forecasters: dict) -> str:
+    """Which setting asked for ``context`` steps of history, for the error that says the test runs are too short."""
+    if cfg.context and cfg.context == context:
+        return "--context"
+    if cfg.history == context:
+        return "--history"
+    readers = [n for n, f in forecasters.items() if int(getattr(f, "context_steps", 0)) == context]
+    return f"read by {', '.join(readers)}" if readers else "--history"
+
+
 def _select_windows(n_runs: int, n_steps: int, cfg: ForecastBenchConfig) -> np.ndarray:
     h = max(cfg.horizons)
     ts = window_starts(n_steps, history=cfg.history, horizon=h, stride=cfg.stride)
@@ -262,8 +272,8 @@ def run_benchmark(cfg: ForecastBenchConfig, progress: Progress | None = None) ->
     need = context + max(cfg.horizons)
     if test_ds.n_steps < need:
         raise BenchmarkInputError(
-            f"horizon {max(cfg.horizons)} with {context} steps of history needs {need} steps per test run, "
-            f"but the test part has {test_ds.n_steps} (split {split.mode})")
+            f"horizon {max(cfg.horizons)} with {context} steps of history ({_context_source(cfg, context, forecasters)}) "
+            f"needs {need} steps per test run, but the test part has {test_ds.n_steps} (split {split.mode})")
     train, val, test = (fds.target_series(p, target=cfg.target, truth=cfg.truth) for p in split[:3])
     starts = _select_windows(test_ds.n_runs, test_ds.n_steps, dataclasses.replace(cfg, history=context))
     say(f"split {split.description}; {len(starts)} test windows (history {context} steps, every model)")

@@ -582,6 +582,12 @@ def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc
     methods = args.methods
     jobs_dir = out / "jobs"
     t0 = time.perf_counter()
+    from experiments.hybrid import CALIBRATION_SEED, calibrations_due
+
+    due = calibrations_due([j for j in jobs if not (jobs_dir / f"{j.key()}.json").exists()])
+    if due:  # they run inside the first hybrid job of each cell, before the bar can move
+        print(f"hybrid: {due} calibration(s) to run first (3 runs each on seed {CALIBRATION_SEED}, inside the "
+              f"first hybrid job of each cell; cached for later runs)", file=sys.stderr)
     failed = run_stored_jobs(jobs, jobs_dir, _run_and_store, args.workers, label="coordination")
     results = [json.loads((jobs_dir / f"{j.key()}.json").read_text()) for j in jobs if (jobs_dir / f"{j.key()}.json").exists()]
     config = {
@@ -605,7 +611,7 @@ def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc
           f"{'arrived':>8} {'coll':>5} {'in-jn':>5} {'in-RV':>5} {'telep':>5} {'backlog':>7}")  # fmt: skip
     for c in summary["cells"]:
         ci = "" if c["ci95_s"] is None else f"{c['ci95_s']:.2f}"
-        print(f"{c['physics']:8} {c['scenario']:{sw}} {c['method']:{mw}} {c['rv_rate']:5.2f} {c['seeds']:5d} {c['avg_waiting_s']:8.2f} "
+        print(f"{c['physics']:8} {c['scenario']:{sw}} {c['method']:{mw}} {c['rv_rate']:>5g} {c['seeds']:5d} {c['avg_waiting_s']:8.2f} "
               f"{ci:>6} {c['vehicles']:8.1f} {c['arrived']:8.1f} {c['collisions']:5d} {c['junction_collisions']:5d} "
               f"{c['rv_controlled_collisions']:5d} {c['teleports']:5d} {c['backlog_max']:7d}")  # fmt: skip
     print(f"wrote {out / 'summary.json'}, {out / 'summary.csv'}" + (f", {png}" if png else ""))

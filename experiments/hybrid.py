@@ -20,7 +20,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-__all__ = ["CALIBRATION_SEED", "MARGIN", "hybrid_selection", "choose", "selection_version"]
+__all__ = ["CALIBRATION_SEED", "MARGIN", "calibrations_due", "hybrid_selection", "choose", "selection_version"]
 
 CALIBRATION_SEED = 1000
 MARGIN = 1.0  # an option must measure strictly less delay than the lights to replace them
@@ -76,6 +76,14 @@ def _cache_file(job) -> Path:
     folder = cache_dir() / "hybrid"
     folder.mkdir(parents=True, exist_ok=True)
     return folder / f"{Path(job.net).name.split('.')[0]}_{job.scenario}_r{job.rv_rate}_{h.hexdigest()[:12]}.json"
+
+
+def calibrations_due(jobs) -> int:
+    """How many distinct calibrations the hybrid jobs among ``jobs`` (without ``keep_lights``) will run first."""
+    from experiments.coordination import HYBRID_METHODS
+
+    files = {_cache_file(j) for j in jobs if j.method in HYBRID_METHODS and j.keep_lights is None}
+    return sum(not f.exists() for f in files)
 
 
 def hybrid_selection(job) -> dict:

@@ -262,7 +262,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", default="default", help="SUMO network; default: the embedded city")
     p.add_argument("--scenario", type=scenarios_arg, default=None, help="comma list of morning, evening, night, or 'all' (default evening)")
     p.add_argument("--target", type=number_list(OPEN_RATE), default="0.5",
-                   help="comma list of target RV rates in (0, 1) (spawn rate = target + 0.05; default 0.5)")  # fmt: skip
+                   help="comma list of target RV rates in (0, 1) (spawn rate = target + 0.05, at most 1.0; default 0.5)")  # fmt: skip
     p.add_argument("--seeds", type=COUNT, default=3, help="runs seeds 0..N-1 (default 3)")
     p.add_argument("--steps", type=STEPS, default=900, help="steps per run (default 900, as the paper)")
     p.add_argument("--methods", type=name_list(METHODS, what="method", everything=None), default=None,
@@ -298,6 +298,10 @@ def main(args: argparse.Namespace) -> int:
     fc = check_forecaster(args.forecaster, net)
     if demand is not None and args.rv_share is not None:
         demand = replace(demand, rv_share=args.rv_share)
+    if demand is None or demand.rv_share is None:
+        for t in targets:
+            if t + 0.05 > 1.0:
+                print(f"target {t}: RVs spawn at rate 1.0 (target + 0.05 = {t + 0.05:.4g} is capped)", file=sys.stderr)
     jobs = [
         RouteJob(str(net.path), s, t, seed, m, steps, fc if m in LEARNED else None, None, args.period,
                  scale, demand)

@@ -68,7 +68,7 @@ def main(args: argparse.Namespace) -> int:
         for r in rows:
             seed = "" if r["seed"] is None else r["seed"]
             index = "      -" if r["index"] is None else f"{r['index']:7.4f}"
-            print(f"{target:6.2f} {r['run']:>4} {seed:>6} {index} {_pct(r['whole_share']):>6} "
+            print(f"{target:>6g} {r['run']:>4} {seed:>6} {index} {_pct(r['whole_share']):>6} "
                   f"{_pct(r['unobserved_share']):>6} {_pct(r['no_rv_share']):>6} {_pct(r['whole_observed_share']):>9} "
                   f"{_pct(r['whole_seen_share']):>10}")  # fmt: skip
     print("index: vehicle-weighted shortage index; whole: on cells missing at least one whole RV; unobs: on cells the "

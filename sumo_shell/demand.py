@@ -145,6 +145,28 @@ def _depart(text: str | None, where: str = "depart") -> float | None:
     return _time(text, where, keywords=DEPART_KEYWORDS)
 
 
+SUMO_TYPES = frozenset({"DEFAULT_VEHTYPE", "DEFAULT_PEDTYPE", "DEFAULT_BIKETYPE", "DEFAULT_CONTAINERTYPE",
+                        "DEFAULT_TAXITYPE", "DEFAULT_RAILTYPE"})  # types SUMO defines itself
+_NAMESPACE = {"vehicle": "vehicle", "trip": "vehicle", "flow": "flow", "vType": "vType",
+              "vTypeDistribution": "vType", "route": "route", "routeDistribution": "route"}
+
+
+def _note_ids(file: str, tag: str, el, defined: dict, refs: dict) -> None:
+    """Records ``el``'s id in its SUMO namespace (a repeat is a DemandError) and the type / route it names."""
+    namespace, vid = _NAMESPACE.get(tag), el.get("id")
+    if namespace is not None and vid is not None:
+        seen = defined[namespace]
+        if vid in seen:
+            where = "twice in " + file if seen[vid] == file else f"in {seen[vid]} and {file}"
+            raise DemandError(f"{tag} id {vid!r} is defined {where}; SUMO refuses a repeated id: rename one")
+        seen[vid] = file
+    if namespace in ("vehicle", "flow"):
+        for attr in ("type", "route"):
+            ref = el.get(attr)
+            if ref is not None:
+                refs[attr].setdefault(ref, f"{file}: <{tag} id={vid!r}>")
+
+
 def check_demand(demand: UserDemand, network: RoadNetwork) -> DemandCheck:
     """Reads the demand's files against the loaded network (its ``all_edges``); raises :class:`DemandError` with one line."""
     if not demand.routes:
@@ -164,6 +186,8 @@ def check_demand(demand: UserDemand, network: RoadNetwork) -> DemandCheck:
     types: dict[str, str] = {}
     counts = {"vehicle": 0, "trip": 0, "flow": 0}
     departs: list[float] = []
+    defined: dict[str, dict[str, str]] = {"vehicle": {}, "flow": {}, "vType": {}, "route": {}}  # id -> file, per namespace
+    refs: dict[str, dict[str, str]] = {"type": {}, "route": {}}  # referenced id -> the first vehicle naming it
     for f in (*demand.additional, *demand.routes):
         p = Path(f)
         if not p.is_file():
@@ -180,6 +204,7 @@ def check_demand(demand: UserDemand, network: RoadNetwork) -> DemandCheck:
                                                   "expected <routes> or <additional>)")  # fmt: skip
                         continue
                     tag = el.tag
+                    _note_ids(p.name, tag, el, defined, refs)
                     if tag == "vType":
                         types[el.get("id")] = el.get("vClass", "")
                     elif tag == "route":
@@ -216,6 +241,12 @@ def check_demand(demand: UserDemand, network: RoadNetwork) -> DemandCheck:
         ids = list(unknown)
         raise DemandError(f"the demand names {len(ids)} edge(s) the network {network.path.name} lacks, e.g. "
                           + ", ".join(ids[:5]))  # fmt: skip
+    for kind, namespace in (("type", "vType"), ("route", "route")):
+        undefined = [(r, v) for r, v in refs[kind].items() if r not in defined[namespace] and r not in SUMO_TYPES]
+        if undefined:
+            r, v = undefined[0]
+            raise DemandError(f"{v} names {kind}={r!r}, which no file of the demand defines"
+                              + (f" ({len(undefined)} undefined {kind}s in all)" if len(undefined) > 1 else ""))
     missing = [t for t in demand.rv_types if t not in types and t != "DEFAULT_VEHTYPE"]
     if missing:
         raise DemandError(f"--rv-types {', '.join(missing)}: not defined in the demand's files "

@@ -191,6 +191,22 @@ def test_networks__hybrid_keeps_the_chosen_lights_and_allgreen_forces_the_rest_g
     assert set(green2) == expected  # every candidate but the kept one loses its program, controlled or not
 
 
+def test_hybrid_calibrations_due__counts_uncached_cells_once(tmp_path, monkeypatch):
+    """The run says up front how many calibrations its hybrid jobs will run (they hold the progress bar)."""
+    from experiments.coordination import CoordinationJob
+    from experiments.hybrid import _cache_file, calibrations_due
+    from sumo_shell.default_net import default_network
+
+    monkeypatch.setenv("MTJAX_CACHE", str(tmp_path))
+    net = str(default_network())
+    jobs = [CoordinationJob(net, "evening", m, 0.6, s, 10) for m in ("hybrid", "hybrid_rv", "phase") for s in (0, 1)]
+    jobs.append(CoordinationJob(net, "morning", "hybrid", 0.6, 0, 10))
+    jobs.append(CoordinationJob(net, "night", "hybrid", 0.6, 0, 10, keep_lights=()))  # given lights: no calibration
+    assert calibrations_due(jobs) == 2  # evening and morning at 0.6, whatever the method and seed
+    _cache_file(jobs[0]).write_text("{}")
+    assert calibrations_due(jobs) == 1
+
+
 def test_phase_controller__under_allgreen_counts_on_no_yielding():
     from sumo_shell.default_net import default_network
     from sumo_shell.network import load_network

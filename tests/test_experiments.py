@@ -148,3 +148,14 @@ def test_forecaster_prior__checked_before_any_job(tmp_path):
     prior.unlink()  # no prior at all: the methods run without one (documented)
     assert load_prior(out, ds.n_segments) is None and check_forecaster(str(out), net)
 
+
+
+def test_route_selection__capped_spawn_rate_is_said(capsys, tmp_path):
+    """A target above 0.95 spawns RVs at rate 1.0, not target + 0.05; the run says so."""
+    argv = ["experiment", "route-selection", "--target", "0.98", "--steps", "20", "--methods", "baseline",
+            "--seeds", "1", "--out", str(tmp_path / "rs")]  # fmt: skip
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "target 0.98: RVs spawn at rate 1.0 (target + 0.05 = 1.03 is capped)" in err
+    s = json.loads((tmp_path / "rs" / "summary.json").read_text())
+    assert s["runs"][0]["overall_rv_share"] == pytest.approx(1.0)

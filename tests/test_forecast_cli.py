@@ -99,11 +99,12 @@ def test_forecast_cli__list_shows_models(capsys):
     assert rc == 0 and [line.split()[0] for line in out.splitlines()] == list(models.MODELS)
 
 
-@pytest.mark.parametrize("case", ["unknown_model", "missing_dir", "nan", "hash", "horizon", "no_data"])
+@pytest.mark.parametrize("case", ["unknown_model", "missing_dir", "nan", "hash", "horizon", "context", "no_data"])
 def test_forecast_cli__bad_input_exits_2_with_one_line(case, data_dir, tmp_path, capsys):
     argv = ["--data", str(data_dir), "--quick", "--models", "const"]
     expect = {"unknown_model": "unknown model 'lstm'", "missing_dir": "not found", "nan": "NaN",
-              "hash": "hash mismatch", "horizon": "needs 101 steps per test run", "no_data": "--data"}[case]
+              "hash": "hash mismatch", "horizon": "needs 101 steps per test run",
+              "context": "68 steps of history (--context) needs 73 steps", "no_data": "--data"}[case]
     if case == "unknown_model":
         argv[4] = "const,lstm"
     elif case == "missing_dir":
@@ -120,6 +121,8 @@ def test_forecast_cli__bad_input_exits_2_with_one_line(case, data_dir, tmp_path,
         argv += ["--expect-sha256", "f" * 64]
     elif case == "horizon":
         argv += ["--horizons", "10,100"]
+    elif case == "context":  # the error names the setting that asked for the history, not --history
+        argv += ["--horizons", "5", "--context", "68"]
     else:
         argv = argv[2:]
     rc, out, err = _run(argv, capsys)

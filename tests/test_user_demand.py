@@ -57,6 +57,16 @@ def test_check_demand_counts_what_the_files_hold(tmp_path, net):
     assert c.types == {"car": "passenger", "bike": "bicycle", "truck": "truck", "robot": "passenger"}
 
 
+def test_check_demand_takes_named_routes_sumo_types_and_a_flow_named_like_a_vehicle(tmp_path, net):
+    """What SUMO runs is not refused: a flow may share a vehicle's id (its vehicles are f.0, f.1, ...)."""
+    f = tmp_path / "ok.rou.xml"
+    f.write_text('<routes>\n  <route id="r1" edges="-1005 -848"/>\n'
+                 '  <vehicle id="a" depart="0" route="r1" type="DEFAULT_VEHTYPE"/>\n'
+                 '  <flow id="a" begin="1" end="5" number="2" route="r1"/>\n</routes>\n')  # fmt: skip
+    c = check_demand(UserDemand((str(f),)), net)
+    assert (c.vehicles, c.flows) == (1, 1)
+
+
 @pytest.mark.parametrize("case, needle", [
     ("edges", "names 3 edge(s) the network city_s7_j70.net.xml lacks, e.g. nowhere1, nowhere2, nowhere3"),
     ("not_xml", "not SUMO XML"),
@@ -64,6 +74,11 @@ def test_check_demand_counts_what_the_files_hold(tmp_path, net):
     ("unsorted", "departures are not sorted ('f0' at 0 s after 'k0' at 3 s); SUMO would skip it"),
     ("types", "--rv-types ghost: not defined in the demand's files"),
     ("empty", "holds no <vehicle>, <trip> or <flow>"),
+    ("dup_trip", "trip id 't0' is defined twice in mine.rou.xml; SUMO refuses a repeated id"),
+    ("dup_flow", "flow id 'f0' is defined twice in mine.rou.xml"),
+    ("dup_type", "vType id 'car' is defined twice in mine.rou.xml"),
+    ("no_type", "mine.rou.xml: <trip id='t0'> names type='cab', which no file of the demand defines"),
+    ("no_route", "mine.rou.xml: <vehicle id='v9'> names route='r9', which no file of the demand defines"),
 ])  # fmt: skip
 def test_check_demand_refuses_with_one_line(tmp_path, net, case, needle):
     f = user_routes(tmp_path, sorted_departures=case != "unsorted")
@@ -79,6 +94,15 @@ def test_check_demand_refuses_with_one_line(tmp_path, net, case, needle):
         types = ("ghost",)
     elif case == "empty":
         f.write_text('<routes><vType id="car"/></routes>')
+    elif case.startswith("dup_"):  # SUMO stops on each of these only once the run has started
+        line = {"dup_trip": '    <trip id="t0" type="car" depart="9" from="-1123" to="1136"/>\n',
+                "dup_flow": '    <flow id="f0" type="car" begin="9" end="20" period="5" from="-1717" to="1721"/>\n',
+                "dup_type": '    <vType id="car"/>\n'}[case]  # fmt: skip
+        f.write_text(f.read_text().replace("</routes>", line + "</routes>"))
+    elif case == "no_type":
+        f.write_text(f.read_text().replace('<trip id="t0" type="car"', '<trip id="t0" type="cab"'))
+    elif case == "no_route":
+        f.write_text(f.read_text().replace("</routes>", '    <vehicle id="v9" depart="9" route="r9"/>\n</routes>'))
     with pytest.raises(DemandError) as exc:
         check_demand(UserDemand((str(f),), rv_types=types), net)
     assert needle in str(exc.value) and "\n" not in str(exc.value)

@@ -44,6 +44,13 @@ def test_visibility_cli__table_and_strict_json(data_dir, capsys):
     assert "whole seen" in out
 
 
+def test_visibility_cli__table_keeps_every_digit_of_a_target(data_dir, capsys):
+    assert main(["data", "visibility", "--data", str(data_dir), "--target", "0.555,0.5"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()]
+    targets = [r[0] for r in rows if r and r[0][0].isdigit()]
+    assert set(targets) == {"0.555", "0.5"}  # not 0.56 / 0.50
+
+
 def test_visibility_cli__no_deficit_is_null_not_nan(tmp_path, capsys):
     ds = fds.tiny_synthetic_dataset(runs=2, steps=20)
     every_rv = fds.ForecastDataset(**{**ds.__dict__, "true_rv_rate": np.ones_like(ds.true_rv_rate)})
