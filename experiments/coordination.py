@@ -49,6 +49,7 @@ from experiments.results import spec_fields, write_json_atomic
 from mtjax.files import file_sha256, write_text_atomic
 from experiments.stats import mean_ci
 from sumo_shell.demand import UserDemand
+from sumo_shell.physics import SPEED_BOUNDS
 
 METHODS = ("notl", "tl", "rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "resv_go",
            "rv_routed", "phase_routed", "hybrid_routed", "hybrid_aimed", "learned")  # fmt: skip
@@ -59,6 +60,7 @@ RV_METHODS = ("rv", "tl_rv", "hybrid_rv", "wang", "ours", "phase", "hybrid", "re
 STOPGO_METHODS = ("wang", "ours")  # the paper's RL Stop/Go; need a checkpoint
 LEARNED_METHODS = ("learned",)  # the learned policy v2 (`mtjax train policy`) choosing, Gos through the reservation
 RESERVATION_METHODS = ("phase", "hybrid", "resv_go", "phase_routed", "hybrid_routed", "hybrid_aimed")  # Go through the reservation
+BOUND_METHODS = RESERVATION_METHODS + LEARNED_METHODS + ("hybrid_rv",)  # depend on the speed bound (hybrid_rv: its calibration)
 CONTROLLED_METHODS = STOPGO_METHODS + RESERVATION_METHODS + LEARNED_METHODS
 LIT_METHODS = ("tl", "tl_rv")  # every junction keeps its lights
 HYBRID_METHODS = ("hybrid_rv", "hybrid", "hybrid_routed", "hybrid_aimed")  # lights kept where the calibration chose them
@@ -84,6 +86,7 @@ class CoordinationJob:
     demand_scale: float = 1.0  # multiplies every inflow of a generated scenario
     demand: UserDemand | None = None  # a user's demand instead of the generated scenario (``scenario`` is its label)
     speed_factor_max: float | None = None  # generated demand: drivers' speed factors cut here (None: SUMO's default)
+    speed_bound: str = "vehicle"  # the reservation's top speed of each driver (PhaseControlConfig.speed_bound)
 
     def key(self) -> str:
         spec = spec_fields(self)  # physics always: runs from before it lacked the junction collision check
@@ -217,11 +220,11 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
 
         if job.checkpoint is None:
             raise CliError(f"method {job.method} needs a v2 policy checkpoint (`mtjax train policy`)")
-        controllers.append(LearnedController(net, layout, ckpt.load(job.checkpoint), yields_by_rules=physics.unsignalizes))
+        controllers.append(LearnedController(net, layout, ckpt.load(job.checkpoint), yields_by_rules=physics.unsignalizes,
+                                             config=PhaseControlConfig(speed_bound=job.speed_bound)))  # fmt: skip
     if job.method in RESERVATION_METHODS and layout is not None and layout.controlled:
-        controllers.append(PhaseController(
-            net, layout, config=PhaseControlConfig(always_go=job.method == "resv_go"), yields_by_rules=physics.unsignalizes
-        ))  # fmt: skip
+        config = PhaseControlConfig(always_go=job.method == "resv_go", speed_bound=job.speed_bound)
+        controllers.append(PhaseController(net, layout, config=config, yields_by_rules=physics.unsignalizes))
     # the junctions whose collisions count as "inside": every candidate, so all methods are split alike
     candidates = tuple(j.id for j in load_junctions(base.path).controlled)
     if probe_delay:
@@ -408,6 +411,7 @@ def build_jobs(
     net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None,
     physics: str = "priority", keep_lights: tuple[str, ...] | None = None, demand_scale: float = 1.0,
     demand: UserDemand | None = None, policy: str | None = None, speed_factor_max: float | None = None,
+    speed_bound: str = "vehicle",
 ) -> list[CoordinationJob]:
     """The grid: every method at every scenario, RV rate (its demand) and seed (``policy``: ``learned``'s checkpoint)."""
     jobs = []
@@ -418,8 +422,9 @@ def build_jobs(
                     cp = checkpoint if m in STOPGO_METHODS else (policy if m in LEARNED_METHODS else None)
                     fc = forecaster if m in ROUTED_METHODS else None
                     kl = keep_lights if m in HYBRID_METHODS else None
+                    sb = speed_bound if m in BOUND_METHODS else "vehicle"  # the others never read it: their keys stay
                     jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl, demand_scale, demand,
-                                                speed_factor_max))  # fmt: skip
+                                                speed_factor_max, sb))  # fmt: skip
     return jobs
 
 
@@ -499,6 +504,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed-factor-max", type=SPEED_FACTOR_MAX, default=None,
                    help="generated demand: cut every driver's speed factor (SUMO's normc(1, 0.1, 0.2, 2)) at this, "
                         "in [1, 2]; 1.25 makes the reservation's assumed bound exact (default: SUMO's distribution)")
+    p.add_argument("--speed-bound", choices=SPEED_BOUNDS, default="vehicle",
+                   help="the top speed the reservation assumes for each driver: vehicle (default: its own, SUMO's "
+                        "speed factor times the limit, as a junction that knows every driver would) or cap (1.25x the "
+                        "limit for all, the controller before version 10); phase, hybrid, learned and resv_go")
     p.add_argument("--keep-lights", default=None,
                    help="hybrid / hybrid_rv: comma list of candidate junction ids that keep their lights (the rest "
                         "RV-controlled), instead of the calibration's choice")
@@ -566,9 +575,10 @@ def main(args: argparse.Namespace) -> int:
         raise CliError(f"--seeds must stay below {CALIBRATION_SEED}, the hybrid calibration seed")
     jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, steps, checkpoint, fc,
                       physics=args.physics, keep_lights=keep, demand_scale=scale, demand=demand, policy=policy,
-                      speed_factor_max=args.speed_factor_max)  # fmt: skip
+                      speed_factor_max=args.speed_factor_max, speed_bound=args.speed_bound)  # fmt: skip
     cp_identity = policy_identity(checkpoint, policy)
-    unset = ("speed_factor_max",) if args.speed_factor_max is None else ()  # folders from before the flag stay valid
+    unset = (("speed_factor_max",) if args.speed_factor_max is None else ()) + (
+        ("speed_bound",) if args.speed_bound == "vehicle" else ())  # folders from before the flags stay valid
     identity = config_of(args, drop=unset, net_sha256=net.sha256, **forecaster_identity(fc), **cp_identity,
                          demand=demand.identity() if demand else None)  # fmt: skip
     with claim_folder(args.out, "mtjax experiment coordination", identity, overwrite=args.overwrite) as folder:

@@ -69,7 +69,7 @@ def _cache_file(job) -> Path:
     h.update(f"sumo {sumo.libsumo} {sumo.tools}".encode())  # the release the calibration runs ran on
     h.update(json.dumps([job.scenario, job.rv_rate, job.steps, CALIBRATION_SEED, job.physics, MARGIN, _VERSION]).encode())
     extra = {k: v for k, v in spec_fields(job).items()
-             if k in ("demand_scale", "demand", "low_rv_spawns_capped", "speed_factor_max")}  # only where not the default
+             if k in ("demand_scale", "demand", "low_rv_spawns_capped", "speed_factor_max", "speed_bound")}  # not default
     if extra:
         h.update(json.dumps(extra, sort_keys=True).encode())  # a user's demand or another demand scale: its own choice
     h.update(repr(PhaseControlConfig()).encode())  # the calibration's controller settings

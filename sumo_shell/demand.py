@@ -338,6 +338,8 @@ def key_fields(spec) -> dict:
         d.pop("demand_scale", None)
     if d.get("speed_factor_max", 0) is None:  # SUMO's own speed factors: keys as before the option
         d.pop("speed_factor_max")
+    if d.get("speed_bound") == "vehicle":  # the default speed bound: keys as before the option (the controller
+        d.pop("speed_bound")  # version, in the key of every job that reads it, names the default of then)
     if "demand" in d:
         demand = getattr(spec, "demand", None)
         if demand is None:

@@ -27,7 +27,7 @@ from sumo_shell.actions import Actions
 from sumo_shell.junction_state import bucket_size
 from sumo_shell.junctions import JunctionLayout
 from sumo_shell.network import RoadNetwork
-from sumo_shell.phase_control import PhaseController, PhaseStep
+from sumo_shell.phase_control import PhaseControlConfig, PhaseController, PhaseStep
 from sumo_shell.state import Snapshot, StateView
 
 __all__ = ["V2Observer", "LearnedController"]
@@ -92,15 +92,16 @@ class LearnedController:
     Args:
       network, layout: the (unsignalized) network and its RV-controlled junctions.
       policy: a loaded v2 checkpoint (``meta["stop"]``: ``yield``, the default, or ``halt``).
-      yields_by_rules: as ``PhaseController`` (False under ``allgreen`` physics).
+      yields_by_rules: as ``PhaseController`` (False under ``allgreen`` physics); config: its settings (the speed bound).
     """
 
     name = "learned"
 
-    def __init__(self, network: RoadNetwork, layout: JunctionLayout, policy: Checkpoint, *, yields_by_rules: bool = True) -> None:
+    def __init__(self, network: RoadNetwork, layout: JunctionLayout, policy: Checkpoint, *, yields_by_rules: bool = True,
+                 config: PhaseControlConfig = PhaseControlConfig()) -> None:
         if policy.observation != "v2":
             raise CheckpointError(f"the learned controller needs a v2 checkpoint; this one observes {policy.observation!r}")
-        self.ctrl = PhaseController(network, layout, yields_by_rules=yields_by_rules)
+        self.ctrl = PhaseController(network, layout, config=config, yields_by_rules=yields_by_rules)
         self.observer = V2Observer(self.ctrl, policy.obs)
         self.policy = policy
         self._params = jax.device_put(policy.params)  # on the device once, not copied in every step's call

@@ -43,6 +43,7 @@ from sumo_shell.junction_state import (RouteLookahead, bucket_size, hold_speeds,
                                       link_tables, rows_of)
 from sumo_shell.junctions import JunctionLayout, why_none_controlled
 from sumo_shell.network import NetworkError, RoadNetwork
+from sumo_shell.physics import SPEED_BOUNDS
 from sumo_shell.state import Snapshot, StateView
 
 # bump when the controller's behaviour changes: jobs that ran it are keyed by it (their stored results stay valid)
@@ -52,10 +53,12 @@ from sumo_shell.state import Snapshot, StateView
 # (measured, not shipped). 7 (not shipped): 6, and only RVs that lead their lane ask for a Go. 8 (measured, not
 # shipped): 7, an RV behind another in its zone is kept able to stop even on a served movement, and a granted RV halted
 # at its line loses its Go when a foe clashes. 9: 8 with the 2.5 s margin again (1.5 s let granted RVs brake hard at
-# their line for foes still inside, and the vehicles behind them collided outside the junction).
-CONTROLLER_VERSION = 9
+# their line for foes still inside, and the vehicles behind them collided outside the junction). 10: each vehicle's
+# top speed in the reservation's bounds is its own (SUMO's speed factor, ``speed_bound="vehicle"``) instead of 1.25x the
+# limit for all (``"cap"``, versions up to 9).
+CONTROLLER_VERSION = 10
 
-__all__ = ["CONTROLLER_VERSION", "PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m",
+__all__ = ["CONTROLLER_VERSION", "SPEED_BOUNDS", "PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m",
            "euler_brake_speed"]
 
 
@@ -70,7 +73,11 @@ class PhaseControlConfig:
       stop_slack_m: metres added to the stopping distance (the line itself is ``stop_margin_m`` away).
       min_zone_m: the smallest control zone, metres.
       queue_zone_m: vehicles this close to the line add to their movement's pressure.
-      speed_factor_cap: vehicles are assumed to drive at most this times the approach's limit.
+      speed_bound: the top speed the reservation bounds each vehicle by: ``"vehicle"`` (default) its own, SUMO's
+        speed factor (``Snapshot.speed_factor``) times the faster of its approach's and exit's limits, which no driver
+        exceeds; ``"cap"`` ``speed_factor_cap`` times that limit for every vehicle (controller versions up to 9; a
+        driver above the cap breaks the bound). A snapshot without speed factors falls back to ``"cap"``.
+      speed_factor_cap: ``"cap"``'s factor; with either bound it sizes how far upstream foes are tracked.
       stop_margin_m: a held RV halts this far before the line.
       commit_timeout_s: a granted RV that has not crossed after this long asks again.
       always_go: every zone RV asks for a Go (no phase rule).
@@ -83,12 +90,17 @@ class PhaseControlConfig:
     stop_slack_m: float = 0.5
     min_zone_m: float = 30.0
     queue_zone_m: float = 100.0
+    speed_bound: str = "vehicle"
     speed_factor_cap: float = 1.25
     stop_margin_m: float = 1.0
     commit_timeout_s: float = 30.0
     always_go: bool = False
     phase: ph.PhaseParams = field(default_factory=ph.PhaseParams)
     reservation: rs.ReservationParams = field(default_factory=rs.ReservationParams)
+
+    def __post_init__(self) -> None:
+        if self.speed_bound not in SPEED_BOUNDS:
+            raise ValueError(f"unknown speed_bound {self.speed_bound!r}; choose from {', '.join(SPEED_BOUNDS)}")
 
 
 def zone_length_m(speed_limit, comfort_decel: float, min_zone_m: float):
@@ -130,7 +142,8 @@ class PhaseStep(NamedTuple):
     by the phase, ``cand`` the rows that decide this step (zone RVs before their line), ``stop_m`` stopping
     distance, ``zone`` the control zone of each row's approach, m; ``served_set`` ``(J, 8) bool`` the movements
     each junction's phase serves; ``leads`` ``(R,) bool`` False for a zone RV with another vehicle between it and its line
-    (None: all lead). ``agents``: the candidates a policy decides for (not yet granted, a movement the phase holds).
+    (None: all lead); ``vmax`` ``(R,) float32`` the top speed the reservation bounds each row by, m/s (None: the
+    cap's). ``agents``: the candidates a policy decides for (not yet granted, a movement the phase holds).
     """
 
     snap: Snapshot
@@ -157,6 +170,7 @@ class PhaseStep(NamedTuple):
     zone: np.ndarray
     served_set: np.ndarray
     leads: np.ndarray | None = None
+    vmax: np.ndarray | None = None
 
     @property
     def agents(self) -> np.ndarray:
@@ -214,6 +228,7 @@ class PhaseController:
         self.movement = movement
         self.movement_conflicts = np.stack([j.conflicts for j in layout.controlled]).astype(bool)  # (J, 8, 8)
         self.group_zone = zone_length_m(vmax, config.comfort_decel, config.min_zone_m)  # (J, G) by the faster side
+        self.limit = vmax.astype(np.float32)  # (J, G) the faster of approach and exit limits, m/s
         self.vmax = np.maximum(vmax * config.speed_factor_cap, 5.0).astype(np.float32)
         self.links = rs.LinkTables(*(jnp.asarray(a) for a in (length, foe, yields, span_from, span_to)))
         self._length_np, self._foe_np, self._span_from_np, self._span_to_np = length, foe, span_from, span_to
@@ -303,7 +318,14 @@ class PhaseController:
         stop_m = euler_stop_m(speed, decel, dt) + self.config.stop_slack_m
         self.decide_s += time.perf_counter() - t0
         return PhaseStep(snap, dt, appr, inner, present, out, near, rows, jn, grp, dist, speed, granted, move, wait,
-                         served, approaching, is_rv, cand, stop_m, pad, zone, served_set, leads)  # fmt: skip
+                         served, approaching, is_rv, cand, stop_m, pad, zone, served_set, leads,
+                         self._top_speed(snap, rows, jn, grp))  # fmt: skip
+
+    def _top_speed(self, snap: Snapshot, rows: np.ndarray, jn: np.ndarray, grp: np.ndarray) -> np.ndarray | None:
+        """``(R,) float32`` each row's own top speed through its junction, m/s (None: ``speed_bound="cap"``)."""
+        if self.config.speed_bound != "vehicle" or snap.speed_factor is None:
+            return None
+        return np.maximum(self.limit[jn, grp] * snap.speed_factor[rows], 5.0).astype(np.float32)
 
     def act(self, step: "PhaseStep", go: np.ndarray | None = None, *, halt: bool = True) -> Actions:
         """The step's actions: each candidate asks for a reservation, by the phase rule or by ``go``.
@@ -341,7 +363,7 @@ class PhaseController:
         at_stop = ids_in(snap.vid[rows], self._at_stop)  # (R,) slowed for an internal stop last step
         veh = rs.Vehicles(
             _pad(jn, pad, -1), _pad(grp, pad, -1), _pad(dist, pad, 1e6), _pad(speed, pad, 0.0),
-            _pad(self.vmax[jn, grp] if n_rows else np.zeros(0, np.float32), pad, 0.0),
+            _pad(step.vmax if step.vmax is not None else self.vmax[jn, grp], pad, 0.0),
             _pad(granted, pad, False), _pad(holdable, pad, False), _pad(np.ones(n_rows, bool), pad, False),
             _pad(at_stop, pad, False),
         )  # fmt: skip
@@ -577,7 +599,8 @@ class PhaseController:
         return int(vid) in self._granted
 
     def stats(self) -> dict:
-        return {**self.counts, "controlled_junctions": self.tables.n, "decide_s": round(self.decide_s, 3)}
+        return {**self.counts, "controlled_junctions": self.tables.n, "decide_s": round(self.decide_s, 3),
+                "controller_version": CONTROLLER_VERSION, "speed_bound": self.config.speed_bound}
 
 
 _HALTED = 0.5  # m/s: a granted RV slower than this at its line can still keep from entering (its Go is revoked)

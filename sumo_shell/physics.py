@@ -16,10 +16,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["PHYSICS", "Physics", "PhysicsError", "COLLISION_ARGS"]
+__all__ = ["PHYSICS", "Physics", "PhysicsError", "COLLISION_ARGS", "SPEED_BOUNDS"]
 
 PHYSICS = ("priority", "allgreen")
 COLLISION_ARGS = ("--collision.check-junctions", "true")
+# What the reservation assumes of each driver's top speed (``phase_control.PhaseControlConfig.speed_bound``):
+# its own (SUMO's speed factor times the limit), or one 1.25x cap for every driver.
+SPEED_BOUNDS = ("vehicle", "cap")
 
 
 class PhysicsError(ValueError):

@@ -37,6 +37,9 @@ class Snapshot(NamedTuple):
       is_rv: ``(V,) bool``.
       internal_lane: ``(V,) int32`` index into ``RoadNetwork.internal_lanes`` of a vehicle inside a
         junction, -1 on a segment (all -1 unless ``SessionConfig.lane_positions``).
+      speed_factor: ``(V,) float32`` SUMO's speed factor of each vehicle, read once when it is first
+        seen: it never drives faster than this times its lane's limit (its driver's top speed).
+        ``None`` where not read (hand-built snapshots).
     """
 
     time_s: float
@@ -49,6 +52,7 @@ class Snapshot(NamedTuple):
     waiting: np.ndarray
     is_rv: np.ndarray
     internal_lane: np.ndarray | None = None
+    speed_factor: np.ndarray | None = None
 
 
 class Collision(NamedTuple):
@@ -167,6 +171,8 @@ class SimState:
         self._rv_types = rv_types
         self._vid: dict[str, int] = {}
         self._vid_rv: list[bool] = []
+        self._factor: list[float] = []  # vid -> SUMO speed factor, read once when the vehicle is first seen
+        self._factor_arr = np.zeros(0, np.float32)
         self._names: list[str] = []  # vid -> SUMO id
         self._edge_index = dict(network.index)
         self._subscribed: set[str] = set()
@@ -221,6 +227,7 @@ class SimState:
                 self._names.append(v)
                 vtype = self.departed_type.pop(v, None) or veh.getTypeID(v)  # read once: the draw may have read it
                 self._vid_rv.append(vtype in self._rv_types)
+                self._factor.append(veh.getSpeedFactor(v))  # fixed for the trip (the RV draw's setType came first)
                 out[k] = i
         return out
 
@@ -265,7 +272,8 @@ class SimState:
             internal[inside] = [lanes.get(veh.getLaneID(ids[k]), -1) for k in inside.tolist()]
         waiting = self._accumulate_waiting(vid, speed)
         rv = self._rv_of(vid)
-        return Snapshot(self.time_s, vid, segment, lane_pos, pos[:, 0], pos[:, 1], speed, waiting, rv, internal)
+        return Snapshot(self.time_s, vid, segment, lane_pos, pos[:, 0], pos[:, 1], speed, waiting, rv, internal,
+                        self._factor_of(vid))
 
     def _reckoned_snapshot(self, ids: Sequence[str], vid: np.ndarray) -> Snapshot | None:
         """The ``reckoned`` reader: speed and position of every vehicle, the lane only where it may have changed.
@@ -348,7 +356,7 @@ class SimState:
         waiting = self._accumulate_waiting(vid, speed32)
         pos32 = pos.astype(np.float32)
         return Snapshot(now, vid, segment, lane_pos, pos32[:, 0], pos32[:, 1], speed32, waiting, self._rv_of(vid),
-                        internal)
+                        internal, self._factor_of(vid))
 
     def _describe_lane(self, lane: str) -> tuple[int, int, float]:
         """``(segment or -1, internal lane index or -1, room)`` of a lane: room is the shortest lane of a
@@ -371,6 +379,11 @@ class SimState:
         if self._rv_arr.size < len(self._vid_rv):
             self._rv_arr = np.asarray(self._vid_rv, dtype=bool)
         return self._rv_arr[vid]
+
+    def _factor_of(self, vid: np.ndarray) -> np.ndarray:
+        if self._factor_arr.size < len(self._factor):
+            self._factor_arr = np.asarray(self._factor, dtype=np.float32)
+        return self._factor_arr[vid]
 
     def _accumulate_waiting(self, vid: np.ndarray, speed: np.ndarray) -> np.ndarray:
         if self._wait.size < len(self._vid_rv):

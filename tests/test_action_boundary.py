@@ -190,6 +190,31 @@ def test_phase_controller__decides_from_arrays_alone(cross):
     assert a.speed[k] != RELEASE and 0.0 <= a.speed[k] <= np.sqrt(2 * 2.5 * (20.0 - 1.0)) + 1e-6  # on the braking curve to the line
 
 
+def test_phase_controller__bounds_each_driver_by_its_own_top_speed(cross):
+    """A human driver 100 / 120 m out on the crossing road at 13 m/s: whether the RV 15 m out gets its Go depends on
+    the driver's top speed (speed factor x limit), not on one 1.25x cap for all."""
+    from sumo_shell.phase_control import PhaseControlConfig, PhaseController
+
+    unet, layout, _ = cross
+
+    def granted(dist_hv: float, factor: float | None, bound: str = "vehicle") -> bool:
+        ctrl = PhaseController(unet, layout, config=PhaseControlConfig(speed_bound=bound))
+        seg = np.array([unet.index["W2C"], unet.index["N2C"]], np.int32)
+        pos = (np.asarray(unet.graph.length)[seg] - np.array([15.0, dist_hv])).astype(np.float32)
+        snap = Snapshot(10.0, np.arange(2, dtype=np.int32), seg, pos, np.zeros(2, np.float32), np.zeros(2, np.float32),
+                        np.array([8.0, 13.0], np.float32), np.zeros(2, np.float32), np.array([True, False]),
+                        np.full(2, -1, np.int32), None if factor is None else np.array([1.0, factor], np.float32))
+        routes = {0: [unet.index["W2C"], unet.index["C2E"]], 1: [unet.index["N2C"], unet.index["C2S"]]}
+        a = ctrl.on_step(snap, _FixedState(routes))
+        return 0 in a.mode_vid[a.mode == SPEED_MODE_RIGHT_OF_WAY].tolist()
+
+    assert not granted(100.0, None) and granted(100.0, 0.8) and granted(100.0, 1.0)  # the cap refuses: too pessimistic
+    assert granted(120.0, None) and not granted(120.0, 1.6)  # the cap grants, but a 1.6x driver could still clash
+    assert not granted(100.0, 0.8, "cap") and granted(120.0, 1.6, "cap")  # the old bound, kept as an option
+    with pytest.raises(ValueError, match="unknown speed_bound 'fast'"):
+        PhaseControlConfig(speed_bound="fast")
+
+
 def test_replay__the_same_controller_gives_the_same_actions_without_sumo(cross):
     from sumo_shell.loop import run_loop
     from sumo_shell.phase_control import PhaseController

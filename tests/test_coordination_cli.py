@@ -100,3 +100,20 @@ def test_coordination__notl_and_tl_replay_the_rl_demand_without_rvs(tmp_path):
     assert [(v, r, d) for v, _, r, d in trips["notl"]] == [(v, r, d) for v, _, r, d in trips["wang"]]
     types = {m: {t for _, t, _, _ in trips[m]} for m in trips}
     assert types["notl"] == {"hv"} and types["wang"] == {"hv", "rv"}
+
+
+def test_coordination__speed_bound_is_a_recorded_choice(tmp_path, capsys):
+    """``--speed-bound cap`` runs the reservation with one cap for every driver, recorded in each run."""
+    base = ["experiment", "coordination", "--methods", "phase", "--scenario", "evening", "--rates", "0.6", "--seeds", "1",
+            "--steps", "60"]  # fmt: skip
+    runs = {}
+    for bound in ("vehicle", "cap"):
+        out = tmp_path / bound
+        assert cli([*base, "--speed-bound", bound, "--out", str(out)]) == 0
+        (job,) = (out / "jobs").glob("*.json")
+        runs[bound] = json.loads(job.read_text())
+    assert {b: r["controller"]["speed_bound"] for b, r in runs.items()} == {"vehicle": "vehicle", "cap": "cap"}
+    assert runs["cap"]["controller"]["controller_version"] == 10
+    capsys.readouterr()
+    assert cli([*base, "--speed-bound", "fast", "--out", str(tmp_path / "x")]) == 2
+    assert "invalid choice: 'fast'" in capsys.readouterr().err

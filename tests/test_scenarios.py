@@ -135,11 +135,15 @@ def test_scenario__speed_factor_cut_is_written_and_bounds_every_driver(city, tmp
         VehicleTypes(speed_factor_max=2.5)
 
 
-def test_coordination_job_key__unchanged_without_a_speed_factor_cut():
+def test_coordination_job_key__unchanged_without_a_speed_factor_cut(monkeypatch):
     from experiments.coordination import CoordinationJob
+    from sumo_shell import phase_control
 
     job = CoordinationJob("n.net.xml", "evening", "phase", 0.6, 0)
-    assert job.key() == "evening_phase_r0.6_s0_1b37dedd"  # the key before the option existed
+    now = job.key()
+    monkeypatch.setattr(phase_control, "CONTROLLER_VERSION", 9)
+    assert job.key() == "evening_phase_r0.6_s0_1b37dedd"  # the key before the option existed (controller 9)
+    assert now != job.key()  # a new controller version is a new job
     assert CoordinationJob("n.net.xml", "evening", "phase", 0.6, 0, speed_factor_max=1.25).key() != job.key()
 
 

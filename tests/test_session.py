@@ -47,11 +47,13 @@ def test_session__snapshot_equals_getters(city_scenario, reader):
                 assert snap.lane_pos[k] == pytest.approx(veh.getLanePosition(v), abs=1e-3)
                 assert snap.is_rv[k] == (veh.getTypeID(v) == "rv")
                 lane = veh.getLaneID(v)
+                assert snap.speed_factor[k] == pytest.approx(veh.getSpeedFactor(v), rel=1e-6)
                 assert snap.internal_lane[k] == (net.internal_index[lane] if road not in net.index else -1)
                 # our waiting counter never memory-expires, SUMO's does after 100 s
                 assert snap.waiting[k] >= veh.getAccumulatedWaitingTime(v) - 1e-6
                 checked += 1
     assert checked > 100
+    assert np.unique(snap.speed_factor).size > 10  # drawn per driver, not one per type
 
 
 def _read_directly(veh, net, ids, lane_positions: bool):

@@ -140,11 +140,28 @@ def test_sweep_config__speed_factor_max_reaches_every_coordination_job(sweep_fil
                                 "coordination.scenarios=['routes:x.rou.xml']"])  # fmt: skip
 
 
-def test_coordination_sweep_job__keys_unchanged_without_a_speed_factor_cut(tmp_path):
-    """The keys of sweep jobs from before ``speed_factor_max`` existed (stored rows stay found)."""
+def test_coordination_sweep_job__keys_unchanged_without_a_speed_factor_cut(tmp_path, monkeypatch):
+    """The keys of sweep jobs from before ``speed_factor_max`` existed (stored rows stay found; phase's with its
+    controller version of then)."""
+    from sumo_shell import phase_control
+
+    monkeypatch.setattr(phase_control, "CONTROLLER_VERSION", 9)
     (tmp_path / "a.net.xml").write_text("<net/>")
     (tmp_path / "t.toml").write_text('[sweep]\nname = "t"\nstore = "out/t.sqlite"\n[coordination]\nnetworks = ["a.net.xml"]\n'
                                      'scenarios = ["evening"]\nrates = [0.6]\nmethods = ["tl", "phase"]\nseeds = [0]\n'
                                      'steps = 30\n')  # fmt: skip
     assert sorted(j.key() for j in expand(load_sweep(tmp_path / "t.toml"))) == ["474eb63c5c410622", "ae8348a78c8e30f3"]
 
+
+
+def test_sweep_config__speed_bound_reaches_the_jobs_that_read_it(sweep_file):
+    """``coordination.speed_bound = "cap"`` keys the reservation methods anew; the others keep their keys."""
+    methods = "coordination.methods=['tl', 'wang', 'phase', 'hybrid_rv', 'learned']"
+    cap = [j for j in expand(load_sweep(sweep_file, [methods, "coordination.speed_bound='cap'"])) if j.kind == "coordination"]
+    plain = [j for j in expand(load_sweep(sweep_file, [methods])) if j.kind == "coordination"]
+    bound = {j.key(): j.spec.speed_bound for j in cap}
+    assert {j.spec.method for j in cap if j.spec.speed_bound == "cap"} == {"phase", "hybrid_rv", "learned"}
+    assert {j.key() for j in plain if j.spec.method in ("tl", "wang")} <= set(bound)  # never read it: same jobs
+    assert not {j.key() for j in plain if j.spec.method == "phase"} & set(bound)
+    with pytest.raises(SweepConfigError, match="coordination.speed_bound must be one of vehicle, cap, got 'fast'"):
+        load_sweep(sweep_file, ["coordination.speed_bound='fast'"])

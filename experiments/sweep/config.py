@@ -117,6 +117,8 @@ class CoordinationGrid:
       physics: junction physics (``sumo_shell.physics.PHYSICS``), recorded in every job.
       speed_factor_max: generated demand: every driver's speed factor cut here (in [1, 2]), or
         None for SUMO's distribution (``sumo_shell.scenarios.VehicleTypes``).
+      speed_bound: the reservation's top speed of each driver (``sumo_shell.physics.SPEED_BOUNDS``):
+        ``vehicle`` (its own) or ``cap`` (1.25x the limit for all).
     """
 
     networks: tuple[str, ...] = ("default",)
@@ -130,13 +132,17 @@ class CoordinationGrid:
     physics: str = "priority"
     policy: str = ""
     speed_factor_max: float | None = None
+    speed_bound: str = "vehicle"
 
     def validate(self) -> None:
         from experiments.coordination import METHODS
-        from sumo_shell.physics import PHYSICS
+        from sumo_shell.physics import PHYSICS, SPEED_BOUNDS
 
         if self.physics not in PHYSICS:
             raise SweepConfigError(f"coordination.physics must be one of {', '.join(PHYSICS)}, got {self.physics!r}")
+        if self.speed_bound not in SPEED_BOUNDS:
+            raise SweepConfigError(f"coordination.speed_bound must be one of {', '.join(SPEED_BOUNDS)}, "
+                                   f"got {self.speed_bound!r}")
         from experiments.coordination import HYBRID_METHODS
         from experiments.hybrid import CALIBRATION_SEED
 
