@@ -507,7 +507,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed-bound", choices=SPEED_BOUNDS, default="vehicle",
                    help="the top speed the reservation assumes for each driver: vehicle (default: its own, SUMO's "
                         "speed factor times the limit, as a junction that knows every driver would) or cap (1.25x the "
-                        "limit for all, the controller before version 10); phase, hybrid, learned and resv_go")
+                        "limit for all, the controller before version 10); read by the reservation methods (phase, hybrid and "
+                        "their routed forms, hybrid_aimed, resv_go), learned, and hybrid_rv's calibration")
     p.add_argument("--keep-lights", default=None,
                    help="hybrid / hybrid_rv: comma list of candidate junction ids that keep their lights (the rest "
                         "RV-controlled), instead of the calibration's choice")
@@ -605,6 +606,7 @@ def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "rates": rates,
         "methods": methods, "physics": args.physics, "keep_lights": list(keep) if keep is not None else None,
         "seeds": args.seeds, "steps": steps, "demand_scale": scale, "checkpoint": checkpoint, "forecaster": fc,
+        "speed_bound": args.speed_bound, "speed_factor_max": args.speed_factor_max,
         "demand": asdict(demand) if demand else None,
         "controlled_junctions": [j.id for j in layout.controlled] if layout else [],
         "uncontrolled_junctions": dict(layout.uncontrolled) if layout else {},

@@ -3,9 +3,11 @@
 A :class:`UserDemand` names route files (``<vehicle>``, ``<trip>``, ``<flow>``,
 ``<route>``, ``<vType>``; plain or gzipped) and optional additional files,
 with a time window. :func:`check_demand` reads them once and refuses, with one
-line, what SUMO would silently drop or misread: a file that is not SUMO routes
-XML, edges the network lacks (the first few ids and how many), ``--rv-types``
-the files do not define, an empty window. :func:`demand_sumocfg` writes the
+line, what SUMO would silently drop or misread, or stop on once the run has begun: a
+file that is not SUMO routes XML, edges the network lacks (the first few ids and
+how many), departures out of order, a repeated vehicle / flow / vType / route
+id, a ``type=`` or ``route=`` no file defines, ``--rv-types`` the files do not
+define, an empty window. :func:`demand_sumocfg` writes the
 ``.sumocfg`` that runs them on a (possibly unsignalized) network.
 
 Which vehicles are RVs is an :class:`RvRule`, applied by the session as
@@ -151,9 +153,14 @@ _NAMESPACE = {"vehicle": "vehicle", "trip": "vehicle", "flow": "flow", "vType": 
               "vTypeDistribution": "vType", "route": "route", "routeDistribution": "route"}
 
 
-def _note_ids(file: str, tag: str, el, defined: dict, refs: dict) -> None:
-    """Records ``el``'s id in its SUMO namespace (a repeat is a DemandError) and the type / route it names."""
+def _note_ids(file: str, tag: str, el, defined: dict, refs: dict, *, in_vehicle: bool = False) -> None:
+    """Records ``el``'s id in its SUMO namespace (a repeat is a DemandError) and the type / route it names.
+
+    ``in_vehicle``: ``el`` sits inside a vehicle, trip or flow; SUMO ignores the id of such a route.
+    """
     namespace, vid = _NAMESPACE.get(tag), el.get("id")
+    if namespace == "route" and in_vehicle:
+        return
     if namespace is not None and vid is not None:
         seen = defined[namespace]
         if vid in seen:
@@ -194,9 +201,10 @@ def check_demand(demand: UserDemand, network: RoadNetwork) -> DemandCheck:
             raise DemandError(f"route file {f} is a folder, not a file" if p.is_dir() else f"route file not found: {f}")
         try:
             with open_xml(p) as fh:
-                root_tag, last = None, None
+                root_tag, last, open_vehicles = None, None, 0
                 for event, el in ET.iterparse(fh, events=("start", "end")):
                     if event == "start":
+                        open_vehicles += el.tag in ("vehicle", "trip", "flow")
                         if root_tag is None:
                             root_tag = el.tag
                             if root_tag not in ("routes", "additional"):
@@ -204,7 +212,8 @@ def check_demand(demand: UserDemand, network: RoadNetwork) -> DemandCheck:
                                                   "expected <routes> or <additional>)")  # fmt: skip
                         continue
                     tag = el.tag
-                    _note_ids(p.name, tag, el, defined, refs)
+                    open_vehicles -= tag in ("vehicle", "trip", "flow")
+                    _note_ids(p.name, tag, el, defined, refs, in_vehicle=open_vehicles > 0)
                     if tag == "vType":
                         types[el.get("id")] = el.get("vClass", "")
                     elif tag == "route":

@@ -154,13 +154,16 @@ class Approaches(NamedTuple):
 
     ``junction``/``direction`` ``(V,) int32`` (-1: none within reach or not on
     a road segment), ``dist_m`` ``(V,) float32`` to the entrance line,
-    ``wait_s`` ``(V,) float32`` seconds halted since it began approaching it.
+    ``wait_s`` ``(V,) float32`` seconds halted since it began approaching it,
+    ``limit_ahead`` ``(V,) float32`` the fastest speed limit of the segments from the vehicle's
+    to the junction's approach, both included, m/s (0 without a junction; None where not tracked).
     """
 
     junction: np.ndarray
     direction: np.ndarray
     dist_m: np.ndarray
     wait_s: np.ndarray
+    limit_ahead: np.ndarray | None = None
 
 
 class RouteLookahead:
@@ -184,6 +187,7 @@ class RouteLookahead:
     ) -> None:
         self.tables = tables
         self.length = np.asarray(network.graph.length, np.float32)
+        self.speed = np.asarray(network.graph.speed, np.float32)
         self.reach_m = reach_m
         self.through_internal = through_internal
         e = self._n_segments = int(self.length.size)
@@ -201,6 +205,7 @@ class RouteLookahead:
         self._j = np.full(size, -1, np.int32)
         self._d = np.full(size, -1, np.int32)
         self._extra = np.full(size, _FAR, np.float32)  # metres from the segment's end to the line
+        self._limit = np.zeros(size, np.float32)  # fastest limit from the segment to the approach, m/s
         self._key = np.full(size, -1, np.int32)  # junction * 8 + direction being approached
         self._wait = np.zeros(size, np.float32)
         self._dist = np.full(size, _FAR, np.float32)  # last distance to the line
@@ -216,6 +221,7 @@ class RouteLookahead:
         self._j = np.pad(self._j, (0, extra), constant_values=-1)
         self._d = np.pad(self._d, (0, extra), constant_values=-1)
         self._extra = np.pad(self._extra, (0, extra), constant_values=_FAR)
+        self._limit = np.pad(self._limit, (0, extra))
         self._key = np.pad(self._key, (0, extra), constant_values=-1)
         self._wait = np.pad(self._wait, (0, extra))
         self._dist = np.pad(self._dist, (0, extra), constant_values=_FAR)
@@ -225,12 +231,13 @@ class RouteLookahead:
         self._pool.grow(self._seg.size)
 
     def _route_tables(self, routes: list[list[int]]):
-        """The tables of several routes at once, laid end to end: ``(sizes (R,), seg, j, d, extra)``, each
-        table column ``(sum sizes,)``.
+        """The tables of several routes at once, laid end to end: ``(sizes (R,), seg, j, d, extra, limit)``,
+        each table column ``(sum sizes,)``.
 
         A position's line is that of the first junction movement at or after it on its route; the
-        metres are the segments and junction crossings driven to reach it. A segment not in the
-        network (-1) ends the look-ahead, as the route's end does; farther than ``reach_m``: none.
+        metres are the segments and junction crossings driven to reach it, ``limit`` the fastest speed
+        limit of the segments from the position to that movement's approach (both included). A segment
+        not in the network (-1) ends the look-ahead, as the route's end does; farther than ``reach_m``: none.
         """
         sizes = np.fromiter(map(len, routes), np.int64, count=len(routes))
         r = np.fromiter(chain.from_iterable(routes), np.int64, count=int(sizes.sum()))
@@ -238,8 +245,9 @@ class RouteLookahead:
         nj = np.full(n, -1, np.int32)
         nd = np.full(n, -1, np.int32)
         extra = np.full(n, _FAR, np.float32)
+        limit = np.zeros(n, np.float32)
         if n == 0:
-            return sizes, r.astype(np.int32), nj, nd, extra
+            return sizes, r.astype(np.int32), nj, nd, extra, limit
         nxt = np.append(r[1:], -1)  # the segment after each position, -1 past its route's end
         nxt[np.cumsum(sizes)[sizes > 0] - 1] = -1
         ends = nxt < 0  # nothing known beyond
@@ -254,12 +262,18 @@ class RouteLookahead:
         # which positions are within reach, from a float64 estimate (a suffix sum; off by float rounding only)
         after = np.append(np.cumsum((step_len.astype(np.float64) + step_in)[::-1])[::-1], 0.0)
         near = is_move[k] & (after[at] - after[k] <= self.reach_m * (1.0 + 1e-4) + 1e-3)
+        # the fastest limit from each position to its reset, a suffix max within each run of positions sharing k:
+        # offsets that grow as k falls keep every later run's values below this one's
+        run_off = (n - k).astype(np.float64) * _LIMIT_SPAN
+        own = np.where(r >= 0, self.speed[np.maximum(r, 0)], 0.0).astype(np.float64)
+        ahead_max = np.maximum.accumulate((own + run_off)[::-1])[::-1] - run_off
         metres = _walk_metres(k[near], k[near] - at[near], step_len, step_in)
         within = metres <= self.reach_m
         keep = np.flatnonzero(near)[within]
         hit = move[k[keep]]
         nj[keep], nd[keep], extra[keep] = self._move_j[hit], self._move_d[hit], metres[within]
-        return sizes, r.astype(np.int32), nj, nd, extra
+        limit[keep] = ahead_max[keep]
+        return sizes, r.astype(np.int32), nj, nd, extra, limit
 
     def _advance(self, state: StateView, vid: np.ndarray, seg: np.ndarray, version: np.ndarray) -> None:
         """Places vehicles ``vid`` that moved onto segment ``seg`` (or were rerouted) on their routes.
@@ -289,9 +303,9 @@ class RouteLookahead:
         self._seg[vid] = seg
         v, at = vid[found], off[found] + pos[found]
         self._ptr[v] = pos[found]
-        self._j[v], self._d[v], self._extra[v] = pool.j[at], pool.d[at], pool.extra[at]
+        self._j[v], self._d[v], self._extra[v], self._limit[v] = pool.j[at], pool.d[at], pool.extra[at], pool.limit[at]
         lost = vid[~found]
-        self._j[lost], self._d[lost], self._extra[lost] = -1, -1, _FAR
+        self._j[lost], self._d[lost], self._extra[lost], self._limit[lost] = -1, -1, _FAR, 0.0
 
     def update(self, state: StateView, snap: Snapshot) -> Approaches:
         """Advances every vehicle's route position to this snapshot; needs ``snap.lane_pos``."""
@@ -323,7 +337,8 @@ class RouteLookahead:
         halted = (j >= 0) & (snap.speed < WAITING_SPEED)
         self._wait[vid[halted]] += state.step_length_s
         wait = np.where(j >= 0, self._wait[vid], 0.0).astype(np.float32)
-        return Approaches(j, d, dist, wait)
+        limit = np.where(j >= 0, self._limit[vid], 0.0).astype(np.float32)
+        return Approaches(j, d, dist, wait, limit)
 
     def forget_absent(self, present: np.ndarray | set[int]) -> None:
         """Drops the pooled routes of vehicles not in ``present`` (vehicle indices: they left the network)."""
@@ -331,6 +346,9 @@ class RouteLookahead:
         held = self._pool.off >= 0
         held[vids[vids < held.size]] = False
         self._pool.drop(np.flatnonzero(held))
+
+
+_LIMIT_SPAN = 1.0e4  # m/s: above any speed limit (the suffix max's offset between runs)
 
 
 def _walk_metres(head: np.ndarray, depth: np.ndarray, step_len: np.ndarray, step_in: np.ndarray) -> np.ndarray:
@@ -365,9 +383,9 @@ def _lookup(sorted_codes: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np
 
 class _RoutePool:
     """Route tables of many vehicles in flat arrays: vehicle ``v``'s positions are ``[off[v], off[v] + n[v])``
-    of ``seg`` (segment), ``j`` / ``d`` (next junction and movement, -1: none within reach) and ``extra``
-    (metres from the position's end to that line). Dropped routes leave holes, squeezed out once they
-    outnumber the held positions."""
+    of ``seg`` (segment), ``j`` / ``d`` (next junction and movement, -1: none within reach), ``extra``
+    (metres from the position's end to that line) and ``limit`` (the fastest limit on the way there, m/s).
+    Dropped routes leave holes, squeezed out once they outnumber the held positions."""
 
     squeeze_above = 65536  # positions written before holes are squeezed out
 
@@ -378,6 +396,7 @@ class _RoutePool:
         self.j = np.zeros(capacity, np.int32)
         self.d = np.zeros(capacity, np.int32)
         self.extra = np.zeros(capacity, np.float32)
+        self.limit = np.zeros(capacity, np.float32)
         self.used = 0  # positions written (held or dropped)
         self.held = 0  # positions of held routes
 
@@ -387,15 +406,16 @@ class _RoutePool:
             self.n = np.pad(self.n, (0, vehicles - self.n.size))
 
     def put(self, vids: np.ndarray, sizes: np.ndarray, seg: np.ndarray, j: np.ndarray, d: np.ndarray,
-            extra: np.ndarray) -> None:
+            extra: np.ndarray, limit: np.ndarray) -> None:
         """Holds the route tables of ``vids`` (distinct; replacing those they held), laid end to end in
-        ``seg`` / ``j`` / ``d`` / ``extra`` with ``sizes`` positions each."""
+        ``seg`` / ``j`` / ``d`` / ``extra`` / ``limit`` with ``sizes`` positions each."""
         k = seg.size
         if self.used + k > self.seg.size:
             self._resize(max(2 * self.seg.size, self.used + k))
         self.held -= int(self.n[vids].sum())  # 0 where none was held
         a = self.used
         self.seg[a : a + k], self.j[a : a + k], self.d[a : a + k], self.extra[a : a + k] = seg, j, d, extra
+        self.limit[a : a + k] = limit
         self.off[vids] = a + np.concatenate([[0], np.cumsum(sizes)[:-1]])
         self.n[vids] = sizes
         self.used += k
@@ -410,7 +430,7 @@ class _RoutePool:
             self._squeeze()
 
     def _resize(self, capacity: int) -> None:
-        for name in ("seg", "j", "d", "extra"):
+        for name in ("seg", "j", "d", "extra", "limit"):
             old = getattr(self, name)
             new = np.zeros(capacity, old.dtype)
             new[: self.used] = old[: self.used]
@@ -421,7 +441,7 @@ class _RoutePool:
         n = self.n[live]
         new_off = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64) if live.size else np.zeros(0, np.int64)
         src = np.repeat(self.off[live] - new_off, n) + np.arange(int(n.sum()))
-        for name in ("seg", "j", "d", "extra"):
+        for name in ("seg", "j", "d", "extra", "limit"):
             arr = getattr(self, name)
             arr[: src.size] = arr[src]  # the gather copies before the write
         self.off[live] = new_off

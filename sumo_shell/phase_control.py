@@ -74,8 +74,8 @@ class PhaseControlConfig:
       min_zone_m: the smallest control zone, metres.
       queue_zone_m: vehicles this close to the line add to their movement's pressure.
       speed_bound: the top speed the reservation bounds each vehicle by: ``"vehicle"`` (default) its own, SUMO's
-        speed factor (``Snapshot.speed_factor``) times the faster of its approach's and exit's limits, which no driver
-        exceeds; ``"cap"`` ``speed_factor_cap`` times that limit for every vehicle (controller versions up to 9; a
+        speed factor (``Snapshot.speed_factor``) times the fastest limit on its way (the approach's, the exit's, and
+        those of the segments between a vehicle upstream and the approach), which no driver exceeds; ``"cap"`` ``speed_factor_cap`` times that limit for every vehicle (controller versions up to 9; a
         driver above the cap breaks the bound). A snapshot without speed factors falls back to ``"cap"``.
       speed_factor_cap: ``"cap"``'s factor; with either bound it sizes how far upstream foes are tracked.
       stop_margin_m: a held RV halts this far before the line.
@@ -319,13 +319,22 @@ class PhaseController:
         self.decide_s += time.perf_counter() - t0
         return PhaseStep(snap, dt, appr, inner, present, out, near, rows, jn, grp, dist, speed, granted, move, wait,
                          served, approaching, is_rv, cand, stop_m, pad, zone, served_set, leads,
-                         self._top_speed(snap, rows, jn, grp))  # fmt: skip
+                         self._top_speed(snap, appr, near, rows, jn, grp))  # fmt: skip
 
-    def _top_speed(self, snap: Snapshot, rows: np.ndarray, jn: np.ndarray, grp: np.ndarray) -> np.ndarray | None:
-        """``(R,) float32`` each row's own top speed through its junction, m/s (None: ``speed_bound="cap"``)."""
+    def _top_speed(self, snap: Snapshot, appr, near: np.ndarray, rows: np.ndarray, jn: np.ndarray,
+                   grp: np.ndarray) -> np.ndarray | None:
+        """``(R,) float32`` each row's own top speed until it has crossed, m/s (None: ``speed_bound="cap"``).
+
+        Its speed factor times the fastest limit it can meet: the approach's and exit's, and for a vehicle
+        still upstream every segment between it and the approach (a faster road before a slow approach).
+        """
         if self.config.speed_bound != "vehicle" or snap.speed_factor is None:
             return None
-        return np.maximum(self.limit[jn, grp] * snap.speed_factor[rows], 5.0).astype(np.float32)
+        limit = self.limit[jn, grp]
+        if appr.limit_ahead is not None and near.size:
+            limit = limit.copy()
+            limit[: near.size] = np.maximum(limit[: near.size], appr.limit_ahead[near])
+        return np.maximum(limit * snap.speed_factor[rows], 5.0).astype(np.float32)
 
     def act(self, step: "PhaseStep", go: np.ndarray | None = None, *, halt: bool = True) -> Actions:
         """The step's actions: each candidate asks for a reservation, by the phase rule or by ``go``.

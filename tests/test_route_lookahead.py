@@ -18,20 +18,21 @@ def _reference_table(look: RouteLookahead, route: list[int]):
     controllers' decisions depend on every rounding, so the batched tables must equal these bit for bit."""
     tables, length = look.tables, look.length
     n = len(route)
-    nj, nd, extra = [-1] * n, [-1] * n, [float(_FAR)] * n
-    j, d, metres = -1, -1, np.float32(np.inf)
+    nj, nd, extra, limit = [-1] * n, [-1] * n, [float(_FAR)] * n, [0.0] * n
+    j, d, metres, fastest = -1, -1, np.float32(np.inf), 0.0
     for i in range(n - 1, -1, -1):
         nxt = route[i + 1] if i + 1 < n else -1
         hit = tables.pair_move.get((route[i], nxt)) if nxt >= 0 else None
         if hit is not None:
-            j, d, metres = hit[0], hit[1], np.float32(0.0)
+            j, d, metres, fastest = hit[0], hit[1], np.float32(0.0), 0.0
         elif nxt >= 0:
             metres = np.float32(np.float32(metres + length[nxt]) + np.float32(tables.crossing_m.get((route[i], nxt), 0.0)))
         else:
             j, d, metres = -1, -1, np.float32(np.inf)
+        fastest = max(fastest, float(look.speed[route[i]]) if route[i] >= 0 else 0.0)  # this segment to the approach
         if metres <= look.reach_m:
-            nj[i], nd[i], extra[i] = j, d, metres
-    return np.array(nj), np.array(nd), np.array(extra, np.float32)
+            nj[i], nd[i], extra[i], limit[i] = j, d, metres, fastest
+    return np.array(nj), np.array(nd), np.array(extra, np.float32), np.array(limit, np.float32)
 
 
 def _walks(net, rng, count: int, max_len: int) -> list[list[int]]:
@@ -72,20 +73,26 @@ def test_route_tables__match_the_per_position_reference(which, reach_m, request)
     look = RouteLookahead(junction_tables(layout, net), net, reach_m=reach_m)
     rng = np.random.default_rng(7)
     routes = _walks(net, rng, 300, 40)
-    sizes, seg, nj, nd, extra = look._route_tables(routes)
+    sizes, seg, nj, nd, extra, limit = look._route_tables(routes)
     assert seg.size == sum(map(len, routes)) and sizes.tolist() == [len(r) for r in routes]
     at = 0
     moves = 0
     for route in routes:
         k = len(route)
-        rj, rd, rx = _reference_table(look, route)
+        rj, rd, rx, rl = _reference_table(look, route)
         np.testing.assert_array_equal(seg[at : at + k], route)
         np.testing.assert_array_equal(nj[at : at + k], rj)
         np.testing.assert_array_equal(nd[at : at + k], rd)
         np.testing.assert_array_equal(extra[at : at + k], rx.astype(np.float32))  # bit for bit
+        np.testing.assert_array_equal(limit[at : at + k], rl)
         moves += int((rj >= 0).sum())
         at += k
     assert moves > 50  # the walks do pass controlled junctions
+    ahead = nj >= 0
+    own = np.where(seg >= 0, look.speed[np.maximum(seg, 0)], 0.0)  # an unknown segment (-1) has no limit
+    assert (limit[ahead] >= own[ahead]).all() and (limit[~ahead] == 0).all()
+    if which == "colorado":  # limits vary there: some vehicles meet a faster road before their approach
+        assert (limit[ahead] > own[ahead]).any()
 
 
 def test_route_pool__keeps_every_held_route_through_drops_and_squeezes():
@@ -99,7 +106,7 @@ def test_route_pool__keeps_every_held_route_through_drops_and_squeezes():
         vids = rng.choice(200, size=int(rng.integers(1, 6)), replace=False)
         sizes = rng.integers(0, 12, vids.size)
         seg = rng.integers(0, 1000, int(sizes.sum())).astype(np.int32)
-        pool.put(vids, sizes, seg, seg + 1, seg + 2, seg.astype(np.float32) / 2)
+        pool.put(vids, sizes, seg, seg + 1, seg + 2, seg.astype(np.float32) / 2, seg.astype(np.float32) / 4)
         for v, part in zip(vids.tolist(), np.split(seg, np.cumsum(sizes)[:-1])):
             held[v] = part
         gone = [v for v in held if rng.random() < 0.3]
@@ -114,6 +121,7 @@ def test_route_pool__keeps_every_held_route_through_drops_and_squeezes():
             np.testing.assert_array_equal(pool.seg[got], part)
             np.testing.assert_array_equal(pool.j[got], part + 1)
             np.testing.assert_array_equal(pool.extra[got], part.astype(np.float32) / 2)
+            np.testing.assert_array_equal(pool.limit[got], part.astype(np.float32) / 4)
     assert squeezed  # holes were squeezed out, and every held route survived it
 
 

@@ -62,9 +62,11 @@ def test_check_demand_takes_named_routes_sumo_types_and_a_flow_named_like_a_vehi
     f = tmp_path / "ok.rou.xml"
     f.write_text('<routes>\n  <route id="r1" edges="-1005 -848"/>\n'
                  '  <vehicle id="a" depart="0" route="r1" type="DEFAULT_VEHTYPE"/>\n'
-                 '  <flow id="a" begin="1" end="5" number="2" route="r1"/>\n</routes>\n')  # fmt: skip
-    c = check_demand(UserDemand((str(f),)), net)
-    assert (c.vehicles, c.flows) == (1, 1)
+                 '  <flow id="a" begin="1" end="5" number="2" route="r1"/>\n'
+                 '  <vehicle id="b" depart="6"><route id="r1" edges="-1005 -848"/></vehicle>\n'
+                 '  <vehicle id="c" depart="7"><route id="r1" edges="-1005 -848"/></vehicle>\n</routes>\n')  # fmt: skip
+    c = check_demand(UserDemand((str(f),)), net)  # SUMO ignores the ids of routes inside a vehicle
+    assert (c.vehicles, c.flows) == (3, 1)
 
 
 @pytest.mark.parametrize("case, needle", [
