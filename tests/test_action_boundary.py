@@ -213,6 +213,19 @@ def test_phase_controller__bounds_each_driver_by_its_own_top_speed(cross):
     assert not granted(100.0, 0.8, "cap") and granted(120.0, 1.6, "cap")  # the old bound, kept as an option
     with pytest.raises(ValueError, match="unknown speed_bound 'fast'"):
         PhaseControlConfig(speed_bound="fast")
+    # a driver still upstream is bounded by the fastest limit between it and its approach, if that is faster
+    from sumo_shell.junction_state import Approaches
+
+    ctrl = PhaseController(unet, layout)
+    jn, grp = np.zeros(2, np.int32), np.zeros(2, np.int32)
+    base = float(ctrl.limit[0, 0])
+    appr = Approaches(jn, grp, np.array([50.0, 80.0], np.float32), np.zeros(2, np.float32),
+                      np.array([base, base + 10.0], np.float32))
+    snap = Snapshot(0.0, np.arange(2, dtype=np.int32), np.zeros(2, np.int32), np.zeros(2, np.float32),
+                    np.zeros(2, np.float32), np.zeros(2, np.float32), np.zeros(2, np.float32), np.zeros(2, np.float32),
+                    np.zeros(2, bool), np.full(2, -1, np.int32), np.array([1.0, 1.2], np.float32))
+    top = ctrl._top_speed(snap, appr, np.arange(2), np.arange(2), jn, grp)
+    np.testing.assert_allclose(top, [max(base, 5.0), (base + 10.0) * 1.2], rtol=1e-6)
 
 
 def test_replay__the_same_controller_gives_the_same_actions_without_sumo(cross):
