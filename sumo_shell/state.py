@@ -149,6 +149,11 @@ class RouteBook:
             self._routes.pop(v, None)
 
 
+def _per_vehicle(column: np.ndarray, values: list) -> np.ndarray:
+    """``column`` (indexed by vid, values read once per vehicle), rebuilt from ``values`` once vehicles were added."""
+    return column if column.size >= len(values) else np.asarray(values, dtype=column.dtype)
+
+
 class SimState:
     """The state-reading half of a started session (``StateView``); built by ``SumoSession.start``.
 
@@ -376,13 +381,11 @@ class SimState:
         return self._edge_index.get(edge, -1), -1, float(self._edge_room[edge])
 
     def _rv_of(self, vid: np.ndarray) -> np.ndarray:
-        if self._rv_arr.size < len(self._vid_rv):
-            self._rv_arr = np.asarray(self._vid_rv, dtype=bool)
+        self._rv_arr = _per_vehicle(self._rv_arr, self._vid_rv)
         return self._rv_arr[vid]
 
     def _factor_of(self, vid: np.ndarray) -> np.ndarray:
-        if self._factor_arr.size < len(self._factor):
-            self._factor_arr = np.asarray(self._factor, dtype=np.float32)
+        self._factor_arr = _per_vehicle(self._factor_arr, self._factor)
         return self._factor_arr[vid]
 
     def _accumulate_waiting(self, vid: np.ndarray, speed: np.ndarray) -> np.ndarray:
