@@ -55,8 +55,11 @@ from sumo_shell.state import Snapshot, StateView
 # at its line loses its Go when a foe clashes. 9: 8 with the 2.5 s margin again (1.5 s let granted RVs brake hard at
 # their line for foes still inside, and the vehicles behind them collided outside the junction). 10: each vehicle's
 # top speed in the reservation's bounds is its own (SUMO's speed factor, ``speed_bound="vehicle"``) instead of 1.25x the
-# limit for all (``"cap"``, versions up to 9).
-CONTROLLER_VERSION = 10
+# limit for all (``"cap"``, versions up to 9). 11: an ungranted RV halted right at its line (closer than the stop slack,
+# e.g. on a 0.2 m approach edge of a joined OSM cluster, where SUMO's own yielding stopped it) is held there; up to 10 it
+# counted as unable to stop, got no command, and SUMO's right-of-way let it in (an RV-HV pair inside, Colorado Springs);
+# and an approaching RV's distance is at least 1 cm, so one halted at its line is not read as halted inside (no Go ever).
+CONTROLLER_VERSION = 11
 
 __all__ = ["CONTROLLER_VERSION", "SPEED_BOUNDS", "PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m",
            "euler_brake_speed"]
@@ -275,7 +278,10 @@ class PhaseController:
         rows = np.concatenate([near, inner.row]).astype(np.int64)
         jn = np.concatenate([appr.junction[near], inner.junction]).astype(np.int32)
         grp = np.concatenate([appr.direction[near], inner.direction]).astype(np.int32)
-        dist = np.concatenate([appr.dist_m[near], -np.maximum(inner.progress_m, 0.01)]).astype(np.float32)
+        # an RV at its line is still before it: at 0 m the reservation would read it as inside (and, halted there, as
+        # never clearing), so an RV that SUMO's own yielding halted at its line could never get a Go (version 11)
+        at_line = np.where(snap.is_rv[near], np.maximum(appr.dist_m[near], _AT_LINE_M), appr.dist_m[near])
+        dist = np.concatenate([at_line, -np.maximum(inner.progress_m, 0.01)]).astype(np.float32)
         speed = snap.speed[rows].astype(np.float32)
         vids = snap.vid[rows]
         granted = ids_in(vids, self._granted)
@@ -316,6 +322,7 @@ class PhaseController:
         held_now = ids_in(vids, self._held)
         decel = np.where(held_now, self.config.max_decel, self.config.hold_decel)
         stop_m = euler_stop_m(speed, decel, dt) + self.config.stop_slack_m
+        stop_m = np.where(speed < _HALTED, 0.0, stop_m).astype(np.float32)  # a halted RV stops where it is, at its line too
         self.decide_s += time.perf_counter() - t0
         return PhaseStep(snap, dt, appr, inner, present, out, near, rows, jn, grp, dist, speed, granted, move, wait,
                          served, approaching, is_rv, cand, stop_m, pad, zone, served_set, leads,
@@ -612,6 +619,7 @@ class PhaseController:
                 "controller_version": CONTROLLER_VERSION, "speed_bound": self.config.speed_bound}
 
 
+_AT_LINE_M = 0.01  # m: the least distance to its line of an approaching RV (inside vehicles count from -0.01)
 _HALTED = 0.5  # m/s: a granted RV slower than this at its line can still keep from entering (its Go is revoked)
 _WAIT_MARGIN_S = 1.0  # s: an RV leaving an internal stop clears before an approaching foe arrives, this far apart
 _READY_M = 8.0  # m: a human driver this close to its line ...

@@ -292,3 +292,29 @@ def test_session_apply__sends_a_speed_command_only_when_it_changes(cross, monkey
             snap = s.snapshot()
         assert [int(v) for v in snap.vid[:2]] == [a, b]  # the same indices as before, held RELEASE and 3.0 there
         assert apply([a, b], [RELEASE, 3.0]) == [(s.sumo_id(a), RELEASE), (s.sumo_id(b), 3.0)]
+
+
+def test_phase_controller__holds_an_rv_halted_right_at_its_line_that_it_refuses(cross):
+    """An RV halted at its line (closer than the stop slack: SUMO's own yielding stopped it there, on a 0.2 m approach
+    edge of a joined cluster on Colorado Springs) is held while a crossing driver is near. Up to controller version 10
+    it counted as unable to stop, got no command, and SUMO's right-of-way let it in."""
+    from sumo_shell.phase_control import PhaseController
+
+    unet, layout, _ = cross
+
+    def act(hv_dist_m: float | None):
+        ctrl = PhaseController(unet, layout)
+        n = 1 if hv_dist_m is None else 2
+        seg = np.array([unet.index["W2C"], unet.index["N2C"]][:n], np.int32)
+        pos = (np.asarray(unet.graph.length)[seg] - np.array([0.0, hv_dist_m or 0.0])[:n]).astype(np.float32)
+        snap = Snapshot(10.0, np.arange(n, dtype=np.int32), seg, pos, np.zeros(n, np.float32), np.zeros(n, np.float32),
+                        np.array([0.0, 13.0][:n], np.float32), np.zeros(n, np.float32), np.array([True, False][:n]),
+                        np.full(n, -1, np.int32), np.ones(n, np.float32))  # fmt: skip
+        routes = {0: [unet.index["W2C"], unet.index["C2E"]], 1: [unet.index["N2C"], unet.index["C2S"]]}
+        return ctrl.on_step(snap, _FixedState(routes))
+
+    near = act(12.0)  # the driver is at the junction within a second
+    assert 0 not in near.mode_vid[near.mode == SPEED_MODE_RIGHT_OF_WAY].tolist()
+    assert near.speed_vid.tolist() == [0] and near.speed.tolist() == [0.0]  # held where it stands
+    far = act(None)  # nobody near: the same RV is a candidate and gets its Go
+    assert 0 in far.mode_vid[far.mode == SPEED_MODE_RIGHT_OF_WAY].tolist()

@@ -113,7 +113,53 @@ def test_coordination__speed_bound_is_a_recorded_choice(tmp_path, capsys):
         (job,) = (out / "jobs").glob("*.json")
         runs[bound] = json.loads(job.read_text())
     assert {b: r["controller"]["speed_bound"] for b, r in runs.items()} == {"vehicle": "vehicle", "cap": "cap"}
-    assert runs["cap"]["controller"]["controller_version"] == 10
+    assert runs["cap"]["controller"]["controller_version"] == 11
     capsys.readouterr()
     assert cli([*base, "--speed-bound", "fast", "--out", str(tmp_path / "x")]) == 2
     assert "invalid choice: 'fast'" in capsys.readouterr().err
+
+
+def test_rv_controlled_delay_share__is_the_delay_at_the_runs_controlled_junctions_over_all_waiting():
+    from experiments.coordination import rv_controlled_delay_share
+
+    r = {"avg_waiting_s": 10.0, "vehicles": 20, "rv_controlled": ["a", "c"],
+         "controller": {"junction_delay_s": {"a": 30.0, "b": 100.0, "c": 10.0}}}  # fmt: skip
+    assert rv_controlled_delay_share(r) == 0.2  # (30 + 10) / (10 s x 20 vehicles)
+    assert rv_controlled_delay_share({**r, "rv_controlled": []}) == 0.0  # no control: nothing to feed
+    assert rv_controlled_delay_share({**r, "controller": {}}) is None  # not measured
+    assert rv_controlled_delay_share({**r, "vehicles": 0}) is None  # nobody waited
+
+
+@pytest.mark.slow
+def test_coordination__junction_delay_measures_every_candidate_and_changes_no_number(tmp_path, capsys):
+    """``--junction-delay`` adds the per-junction delay of every candidate and the share at the RV-controlled ones."""
+    from sumo_shell.default_net import default_network
+    from sumo_shell.junctions import load_junctions
+
+    base = ["experiment", "coordination", "--methods", "rv,phase", "--scenario", "evening", "--rates", "0.6",
+            "--seeds", "1", "--steps", "200"]  # fmt: skip
+    runs = {}
+    for flag in ((), ("--junction-delay",)):
+        out = tmp_path / ("on" if flag else "off")
+        assert cli([*base, *flag, "--out", str(out)]) == 0
+        for f in (out / "jobs").glob("*.json"):
+            r = json.loads(f.read_text())
+            runs[(bool(flag), r["method"])] = (f.name, r)
+    assert "share of the waiting at RV-controlled junctions" in capsys.readouterr().err
+    candidates = {j.id for j in load_junctions(default_network()).controlled}
+    for m in ("rv", "phase"):
+        (name_off, off), (name_on, on) = runs[(False, m)], runs[(True, m)]
+        assert name_on != name_off and "junction_delay_s" not in off["controller"]  # keyed apart; off: not measured
+        assert on["avg_waiting_s"] == off["avg_waiting_s"] and on["arrived"] == off["arrived"]  # an observer only
+        delay = on["controller"]["junction_delay_s"]
+        assert set(delay) == candidates
+        # a halted vehicle counts for one junction at most (its next one, or the one it is inside)
+        assert 0 < sum(delay.values()) <= on["avg_waiting_s"] * on["vehicles"] + 1e-6
+    summary = json.loads((tmp_path / "on" / "summary.json").read_text())
+    share = {c["method"]: c["rv_controlled_delay_share"] for c in summary["cells"]}
+    phase = runs[(True, "phase")][1]
+    expect = sum(phase["controller"]["junction_delay_s"][j] for j in phase["rv_controlled"]) / (
+        phase["avg_waiting_s"] * phase["vehicles"])
+    assert share["rv"] == 0.0 and share["phase"] == pytest.approx(expect, abs=1e-4) and 0 < share["phase"] < 1
+    off = json.loads((tmp_path / "off" / "summary.json").read_text())
+    assert {c["rv_controlled_delay_share"] for c in off["cells"]} == {None}
