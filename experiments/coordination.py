@@ -87,6 +87,7 @@ class CoordinationJob:
     demand: UserDemand | None = None  # a user's demand instead of the generated scenario (``scenario`` is its label)
     speed_factor_max: float | None = None  # generated demand: drivers' speed factors cut here (None: SUMO's default)
     speed_bound: str = "vehicle"  # the reservation's top speed of each driver (PhaseControlConfig.speed_bound)
+    junction_delay: bool = False  # also measure every candidate junction's delay (sumo_shell.junction_delay)
 
     def key(self) -> str:
         spec = spec_fields(self)  # physics always: runs from before it lacked the junction collision check
@@ -230,6 +231,8 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
     if probe_delay:
         probe_layout = layout if layout is not None else load_junctions(base.path)
         controllers.append(JunctionDelay(net, probe_layout))
+    elif job.junction_delay:  # every candidate, lit, controlled or not: where the waiting stands
+        controllers.append(JunctionDelay(net, load_junctions(base.path)))
     log = CollisionLog(candidates)
     n = net.n_segments
     tracker = ShortageTracker(n, job.rv_rate)  # the shortage index against the job's RV rate, every method alike
@@ -299,9 +302,25 @@ def _run_row(r: dict) -> dict:
     row["si_vehicle_weighted"] = (r.get("shortage") or {}).get("vehicle_weighted")  # None before it was measured
     row["rv_head_share"] = (r.get("controller") or {}).get("rv_head_share")
     row["rv_controlled_collisions"] = (pairs.get("inside_rv_controlled") or {}).get("total", 0)
+    row["rv_controlled_delay_share"] = rv_controlled_delay_share(r)
     for k in COLLISION_FIELDS:
         row[f"coll_{k}"] = pairs.get(k, 0)
     return row
+
+
+def rv_controlled_delay_share(result: dict) -> float | None:
+    """Share of the run's waiting (vehicle-seconds below 0.1 m/s) that stands at its RV-controlled junctions.
+
+    The delay of each junction is ``sumo_shell.junction_delay``'s (halted within 150 m of its entrance along the
+    route, or inside it); the waiting is ``avg_waiting_s`` times the vehicles that entered. RVs placed anywhere can
+    act on waiting through the control only there, so ``1 - share`` bounds how far a routing can bring this
+    controller's waiting down by feeding its junctions. None where the delay was not measured (``--junction-delay``).
+    """
+    delay = (result.get("controller") or {}).get("junction_delay_s")
+    total = (result.get("avg_waiting_s") or 0.0) * (result.get("vehicles") or 0)
+    if delay is None or total <= 0:
+        return None
+    return round(sum(delay.get(j, 0.0) for j in result.get("rv_controlled") or ()) / total, 4)
 
 
 def _mean_known(values) -> float | None:
@@ -338,6 +357,7 @@ def summarize(results: list[dict], config: dict) -> dict:
             "backlog_max": int(max(r["backlog_max"] for r in rows)),
             "si_vehicle_weighted": _mean_known(r["si_vehicle_weighted"] for r in rows),
             "rv_head_share": _mean_known(r["rv_head_share"] for r in rows),
+            "rv_controlled_delay_share": _mean_known(r["rv_controlled_delay_share"] for r in rows),
         }  # fmt: skip
         for k in COLLISION_FIELDS:
             cell[f"coll_{k}"] = int(sum(r[f"coll_{k}"] for r in rows))
@@ -346,7 +366,7 @@ def summarize(results: list[dict], config: dict) -> dict:
 
 
 def write_csv(summary: dict, path: Path) -> Path:
-    fields = [*RUN_FIELDS, "backlog_max", "si_vehicle_weighted", "rv_head_share", "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
+    fields = [*RUN_FIELDS, "backlog_max", "si_vehicle_weighted", "rv_head_share", "rv_controlled_delay_share", "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
     buf = io.StringIO(newline="")
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()
@@ -411,7 +431,7 @@ def build_jobs(
     net_path: str, scenarios, rates, methods, seeds: int, steps: int, checkpoint, forecaster, *, seeds_list=None,
     physics: str = "priority", keep_lights: tuple[str, ...] | None = None, demand_scale: float = 1.0,
     demand: UserDemand | None = None, policy: str | None = None, speed_factor_max: float | None = None,
-    speed_bound: str = "vehicle",
+    speed_bound: str = "vehicle", junction_delay: bool = False,
 ) -> list[CoordinationJob]:
     """The grid: every method at every scenario, RV rate (its demand) and seed (``policy``: ``learned``'s checkpoint)."""
     jobs = []
@@ -424,7 +444,7 @@ def build_jobs(
                     kl = keep_lights if m in HYBRID_METHODS else None
                     sb = speed_bound if m in BOUND_METHODS else "vehicle"  # the others never read it: their keys stay
                     jobs.append(CoordinationJob(net_path, s, m, r, seed, steps, cp, fc, physics, kl, demand_scale, demand,
-                                                speed_factor_max, sb))  # fmt: skip
+                                                speed_factor_max, sb, junction_delay))  # fmt: skip
     return jobs
 
 
@@ -509,6 +529,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "speed factor times the limit, as a junction that knows every driver would) or cap (1.25x the "
                         "limit for all, the controller before version 10); read by the reservation methods (phase, hybrid and "
                         "their routed forms, hybrid_aimed, resv_go), learned, and hybrid_rv's calibration")
+    p.add_argument("--junction-delay", action="store_true",
+                   help="also measure each candidate junction's delay (halted vehicle-seconds within 150 m of its "
+                        "entrance along the route, or inside it) and report the share of all waiting that stands at "
+                        "the run's RV-controlled junctions: the most that placing RVs there can act on through the control "
+                        "(an observer: numbers unchanged; jobs keyed apart)")
     p.add_argument("--keep-lights", default=None,
                    help="hybrid / hybrid_rv: comma list of candidate junction ids that keep their lights (the rest "
                         "RV-controlled), instead of the calibration's choice")
@@ -576,10 +601,12 @@ def main(args: argparse.Namespace) -> int:
         raise CliError(f"--seeds must stay below {CALIBRATION_SEED}, the hybrid calibration seed")
     jobs = build_jobs(str(net.path), scenarios, rates, methods, args.seeds, steps, checkpoint, fc,
                       physics=args.physics, keep_lights=keep, demand_scale=scale, demand=demand, policy=policy,
-                      speed_factor_max=args.speed_factor_max, speed_bound=args.speed_bound)  # fmt: skip
+                      speed_factor_max=args.speed_factor_max, speed_bound=args.speed_bound,
+                      junction_delay=args.junction_delay)  # fmt: skip
     cp_identity = policy_identity(checkpoint, policy)
     unset = (("speed_factor_max",) if args.speed_factor_max is None else ()) + (
-        ("speed_bound",) if args.speed_bound == "vehicle" else ())  # folders from before the flags stay valid
+        ("speed_bound",) if args.speed_bound == "vehicle" else ()) + (
+        ("junction_delay",) if not args.junction_delay else ())  # folders from before the flags stay valid
     identity = config_of(args, drop=unset, net_sha256=net.sha256, **forecaster_identity(fc), **cp_identity,
                          demand=demand.identity() if demand else None)  # fmt: skip
     with claim_folder(args.out, "mtjax experiment coordination", identity, overwrite=args.overwrite) as folder:
@@ -606,7 +633,7 @@ def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc
         "net": str(net.path), "net_sha256": net.sha256, "scenarios": scenarios, "rates": rates,
         "methods": methods, "physics": args.physics, "keep_lights": list(keep) if keep is not None else None,
         "seeds": args.seeds, "steps": steps, "demand_scale": scale, "checkpoint": checkpoint, "forecaster": fc,
-        "speed_bound": args.speed_bound, "speed_factor_max": args.speed_factor_max,
+        "speed_bound": args.speed_bound, "speed_factor_max": args.speed_factor_max, "junction_delay": args.junction_delay,
         "demand": asdict(demand) if demand else None,
         "controlled_junctions": [j.id for j in layout.controlled] if layout else [],
         "uncontrolled_junctions": dict(layout.uncontrolled) if layout else {},
@@ -626,6 +653,12 @@ def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc
         print(f"{c['physics']:8} {c['scenario']:{sw}} {c['method']:{mw}} {c['rv_rate']:>5g} {c['seeds']:5d} {c['avg_waiting_s']:8.2f} "
               f"{ci:>6} {c['vehicles']:8.1f} {c['arrived']:8.1f} {c['collisions']:5d} {c['junction_collisions']:5d} "
               f"{c['rv_controlled_collisions']:5d} {c['teleports']:5d} {c['backlog_max']:7d}")  # fmt: skip
+    shares = [c for c in summary["cells"] if c["rv_controlled_delay_share"] is not None]
+    if shares:  # --junction-delay: how much of the waiting the control (and so a routing feeding it) can act on
+        print("share of the waiting at RV-controlled junctions (1 - share: the least waiting ratio that feeding them RVs "
+              "can reach through the control):", file=sys.stderr)  # fmt: skip
+        for c in shares:
+            print(f"  {c['scenario']} {c['method']} {c['rv_rate']:g}: {c['rv_controlled_delay_share']:.3f}", file=sys.stderr)
     print(f"wrote {out / 'summary.json'}, {out / 'summary.csv'}" + (f", {png}" if png else ""))
     if failed:
         print(f"{len(failed)} job(s) failed; first: {failed[0]}", file=sys.stderr)

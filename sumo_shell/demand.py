@@ -334,7 +334,8 @@ LOW_RATE_FIX_BELOW = 0.2  # rates under the low-RV spawns' 0.2 (+ the 0.05 spawn
 def key_fields(spec) -> dict:
     """A job spec dataclass's fields for its cache key (every job kind uses this one rule).
 
-    ``demand_scale`` only where it is not 1, ``speed_factor_max`` and ``demand`` only where given
+    ``demand_scale`` only where it is not 1, ``speed_factor_max`` and ``demand`` only where given,
+    ``speed_bound`` only where not the default, ``junction_delay`` only where on
     (keys from before they existed stay valid); a user's demand by its files' content, not their paths. Jobs at an
     RV rate below 0.2 carry ``low_rv_spawns_capped``: their generated demand changed when the
     low-RV spawns stopped drawing more RVs than the rest (``build_scenario``).
@@ -349,6 +350,8 @@ def key_fields(spec) -> dict:
         d.pop("speed_factor_max")
     if d.get("speed_bound") == "vehicle":  # the default speed bound: keys as before the option (the controller
         d.pop("speed_bound")  # version, in the key of every job that reads it, names the default of then)
+    if d.get("junction_delay") is False:  # an observer only, off: keys as before the option
+        d.pop("junction_delay")
     if "demand" in d:
         demand = getattr(spec, "demand", None)
         if demand is None:

@@ -165,3 +165,15 @@ def test_sweep_config__speed_bound_reaches_the_jobs_that_read_it(sweep_file):
     assert not {j.key() for j in plain if j.spec.method == "phase"} & set(bound)
     with pytest.raises(SweepConfigError, match="coordination.speed_bound must be one of vehicle, cap, got 'fast'"):
         load_sweep(sweep_file, ["coordination.speed_bound='fast'"])
+
+
+def test_sweep_config__junction_delay_reaches_every_coordination_job_and_keys_it_apart(sweep_file):
+    """``coordination.junction_delay = true`` measures in every job; off, the keys are those from before the option."""
+    methods = "coordination.methods=['tl', 'phase']"
+    on = [j for j in expand(load_sweep(sweep_file, [methods, "coordination.junction_delay=true"])) if j.kind == "coordination"]
+    off = [j for j in expand(load_sweep(sweep_file, [methods])) if j.kind == "coordination"]
+    assert on and {j.spec.junction_delay for j in on} == {True} and {j.spec.junction_delay for j in off} == {False}
+    assert not {j.key() for j in on} & {j.key() for j in off}
+    assert off[0].spec.method == on[0].spec.method and off[0].spec.key() != on[0].spec.key()
+    with pytest.raises(SweepConfigError, match="junction_delay"):
+        load_sweep(sweep_file, ["coordination.junction_delay=1"])

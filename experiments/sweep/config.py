@@ -119,6 +119,7 @@ class CoordinationGrid:
         None for SUMO's distribution (``sumo_shell.scenarios.VehicleTypes``).
       speed_bound: the reservation's top speed of each driver (``sumo_shell.physics.SPEED_BOUNDS``):
         ``vehicle`` (its own) or ``cap`` (1.25x the limit for all).
+      junction_delay: also measure every candidate junction's delay (``--junction-delay``).
     """
 
     networks: tuple[str, ...] = ("default",)
@@ -133,6 +134,7 @@ class CoordinationGrid:
     policy: str = ""
     speed_factor_max: float | None = None
     speed_bound: str = "vehicle"
+    junction_delay: bool = False
 
     def validate(self) -> None:
         from experiments.coordination import METHODS

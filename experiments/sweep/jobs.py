@@ -240,7 +240,7 @@ def expand(config: SweepConfig) -> list[Job]:
                 specs = build_jobs(
                     path, [scen], co.rates, co.methods, len(co.seeds), co.steps, co.checkpoint_path, co.forecaster,
                     seeds_list=co.seeds, physics=co.physics, demand=demand, demand_scale=_scale(label), policy=co.policy_path,
-                    speed_factor_max=co.speed_factor_max, speed_bound=co.speed_bound,
+                    speed_factor_max=co.speed_factor_max, speed_bound=co.speed_bound, junction_delay=co.junction_delay,
                 )  # fmt: skip
                 jobs.extend(CoordinationSweepJob(label, sha, spec, config.sumo_outputs) for spec in specs)
     return jobs
