@@ -303,6 +303,7 @@ def _run_row(r: dict) -> dict:
     row["rv_head_share"] = (r.get("controller") or {}).get("rv_head_share")
     row["rv_controlled_collisions"] = (pairs.get("inside_rv_controlled") or {}).get("total", 0)
     row["rv_controlled_delay_share"] = rv_controlled_delay_share(r)
+    row["rv_head_share_controlled"] = rv_head_share_controlled(r)
     for k in COLLISION_FIELDS:
         row[f"coll_{k}"] = pairs.get(k, 0)
     return row
@@ -321,6 +322,22 @@ def rv_controlled_delay_share(result: dict) -> float | None:
     if delay is None or total <= 0:
         return None
     return round(sum(delay.get(j, 0.0) for j in result.get("rv_controlled") or ()) / total, 4)
+
+
+def rv_head_share_controlled(result: dict) -> float | None:
+    """The RV share of queue-head vehicle-seconds at the run's RV-controlled junctions only (``QueueHeads``).
+
+    ``rv_head_share`` counts every candidate junction; under ``hybrid`` most of them keep their lights or run
+    without control, so this is the share where the control can use an RV at the head. None where the run
+    controlled no junction, no head was seen there, or the result predates the per-junction seconds.
+    """
+    c = result.get("controller") or {}
+    head, rv = c.get("head_s_by_junction"), c.get("rv_head_s_by_junction")
+    ids = result.get("rv_controlled") or ()
+    if head is None or rv is None or not ids:
+        return None
+    total = sum(head.get(j, 0.0) for j in ids)
+    return round(sum(rv.get(j, 0.0) for j in ids) / total, 4) if total > 0 else None
 
 
 def _mean_known(values) -> float | None:
@@ -358,6 +375,7 @@ def summarize(results: list[dict], config: dict) -> dict:
             "si_vehicle_weighted": _mean_known(r["si_vehicle_weighted"] for r in rows),
             "rv_head_share": _mean_known(r["rv_head_share"] for r in rows),
             "rv_controlled_delay_share": _mean_known(r["rv_controlled_delay_share"] for r in rows),
+            "rv_head_share_controlled": _mean_known(r["rv_head_share_controlled"] for r in rows),
         }  # fmt: skip
         for k in COLLISION_FIELDS:
             cell[f"coll_{k}"] = int(sum(r[f"coll_{k}"] for r in rows))
@@ -366,7 +384,7 @@ def summarize(results: list[dict], config: dict) -> dict:
 
 
 def write_csv(summary: dict, path: Path) -> Path:
-    fields = [*RUN_FIELDS, "backlog_max", "si_vehicle_weighted", "rv_head_share", "rv_controlled_delay_share", "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
+    fields = [*RUN_FIELDS, "backlog_max", "si_vehicle_weighted", "rv_head_share", "rv_head_share_controlled", "rv_controlled_delay_share", "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
     buf = io.StringIO(newline="")
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()

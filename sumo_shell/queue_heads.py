@@ -6,7 +6,7 @@ acts, it reads no more than the snapshot): per step and per approach segment of
 each listed junction (a segment whose end is that junction), the head is the
 vehicle on it closest to the junction's centre, counted while it is within
 ``head_m`` of the centre. ``stats()`` gives head-seconds and RV head-seconds per
-junction and ``rv_head_share`` over all of them.
+junction (``head_s_by_junction``, ``rv_head_s_by_junction``) and ``rv_head_share`` over all of them.
 """
 
 from __future__ import annotations
@@ -68,4 +68,6 @@ class QueueHeads:
             "rv_head_share_by_junction": {
                 j: (round(float(r / h), 4) if h else None) for j, r, h in zip(self.ids, self.rv_head_s, self.head_s)
             },
+            "head_s_by_junction": {j: round(float(h), 1) for j, h in zip(self.ids, self.head_s)},
+            "rv_head_s_by_junction": {j: round(float(r), 1) for j, r in zip(self.ids, self.rv_head_s)},
         }

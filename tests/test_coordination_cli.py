@@ -130,6 +130,17 @@ def test_rv_controlled_delay_share__is_the_delay_at_the_runs_controlled_junction
     assert rv_controlled_delay_share({**r, "vehicles": 0}) is None  # nobody waited
 
 
+def test_rv_head_share_controlled__counts_only_the_runs_rv_controlled_junctions():
+    from experiments.coordination import rv_head_share_controlled
+
+    c = {"head_s_by_junction": {"a": 10.0, "b": 90.0, "c": 30.0}, "rv_head_s_by_junction": {"a": 9.0, "b": 9.0, "c": 15.0}}
+    r = {"rv_controlled": ["a", "c"], "controller": c}
+    assert rv_head_share_controlled(r) == 0.6  # (9 + 15) / (10 + 30); b keeps its lights
+    assert rv_head_share_controlled({**r, "rv_controlled": []}) is None  # nothing controlled
+    assert rv_head_share_controlled({**r, "controller": {"rv_head_share": 0.3}}) is None  # before the per-junction seconds
+    assert rv_head_share_controlled({**r, "rv_controlled": ["a"], "controller": {**c, "head_s_by_junction": {"a": 0.0}}}) is None
+
+
 @pytest.mark.slow
 def test_coordination__junction_delay_measures_every_candidate_and_changes_no_number(tmp_path, capsys):
     """``--junction-delay`` adds the per-junction delay of every candidate and the share at the RV-controlled ones."""

@@ -77,6 +77,7 @@ def test_queue_heads__nearest_vehicle_per_approach_counts_and_rv_share():
         assert qh.on_step(snap, state).empty
     s = qh.stats()
     assert s["head_s"] == 6.0 and s["rv_head_share"] == 0.5 and s["rv_head_share_by_junction"][jid] == 0.5
+    assert s["head_s_by_junction"] == {jid: 6.0} and s["rv_head_s_by_junction"] == {jid: 3.0}
 
 
 def test_shortage_tracker__vehicle_weighted_ignores_empty_roads():
