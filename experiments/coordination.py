@@ -69,6 +69,12 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "stopgo_c
 DEFAULT_POLICY = Path(__file__).resolve().parent / "checkpoints" / "policy_v2_colorado"  # `learned`'s v2 checkpoint
 
 
+# --junction-delay: a halted vehicle counts for its next candidate junction within this far along its route (the
+# whole queue, spilled back past other junctions too; the hybrid calibration keeps 150 m), in the jobs' keys
+QUEUE_ZONE_M = 1000.0
+APPROACH_ZONE_M = 150.0  # and the approach alone (the calibration's zone): the two bracket the junction's delay
+
+
 @dataclass(frozen=True)
 class CoordinationJob:
     """One simulation of the coordination comparison (for notl / tl, ``rv_rate`` names the shared demand; no RVs)."""
@@ -98,6 +104,8 @@ class CoordinationJob:
 
             spec["hybrid_selection"] = selection_version()
         spec.update(controller_identity(self.method))
+        if self.junction_delay:
+            spec["junction_delay_zone_m"] = [APPROACH_ZONE_M, QUEUE_ZONE_M]
         blob = json.dumps(spec, sort_keys=True)
         return f"{self.scenario}_{self.method}_r{self.rv_rate}_s{self.seed}_" + hashlib.sha256(blob.encode()).hexdigest()[:8]
 
@@ -231,8 +239,10 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
     if probe_delay:
         probe_layout = layout if layout is not None else load_junctions(base.path)
         controllers.append(JunctionDelay(net, probe_layout))
-    elif job.junction_delay:  # every candidate, lit, controlled or not: where the waiting stands
-        controllers.append(JunctionDelay(net, load_junctions(base.path)))
+    elif job.junction_delay:  # every candidate, lit, controlled or not, on the network that runs: where the waiting stands
+        ids = [j.id for j in load_junctions(base.path).controlled]
+        controllers.append(JunctionDelay(net, load_junctions(net.path, only=ids), zone_m=QUEUE_ZONE_M, through_internal=True,
+                                         within_m=(APPROACH_ZONE_M,)))  # fmt: skip
     log = CollisionLog(candidates)
     n = net.n_segments
     tracker = ShortageTracker(n, job.rv_rate)  # the shortage index against the job's RV rate, every method alike
@@ -303,21 +313,27 @@ def _run_row(r: dict) -> dict:
     row["rv_head_share"] = (r.get("controller") or {}).get("rv_head_share")
     row["rv_controlled_collisions"] = (pairs.get("inside_rv_controlled") or {}).get("total", 0)
     row["rv_controlled_delay_share"] = rv_controlled_delay_share(r)
+    row["rv_controlled_delay_share_approach"] = rv_controlled_delay_share(r, APPROACH_ZONE_M)
     row["rv_head_share_controlled"] = rv_head_share_controlled(r)
     for k in COLLISION_FIELDS:
         row[f"coll_{k}"] = pairs.get(k, 0)
     return row
 
 
-def rv_controlled_delay_share(result: dict) -> float | None:
+def rv_controlled_delay_share(result: dict, within_m: float | None = None) -> float | None:
     """Share of the run's waiting (vehicle-seconds below 0.1 m/s) that stands at its RV-controlled junctions.
 
-    The delay of each junction is ``sumo_shell.junction_delay``'s (halted within 150 m of its entrance along the
-    route, or inside it); the waiting is ``avg_waiting_s`` times the vehicles that entered. RVs placed anywhere can
+    The delay of each junction is ``sumo_shell.junction_delay``'s (halted within ``QUEUE_ZONE_M`` of its entrance
+    along the route, also inside other junctions on the way, or inside it: its whole queue); the waiting is
+    ``avg_waiting_s`` times the vehicles that entered. A cell holds the mean of its runs' shares. ``within_m``
+    (``APPROACH_ZONE_M``): only the vehicles within that far of the line. The whole queue over-counts (a vehicle
+    halted at a junction that is no candidate counts for the next candidate), the approach alone under-counts
+    (a long queue spills past it): the two bracket the share. RVs placed anywhere can
     act on waiting through the control only there, so ``1 - share`` bounds how far a routing can bring this
     controller's waiting down by feeding its junctions. None where the delay was not measured (``--junction-delay``).
     """
-    delay = (result.get("controller") or {}).get("junction_delay_s")
+    c = result.get("controller") or {}
+    delay = c.get("junction_delay_s") if within_m is None else (c.get("junction_delay_within_s") or {}).get(f"{within_m:g}")
     total = (result.get("avg_waiting_s") or 0.0) * (result.get("vehicles") or 0)
     if delay is None or total <= 0:
         return None
@@ -375,6 +391,7 @@ def summarize(results: list[dict], config: dict) -> dict:
             "si_vehicle_weighted": _mean_known(r["si_vehicle_weighted"] for r in rows),
             "rv_head_share": _mean_known(r["rv_head_share"] for r in rows),
             "rv_controlled_delay_share": _mean_known(r["rv_controlled_delay_share"] for r in rows),
+            "rv_controlled_delay_share_approach": _mean_known(r["rv_controlled_delay_share_approach"] for r in rows),
             "rv_head_share_controlled": _mean_known(r["rv_head_share_controlled"] for r in rows),
         }  # fmt: skip
         for k in COLLISION_FIELDS:
@@ -384,7 +401,7 @@ def summarize(results: list[dict], config: dict) -> dict:
 
 
 def write_csv(summary: dict, path: Path) -> Path:
-    fields = [*RUN_FIELDS, "backlog_max", "si_vehicle_weighted", "rv_head_share", "rv_head_share_controlled", "rv_controlled_delay_share", "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
+    fields = [*RUN_FIELDS, "backlog_max", "si_vehicle_weighted", "rv_head_share", "rv_head_share_controlled", "rv_controlled_delay_share", "rv_controlled_delay_share_approach", "junction_collisions", "rv_controlled_collisions", *(f"coll_{k}" for k in COLLISION_FIELDS)]
     buf = io.StringIO(newline="")
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()
@@ -548,8 +565,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "limit for all, the controller before version 10); read by the reservation methods (phase, hybrid and "
                         "their routed forms, hybrid_aimed, resv_go), learned, and hybrid_rv's calibration")
     p.add_argument("--junction-delay", action="store_true",
-                   help="also measure each candidate junction's delay (halted vehicle-seconds within 150 m of its "
-                        "entrance along the route, or inside it) and report the share of all waiting that stands at "
+                   help="also measure each candidate junction's delay (halted vehicle-seconds on its approach, within "
+                        "150 m of its entrance along the route, and in its whole queue, within 1 km, or inside it) and report "
+                        "the share of all waiting that stands at "
                         "the run's RV-controlled junctions: the most that placing RVs there can act on through the control "
                         "(an observer: numbers unchanged; jobs keyed apart)")
     p.add_argument("--keep-lights", default=None,
@@ -673,10 +691,13 @@ def _run(args: argparse.Namespace, jobs: list, net, layout, keep, checkpoint, fc
               f"{c['rv_controlled_collisions']:5d} {c['teleports']:5d} {c['backlog_max']:7d}")  # fmt: skip
     shares = [c for c in summary["cells"] if c["rv_controlled_delay_share"] is not None]
     if shares:  # --junction-delay: how much of the waiting the control (and so a routing feeding it) can act on
-        print("share of the waiting at RV-controlled junctions (1 - share: the least waiting ratio that feeding them RVs "
-              "can reach through the control):", file=sys.stderr)  # fmt: skip
+        print(f"share of the waiting at RV-controlled junctions, their approaches ({APPROACH_ZONE_M:g} m) to their whole "
+              f"queues ({QUEUE_ZONE_M:g} m); for a controller without routing, 1 - share is the least waiting ratio that "
+              "feeding its junctions RVs can reach through the control:", file=sys.stderr)  # fmt: skip
         for c in shares:
-            print(f"  {c['scenario']} {c['method']} {c['rv_rate']:g}: {c['rv_controlled_delay_share']:.3f}", file=sys.stderr)
+            low = c["rv_controlled_delay_share_approach"]
+            print(f"  {c['scenario']} {c['method']} {c['rv_rate']:g}: {'?' if low is None else f'{low:.3f}'} to "
+                  f"{c['rv_controlled_delay_share']:.3f}", file=sys.stderr)  # fmt: skip
     print(f"wrote {out / 'summary.json'}, {out / 'summary.csv'}" + (f", {png}" if png else ""))
     if failed:
         print(f"{len(failed)} job(s) failed; first: {failed[0]}", file=sys.stderr)

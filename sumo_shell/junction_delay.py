@@ -3,7 +3,8 @@
 An observer (it never acts) for the hybrid selection and the per-junction
 tables: a vehicle counts for junction ``j`` in a step when it is halted
 (below 0.1 m/s) within ``zone_m`` of ``j``'s entrance line along its route, or
-halted inside ``j``. Works on signalized and unsignalized copies of a network
+halted inside ``j``; with ``through_internal``, also while halted inside another junction on the way
+(its distance dead-reckoned, ``RouteLookahead``). Works on signalized and unsignalized copies of a network
 alike (junction and edge ids are the same).
 """
 
@@ -21,29 +22,50 @@ __all__ = ["JunctionDelay"]
 
 
 class JunctionDelay:
-    """A ``sumo_shell.loop.Controller`` that only measures; ``stats()["junction_delay_s"]`` maps id -> s."""
+    """A ``sumo_shell.loop.Controller`` that only measures; ``stats()["junction_delay_s"]`` maps id -> s.
+
+    ``within_m``: shorter zones measured in the same pass (each at most ``zone_m``), in
+    ``stats()["junction_delay_within_s"]`` as ``{"150": {id: s}, ...}``.
+    """
 
     name = "delay"
 
-    def __init__(self, network: RoadNetwork, layout: JunctionLayout, *, zone_m: float = 150.0) -> None:
+    def __init__(self, network: RoadNetwork, layout: JunctionLayout, *, zone_m: float = 150.0,
+                 through_internal: bool = False, within_m: tuple[float, ...] = ()) -> None:  # fmt: skip
+        if any(not 0 < z <= zone_m for z in within_m):
+            raise ValueError(f"within_m {within_m} must lie in (0, zone_m={zone_m}]")
         self.tables = link_tables(layout, network)
-        self.lookahead = RouteLookahead(self.tables, network, reach_m=zone_m + 10.0)
+        self.lookahead = RouteLookahead(self.tables, network, reach_m=zone_m + 10.0, through_internal=through_internal)
         self.zone_m = zone_m
+        self.within_m = tuple(float(z) for z in within_m)
         self.delay = np.zeros(self.tables.n, np.float64)
+        self.delay_within = np.zeros((len(self.within_m), self.tables.n), np.float64)
 
     def on_step(self, snap: Snapshot, state: StateView) -> Actions:
         if self.tables.n == 0:
             return NO_ACTIONS
         appr = self.lookahead.update(state, snap)
         halted = snap.speed < WAITING_SPEED
-        near = (appr.junction >= 0) & (appr.dist_m <= self.zone_m) & halted
+        inner = inner_vehicles(snap, self.tables)
+        outside = np.ones(snap.vid.size, bool)
+        outside[inner.row] = False  # a vehicle inside a junction counts for that one only
+        near = (appr.junction >= 0) & (appr.dist_m <= self.zone_m) & halted & outside
         dt = state.step_length_s
         np.add.at(self.delay, appr.junction[near], dt)
-        inner = inner_vehicles(snap, self.tables)
         stuck = halted[inner.row] if inner.row.size else np.zeros(0, bool)
         np.add.at(self.delay, inner.junction[stuck], dt)
+        for k, z in enumerate(self.within_m):
+            closer = near & (appr.dist_m <= z)
+            np.add.at(self.delay_within[k], appr.junction[closer], dt)
+            np.add.at(self.delay_within[k], inner.junction[stuck], dt)
         self.lookahead.forget_absent(snap.vid)
         return NO_ACTIONS
 
     def stats(self) -> dict:
-        return {"junction_delay_s": {j: round(float(d), 1) for j, d in zip(self.tables.ids, self.delay)}}
+        out: dict = {"junction_delay_s": {j: round(float(d), 1) for j, d in zip(self.tables.ids, self.delay)}}
+        if self.within_m:
+            out["junction_delay_within_s"] = {
+                f"{z:g}": {j: round(float(d), 1) for j, d in zip(self.tables.ids, row)}
+                for z, row in zip(self.within_m, self.delay_within)
+            }
+        return out

@@ -128,6 +128,9 @@ def test_rv_controlled_delay_share__is_the_delay_at_the_runs_controlled_junction
     assert rv_controlled_delay_share({**r, "rv_controlled": []}) == 0.0  # no control: nothing to feed
     assert rv_controlled_delay_share({**r, "controller": {}}) is None  # not measured
     assert rv_controlled_delay_share({**r, "vehicles": 0}) is None  # nobody waited
+    r["controller"]["junction_delay_within_s"] = {"150": {"a": 10.0, "b": 50.0, "c": 0.0}}
+    assert rv_controlled_delay_share(r, 150.0) == 0.05  # only the approaches: (10 + 0) / 200
+    assert rv_controlled_delay_share(r, 400.0) is None  # a zone not measured
 
 
 def test_rv_head_share_controlled__counts_only_the_runs_rv_controlled_junctions():
@@ -162,8 +165,9 @@ def test_coordination__junction_delay_measures_every_candidate_and_changes_no_nu
         (name_off, off), (name_on, on) = runs[(False, m)], runs[(True, m)]
         assert name_on != name_off and "junction_delay_s" not in off["controller"]  # keyed apart; off: not measured
         assert on["avg_waiting_s"] == off["avg_waiting_s"] and on["arrived"] == off["arrived"]  # an observer only
-        delay = on["controller"]["junction_delay_s"]
-        assert set(delay) == candidates
+        delay, near = on["controller"]["junction_delay_s"], on["controller"]["junction_delay_within_s"]["150"]
+        assert set(delay) == set(near) == candidates
+        assert all(near[j] <= delay[j] for j in delay)  # the approach is part of the queue
         # a halted vehicle counts for one junction at most (its next one, or the one it is inside)
         assert 0 < sum(delay.values()) <= on["avg_waiting_s"] * on["vehicles"] + 1e-6
     summary = json.loads((tmp_path / "on" / "summary.json").read_text())
@@ -172,5 +176,14 @@ def test_coordination__junction_delay_measures_every_candidate_and_changes_no_nu
     expect = sum(phase["controller"]["junction_delay_s"][j] for j in phase["rv_controlled"]) / (
         phase["avg_waiting_s"] * phase["vehicles"])
     assert share["rv"] == 0.0 and share["phase"] == pytest.approx(expect, abs=1e-4) and 0 < share["phase"] < 1
+    approach = {c["method"]: c["rv_controlled_delay_share_approach"] for c in summary["cells"]}
+    assert 0 < approach["phase"] <= share["phase"]
     off = json.loads((tmp_path / "off" / "summary.json").read_text())
     assert {c["rv_controlled_delay_share"] for c in off["cells"]} == {None}
+
+
+def test_junction_delay__shorter_zones_must_lie_within_the_zone():
+    from sumo_shell.junction_delay import JunctionDelay
+
+    with pytest.raises(ValueError, match=r"within_m \(200.0,\) must lie in \(0, zone_m=150.0\]"):
+        JunctionDelay(None, None, zone_m=150.0, within_m=(200.0,))
