@@ -235,14 +235,13 @@ def run_job(job: CoordinationJob, *, sumo_args: tuple[str, ...] = (), probe_dela
         config = PhaseControlConfig(always_go=job.method == "resv_go", speed_bound=job.speed_bound)
         controllers.append(PhaseController(net, layout, config=config, yields_by_rules=physics.unsignalizes))
     # the junctions whose collisions count as "inside": every candidate, so all methods are split alike
-    candidates = tuple(j.id for j in load_junctions(base.path).controlled)
+    base_layout = load_junctions(base.path)
+    candidates = tuple(j.id for j in base_layout.controlled)
     if probe_delay:
-        probe_layout = layout if layout is not None else load_junctions(base.path)
-        controllers.append(JunctionDelay(net, probe_layout))
+        controllers.append(JunctionDelay(net, layout if layout is not None else base_layout))
     elif job.junction_delay:  # every candidate, lit, controlled or not, on the network that runs: where the waiting stands
-        ids = [j.id for j in load_junctions(base.path).controlled]
-        controllers.append(JunctionDelay(net, load_junctions(net.path, only=ids), zone_m=QUEUE_ZONE_M, through_internal=True,
-                                         within_m=(APPROACH_ZONE_M,)))  # fmt: skip
+        controllers.append(JunctionDelay(net, load_junctions(net.path, only=candidates), zone_m=QUEUE_ZONE_M,
+                                         through_internal=True, within_m=(APPROACH_ZONE_M,)))  # fmt: skip
     log = CollisionLog(candidates)
     n = net.n_segments
     tracker = ShortageTracker(n, job.rv_rate)  # the shortage index against the job's RV rate, every method alike
@@ -323,14 +322,14 @@ def _run_row(r: dict) -> dict:
 def rv_controlled_delay_share(result: dict, within_m: float | None = None) -> float | None:
     """Share of the run's waiting (vehicle-seconds below 0.1 m/s) that stands at its RV-controlled junctions.
 
-    The delay of each junction is ``sumo_shell.junction_delay``'s (halted within ``QUEUE_ZONE_M`` of its entrance
-    along the route, also inside other junctions on the way, or inside it: its whole queue); the waiting is
-    ``avg_waiting_s`` times the vehicles that entered. A cell holds the mean of its runs' shares. ``within_m``
-    (``APPROACH_ZONE_M``): only the vehicles within that far of the line. The whole queue over-counts (a vehicle
-    halted at a junction that is no candidate counts for the next candidate), the approach alone under-counts
-    (a long queue spills past it): the two bracket the share. RVs placed anywhere can
-    act on waiting through the control only there, so ``1 - share`` bounds how far a routing can bring this
-    controller's waiting down by feeding its junctions. None where the delay was not measured (``--junction-delay``).
+    The delay of each junction is ``sumo_shell.junction_delay``'s: its whole queue (halted within ``QUEUE_ZONE_M``
+    of its line along the route, also inside other junctions on the way, or inside it), or with ``within_m``
+    (``APPROACH_ZONE_M``) its approach alone. The waiting is ``avg_waiting_s`` times the vehicles that entered.
+    The whole queue over-counts (a vehicle halted at a junction that is no candidate counts for the next
+    candidate), the approach under-counts (a long queue spills past it): the two bracket the share. RVs placed
+    anywhere act on waiting through the control only there, so ``1 - share`` bounds how far a routing can bring
+    an unrouted controller's waiting down by feeding its junctions. None where the delay was not measured
+    (``--junction-delay``). A cell holds the mean of its runs' shares.
     """
     c = result.get("controller") or {}
     delay = c.get("junction_delay_s") if within_m is None else (c.get("junction_delay_within_s") or {}).get(f"{within_m:g}")
