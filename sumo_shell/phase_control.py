@@ -59,7 +59,11 @@ from sumo_shell.state import Snapshot, StateView
 # e.g. on a 0.2 m approach edge of a joined OSM cluster, where SUMO's own yielding stopped it) is held there; up to 10 it
 # counted as unable to stop, got no command, and SUMO's right-of-way let it in (an RV-HV pair inside, Colorado Springs);
 # and an approaching RV's distance is at least 1 cm, so one halted at its line is not read as halted inside (no Go ever).
-CONTROLLER_VERSION = 11
+# 12: an RV slow enough to halt within one step (below its braking decel x step) stops where it is, so one creeping within
+# the stop slack of its line is held, or loses its Go, too (up to 11 only one below 0.5 m/s was); and an ungranted RV
+# the reservation refuses and the controller then holds no longer blocks the candidates after it in the same call (two
+# halted RVs on crossing served movements each refused for the other forever, under ``allgreen`` with ``resv_go``).
+CONTROLLER_VERSION = 12
 
 __all__ = ["CONTROLLER_VERSION", "SPEED_BOUNDS", "PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m",
            "euler_brake_speed"]
@@ -321,8 +325,8 @@ class PhaseController:
         # can it still stop at the line? a held RV may brake up to its vType's decel, a new hold only up to hold_decel
         held_now = ids_in(vids, self._held)
         decel = np.where(held_now, self.config.max_decel, self.config.hold_decel)
-        stop_m = euler_stop_m(speed, decel, dt) + self.config.stop_slack_m
-        stop_m = np.where(speed < _HALTED, 0.0, stop_m).astype(np.float32)  # a halted RV stops where it is, at its line too
+        brake_m = euler_stop_m(speed, decel, dt)  # 0: it halts within one step (speed below decel x dt), where it is
+        stop_m = np.where(brake_m > 0.0, brake_m + self.config.stop_slack_m, 0.0).astype(np.float32)
         self.decide_s += time.perf_counter() - t0
         return PhaseStep(snap, dt, appr, inner, present, out, near, rows, jn, grp, dist, speed, granted, move, wait,
                          served, approaching, is_rv, cand, stop_m, pad, zone, served_set, leads,
@@ -371,7 +375,8 @@ class PhaseController:
         # curve's speed cap (it binds only for a vehicle faster than the zone assumes), so it can stop once there
         # (and one behind another vehicle in its zone, even on a served movement, so it can still stop once it leads)
         leads = np.ones(rows.size, bool) if step.leads is None else step.leads
-        holdable = step.approaching & step.is_rv & ~granted & (dist >= step.stop_m) & (~served | ~leads)
+        held_if_refused = step.approaching & step.is_rv & ~granted & (dist >= step.stop_m)  # as ``_act`` holds
+        holdable = held_if_refused & (~served | ~leads)
         order = np.lexsort((dist[cand], ~served[cand], ~granted[cand])) if cand.size else np.zeros(0, np.int64)
         cand = cand[order]
         n_rows = rows.size
@@ -381,7 +386,7 @@ class PhaseController:
             _pad(jn, pad, -1), _pad(grp, pad, -1), _pad(dist, pad, 1e6), _pad(speed, pad, 0.0),
             _pad(step.vmax if step.vmax is not None else self.vmax[jn, grp], pad, 0.0),
             _pad(granted, pad, False), _pad(holdable, pad, False), _pad(np.ones(n_rows, bool), pad, False),
-            _pad(at_stop, pad, False),
+            _pad(at_stop, pad, False), _pad(held_if_refused, pad, False),
         )  # fmt: skip
         ok = np.zeros(0, bool)
         if cand.size:
@@ -405,7 +410,7 @@ class PhaseController:
         for k, r in enumerate(cand.tolist()):
             vid = int(snap.vid[rows[r]])
             if granted[r]:  # a reservation checked again: kept, or revoked while the RV can still stop
-                if ok[k] or (dist[r] < stop_m[r] and snap.speed[rows[r]] >= _HALTED):  # a halted RV can always stay
+                if ok[k] or dist[r] < stop_m[r]:  # kept while it cannot stop (one that halts within a step always can)
                     continue
                 del self._granted[vid]
                 revoked.append(vid)
@@ -620,7 +625,6 @@ class PhaseController:
 
 
 _AT_LINE_M = 0.01  # m: the least distance to its line of an approaching RV (inside vehicles count from -0.01)
-_HALTED = 0.5  # m/s: a granted RV slower than this at its line can still keep from entering (its Go is revoked)
 _WAIT_MARGIN_S = 1.0  # s: an RV leaving an internal stop clears before an approaching foe arrives, this far apart
 _READY_M = 8.0  # m: a human driver this close to its line ...
 _READY_SPEED = 3.0  # m/s: ... and this slow may enter as soon as the RV it yielded to is inside

@@ -294,10 +294,12 @@ def test_session_apply__sends_a_speed_command_only_when_it_changes(cross, monkey
         assert apply([a, b], [RELEASE, 3.0]) == [(s.sumo_id(a), RELEASE), (s.sumo_id(b), 3.0)]
 
 
-def test_phase_controller__holds_an_rv_halted_right_at_its_line_that_it_refuses(cross):
-    """An RV halted at its line (closer than the stop slack: SUMO's own yielding stopped it there, on a 0.2 m approach
-    edge of a joined cluster on Colorado Springs) is held while a crossing driver is near. Up to controller version 10
-    it counted as unable to stop, got no command, and SUMO's right-of-way let it in."""
+@pytest.mark.parametrize("rv_dist_m, rv_speed", [(0.0, 0.0), (0.3, 3.0), (0.45, 1.2)])
+def test_phase_controller__holds_an_rv_right_at_its_line_that_it_refuses(cross, rv_dist_m, rv_speed):
+    """An RV at its line (closer than the stop slack) is held while a crossing driver is near, halted (SUMO's own
+    yielding stopped it there, on a 0.2 m approach edge of a joined cluster on Colorado Springs) or creeping slower
+    than one step's braking. Up to controller version 10 the halted one, up to 11 the creeping one, counted as unable
+    to stop, got no command, and SUMO's right-of-way could let it in."""
     from sumo_shell.phase_control import PhaseController
 
     unet, layout, _ = cross
@@ -306,9 +308,9 @@ def test_phase_controller__holds_an_rv_halted_right_at_its_line_that_it_refuses(
         ctrl = PhaseController(unet, layout)
         n = 1 if hv_dist_m is None else 2
         seg = np.array([unet.index["W2C"], unet.index["N2C"]][:n], np.int32)
-        pos = (np.asarray(unet.graph.length)[seg] - np.array([0.0, hv_dist_m or 0.0])[:n]).astype(np.float32)
+        pos = (np.asarray(unet.graph.length)[seg] - np.array([rv_dist_m, hv_dist_m or 0.0])[:n]).astype(np.float32)
         snap = Snapshot(10.0, np.arange(n, dtype=np.int32), seg, pos, np.zeros(n, np.float32), np.zeros(n, np.float32),
-                        np.array([0.0, 13.0][:n], np.float32), np.zeros(n, np.float32), np.array([True, False][:n]),
+                        np.array([rv_speed, 13.0][:n], np.float32), np.zeros(n, np.float32), np.array([True, False][:n]),
                         np.full(n, -1, np.int32), np.ones(n, np.float32))  # fmt: skip
         routes = {0: [unet.index["W2C"], unet.index["C2E"]], 1: [unet.index["N2C"], unet.index["C2S"]]}
         return ctrl.on_step(snap, _FixedState(routes))

@@ -113,7 +113,9 @@ def test_coordination__speed_bound_is_a_recorded_choice(tmp_path, capsys):
         (job,) = (out / "jobs").glob("*.json")
         runs[bound] = json.loads(job.read_text())
     assert {b: r["controller"]["speed_bound"] for b, r in runs.items()} == {"vehicle": "vehicle", "cap": "cap"}
-    assert runs["cap"]["controller"]["controller_version"] == 11
+    from sumo_shell.phase_control import CONTROLLER_VERSION
+
+    assert runs["cap"]["controller"]["controller_version"] == CONTROLLER_VERSION >= 12
     capsys.readouterr()
     assert cli([*base, "--speed-bound", "fast", "--out", str(tmp_path / "x")]) == 2
     assert "invalid choice: 'fast'" in capsys.readouterr().err

@@ -42,6 +42,7 @@ def _clear(dist, v, length, vmax, ego):
 def reference_grant(t, veh, cand, cmask, exit_free):
     n = len(veh["junction"])
     granted = [bool(veh["granted"][i] and veh["mask"][i] and veh["junction"][i] >= 0) for i in range(n)]
+    holdable = [bool(h) for h in veh["holdable"]]
     out = []
     for e, m in zip(cand, cmask):
         if not m:
@@ -69,7 +70,7 @@ def reference_grant(t, veh, cand, cmask, exit_free):
                 can_stop = d >= v * v / (2 * P.decel) + v * P.reaction_s
             else:  # inside: only a vehicle waiting halted before the shared area
                 can_stop = v < 0.5 and d + fa > 0
-            will_not_yield = not veh["holdable"][f] and not (t["yields"][je][gf][ge] and can_stop)
+            will_not_yield = not holdable[f] and not (t["yields"][je][gf][ge] and can_stop)
             if not (granted[f] or will_not_yield):
                 continue
             ea, eb = t["from"][je][ge][gf], t["to"][je][ge][gf]
@@ -84,6 +85,8 @@ def reference_grant(t, veh, cand, cmask, exit_free):
             if not (e_out + P.margin_s <= f_in or f_out + P.margin_s <= e_in):
                 ok = False
         granted[e] = granted[e] or ok
+        if not ok and veh.get("held_if_refused", [False] * n)[e]:
+            holdable[e] = True  # held by the controller this step
         out.append(ok)
     return out
 
@@ -108,6 +111,7 @@ def vehicles(**cols):
         jnp.asarray(base["vmax"], jnp.float32), jnp.asarray(base["granted"], bool),
         jnp.asarray(base["holdable"], bool), jnp.asarray(base["mask"], bool),
         jnp.asarray(base["slowed"], bool) if "slowed" in base else None,
+        jnp.asarray(base["held_if_refused"], bool) if "held_if_refused" in base else None,
     )  # fmt: skip
 
 
@@ -181,6 +185,18 @@ def test_reservation__grants_in_one_call_enter_the_next_ones_reservation():
     assert ok == [True, False]  # the second conflicts with the first's fresh grant
 
 
+def test_reservation__a_refused_rv_the_controller_holds_blocks_no_later_candidate():
+    """Two RVs halted at their lines on crossing movements, neither holdable (each leads a served movement) and
+    neither yielding (no priority between them): each blocks the other. Told that a refused one is held, the call
+    refuses the first and grants the second; without it, both are refused every step (a deadlock)."""
+    t = tables(CROSS["length"], CROSS["foe"], [[[False, False], [False, False]]])
+    both = dict(group=[0, 1], dist=[0.01, 0.01], speed=[0.0, 0.0])
+    assert _grant(t, vehicles(**both), [0, 1])[0] == [False, False]
+    assert _grant(t, vehicles(**both, held_if_refused=[True, True]), [0, 1]) == ([False, True], [1, -1])
+    # one that will not be held (it could not stop) still blocks the candidates after it
+    assert _grant(t, vehicles(**both, held_if_refused=[False, True]), [0, 1])[0] == [False, False]
+
+
 def test_reservation__a_granted_rv_the_controller_slows_is_bounded_as_a_foe():
     t = tables(**CROSS)
     # the major-road RV holds a reservation, 2 m from its line at 6 m/s; the minor-road ego is 100 m out at 14 m/s.
@@ -222,7 +238,7 @@ def test_reservation__other_junctions_and_padding_never_interact():
 
 
 # --- random parity -------------------------------------------------------------------------
-def _random_case(rng, n_j=2, g=4, n=12):
+def _random_case(rng, n_j=2, g=4, n=12, crowded=False):
     foe = rng.random((n_j, g, g)) < 0.5
     foe = foe | foe.transpose(0, 2, 1)
     foe[:, np.arange(g), np.arange(g)] = False
@@ -237,11 +253,41 @@ def _random_case(rng, n_j=2, g=4, n=12):
         granted=rng.random(n) < 0.2, holdable=rng.random(n) < 0.3, mask=rng.random(n) < 0.9,
     )  # fmt: skip
     veh["slowed"] = veh["granted"] & (rng.random(n) < 0.4)
+    veh["held_if_refused"] = ~veh["granted"] & (rng.random(n) < 0.5)
+    if crowded:  # everyone in their groups, near the line and slow: candidates that block each other
+        veh.update(group=rng.integers(0, g, n), dist=rng.uniform(0.0, 25.0, n), speed=rng.uniform(0, 6, n),
+                   mask=np.ones(n, bool), holdable=np.zeros(n, bool), granted=rng.random(n) < 0.05)  # fmt: skip
+        veh["slowed"] = veh["granted"] & veh["slowed"]
+        veh["held_if_refused"] = ~veh["granted"] & (rng.random(n) < 0.7)
     t = dict(length=length, foe=foe, yields=yields, **{"from": a.astype(np.float32), "to": b.astype(np.float32)})
-    cand = rng.permutation(n)[: n // 2]
+    cand = rng.permutation(n)[: n if crowded else n // 2]
     exit_free = rng.random(n) < 0.9
     cmask = rng.random(cand.size) < 0.85
     return t, veh, cand, exit_free, cmask
+
+
+def _grant_case(t, veh, cand, exit_free, cmask, keys):
+    jt = rs.LinkTables(*(jnp.asarray(t[k]) for k in ("length", "foe", "yields", "from", "to")))
+    jv = vehicles(**{k: veh[k] for k in keys}, dist=veh["dist"])
+    return np.asarray(rs.grant(jt, jv, jnp.asarray(cand, jnp.int32), jnp.asarray(cmask), jnp.asarray(exit_free), P)[0])
+
+
+def test_reservation__refused_and_held_candidates_match_the_reference_on_crowded_cases():
+    """``held_if_refused`` against the Python reference where candidates block each other; it changes grants."""
+    keys = ("junction", "group", "speed", "vmax", "granted", "holdable", "mask", "slowed", "held_if_refused")
+    changed = 0
+    for seed in range(16):
+        t, veh, cand, exit_free, cmask = _random_case(np.random.default_rng(seed), n_j=1, crowded=True)
+        ok = _grant_case(t, veh, cand, exit_free, cmask, keys)
+        ref = reference_grant(
+            {"length": t["length"].tolist(), "foe": t["foe"].tolist(), "yields": t["yields"].tolist(),
+             "from": t["from"].tolist(), "to": t["to"].tolist()},
+            {k: (np.asarray(veh[k], np.float32).tolist() if k in ("dist", "speed", "vmax") else veh[k].tolist()) for k in veh},
+            cand.tolist(), cmask.tolist(), exit_free.tolist(),
+        )  # fmt: skip
+        assert ok.tolist() == ref
+        changed += int((ok != _grant_case(t, veh, cand, exit_free, cmask, keys[:-1])).any())
+    assert changed >= 3  # the cases do exercise it
 
 
 @pytest.mark.parametrize("seed", range(12))
@@ -249,7 +295,8 @@ def test_reservation__matches_the_python_reference_on_random_cases(seed):
     rng = np.random.default_rng(seed)
     t, veh, cand, exit_free, cmask = _random_case(rng)
     jt = rs.LinkTables(*(jnp.asarray(t[k]) for k in ("length", "foe", "yields", "from", "to")))
-    jv = vehicles(**{k: veh[k] for k in ("junction", "group", "speed", "vmax", "granted", "holdable", "mask", "slowed")},
+    jv = vehicles(**{k: veh[k] for k in ("junction", "group", "speed", "vmax", "granted", "holdable", "mask", "slowed",
+                                         "held_if_refused")},
                   dist=veh["dist"])
     ok, blocker = rs.grant(jt, jv, jnp.asarray(cand, jnp.int32), jnp.asarray(cmask), jnp.asarray(exit_free), P)
     ref = reference_grant(

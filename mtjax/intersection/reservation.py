@@ -20,7 +20,8 @@ now, measured along its route:
 
 A foe of the ego counts when it holds a reservation (granted earlier, or in
 this call), is inside the junction, or is approaching and will not yield: an
-ungranted RV that the controller can still hold is skipped (``holdable``), and
+ungranted RV that the controller can still hold is skipped (``holdable``; also, for the
+candidates after it, one this call refused that the controller then holds: ``held_if_refused``), and
 so is a vehicle whose link must yield to the ego's by SUMO's rules while it
 can still stop at its line (``stop distance = v^2 / (2 decel) + v * reaction``)
 or, inside the junction, waits halted before the shared area. A granted RV
@@ -114,6 +115,9 @@ class Vehicles(NamedTuple):
       mask: ``(N,) bool`` real rows.
       slowed: ``(N,) bool`` or None: a granted RV the controller brakes towards a halt at an internal stop;
         its window in any area it reaches never ends (it may halt there).
+      held_if_refused: ``(N,) bool`` or None: an ungranted RV the controller holds if this call refuses it (it
+        can still stop before its line); once refused it counts as ``holdable`` for the later candidates (two
+        RVs that would each block the other are then taken one after the other, not both refused).
     """
 
     junction: jax.Array
@@ -125,6 +129,7 @@ class Vehicles(NamedTuple):
     holdable: jax.Array
     mask: jax.Array
     slowed: jax.Array | None = None
+    held_if_refused: jax.Array | None = None
 
 
 def _cover_time(dist, v0, vcap, accel):
@@ -200,7 +205,7 @@ def grant(
     length = tables.length_m[j, g]
     t_whole = clear_time_max(veh.dist_m, veh.speed, length, veh.vmax, params, ego=True)
 
-    def one(granted_now, c):
+    def one(granted_now, holdable, c):
         e, m = c
         ej, eg = j[e], g[e]
         same = valid & (j == ej) & (rows != e)
@@ -222,16 +227,18 @@ def grant(
             approaching, veh.dist_m >= stop_distance(veh.speed, params), (veh.speed < 0.5) & (veh.dist_m + f_from > 0.0)
         )
         yields_to_ego = tables.yields[ej, g, eg]
-        will_not_yield = ~veh.holdable & ~(yields_to_ego & can_stop)
+        will_not_yield = ~holdable & ~(yields_to_ego & can_stop)
         passed = veh.dist_m + f_to + params.vehicle_m <= 0.0  # its tail has left the shared area
         counted = foe & ~passed & (granted_now | will_not_yield)
         apart = (e_out + params.margin_s <= f_in) | (f_out + params.margin_s <= e_in)
         clash = counted & ~apart
         ok = m & valid[e] & exit_free[e] & (t_whole[e] <= params.horizon_s) & ~jnp.any(clash)
-        blocker = jnp.where(m & ~ok & jnp.any(clash), jnp.argmax(clash), -1).astype(jnp.int32)
+        blocker = jnp.where(m & valid[e] & ~ok & jnp.any(clash), jnp.argmax(clash), -1).astype(jnp.int32)  # none for an ego outside any link group
         # a refused re-check keeps its reservation for the rest of this call (the host may not be able to revoke it)
         granted_now = granted_now.at[e].set(granted_now[e] | ok)
-        return granted_now, (ok, blocker)
+        if veh.held_if_refused is not None:  # refused, it is held this step: no threat to the candidates after it
+            holdable = holdable.at[e].set(holdable[e] | (m & valid[e] & ~ok & veh.held_if_refused[e]))
+        return granted_now, holdable, (ok, blocker)
 
     cand_row, cand_mask = jnp.asarray(cand_row, jnp.int32), jnp.asarray(cand_mask, bool)
     if cand_mask.shape[0] == 0:  # static: no candidate slot at all
@@ -241,10 +248,11 @@ def grant(
     n_real = jnp.max(jnp.where(cand_mask, jnp.arange(cand_mask.shape[0]) + 1, 0))
 
     def body(i, carry):
-        granted_now, ok, blocker = carry
-        granted_now, (ok_i, blocker_i) = one(granted_now, (cand_row[i], cand_mask[i]))
-        return granted_now, ok.at[i].set(ok_i), blocker.at[i].set(blocker_i)
+        granted_now, holdable, ok, blocker = carry
+        granted_now, holdable, (ok_i, blocker_i) = one(granted_now, holdable, (cand_row[i], cand_mask[i]))
+        return granted_now, holdable, ok.at[i].set(ok_i), blocker.at[i].set(blocker_i)
 
-    init = (veh.granted & valid, jnp.zeros(cand_mask.shape, bool), jnp.full(cand_mask.shape, -1, jnp.int32))
-    _, ok, blocker = jax.lax.fori_loop(0, n_real, body, init)
+    init = (veh.granted & valid, jnp.asarray(veh.holdable, bool), jnp.zeros(cand_mask.shape, bool),
+            jnp.full(cand_mask.shape, -1, jnp.int32))  # fmt: skip
+    _, _, ok, blocker = jax.lax.fori_loop(0, n_real, body, init)
     return ok, blocker
