@@ -15,7 +15,7 @@ Per step (``on_step``), host side:
    that cannot is handed back to SUMO's rules. An RV behind another vehicle in
    its zone is kept on the braking curve to its line, so it can still stop once
    it leads. A re-checked reservation that clashes is revoked while the RV can
-   still stop (always, when it is halted at its line). A granted RV's reservation
+   still stop (always, when it halts within one step). A granted RV's reservation
    ends when it is on a segment past the junction (speed mode back to 31).
 
 The control zone of an approach is sized to its speed limit: ``v^2 / (2 b) +
@@ -62,8 +62,10 @@ from sumo_shell.state import Snapshot, StateView
 # 12: an RV slow enough to halt within one step (below its braking decel x step) stops where it is, so one creeping within
 # the stop slack of its line is held, or loses its Go, too (up to 11 only one below 0.5 m/s was); and an ungranted RV
 # the reservation refuses and the controller then holds no longer blocks the candidates after it in the same call (two
-# halted RVs on crossing served movements each refused for the other forever, under ``allgreen`` with ``resv_go``).
-CONTROLLER_VERSION = 12
+# halted RVs on crossing served movements each refused for the other forever, under ``allgreen`` with ``resv_go``)
+# (measured, not shipped). 13: 12, and an RV the controller holds is not also released from an internal stop in the same
+# step (a Go revoked at the line of an RV slowed for an internal stop got its hold, then a release that cancelled it).
+CONTROLLER_VERSION = 13
 
 __all__ = ["CONTROLLER_VERSION", "SPEED_BOUNDS", "PhaseControlConfig", "PhaseController", "PhaseStep", "zone_length_m", "euler_stop_m",
            "euler_brake_speed"]
@@ -518,7 +520,9 @@ class PhaseController:
                 speeds.append(v)
             moving[r] = v >= 0.5
         kept = set(slowed)
-        release = [v for v in self._at_stop if v not in kept and v in step.present]
+        # released from its internal stop, unless ``_act`` holds it this step (a Go revoked at its line): a release
+        # sent after the hold would cancel it
+        release = [v for v in self._at_stop if v not in kept and v in step.present and v not in self._held]
         self._at_stop = kept
         self.counts["internal_stop_steps"] = self.counts.get("internal_stop_steps", 0) + len(slowed)
         out.speed(release, RELEASE)

@@ -294,6 +294,34 @@ def test_session_apply__sends_a_speed_command_only_when_it_changes(cross, monkey
         assert apply([a, b], [RELEASE, 3.0]) == [(s.sumo_id(a), RELEASE), (s.sumo_id(b), 3.0)]
 
 
+def test_phase_controller__a_go_revoked_at_the_line_is_held_even_from_an_internal_stop(cross):
+    """A granted RV creeping at its line whose reservation now clashes loses its Go and is held at 0 m/s; if the
+    controller slowed it for an internal stop the step before, that stop's release must not cancel the hold (up
+    to controller version 12 the release was sent after the hold, so SUMO drove it by its own rules)."""
+    from sumo_shell.phase_control import PhaseController
+
+    unet, layout, _ = cross
+    routes = {0: [unet.index["W2C"], unet.index["C2E"]], 1: [unet.index["N2C"], unet.index["C2S"]]}
+
+    def snap(t: float, rv_dist_m: float, hv_dist_m: float | None) -> Snapshot:
+        n = 1 if hv_dist_m is None else 2
+        seg = np.array([unet.index["W2C"], unet.index["N2C"]][:n], np.int32)
+        pos = (np.asarray(unet.graph.length)[seg] - np.array([rv_dist_m, hv_dist_m or 0.0])[:n]).astype(np.float32)
+        return Snapshot(t, np.arange(n, dtype=np.int32), seg, pos, np.zeros(n, np.float32), np.zeros(n, np.float32),
+                        np.array([2.0, 13.0][:n], np.float32), np.zeros(n, np.float32), np.array([True, False][:n]),
+                        np.full(n, -1, np.int32), np.ones(n, np.float32))  # fmt: skip
+
+    for slowed_before in (False, True):
+        ctrl = PhaseController(unet, layout)
+        ctrl.on_step(snap(10.0, 3.0, None), _FixedState(routes))  # nobody near: granted
+        assert ctrl.is_granted(0)
+        if slowed_before:
+            ctrl._at_stop = {0}  # as if it had been slowed for an internal stop last step
+        out = ctrl.on_step(snap(11.0, 0.3, 12.0), _FixedState(routes))  # a crossing driver arrives
+        assert not ctrl.is_granted(0) and ctrl.counts["revoked"] == 1
+        assert list(zip(out.speed_vid.tolist(), out.speed.tolist())) == [(0, 0.0)]  # held, and nothing after it
+
+
 @pytest.mark.parametrize("rv_dist_m, rv_speed", [(0.0, 0.0), (0.3, 3.0), (0.45, 1.2)])
 def test_phase_controller__holds_an_rv_right_at_its_line_that_it_refuses(cross, rv_dist_m, rv_speed):
     """An RV at its line (closer than the stop slack) is held while a crossing driver is near, halted (SUMO's own
