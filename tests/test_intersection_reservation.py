@@ -266,27 +266,35 @@ def _random_case(rng, n_j=2, g=4, n=12, crowded=False):
     return t, veh, cand, exit_free, cmask
 
 
-def _grant_case(t, veh, cand, exit_free, cmask, keys):
+_CASE_KEYS = ("junction", "group", "speed", "vmax", "granted", "holdable", "mask", "slowed", "held_if_refused")
+
+
+def _grant_case(t, veh, cand, exit_free, cmask, keys=_CASE_KEYS):
+    """The kernel on a ``_random_case`` with the given vehicle columns: ``(ok, blocker)`` as numpy."""
     jt = rs.LinkTables(*(jnp.asarray(t[k]) for k in ("length", "foe", "yields", "from", "to")))
     jv = vehicles(**{k: veh[k] for k in keys}, dist=veh["dist"])
-    return np.asarray(rs.grant(jt, jv, jnp.asarray(cand, jnp.int32), jnp.asarray(cmask), jnp.asarray(exit_free), P)[0])
+    ok, blocker = rs.grant(jt, jv, jnp.asarray(cand, jnp.int32), jnp.asarray(cmask), jnp.asarray(exit_free), P)
+    return np.asarray(ok), np.asarray(blocker)
+
+
+def _reference_case(t, veh, cand, exit_free, cmask):
+    """``reference_grant`` on a ``_random_case`` (plain lists, float32 kinematics as the kernel sees them)."""
+    return reference_grant(
+        {"length": t["length"].tolist(), "foe": t["foe"].tolist(), "yields": t["yields"].tolist(),
+         "from": t["from"].tolist(), "to": t["to"].tolist()},
+        {k: (np.asarray(veh[k], np.float32).tolist() if k in ("dist", "speed", "vmax") else veh[k].tolist()) for k in veh},
+        cand.tolist(), cmask.tolist(), exit_free.tolist(),
+    )  # fmt: skip
 
 
 def test_reservation__refused_and_held_candidates_match_the_reference_on_crowded_cases():
     """``held_if_refused`` against the Python reference where candidates block each other; it changes grants."""
-    keys = ("junction", "group", "speed", "vmax", "granted", "holdable", "mask", "slowed", "held_if_refused")
     changed = 0
     for seed in range(16):
-        t, veh, cand, exit_free, cmask = _random_case(np.random.default_rng(seed), n_j=1, crowded=True)
-        ok = _grant_case(t, veh, cand, exit_free, cmask, keys)
-        ref = reference_grant(
-            {"length": t["length"].tolist(), "foe": t["foe"].tolist(), "yields": t["yields"].tolist(),
-             "from": t["from"].tolist(), "to": t["to"].tolist()},
-            {k: (np.asarray(veh[k], np.float32).tolist() if k in ("dist", "speed", "vmax") else veh[k].tolist()) for k in veh},
-            cand.tolist(), cmask.tolist(), exit_free.tolist(),
-        )  # fmt: skip
-        assert ok.tolist() == ref
-        changed += int((ok != _grant_case(t, veh, cand, exit_free, cmask, keys[:-1])).any())
+        case = _random_case(np.random.default_rng(seed), n_j=1, crowded=True)
+        ok, _ = _grant_case(*case)
+        assert ok.tolist() == _reference_case(*case)
+        changed += int((ok != _grant_case(*case, keys=_CASE_KEYS[:-1])[0]).any())
     assert changed >= 3  # the cases do exercise it
 
 
@@ -294,20 +302,9 @@ def test_reservation__refused_and_held_candidates_match_the_reference_on_crowded
 def test_reservation__matches_the_python_reference_on_random_cases(seed):
     rng = np.random.default_rng(seed)
     t, veh, cand, exit_free, cmask = _random_case(rng)
-    jt = rs.LinkTables(*(jnp.asarray(t[k]) for k in ("length", "foe", "yields", "from", "to")))
-    jv = vehicles(**{k: veh[k] for k in ("junction", "group", "speed", "vmax", "granted", "holdable", "mask", "slowed",
-                                         "held_if_refused")},
-                  dist=veh["dist"])
-    ok, blocker = rs.grant(jt, jv, jnp.asarray(cand, jnp.int32), jnp.asarray(cmask), jnp.asarray(exit_free), P)
-    ref = reference_grant(
-        {"length": t["length"].tolist(), "foe": t["foe"].tolist(), "yields": t["yields"].tolist(),
-         "from": t["from"].tolist(), "to": t["to"].tolist()},
-        {k: (np.asarray(veh[k], np.float32).tolist() if k in ("dist", "speed", "vmax") else veh[k].tolist()) for k in veh},
-        cand.tolist(), cmask.tolist(), exit_free.tolist(),
-    )  # fmt: skip
-    assert np.asarray(ok).tolist() == ref
-    blocker = np.asarray(blocker)
-    assert np.all(blocker[np.asarray(ok)] == -1) and np.all(blocker[~cmask] == -1)
+    ok, blocker = _grant_case(t, veh, cand, exit_free, cmask)
+    assert ok.tolist() == _reference_case(t, veh, cand, exit_free, cmask)
+    assert np.all(blocker[ok] == -1) and np.all(blocker[~cmask] == -1)
     for k in np.flatnonzero(blocker >= 0):  # a named blocker is a real foe at the ego's junction
         e, b = cand[k], blocker[k]
         assert b != e and veh["mask"][b] and veh["junction"][b] == veh["junction"][e]

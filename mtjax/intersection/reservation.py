@@ -233,11 +233,12 @@ def grant(
         apart = (e_out + params.margin_s <= f_in) | (f_out + params.margin_s <= e_in)
         clash = counted & ~apart
         ok = m & valid[e] & exit_free[e] & (t_whole[e] <= params.horizon_s) & ~jnp.any(clash)
-        blocker = jnp.where(m & valid[e] & ~ok & jnp.any(clash), jnp.argmax(clash), -1).astype(jnp.int32)  # none for an ego outside any link group
+        refused = m & valid[e] & ~ok  # a real ego in a link group (an ego outside any names no blocker)
+        blocker = jnp.where(refused & jnp.any(clash), jnp.argmax(clash), -1).astype(jnp.int32)
         # a refused re-check keeps its reservation for the rest of this call (the host may not be able to revoke it)
         granted_now = granted_now.at[e].set(granted_now[e] | ok)
         if veh.held_if_refused is not None:  # refused, it is held this step: no threat to the candidates after it
-            holdable = holdable.at[e].set(holdable[e] | (m & valid[e] & ~ok & veh.held_if_refused[e]))
+            holdable = holdable.at[e].set(holdable[e] | (refused & veh.held_if_refused[e]))
         return granted_now, holdable, (ok, blocker)
 
     cand_row, cand_mask = jnp.asarray(cand_row, jnp.int32), jnp.asarray(cand_mask, bool)
